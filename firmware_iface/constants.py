@@ -17,12 +17,12 @@ DEFAULT_CARRIER_HZ = 3.5e9
 DEFAULT_SAMPLE_RATE_HZ = 100e6
 DEFAULT_BANDWIDTH_HZ = 100e6
 DEFAULT_TX_POWER_DBM = 10.0
-DEFAULT_RX_GAIN_DB = 40.0
+DEFAULT_RX_GAIN_DB = 10.0
 DEFAULT_NOISE_FIGURE_DB = 7.0
 DEFAULT_LEAKAGE_ISOLATION_DB = 35.0  # TX port to RX port, full-duplex self-interference
 DEFAULT_LEAKAGE_DELAY_S = 0.3e-9  # coupling path length, a few centimetres
 DEFAULT_SYSTEM_DELAY_S = 47.3e-9  # fixed pipeline delay of the simulated radio
-DEFAULT_ADC_FULL_SCALE_DBM = -10.0  # input power at the antenna port that fills int16 (0 dBFS) at 0 dB RX gain + offset
+ADC_FULL_SCALE_DBM = 0.0  # power at the ADC input (after RX gain) of a full-scale complex tone
 ADC_FULL_SCALE_CODE = 32767  # int16 full scale
 
 # --- sounding defaults -------------------------------------------------------------------
