@@ -1,0 +1,93 @@
+"""Checking and indexing the estimator's inputs: echoes per node and sector, node poses."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+
+from sectormap.dsp.types import Echo, SectorEchoes
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import EstimatorError
+
+from .geometry import validate_poses
+from .types import MapQuality, NodePose
+
+# An RTT above this is outside any room this system maps (one-way range 1536 m, the
+# unambiguous range of the default sounding): such a value is an input error.
+MAX_PLAUSIBLE_RTT_S = k.DEFAULT_SEQUENCE_LENGTH / k.DEFAULT_SAMPLE_RATE_HZ
+
+
+def check_echo(echo: Echo, node_id: int, sector: int) -> None:
+    """Raise :class:`EstimatorError` when an echo's RTT, σ or SNR is not a usable number."""
+    rtt = echo.rtt_s
+    if not (isinstance(rtt, int | float) and math.isfinite(rtt)):
+        raise EstimatorError(f"node {node_id} sector {sector}: RTT is not finite ({rtt!r})")
+    if rtt < 0.0:
+        raise EstimatorError(f"node {node_id} sector {sector}: negative RTT {rtt!r} s")
+    if rtt > MAX_PLAUSIBLE_RTT_S:
+        raise EstimatorError(f"node {node_id} sector {sector}: RTT {rtt!r} s beyond the "
+                             f"unambiguous range ({MAX_PLAUSIBLE_RTT_S} s)")
+    sig = echo.sigma_s
+    if not (isinstance(sig, int | float) and math.isfinite(sig) and sig >= 0.0):
+        raise EstimatorError(f"node {node_id} sector {sector}: RTT sigma must be finite and "
+                             f">= 0, got {sig!r}")
+    if not math.isfinite(echo.snr_db):
+        raise EstimatorError(f"node {node_id} sector {sector}: SNR is not finite "
+                             f"({echo.snr_db!r})")
+
+
+def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose]
+                 ) -> tuple[dict[int, dict[int, SectorEchoes]], dict[int, NodePose], MapQuality,
+                            list[str]]:
+    """Validate one sweep per node and index it as ``{node_id: {sector: SectorEchoes}}``.
+
+    Returns the index, the poses by node id, the quality flags the inputs already imply
+    (missing sectors or nodes → DEGRADED / SINGLE_NODE) and human-readable notes.
+    Raises :class:`EstimatorError` for bad values (NaN or negative RTT, unknown sector,
+    duplicate sector, echoes of a node without a pose, impossible poses, no echoes at all).
+    """
+    by_pose = validate_poses(list(poses))
+    index: dict[int, dict[int, SectorEchoes]] = {}
+    for se in sector_echoes:
+        if not isinstance(se, SectorEchoes):
+            raise EstimatorError(f"expected SectorEchoes, got {type(se).__name__}")
+        if not (isinstance(se.sector, int) and 0 <= se.sector < k.N_SECTORS):
+            raise EstimatorError(f"node {se.node_id}: sector must be 0..{k.N_SECTORS - 1}, "
+                                 f"got {se.sector!r}")
+        if se.node_id not in by_pose:
+            raise EstimatorError(f"echoes from node {se.node_id}, which has no pose "
+                                 f"(poses given for nodes {sorted(by_pose)})")
+        node = index.setdefault(se.node_id, {})
+        if se.sector in node:
+            raise EstimatorError(f"node {se.node_id} sector {se.sector} given twice in one "
+                                 "estimate")
+        for e in se.echoes:
+            check_echo(e, se.node_id, se.sector)
+        node[se.sector] = se
+    if not index:
+        raise EstimatorError("no echoes given: at least one node's sweep is needed")
+    quality = MapQuality.NONE
+    notes: list[str] = []
+    for node_id, sectors in sorted(index.items()):
+        missing = sorted(set(range(k.N_SECTORS)) - set(sectors))
+        if missing:
+            quality |= MapQuality.DEGRADED
+            notes.append(f"node {node_id}: sectors {missing} missing")
+    absent = sorted(set(by_pose) - set(index))
+    if absent:
+        quality |= MapQuality.DEGRADED
+        notes.append(f"nodes {absent} sent no echoes")
+    if len(index) == 1:
+        quality |= MapQuality.SINGLE_NODE
+    return index, {n: by_pose[n] for n in index}, quality, notes
+
+
+def strongest_echo(se: SectorEchoes) -> Echo | None:
+    """The sector's strongest echo (the STRONGEST flag if set, else the largest |amplitude|)."""
+    from sectormap.dsp.types import EchoFlags
+    if not se.echoes:
+        return None
+    flagged = [e for e in se.echoes if e.flags & EchoFlags.STRONGEST]
+    if flagged:
+        return flagged[0]
+    return max(se.echoes, key=lambda e: abs(e.amplitude))

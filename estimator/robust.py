@@ -1,0 +1,428 @@
+"""``method="robust"`` (the default): both nodes and all sixteen sectors solved jointly.
+
+Stages (docs/estimator.md explains each):
+
+1. **Echo table.** Every detected echo of every sector becomes an observation with its
+   one-way range ``r = c·RTT/2``, range σ (the DSP's sub-sample σ and a model floor for
+   unresolved wall+floor paths) and *implied reflectivity*: the amplitude divided by the
+   free-space two-way spreading of a specular reflector at that range and by the modelled
+   sector gain (≈ |Γ| for a wall echo, ≈ |Γ|² for a corner or flutter echo).
+2. **Floor and ceiling rejection.** Floor and ceiling echoes come from straight below and
+   above, so nearly every sector of a node sees them at the same range with similar power;
+   an echo whose range recurs in most sectors is dropped unless it stands out by
+   :data:`VERTICAL_STANDOUT_DB` in its own sector (a wall at that range).
+3. **Candidates.** Each echo in a sector that sees a wall's normal proposes that wall's
+   coordinate; a candidate is scored by the reflectivity-weighted support of every node
+   (two-node consistency: furniture near one node does not line up in the other's view;
+   flutter echoes at the room extent do not either).
+4. **Joint choice.** The best few candidates per wall are combined; each combination is
+   scored by wall support plus corner echoes at ``sqrt(da² + db²)`` (in whichever sectors
+   see the corner's azimuth) and flutter echoes at the room extent.
+5. **Refinement.** ``scipy.optimize.least_squares`` with a soft-L1 loss over all
+   associated echoes; per-wall σ from the Jacobian, scaled by the residual spread when it
+   exceeds the stated σ, plus the model floor.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sectormap.dsp.types import SectorEchoes
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import EstimatorError
+
+from .geometry import (
+    CORNERS,
+    WALL_NORMAL_DEG,
+    node_wall_distances,
+    sector_azimuth_deg,
+    sector_gain_db,
+    wall_from_distance,
+)
+from .inputs import index_echoes
+from .types import MapQuality, NodePose, RoomMap
+
+# --- tuning constants of the robust estimator (physical meaning in the comments) ---------
+RANGE_MODEL_SIGMA_M = 0.10  # unresolved wall+floor / wall+ceiling paths bias a wall echo
+MIN_RANGE_SIGMA_M = 0.02  # below this a stated σ is not believed (pulse-shape mismatch)
+MIN_WALL_RANGE_M = 0.15  # a node's body keeps it at least this far from any wall
+VIEW_MIN_GAIN_DB = -13.0  # a sector "sees" an arrival within this of its boresight gain
+VERTICAL_RANGE_TOL_M = 0.25  # floor/ceiling echoes of one node agree to this across sectors
+VERTICAL_MIN_SECTOR_FRACTION = 0.6  # ... and appear in at least this share of its sectors
+VERTICAL_STANDOUT_DB = 6.0  # a wall at the floor's range stands out this much in its sector
+MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
+CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
+CANDIDATES_PER_WALL = 4
+CORNER_WEIGHT = 0.5  # corner evidence relative to wall evidence in the joint choice
+FLUTTER_WEIGHT = 0.25
+SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
+ASSOCIATION_GATE_SIGMA = 3.0
+REFINE_ITERATIONS = 3
+INCONSISTENT_CHI2 = 9.0  # reduced χ² above this flags the map INCONSISTENT
+
+
+@dataclass
+class EchoTable:
+    """All echoes of one estimate as flat arrays (length = number of echoes)."""
+
+    node: np.ndarray  # int node id
+    sector: np.ndarray  # int sector
+    sector_az_deg: np.ndarray  # boresight azimuth of the sector (node-1 frame)
+    range_m: np.ndarray
+    sigma_m: np.ndarray  # total range σ used in fits
+    amp: np.ndarray  # |amplitude|, √(power gain relative to TX)
+    power_db: np.ndarray
+    vertical: np.ndarray  # bool: rejected as floor/ceiling
+
+    def __len__(self) -> int:
+        return len(self.range_m)
+
+
+def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, NodePose]
+                ) -> EchoTable:
+    """Flatten the echoes into an :class:`EchoTable` and mark floor/ceiling echoes."""
+    rows = []
+    for node_id, sectors in index.items():
+        for s, se in sectors.items():
+            az = sector_azimuth_deg(poses[node_id], s)
+            for e in se.echoes:
+                r = e.rtt_s * k.SPEED_OF_LIGHT_M_S / 2.0
+                sig = max(e.sigma_s * k.SPEED_OF_LIGHT_M_S / 2.0, MIN_RANGE_SIGMA_M)
+                rows.append((node_id, s, az, r, math.hypot(sig, RANGE_MODEL_SIGMA_M),
+                             abs(e.amplitude)))
+    if not rows:
+        z = np.zeros(0)
+        return EchoTable(z.astype(int), z.astype(int), z, z, z, z, z, z.astype(bool))
+    a = np.array(rows, dtype=float)
+    amp = a[:, 5]
+    power_db = 20.0 * np.log10(np.maximum(amp, 1e-30))
+    table = EchoTable(a[:, 0].astype(int), a[:, 1].astype(int), a[:, 2], a[:, 3], a[:, 4],
+                      amp, power_db, np.zeros(len(a), dtype=bool))
+    _mark_vertical(table, index)
+    return table
+
+
+def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> None:
+    """Mark echoes whose range recurs in most sectors of their node (floor, ceiling)."""
+    for node_id, sectors in index.items():
+        n_sect = len(sectors)
+        need = max(3, math.ceil(VERTICAL_MIN_SECTOR_FRACTION * n_sect))
+        idx = np.flatnonzero(t.node == node_id)
+        for i in idx:
+            near = idx[np.abs(t.range_m[idx] - t.range_m[i]) <= VERTICAL_RANGE_TOL_M]
+            if len(set(t.sector[near].tolist())) < need:
+                continue
+            # the strongest echo per sector in this range cluster
+            per_sector = {}
+            for j in near:
+                s = int(t.sector[j])
+                per_sector[s] = max(per_sector.get(s, -np.inf), t.power_db[j])
+            median_db = float(np.median(list(per_sector.values())))
+            if t.power_db[i] < median_db + VERTICAL_STANDOUT_DB:
+                t.vertical[i] = True
+
+
+def _reflectivity(t: EchoTable, sel: np.ndarray, arrival_az_deg: float,
+                  wavelength_m: float, bounces: int) -> np.ndarray:
+    """Implied reflectivity (|Γ| per bounce, capped at 1) of echoes ``sel`` for an arrival
+    from ``arrival_az_deg``: amplitude × (4π · 2r / λ) / sector amplitude gain."""
+    g_db = sector_gain_db(arrival_az_deg - t.sector_az_deg[sel]) + k.DEFAULT_SECTOR_PEAK_GAIN_DBI
+    g_amp = 10.0 ** (g_db / 20.0)
+    spread = 4.0 * math.pi * 2.0 * np.maximum(t.range_m[sel], MIN_WALL_RANGE_M) / wavelength_m
+    refl = t.amp[sel] * spread / g_amp
+    return np.minimum(refl ** (1.0 / bounces), MAX_REFLECTIVITY)
+
+
+def _view_mask(t: EchoTable, node_id: int, arrival_az_deg: float) -> np.ndarray:
+    """Echoes of ``node_id`` in sectors that see ``arrival_az_deg``, floor/ceiling excluded."""
+    g = sector_gain_db(arrival_az_deg - t.sector_az_deg)
+    return (t.node == node_id) & (g >= VIEW_MIN_GAIN_DB) & ~t.vertical
+
+
+@dataclass
+class _View:
+    """The echoes one node offers for one feature direction, with their weights."""
+
+    range_m: np.ndarray
+    sigma_m: np.ndarray
+    weight: np.ndarray
+    rows: np.ndarray  # indices into the table
+
+
+def _view(t: EchoTable, node_id: int, az_deg: float, wavelength_m: float,
+          bounces: int) -> _View:
+    sel = np.flatnonzero(_view_mask(t, node_id, az_deg))
+    if len(sel) == 0:
+        z = np.zeros(0)
+        return _View(z, z, z, sel)
+    g_lin = 10.0 ** (sector_gain_db(az_deg - t.sector_az_deg[sel]) / 10.0)
+    w = _reflectivity(t, sel, az_deg, wavelength_m, bounces) * np.sqrt(g_lin)
+    return _View(t.range_m[sel], t.sigma_m[sel], w, sel)
+
+
+def _support(view: _View, predicted_m: float) -> float:
+    """Best weighted Gaussian agreement of a node's echoes with a predicted range."""
+    if len(view.range_m) == 0 or not (predicted_m > 0):
+        return 0.0
+    z = (view.range_m - predicted_m) / view.sigma_m
+    return float(np.max(view.weight * np.exp(-0.5 * z * z)))
+
+
+def _merge(values: list[tuple[float, float]], tol: float, keep: int) -> list[float]:
+    """Greedy non-maximum suppression of (value, score) pairs; best ``keep`` values."""
+    out: list[tuple[float, float]] = []
+    for v, s in sorted(values, key=lambda p: -p[1]):
+        if all(abs(v - o) > tol for o, _ in out):
+            out.append((v, s))
+        if len(out) >= keep:
+            break
+    return [v for v, _ in out]
+
+
+def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose],
+                    carrier_hz: float = k.DEFAULT_CARRIER_HZ) -> RoomMap:
+    """The joint robust estimate of the four walls from one sweep (or more) of each node.
+
+    ``sector_echoes``: SectorEchoes of each node (one per sector); ``poses``: node poses in
+    node 1's frame. Returns a :class:`RoomMap` with per-wall 1-σ; walls nothing supports are
+    NaN and flagged WALL_UNOBSERVED.
+    """
+    index, by_id, quality, notes = index_echoes(sector_echoes, poses)
+    return solve(index, by_id, quality, notes, carrier_hz)
+
+
+def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ
+          ) -> RoomMap:
+    """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
+    wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
+    t = build_table(index, by_id)
+    nodes = sorted(by_id)
+    xs = [by_id[n].x_m for n in nodes]
+    ys = [by_id[n].y_m for n in nodes]
+    # a wall must be beyond every node by MIN_WALL_RANGE_M (constraint 2 of the paper)
+    limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
+              min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
+
+    wall_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 1)
+                  for n in nodes for w in range(4)}
+
+    def wall_score(w: int, coord: float) -> float:
+        return sum(_support(wall_views[(n, w)],
+                            node_wall_distances_1(w, by_id[n], coord)) for n in nodes)
+
+    candidates: list[list[float]] = []
+    for w in range(4):
+        vals = []
+        for n in nodes:
+            v = wall_views[(n, w)]
+            for r in v.range_m:
+                c = wall_from_distance(w, by_id[n], float(r))
+                if (w in (0, 2) and c <= limits[w]) or (w in (1, 3) and c >= limits[w]):
+                    vals.append((c, wall_score(w, c)))
+        candidates.append(_merge(vals, CANDIDATE_MERGE_M, CANDIDATES_PER_WALL))
+
+    # walls no sector sees directly: propose them from corner echoes and the other wall
+    for w in range(4):
+        if candidates[w]:
+            continue
+        vals = []
+        for ci, (wx, wy) in enumerate(CORNERS):
+            if w not in (wx, wy):
+                continue
+            other = wy if w == wx else wx
+            for oc in candidates[other][:1]:
+                for n in nodes:
+                    p = by_id[n]
+                    db = abs(oc - (p.y_m if other >= 2 else p.x_m))
+                    az = _corner_az(w, other, p, oc)
+                    v = _view(t, n, az, wavelength_m, 2)
+                    for r in v.range_m:
+                        if r > db + MIN_WALL_RANGE_M:
+                            c = wall_from_distance(w, p, math.sqrt(r * r - db * db))
+                            if (w in (0, 2) and c <= limits[w]) or (w in (1, 3)
+                                                                     and c >= limits[w]):
+                                vals.append((c, 0.1))
+        candidates[w] = _merge(vals, CANDIDATE_MERGE_M, 1)
+        if candidates[w]:
+            notes.append(f"wall {w}: only corner echoes see it")
+
+    missing = [w for w in range(4) if not candidates[w]]
+    for w in missing:
+        quality |= MapQuality.WALL_UNOBSERVED | MapQuality.DEGRADED
+        notes.append(f"wall {w}: no echo supports any position")
+    if len(missing) == 4:
+        raise EstimatorError("no echo in any sector supports a wall position; "
+                             "cannot estimate the room")
+
+    corner_views = {}
+
+    def corner_view(n: int, az: float) -> _View:
+        key = (n, round(az, 1))
+        if key not in corner_views:
+            corner_views[key] = _view(t, n, az, wavelength_m, 2)
+        return corner_views[key]
+
+    def joint_score(walls: tuple[float, ...]) -> float:
+        s = sum(wall_score(w, walls[w]) for w in range(4) if not math.isnan(walls[w]))
+        for ci, (wx, wy) in enumerate(CORNERS):
+            if math.isnan(walls[wx]) or math.isnan(walls[wy]):
+                continue
+            for n in nodes:
+                p = by_id[n]
+                dx, dy = walls[wx] - p.x_m, walls[wy] - p.y_m
+                az = math.degrees(math.atan2(dy, dx)) % 360.0
+                s += CORNER_WEIGHT * _support(corner_view(n, az), math.hypot(dx, dy))
+        for axis, (wa, wb) in enumerate(((0, 1), (2, 3))):
+            if math.isnan(walls[wa]) or math.isnan(walls[wb]):
+                continue
+            extent = walls[wb] - walls[wa]
+            for n in nodes:
+                for w in (wa, wb):
+                    s += FLUTTER_WEIGHT * _support(
+                        _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2), extent) * 0.5
+        return s
+
+    options = [c if c else [float("nan")] for c in candidates]
+    best = max(itertools.product(*options), key=joint_score)
+    walls0 = np.array(best, dtype=float)
+    walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
+    if chi2 > INCONSISTENT_CHI2:
+        quality |= MapQuality.INCONSISTENT
+        notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
+    walls_t = (float(walls[0]), float(walls[1]), float(walls[2]), float(walls[3]))
+    sweeps = tuple(sorted({(se.node_id, se.sweep_id) for s in index.values()
+                           for se in s.values()}))
+    return RoomMap(
+        walls_m=walls_t, sigma_m=tuple(float(s) for s in sigma), poses=tuple(by_id[n] for n in nodes),
+        wall_distances_m={n: node_wall_distances(walls_t, by_id[n]) for n in nodes},
+        method="robust", sweeps=sweeps, quality=quality,
+        extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
+                "candidates_m": candidates,
+                "vertical_rejected": int(np.count_nonzero(t.vertical))})
+
+
+def node_wall_distances_1(wall: int, pose: NodePose, coord: float) -> float:
+    """Distance (m) of the node at ``pose`` to wall ``wall`` placed at ``coord``."""
+    if wall == 0:
+        return pose.x_m - coord
+    if wall == 1:
+        return coord - pose.x_m
+    if wall == 2:
+        return pose.y_m - coord
+    return coord - pose.y_m
+
+
+def _corner_az(w: int, other: int, p: NodePose, other_coord: float) -> float:
+    """Azimuth of the diagonal toward the corner of walls ``w`` and ``other`` (approximate:
+    the unknown wall is placed at the other wall's distance)."""
+    wx, wy = (w, other) if w < 2 else (other, w)
+    sx = -1.0 if wx == 0 else 1.0
+    sy = -1.0 if wy == 2 else 1.0
+    return math.degrees(math.atan2(sy, sx)) % 360.0
+
+
+def _features(walls: np.ndarray, p: NodePose) -> list[tuple[str, int, float, float, int]]:
+    """(kind, index, range, azimuth, bounces) of the wall and corner echoes at ``p``."""
+    out = []
+    for w in range(4):
+        if not math.isnan(walls[w]):
+            out.append(("wall", w, node_wall_distances_1(w, p, walls[w]), WALL_NORMAL_DEG[w], 1))
+    for ci, (wx, wy) in enumerate(CORNERS):
+        if math.isnan(walls[wx]) or math.isnan(walls[wy]):
+            continue
+        dx, dy = walls[wx] - p.x_m, walls[wy] - p.y_m
+        out.append(("corner", ci, math.hypot(dx, dy),
+                    math.degrees(math.atan2(dy, dx)) % 360.0, 2))
+    return out
+
+
+def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
+               wavelength_m: float) -> list[tuple[int, str, int, float, float, float]]:
+    """Each echo to at most one predicted feature: the nearest within the gate.
+
+    Returns rows (table index, kind, feature index, weight, node x, node y).
+    """
+    best: dict[int, tuple[float, tuple]] = {}
+    for n, p in by_id.items():
+        for kind, idx, r_pred, az, bounces in _features(walls, p):
+            v = _view(t, n, az, wavelength_m, bounces)
+            for row, r, s, w in zip(v.rows, v.range_m, v.sigma_m, v.weight, strict=True):
+                z = abs(r - r_pred) / s
+                if z > ASSOCIATION_GATE_SIGMA or w <= 0:
+                    continue
+                # a wall echo counts for more than a corner echo of the same strength
+                wf = w * (1.0 if kind == "wall" else CORNER_WEIGHT)
+                if row not in best or z < best[row][0]:
+                    best[row] = (z, (int(row), kind, idx, float(wf), n))
+    return [v[1] for v in best.values()]
+
+
+def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
+    if kind == "wall":
+        return node_wall_distances_1(idx, p, walls[idx])
+    wx, wy = CORNERS[idx]
+    return math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m)
+
+
+def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
+            wavelength_m: float, limits: tuple[float, float, float, float]
+            ) -> tuple[np.ndarray, np.ndarray, int, float]:
+    """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ²."""
+    walls = walls0.copy()
+    free = np.flatnonzero(~np.isnan(walls))
+    sigma = np.full(4, np.nan)
+    chi2 = 0.0
+    used = 0
+    for _ in range(REFINE_ITERATIONS):
+        assoc = _associate(t, by_id, walls, wavelength_m)
+        if not assoc:
+            break
+        rows = np.array([a[0] for a in assoc])
+        wts = np.array([a[3] for a in assoc])
+        wts = wts / max(float(np.max(wts)), 1e-12)
+        sig = t.sigma_m[rows]
+        obs = t.range_m[rows]
+
+        def resid(x: np.ndarray, assoc=assoc, obs=obs, sig=sig, wts=wts) -> np.ndarray:
+            ww = walls.copy()
+            ww[free] = x
+            pred = np.array([_predict(ww, by_id[a[4]], a[1], a[2]) for a in assoc])
+            return np.sqrt(wts) * (obs - pred) / sig
+
+        lo = np.array([-np.inf, limits[1], -np.inf, limits[3]])[free]
+        hi = np.array([limits[0], np.inf, limits[2], np.inf])[free]
+        x0 = np.clip(walls[free], lo + 1e-9, hi - 1e-9)
+        res = least_squares(resid, x0, loss="soft_l1", f_scale=SOFT_L1_SCALE,
+                            bounds=(lo, hi), x_scale=0.5)
+        walls[free] = res.x
+        used = len(assoc)
+        m = len(assoc)
+        dof = max(m - len(free), 1)
+        r = res.fun
+        chi2 = float(np.sum(r * r) / dof)
+        jac = res.jac
+        jtj = jac.T @ jac
+        observed = np.abs(jac).sum(axis=0) > 0
+        cov = np.full((len(free), len(free)), np.nan)
+        if np.all(observed):
+            try:
+                cov = np.linalg.inv(jtj)
+            except np.linalg.LinAlgError:
+                pass
+        else:
+            sub = np.flatnonzero(observed)
+            try:
+                cov[np.ix_(sub, sub)] = np.linalg.inv(jtj[np.ix_(sub, sub)])
+            except np.linalg.LinAlgError:
+                pass
+        scale = max(1.0, chi2)
+        s_free = np.sqrt(np.maximum(np.diag(cov), 0.0) * scale)
+        sigma[free] = np.hypot(s_free, RANGE_MODEL_SIGMA_M)
+    return walls, sigma, used, chi2
