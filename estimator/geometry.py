@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
 

@@ -32,7 +32,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
-
 from sectormap.dsp.types import SectorEchoes
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
@@ -233,7 +232,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         if candidates[w]:
             continue
         vals = []
-        for ci, (wx, wy) in enumerate(CORNERS):
+        for _ci, (wx, wy) in enumerate(CORNERS):
             if w not in (wx, wy):
                 continue
             other = wy if w == wx else wx
@@ -271,7 +270,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
 
     def joint_score(walls: tuple[float, ...]) -> float:
         s = sum(wall_score(w, walls[w]) for w in range(4) if not math.isnan(walls[w]))
-        for ci, (wx, wy) in enumerate(CORNERS):
+        for _ci, (wx, wy) in enumerate(CORNERS):
             if math.isnan(walls[wx]) or math.isnan(walls[wy]):
                 continue
             for n in nodes:
@@ -279,7 +278,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 dx, dy = walls[wx] - p.x_m, walls[wy] - p.y_m
                 az = math.degrees(math.atan2(dy, dx)) % 360.0
                 s += CORNER_WEIGHT * _support(corner_view(n, az), math.hypot(dx, dy))
-        for axis, (wa, wb) in enumerate(((0, 1), (2, 3))):
+        for _axis, (wa, wb) in enumerate(((0, 1), (2, 3))):
             if math.isnan(walls[wa]) or math.isnan(walls[wb]):
                 continue
             extent = walls[wb] - walls[wa]
