@@ -86,6 +86,10 @@ def main(argv: list[str] | None = None) -> int:
         log.debug("command failed", exc_info=True)
         sys.stderr.write(f"sectormap {args.command}: error: {exc}\n")
         return 1
+    except BrokenPipeError:
+        # output piped into a command that stopped reading (e.g. `| head`): not an error
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         sys.stderr.write(f"sectormap {args.command}: interrupted\n")
         return 130

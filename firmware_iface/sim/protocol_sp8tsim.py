@@ -1,0 +1,181 @@
+"""pyserial URL handler ``sp8tsim://<name>``: the simulated SP8T switch without a pty.
+
+pyserial finds this module through ``serial.protocol_handler_packages`` (the package
+``sectormap.firmware_iface.sim`` is registered by :func:`register_url_handler`), so
+``serial.serial_for_url("sp8tsim://node1")`` opens the switch of the simulated node named
+``node1`` (or with that serial) and shares its state with that node's simulated
+transceiver. Replies become readable after the time command and reply take on the wire
+at the port's baud rate, like a real UART. Read and write timeouts are honoured.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import urllib.parse
+
+import serial
+from serial.serialutil import PortNotOpenError, SerialBase, SerialException
+
+from .. import protocol as p
+
+HANDLER_PACKAGE = "sectormap.firmware_iface.sim"
+SCHEME = "sp8tsim"
+
+
+def register_url_handler() -> None:
+    """Make ``sp8tsim://`` URLs known to ``serial.serial_for_url`` (idempotent)."""
+    if HANDLER_PACKAGE not in serial.protocol_handler_packages:
+        serial.protocol_handler_packages.append(HANDLER_PACKAGE)
+
+
+class Serial(SerialBase):
+    """A pyserial port connected to a simulated switch model."""
+
+    BAUDRATES = (9600, 19200, 38400, 57600, 115200, 230400, 460800, 921600)
+
+    def __init__(self, *args, **kwargs) -> None:
+        self._model = None
+        self._cond = threading.Condition()
+        self._rx = bytearray()  # replies readable now
+        self._scheduled: list[tuple[float, bytes]] = []  # replies still on the wire
+        self._line = b""
+        self._line_model = True
+        super().__init__(*args, **kwargs)
+
+    # --- open / close -------------------------------------------------------------------
+    def open(self) -> None:
+        if self.is_open:
+            raise SerialException("Port is already open.")
+        if self._port is None:
+            raise SerialException("Port must be configured before it can be used.")
+        self._model = self._lookup(self.portstr)
+        self.is_open = True
+        self.reset_input_buffer()
+
+    def _lookup(self, url: str):
+        parts = urllib.parse.urlsplit(url)
+        if parts.scheme != SCHEME or not parts.netloc:
+            raise SerialException(f"expected sp8tsim://<name>[?line=0], got {url!r}")
+        for option, values in urllib.parse.parse_qs(parts.query, True).items():
+            if option == "line":
+                self._line_model = values[0] not in ("0", "false", "off")
+            else:
+                raise SerialException(f"sp8tsim: unknown option {option!r} in {url!r}")
+        from .testbed import find_switch
+        model = find_switch(parts.netloc)
+        if model is None:
+            raise SerialException(f"sp8tsim: no simulated switch named {parts.netloc!r}")
+        return model
+
+    def close(self) -> None:
+        with self._cond:
+            self.is_open = False
+            self._cond.notify_all()
+        super().close()
+
+    def _reconfigure_port(self) -> None:
+        if not (isinstance(self._baudrate, int) and 0 < self._baudrate < 2 ** 32):
+            raise ValueError(f"invalid baudrate: {self._baudrate!r}")
+
+    # --- data ---------------------------------------------------------------------------
+    def _wire_time_s(self, n_bytes: int) -> float:
+        return 10.0 * n_bytes / self._baudrate if self._line_model else 0.0
+
+    def _promote(self, now: float) -> float | None:
+        """Move arrived replies to the receive buffer; return the next arrival time."""
+        while self._scheduled and self._scheduled[0][0] <= now:
+            self._rx += self._scheduled.pop(0)[1]
+        return self._scheduled[0][0] if self._scheduled else None
+
+    @property
+    def in_waiting(self) -> int:
+        if not self.is_open:
+            raise PortNotOpenError()
+        with self._cond:
+            self._promote(time.monotonic())
+            return len(self._rx)
+
+    def read(self, size: int = 1) -> bytes:
+        if not self.is_open:
+            raise PortNotOpenError()
+        deadline = None if self._timeout is None else time.monotonic() + self._timeout
+        with self._cond:
+            while True:
+                now = time.monotonic()
+                next_arrival = self._promote(now)
+                if len(self._rx) >= size or not self.is_open:
+                    break
+                if deadline is not None and now >= deadline:
+                    break
+                waits = [t - now for t in (deadline, next_arrival) if t is not None]
+                self._cond.wait(max(0.0, min(waits)) if waits else None)
+            data = bytes(self._rx[:size])
+            del self._rx[:size]
+        return data
+
+    def write(self, data) -> int:
+        if not self.is_open:
+            raise PortNotOpenError()
+        data = bytes(data)
+        self._line += data
+        sent_at = time.monotonic() + self._wire_time_s(len(data))
+        while True:
+            cuts = [i for i in (self._line.find(b"\r"), self._line.find(b"\n")) if i >= 0]
+            if not cuts:
+                break
+            cut = min(cuts)
+            line, self._line = self._line[:cut], self._line[cut + 1:]
+            reply = self._model.handle_line(line)
+            if reply:
+                with self._cond:
+                    self._scheduled.append((sent_at + self._wire_time_s(len(reply)), reply))
+                    self._cond.notify_all()
+        return len(data)
+
+    def flush(self) -> None:
+        """Wait until the written bytes are on the wire (the line model's send time)."""
+
+    def reset_input_buffer(self) -> None:
+        if not self.is_open:
+            raise PortNotOpenError()
+        with self._cond:
+            self._promote(time.monotonic())
+            self._rx.clear()
+
+    def reset_output_buffer(self) -> None:
+        if not self.is_open:
+            raise PortNotOpenError()
+        self._line = b""
+
+    @property
+    def out_waiting(self) -> int:
+        return 0
+
+    def _update_rts_state(self) -> None:
+        pass
+
+    def _update_dtr_state(self) -> None:
+        pass
+
+    def _update_break_state(self) -> None:
+        pass
+
+    @property
+    def cts(self) -> bool:
+        return True
+
+    @property
+    def dsr(self) -> bool:
+        return True
+
+    @property
+    def ri(self) -> bool:
+        return False
+
+    @property
+    def cd(self) -> bool:
+        return True
+
+
+__all__ = ["Serial", "register_url_handler", "SCHEME", "p"]

@@ -1,0 +1,186 @@
+"""The SP8T switch firmware, simulated: a command model and a real pty that serves it.
+
+:class:`SwitchModel` holds the switch state (the selected port) and answers the
+Mini-Circuits-compatible ASCII commands of docs/protocol.md section 2. The simulated
+transceiver of the same node reads :meth:`SwitchModel.selected_sector` when a capture is
+triggered, so the RF port the samples come from is whatever the switch really selected.
+
+:class:`PtySwitch` puts the model behind a pseudo-terminal (``os.openpty``): a thread
+reads command lines from the master side and writes the replies, and the host opens
+``PtySwitch.port`` (the slave's ``/dev/pts/N``) with pyserial like any serial port. The
+``sp8tsim://`` pyserial URL handler (:mod:`.protocol_sp8tsim`) serves the same model
+without a pty.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import select
+import threading
+import time
+import tty
+
+from .. import protocol as p
+from .faults import FaultPlan
+
+log = logging.getLogger(__name__)
+
+SWITCH_MODEL_NAME = "RC-1SP8T-A18"  # model string the simulated unit reports
+GARBAGE_REPLY = b"\x8f?\xfe#~"  # what a disturbed line looks like to the host
+PTY_POLL_S = 0.05  # how often the pty thread looks at its stop flag
+
+
+class SwitchModel:
+    """State and command handling of one simulated SP8T switch (thread-safe).
+
+    ``baudrate`` models the serial line: a reply is held back for the time the command and
+    the reply take on the wire at 10 bits a byte, so a switch round trip costs what it costs
+    on a real 115200 Bd line. ``baudrate=None`` answers at once.
+    """
+
+    def __init__(self, serial: str, *, faults: FaultPlan | None = None,
+                 baudrate: int | None = p.SWITCH_BAUDRATE, model: str = SWITCH_MODEL_NAME,
+                 initial_port: int = p.SWITCH_ALL_OFF) -> None:
+        self.serial = serial
+        self.model = model
+        self.faults = faults if faults is not None else FaultPlan()
+        self.baudrate = baudrate
+        self._lock = threading.Lock()
+        self._port = initial_port
+        self.commands = 0
+        self.switches = 0
+
+    @property
+    def port(self) -> int:
+        """The selected RF port, 1..8, or 0 when all are off."""
+        with self._lock:
+            return self._port
+
+    def selected_sector(self) -> int | None:
+        """The sector whose antenna is connected now (``None`` when all ports are off)."""
+        return p.port_to_sector(self.port)
+
+    def line_time_s(self, n_bytes: int) -> float:
+        """Time ``n_bytes`` take on the serial line, in seconds (0 without a line model)."""
+        return 0.0 if not self.baudrate else 10.0 * n_bytes / self.baudrate
+
+    def handle_line(self, line: bytes) -> bytes | None:
+        """Execute one command line (without EOL); return the reply bytes or ``None``."""
+        text = line.decode("ascii", errors="replace").strip()
+        if not text:
+            return None  # a bare EOL (the host's resynchronisation) is ignored
+        kind = self._command_kind(text)
+        fault = self.faults.check("switch", command=kind)
+        with self._lock:
+            self.commands += 1
+            reply = self._execute(text, fault)
+        if fault is not None and fault.kind == "switch_no_reply":
+            return None
+        if fault is not None and fault.kind == "switch_garbage":
+            return bytes(fault.params.get("garbage", GARBAGE_REPLY)) + p.SWITCH_EOL
+        return reply.encode("ascii") + p.SWITCH_EOL
+
+    @staticmethod
+    def _command_kind(text: str) -> str | None:
+        upper = text.upper()
+        if upper.startswith(":SP8T:STATE:"):
+            return "set"
+        if upper == p.SWITCH_QUERY:
+            return "query"
+        if upper in (p.SWITCH_MODEL_QUERY, p.SWITCH_SERIAL_QUERY):
+            return "info"
+        return None
+
+    def _execute(self, text: str, fault) -> str:
+        upper = text.upper()
+        if upper.startswith(":SP8T:STATE:"):
+            try:
+                port = int(upper.rsplit(":", 1)[1])
+            except ValueError:
+                return p.SWITCH_NAK
+            if not 0 <= port <= p.SWITCH_PORTS:
+                return p.SWITCH_NAK
+            if fault is not None and fault.kind == "switch_wrong_state":
+                wrong = fault.params.get("port")
+                port = int(wrong) if wrong is not None else port % p.SWITCH_PORTS + 1
+            self._port = port
+            self.switches += 1
+            return p.SWITCH_ACK
+        if upper == p.SWITCH_QUERY:
+            return str(self._port)
+        if upper == p.SWITCH_MODEL_QUERY:
+            return f"MN={self.model}"
+        if upper == p.SWITCH_SERIAL_QUERY:
+            return f"SN={self.serial}"
+        return p.SWITCH_NAK
+
+
+class PtySwitch:
+    """A :class:`SwitchModel` served on a real pseudo-terminal by a background thread.
+
+    Use as a context manager or call :meth:`close`; ``port`` is the path to open.
+    """
+
+    def __init__(self, model: SwitchModel) -> None:
+        self.model = model
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no line discipline: bytes as on a real UART
+        self.port = os.ttyname(self._slave)
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name=f"pty-switch-{model.serial}",
+                                        daemon=True)
+        self._thread.start()
+
+    def __enter__(self) -> PtySwitch:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Stop the thread (joined within ``timeout_s``) and close both pty ends."""
+        self._stop.set()
+        self._thread.join(timeout_s)
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+
+    def _serve(self) -> None:
+        pending = b""
+        while not self._stop.is_set():
+            try:
+                ready, _, _ = select.select([self._master], [], [], PTY_POLL_S)
+                if not ready:
+                    continue
+                chunk = os.read(self._master, 4096)
+            except OSError:
+                return  # closed under us
+            if not chunk:
+                return
+            pending += chunk
+            while True:
+                cut = _find_eol(pending)
+                if cut < 0:
+                    break
+                line, pending = pending[:cut], pending[cut + 1:]
+                self._answer(line)
+
+    def _answer(self, line: bytes) -> None:
+        reply = self.model.handle_line(line)
+        wire_s = self.model.line_time_s(len(line) + 2 + (len(reply) if reply else 0))
+        if wire_s:
+            time.sleep(wire_s)
+        if reply:
+            try:
+                os.write(self._master, reply)
+            except OSError:
+                log.debug("pty switch %s: reply lost, pty closed", self.model.serial)
+
+
+def _find_eol(buf: bytes) -> int:
+    """Index of the first CR or LF in ``buf``, -1 when there is none."""
+    idx = [i for i in (buf.find(b"\r"), buf.find(b"\n")) if i >= 0]
+    return min(idx) if idx else -1

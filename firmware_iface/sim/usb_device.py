@@ -1,0 +1,664 @@
+"""The transceiver firmware, simulated behind a pyusb backend.
+
+:class:`SimUsbBackend` is a ``usb.backend.IBackend``: ``usb.core.find(backend=…)`` finds
+its devices, and every pyusb call of the host driver (descriptors, string descriptors,
+claim, control and bulk transfers) lands here as it would land in libusb. Each device is a
+:class:`SimTransceiverFirmware`, which implements docs/protocol.md section 1 with the
+request table of :mod:`sectormap.firmware_iface.protocol`:
+
+* settings, sequence upload (``SEQ_WRITE`` / ``SEQ_COMMIT``), capture arm/trigger, status,
+  last error, reset; a refused request stalls EP0 with a device errno;
+* on trigger it reads which sector the node's switch (:class:`.switch_device.SwitchModel`)
+  has selected *now* and synthesises that antenna's RX samples from the uploaded sequence
+  with a synthesiser (the channel simulator, or :class:`NoiseSynthesiser`);
+* timing: a capture's frames become available as their samples are captured (air time),
+  and bulk transfers are limited to ``bus_rate_bytes_s`` (SuperSpeed, ~350 MB/s);
+* on-device accumulation (``ci32``): the sum of the M kept periods, 1/(M+discard) of the
+  raw traffic;
+* fault injection through a :class:`.faults.FaultPlan`, including unplug and replug.
+"""
+
+from __future__ import annotations
+
+import errno as errno_mod
+import logging
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+import usb.backend
+import usb.util
+from usb.core import USBError, USBTimeoutError
+
+from .. import constants as k
+from .. import protocol as p
+from ..radio import RadioConfig
+from .faults import FaultPlan
+from .switch_device import SwitchModel
+
+log = logging.getLogger(__name__)
+
+# Limits of the simulated radio hardware (what the firmware accepts before ERANGE).
+CARRIER_RANGE_HZ = (70e6, 6e9)
+SAMPLE_RATE_RANGE_HZ = (1e6, 125e6)
+TX_POWER_RANGE_DBM = (-40.0, 20.0)
+RX_GAIN_RANGE_DB = (0.0, 60.0)
+MAX_SEQUENCE_LENGTH = 65536
+MAX_PERIODS = 65535
+FIRMWARE_VERSION = (1, 0, 0)
+USB3_BULK_RATE_BYTES_S = 350e6  # sustained SuperSpeed bulk payload rate
+BUS_SLEEP_QUANTUM_S = 300e-6  # bus time owed below this is carried, not slept (timer slack)
+SWITCH_OFF_NOISE_CODES = 4.0  # rms ADC codes seen with all switch ports off
+
+# libusb error codes as the libusb1 backend reports them (backend_error_code)
+LIBUSB_ERROR_ACCESS = -3
+LIBUSB_ERROR_NO_DEVICE = -4
+LIBUSB_ERROR_BUSY = -6
+LIBUSB_ERROR_TIMEOUT = -7
+LIBUSB_ERROR_OVERFLOW = -8
+LIBUSB_ERROR_PIPE = -9
+
+STATE_IDLE, STATE_ARMED, STATE_CAPTURING = 0, 1, 2
+
+# (radio, tx_period [N] complex, sector or None, n_periods, start_sample) -> (iq, clipped)
+Synthesiser = Callable[[RadioConfig, np.ndarray, int | None, int, int], tuple[np.ndarray, bool]]
+
+
+def _no_device() -> USBError:
+    return USBError("No such device (it may have been disconnected)", LIBUSB_ERROR_NO_DEVICE,
+                    errno_mod.ENODEV)
+
+
+def _pipe_error() -> USBError:
+    return USBError("Pipe error", LIBUSB_ERROR_PIPE, errno_mod.EPIPE)
+
+
+def _timeout_error() -> USBTimeoutError:
+    return USBTimeoutError("Operation timed out", LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+
+
+class NoiseSynthesiser:
+    """Stand-in synthesiser: complex Gaussian noise of ``rms_codes`` per component.
+
+    Used when there is no channel model (switch all-off, tools without a scene, fast
+    driver tests). Returns int16 ``[n_periods * N, 2]``.
+    """
+
+    def __init__(self, rms_codes: float = SWITCH_OFF_NOISE_CODES, seed: int = 0) -> None:
+        self.rms_codes = rms_codes
+        self._rng = np.random.default_rng(seed)
+
+    def __call__(self, radio: RadioConfig, tx_period: np.ndarray, sector: int | None,
+                 n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:
+        n = n_periods * len(tx_period)
+        iq = self._rng.normal(0.0, self.rms_codes, size=(n, 2))
+        return np.clip(np.rint(iq), -32768, 32767).astype(np.int16), False
+
+
+class _Stall(Exception):
+    """Raised inside a request handler: the firmware refuses with a device errno."""
+
+    def __init__(self, errno: int) -> None:
+        super().__init__(errno)
+        self.errno = errno
+
+
+@dataclass
+class _Capture:
+    capture_id: int
+    sector_tag: int
+    fmt: str
+    periods: int
+    discard: int
+    period_length: int
+    trigger_time: float
+    start_sample: int
+    rf_sector: int | None  # what the switch had selected at trigger
+    overflow: bool
+    frames: list[tuple[float, bytes]] | None = None  # (ready time, frame bytes)
+    next_frame: int = 0
+
+
+class SimTransceiverFirmware:
+    """One simulated transceiver: the firmware state machine of docs/protocol.md."""
+
+    def __init__(self, serial: str, *, switch: SwitchModel | None = None,
+                 synthesiser: Synthesiser | None = None, faults: FaultPlan | None = None,
+                 api_version: int = p.API_VERSION,
+                 frame_max_samples: int = p.DEFAULT_FRAME_MAX_SAMPLES,
+                 bus_rate_bytes_s: float | None = USB3_BULK_RATE_BYTES_S,
+                 realtime: bool = True) -> None:
+        if len(serial) > p.SERIAL_MAX_CHARS or not serial.isascii():
+            raise ValueError(f"serial must be ASCII of at most {p.SERIAL_MAX_CHARS} "
+                             f"characters, got {serial!r}")
+        self.serial = serial
+        self.switch = switch
+        self.synthesiser: Synthesiser = synthesiser or NoiseSynthesiser()
+        self.faults = faults if faults is not None else FaultPlan()
+        self.api_version = api_version
+        self.frame_max_samples = frame_max_samples
+        self.bus_rate_bytes_s = bus_rate_bytes_s
+        self.realtime = realtime
+        self._lock = threading.RLock()
+        self.plugged = True
+        self.generation = 0
+        self.address = 1
+        self.claimed_by: object | None = None
+        self.power_on()
+
+    # --- power and plug -----------------------------------------------------------------
+    def power_on(self) -> None:
+        """State after power-up: default settings, no sequence, counters at zero."""
+        with self._lock:
+            self.radio = RadioConfig()
+            self._seq_buf = bytearray()
+            self.tx_period: np.ndarray | None = None
+            self._armed: dict | None = None
+            self._capture: _Capture | None = None
+            self.frame_seq = 0
+            self.last_errno = 0
+            self.last_errno_request = 0
+            self.counters = dict(captures=0, frames_sent=0, frames_dropped=0, overflows=0,
+                                 stalls=0)
+            self._t0 = time.monotonic()
+            self._bus_free_at = 0.0
+
+    def unplug(self, replug_after_s: float | None = None) -> None:
+        """Disappear from the bus; reappear powered-up after ``replug_after_s`` seconds."""
+        with self._lock:
+            self.plugged = False
+            self.generation += 1
+            self.claimed_by = None
+        log.debug("sim %s unplugged (replug after %s s)", self.serial, replug_after_s)
+        if replug_after_s is not None:
+            timer = threading.Timer(replug_after_s, self.replug)
+            timer.daemon = True
+            timer.start()
+
+    def replug(self) -> None:
+        with self._lock:
+            self.power_on()
+            self.address += 1
+            self.plugged = True
+        log.debug("sim %s replugged at address %d", self.serial, self.address)
+
+    def sample_counter(self, now: float | None = None) -> int:
+        now = time.monotonic() if now is None else now
+        return int((now - self._t0) * self.radio.sample_rate_hz)
+
+    # --- EP0 vendor requests ------------------------------------------------------------
+    def control(self, code: int, w_value: int, w_index: int, data: bytes,
+                timeout_s: float | None) -> bytes | None:
+        """Handle one vendor request; return the IN data stage (``None`` for OUT)."""
+        req = p.REQUESTS_BY_CODE.get(code)
+        name = req.name if req else f"0x{code:02x}"
+        fault = self.faults.check("control", request=name)
+        if fault is not None:
+            if fault.kind == "control_timeout":
+                _sleep(timeout_s)
+                raise _timeout_error()
+            if fault.kind == "unplug":
+                self.unplug(fault.params.get("replug_after_s"))
+                raise _no_device()
+            if fault.kind == "stall":
+                self._record_stall(int(fault.params.get("errno", p.ERRNO_BY_NAME["EIO"])), code)
+                raise _pipe_error()
+        with self._lock:
+            try:
+                if req is None:
+                    raise _Stall(p.ERRNO_BY_NAME["EOPNOTSUPP"])
+                handler = getattr(self, "_req_" + req.name.lower())
+                return handler(req, w_value, data)
+            except _Stall as stall:
+                self._record_stall(stall.errno, code)
+                raise _pipe_error() from None
+
+    def _record_stall(self, errno: int, code: int) -> None:
+        with self._lock:
+            self.last_errno, self.last_errno_request = errno, code
+            self.counters["stalls"] += 1
+
+    @staticmethod
+    def _args(req: p.Request, data: bytes) -> dict:
+        if len(data) != req.size:
+            raise _Stall(p.ERRNO_BY_NAME["EBADMSG"])
+        return req.unpack(data)
+
+    def _req_get_info(self, req, w_value, data):
+        caps = p.CAPABILITY_ACCUMULATE | p.CAPABILITY_FULL_DUPLEX | p.CAPABILITY_SAMPLE_COUNTER
+        return req.pack(self.api_version, *FIRMWARE_VERSION, caps, k.ADC_FULL_SCALE_CODE,
+                        MAX_SEQUENCE_LENGTH, self.frame_max_samples, MAX_PERIODS,
+                        p.BULK_MAX_PACKET, self.serial.encode("ascii"))
+
+    def _req_get_status(self, req, w_value, data):
+        state = STATE_IDLE
+        if self._capture is not None:
+            state = STATE_CAPTURING
+        elif self._armed is not None:
+            state = STATE_ARMED
+        c = self.counters
+        return req.pack(self.sample_counter(), c["captures"], c["frames_sent"],
+                        c["frames_dropped"], c["overflows"], c["stalls"], state, self.last_errno)
+
+    def _req_get_last_error(self, req, w_value, data):
+        out = req.pack(self.last_errno, self.last_errno_request)
+        self.last_errno, self.last_errno_request = 0, 0
+        return out
+
+    def _req_reset(self, req, w_value, data):
+        self._capture = None
+        self._armed = None
+        self.frame_seq = 0
+        self.last_errno, self.last_errno_request = 0, 0
+
+    def _set(self, data: bytes, req: p.Request, lo: float, hi: float) -> float:
+        value = next(iter(self._args(req, data).values()))
+        if not (lo <= value <= hi):
+            raise _Stall(p.ERRNO_BY_NAME["ERANGE"])
+        if self._capture is not None:
+            raise _Stall(p.ERRNO_BY_NAME["EBUSY"])
+        return value
+
+    def _req_set_carrier(self, req, w_value, data):
+        self.radio = replace(self.radio, carrier_hz=self._set(data, req, *CARRIER_RANGE_HZ))
+
+    def _req_set_sample_rate(self, req, w_value, data):
+        rate = self._set(data, req, *SAMPLE_RATE_RANGE_HZ)
+        self.radio = replace(self.radio, sample_rate_hz=rate,
+                             bandwidth_hz=min(self.radio.bandwidth_hz, rate))
+
+    def _req_set_bandwidth(self, req, w_value, data):
+        bw = self._set(data, req, SAMPLE_RATE_RANGE_HZ[0], self.radio.sample_rate_hz)
+        self.radio = replace(self.radio, bandwidth_hz=bw)
+
+    def _req_set_tx_power(self, req, w_value, data):
+        self.radio = replace(self.radio, tx_power_dbm=self._set(data, req, *TX_POWER_RANGE_DBM))
+
+    def _req_set_rx_gain(self, req, w_value, data):
+        self.radio = replace(self.radio, rx_gain_db=self._set(data, req, *RX_GAIN_RANGE_DB))
+
+    def _req_get_settings(self, req, w_value, data):
+        r = self.radio
+        return req.pack(r.carrier_hz, r.sample_rate_hz, r.bandwidth_hz, r.tx_power_dbm,
+                        r.rx_gain_db)
+
+    def _req_seq_write(self, req, w_value, data):
+        if len(data) == 0 or len(data) > p.SEQ_CHUNK_BYTES or len(data) % 4:
+            raise _Stall(p.ERRNO_BY_NAME["EINVAL"])
+        offset = w_value * p.SEQ_CHUNK_BYTES
+        if offset + len(data) > MAX_SEQUENCE_LENGTH * 4:
+            raise _Stall(p.ERRNO_BY_NAME["ERANGE"])
+        if w_value == 0:
+            self._seq_buf = bytearray()
+        if offset != len(self._seq_buf):
+            raise _Stall(p.ERRNO_BY_NAME["EINVAL"])  # chunks must arrive in order
+        self._seq_buf += data
+
+    def _req_seq_commit(self, req, w_value, data):
+        args = self._args(req, data)
+        length, crc = args["length"], args["crc32"]
+        if not 1 <= length <= MAX_SEQUENCE_LENGTH:
+            raise _Stall(p.ERRNO_BY_NAME["ERANGE"])
+        if length * 4 != len(self._seq_buf) or p.frame_crc(bytes(self._seq_buf)) != crc:
+            raise _Stall(p.ERRNO_BY_NAME["EBADMSG"])
+        iq = np.frombuffer(bytes(self._seq_buf), dtype="<i2").reshape(-1, 2).astype(np.float64)
+        self.tx_period = iq[:, 0] + 1j * iq[:, 1]
+        self.radio = replace(self.radio, sequence_length=length)
+        self._capture = None
+        self._armed = None
+
+    def _req_capture_arm(self, req, w_value, data):
+        args = self._args(req, data)
+        if self._capture is not None:
+            raise _Stall(p.ERRNO_BY_NAME["EBUSY"])
+        if self.tx_period is None:
+            raise _Stall(p.ERRNO_BY_NAME["ENODATA"])
+        if args["format"] not in p.FORMAT_NAMES or not 1 <= args["periods"] <= MAX_PERIODS:
+            raise _Stall(p.ERRNO_BY_NAME["EINVAL"])
+        if not 0 <= args["sector"] < k.N_SECTORS:
+            raise _Stall(p.ERRNO_BY_NAME["ERANGE"])
+        self._armed = args
+
+    def _req_capture_trigger(self, req, w_value, data):
+        if self._armed is None:
+            raise _Stall(p.ERRNO_BY_NAME["ENODATA"])
+        if self._capture is not None:
+            raise _Stall(p.ERRNO_BY_NAME["EBUSY"])
+        a, self._armed = self._armed, None
+        now = time.monotonic()
+        overflow = self.faults.check("trigger") is not None
+        self._capture = _Capture(
+            capture_id=a["capture_id"], sector_tag=a["sector"], fmt=p.FORMAT_NAMES[a["format"]],
+            periods=a["periods"], discard=a["discard_periods"],
+            period_length=len(self.tx_period), trigger_time=now,
+            start_sample=self.sample_counter(now),
+            rf_sector=self.switch.selected_sector() if self.switch else None,
+            overflow=overflow)
+        self.counters["captures"] += 1
+        if overflow:
+            self.counters["overflows"] += 1
+
+    def _req_capture_abort(self, req, w_value, data):
+        self._capture = None
+        self._armed = None
+
+    # --- capture synthesis and bulk IN --------------------------------------------------
+    def _build_frames(self, cap: _Capture) -> list[tuple[float, bytes]]:
+        radio = replace(self.radio, periods=cap.periods, discard_periods=cap.discard)
+        n = cap.period_length
+        n_periods = cap.discard + cap.periods
+        if cap.rf_sector is None:
+            iq, clipped = NoiseSynthesiser()(radio, self.tx_period, None, n_periods,
+                                             cap.start_sample)
+        else:
+            iq, clipped = self.synthesiser(radio, self.tx_period, cap.rf_sector, n_periods,
+                                           cap.start_sample)
+        flags = p.FrameFlags.NONE
+        if clipped:
+            flags |= p.FrameFlags.CLIPPED
+        if cap.overflow:
+            flags |= p.FrameFlags.OVERFLOW
+        offset = cap.start_sample
+        if cap.fmt == "ci32":
+            kept = iq[cap.discard * n:].reshape(cap.periods, n, 2)
+            samples = kept.sum(axis=0, dtype=np.int32)
+            flags |= p.FrameFlags.ACCUMULATED
+            offset += cap.discard * n
+        else:
+            samples = np.ascontiguousarray(iq, dtype=np.int16)
+        payload = memoryview(samples.astype(p.SAMPLE_DTYPES[cap.fmt], copy=False).tobytes())
+        bps = p.BYTES_PER_SAMPLE[cap.fmt]
+        total = samples.shape[0]
+        fs = radio.sample_rate_hz
+        frames = []
+        for start in range(0, total, self.frame_max_samples):
+            count = min(self.frame_max_samples, total - start)
+            last = start + count >= total
+            hdr = p.FrameHeader(flags | (p.FrameFlags.LAST if last else 0), 0, cap.capture_id,
+                                offset, start, count, total, cap.fmt, cap.sector_tag,
+                                cap.periods)
+            captured = n_periods * n if cap.fmt == "ci32" else start + count
+            frames.append((cap.trigger_time + captured / fs,
+                           (hdr, payload[start * bps:(start + count) * bps])))
+        return frames
+
+    def bulk_read(self, buff, timeout_s: float | None) -> int:
+        """Deliver the next capture frame into ``buff``; honours ``timeout_s``."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        while True:
+            with self._lock:
+                cap = self._capture
+                if cap is not None and cap.frames is None:
+                    cap.frames = self._build_frames(cap)
+                if cap is None or cap.next_frame >= len(cap.frames):
+                    frame = None
+                else:
+                    ready_at, (hdr, payload) = cap.frames[cap.next_frame]
+                    fault = self.faults.check("bulk")
+                    seq = self.frame_seq
+                    self.frame_seq = (self.frame_seq + 1) & 0xFFFFFFFF
+                    frame = (ready_at, hdr, payload, fault, seq)
+                    if fault is not None and fault.kind == "bulk_timeout":
+                        self.frame_seq = seq  # the frame stays queued
+                    else:
+                        cap.next_frame += 1
+                        if cap.next_frame >= len(cap.frames):
+                            self._capture = None
+            if frame is None:
+                _sleep_until(deadline)
+                raise _timeout_error()
+            ready_at, hdr, payload, fault, seq = frame
+            kind = fault.kind if fault is not None else None
+            if kind == "bulk_timeout":
+                _sleep_until(deadline)
+                raise _timeout_error()
+            if kind == "bulk_unplug":
+                self.unplug(fault.params.get("replug_after_s"))
+                raise _no_device()
+            if kind == "sequence_gap":
+                self.counters["frames_dropped"] += 1
+                continue
+            data = p.build_frame(replace(hdr, seq=seq), payload)
+            if kind == "short_read":
+                keep = float(fault.params.get("keep_fraction", 0.5))
+                data = data[:max(1, int(len(data) * keep))]
+            elif kind == "crc_error":
+                corrupt = bytearray(data)
+                corrupt[p.FRAME_HEADER_BYTES + len(payload) // 2] ^= 0x5A
+                data = bytes(corrupt)
+            if not self._wait_for_bus(ready_at, len(data), deadline):
+                with self._lock:
+                    self.counters["frames_dropped"] += 1  # the host gave up mid-transfer
+                raise _timeout_error()
+            if not self.plugged:
+                raise _no_device()
+            if len(data) > len(buff) * buff.itemsize:
+                raise USBError("Overflow", LIBUSB_ERROR_OVERFLOW, errno_mod.EOVERFLOW)
+            memoryview(buff).cast("B")[:len(data)] = data
+            self.counters["frames_sent"] += 1
+            return len(data)
+
+    def _wait_for_bus(self, ready_at: float, n_bytes: int, deadline: float | None) -> bool:
+        """Sleep for air time and bus time; False when the deadline comes first."""
+        if not self.realtime:
+            return True
+        now = time.monotonic()
+        start = max(now, ready_at, self._bus_free_at)
+        done = start + (n_bytes / self.bus_rate_bytes_s if self.bus_rate_bytes_s else 0.0)
+        if deadline is not None and done > deadline:
+            _sleep_until(deadline)
+            return False
+        self._bus_free_at = done
+        if done - now > BUS_SLEEP_QUANTUM_S:
+            time.sleep(done - now)
+        return True
+
+
+def _sleep(timeout_s: float | None) -> None:
+    if timeout_s is None:
+        raise USBError("infinite timeout requested from a faulty simulated device",
+                       LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+    time.sleep(timeout_s)
+
+
+def _sleep_until(deadline: float | None) -> None:
+    if deadline is None:
+        raise USBError("infinite timeout requested from an idle simulated device",
+                       LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+    left = deadline - time.monotonic()
+    if left > 0:
+        time.sleep(left)
+
+
+# --- the pyusb backend ----------------------------------------------------------------------
+class _Desc:
+    """Attribute bag standing in for libusb's descriptor structs."""
+
+    def __init__(self, **fields: object) -> None:
+        self.__dict__.update(fields)
+
+
+@dataclass(frozen=True)
+class _DevId:
+    firmware: SimTransceiverFirmware
+    generation: int
+
+
+class _Handle:
+    def __init__(self, firmware: SimTransceiverFirmware, generation: int) -> None:
+        self.firmware = firmware
+        self.generation = generation
+        self.open = True
+
+    def check(self) -> SimTransceiverFirmware:
+        fw = self.firmware
+        if not self.open or not fw.plugged or fw.generation != self.generation:
+            raise _no_device()
+        return fw
+
+
+class SimUsbBackend(usb.backend.IBackend):
+    """A pyusb backend whose bus holds simulated sectormap transceivers."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._lock = threading.Lock()
+        self._devices: list[SimTransceiverFirmware] = []
+
+    def attach(self, firmware: SimTransceiverFirmware) -> None:
+        with self._lock:
+            if firmware not in self._devices:
+                self._devices.append(firmware)
+
+    def detach(self, firmware: SimTransceiverFirmware) -> None:
+        with self._lock:
+            if firmware in self._devices:
+                self._devices.remove(firmware)
+        firmware.unplug(None)
+
+    @property
+    def devices(self) -> list[SimTransceiverFirmware]:
+        with self._lock:
+            return list(self._devices)
+
+    # descriptors
+    def enumerate_devices(self):
+        for fw in self.devices:
+            if fw.plugged:
+                yield _DevId(fw, fw.generation)
+
+    def get_parent(self, dev):
+        return None
+
+    def get_device_descriptor(self, dev):
+        fw = dev.firmware
+        index = self.devices.index(fw) if fw in self.devices else 0
+        return _Desc(bLength=18, bDescriptorType=usb.util.DESC_TYPE_DEVICE, bcdUSB=0x0320,
+                     bDeviceClass=0, bDeviceSubClass=0, bDeviceProtocol=0, bMaxPacketSize0=9,
+                     idVendor=p.USB_VENDOR_ID, idProduct=p.USB_PRODUCT_ID,
+                     bcdDevice=fw.api_version, iManufacturer=1, iProduct=2, iSerialNumber=3,
+                     bNumConfigurations=1, address=fw.address, bus=1, port_number=index + 1,
+                     port_numbers=(index + 1,), speed=usb.util.SPEED_SUPER)
+
+    def get_configuration_descriptor(self, dev, config):
+        return _Desc(bLength=9, bDescriptorType=usb.util.DESC_TYPE_CONFIG, wTotalLength=32,
+                     bNumInterfaces=1, bConfigurationValue=1, iConfiguration=0,
+                     bmAttributes=0x80, bMaxPower=112, extra_descriptors=[])
+
+    def get_interface_descriptor(self, dev, intf, alt, config):
+        return _Desc(bLength=9, bDescriptorType=usb.util.DESC_TYPE_INTERFACE,
+                     bInterfaceNumber=p.INTERFACE_NUMBER, bAlternateSetting=0, bNumEndpoints=2,
+                     bInterfaceClass=0xFF, bInterfaceSubClass=0, bInterfaceProtocol=0,
+                     iInterface=0, extra_descriptors=[])
+
+    def get_endpoint_descriptor(self, dev, ep, intf, alt, config):
+        address = (p.EP_CAPTURE_IN, p.EP_RESERVED_OUT)[ep]
+        return _Desc(bLength=7, bDescriptorType=usb.util.DESC_TYPE_ENDPOINT,
+                     bEndpointAddress=address, bmAttributes=usb.util.ENDPOINT_TYPE_BULK,
+                     wMaxPacketSize=p.BULK_MAX_PACKET, bInterval=0, bRefresh=0,
+                     bSynchAddress=0, extra_descriptors=[])
+
+    # handles
+    def open_device(self, dev):
+        fw = dev.firmware
+        if not fw.plugged or fw.generation != dev.generation:
+            raise _no_device()
+        return _Handle(fw, dev.generation)
+
+    def close_device(self, dev_handle):
+        fw = dev_handle.firmware
+        with fw._lock:
+            if fw.claimed_by is dev_handle:
+                fw.claimed_by = None
+        dev_handle.open = False
+
+    def set_configuration(self, dev_handle, config_value):
+        dev_handle.check()
+
+    def get_configuration(self, dev_handle):
+        dev_handle.check()
+        return 1
+
+    def set_interface_altsetting(self, dev_handle, intf, altsetting):
+        dev_handle.check()
+
+    def claim_interface(self, dev_handle, intf):
+        fw = dev_handle.check()
+        with fw._lock:
+            if fw.claimed_by is not None and fw.claimed_by is not dev_handle:
+                raise USBError("Resource busy", LIBUSB_ERROR_BUSY, errno_mod.EBUSY)
+            fw.claimed_by = dev_handle
+
+    def release_interface(self, dev_handle, intf):
+        fw = dev_handle.firmware
+        with fw._lock:
+            if fw.claimed_by is dev_handle:
+                fw.claimed_by = None
+
+    def is_kernel_driver_active(self, dev_handle, intf):
+        return False
+
+    def detach_kernel_driver(self, dev_handle, intf):
+        pass
+
+    def attach_kernel_driver(self, dev_handle, intf):
+        pass
+
+    def clear_halt(self, dev_handle, ep):
+        dev_handle.check()
+
+    def reset_device(self, dev_handle):
+        fw = dev_handle.check()
+        fw.unplug(0.0)  # a port reset re-enumerates the device
+        raise _no_device()
+
+    # transfers
+    def ctrl_transfer(self, dev_handle, bmRequestType, bRequest, wValue, wIndex, data, timeout):
+        fw = dev_handle.check()
+        timeout_s = None if not timeout else timeout / 1000.0
+        rtype = bmRequestType & (3 << 5)
+        is_in = bool(bmRequestType & 0x80)
+        if rtype == usb.util.CTRL_TYPE_STANDARD:
+            if bRequest == 0x06 and is_in:  # GET_DESCRIPTOR
+                reply = self._descriptor(fw, wValue >> 8, wValue & 0xFF)
+                return _fill(data, reply)
+            raise _pipe_error()
+        if rtype != usb.util.CTRL_TYPE_VENDOR:
+            raise _pipe_error()
+        out = b"" if is_in else bytes(data)
+        reply = fw.control(bRequest, wValue, wIndex, out, timeout_s)
+        dev_handle.check()
+        if is_in:
+            return _fill(data, reply or b"")
+        return len(out)
+
+    def _descriptor(self, fw: SimTransceiverFirmware, dtype: int, index: int) -> bytes:
+        if dtype == usb.util.DESC_TYPE_STRING:
+            if index == 0:
+                return bytes((4, 3)) + p.LANGID_EN_US.to_bytes(2, "little")
+            strings = {1: p.MANUFACTURER, 2: p.PRODUCT, 3: fw.serial}
+            if index not in strings:
+                raise _pipe_error()
+            text = strings[index].encode("utf-16-le")
+            return bytes((2 + len(text), 3)) + text
+        raise _pipe_error()
+
+    def bulk_read(self, dev_handle, ep, intf, buff, timeout):
+        fw = dev_handle.check()
+        if ep != p.EP_CAPTURE_IN:
+            raise _pipe_error()
+        n = fw.bulk_read(buff, None if not timeout else timeout / 1000.0)
+        dev_handle.check()
+        return n
+
+    def bulk_write(self, dev_handle, ep, intf, data, timeout):
+        dev_handle.check()
+        raise _pipe_error()  # EP 0x01 is reserved in API 1.x
+
+
+def _fill(buff, reply: bytes) -> int:
+    n = min(len(buff) * buff.itemsize, len(reply))
+    memoryview(buff).cast("B")[:n] = reply[:n]
+    return n

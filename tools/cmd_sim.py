@@ -1,0 +1,154 @@
+"""``sectormap sim``: inspect the simulated radio's channel for a scenario and pair.
+
+Prints the propagation paths of a node and the ground truth; ``--plot FILE.png`` draws the
+eight ideal per-sector channel responses laid out like the paper's Figure 2 (each
+sub-image sits in the direction its sector points), with the true wall and corner ranges
+marked; ``--export-paths FILE.json`` writes the built-in model's paths as a paths file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+
+import numpy as np
+
+from sectormap.firmware_iface.constants import (
+    CORNER_SECTORS,
+    N_SECTORS,
+    SECTOR_SPACING_DEG,
+    SPEED_OF_LIGHT_M_S,
+)
+from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.sim.channel import ChannelSimulator
+from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES, load_scene
+
+log = logging.getLogger(__name__)
+PLOT_MAX_RANGE_M = 15.0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("sim", help="inspect the simulated channel of a scenario",
+                       description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scenario", default="paper-room",
+                   help=f"shipped scenario ({', '.join(SCENARIO_NAMES)}) or a scene/paths file")
+    p.add_argument("--pair", type=int, default=0, help="pair placement index (default 0)")
+    p.add_argument("--node", type=int, choices=(1, 2), default=1, help="node of the pair")
+    p.add_argument("--plot", metavar="FILE.png", help="draw the per-sector CIRs (Figure 2 layout)")
+    p.add_argument("--export-paths", metavar="FILE.json",
+                   help="write the built-in model's paths of this pair as a paths file")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def expected_ranges_m(truth) -> dict[int, list[tuple[str, float]]]:
+    """Per sector, the (label, range in m) of the wall or corner it faces (heading 0)."""
+    left, right, bottom, top = truth.wall_distances_m
+    walls = {0: ("right", right), 2: ("top", top), 4: ("left", left), 6: ("bottom", bottom)}
+    corners = {1: ("top-right", math.hypot(right, top)), 3: ("top-left", math.hypot(left, top)),
+               5: ("bottom-left", math.hypot(left, bottom)),
+               7: ("bottom-right", math.hypot(right, bottom))}
+    out = {k: [walls[k]] for k in walls}
+    out.update({k: [corners[k]] for k in corners})
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from .cli import print_json
+    scene = load_scene(args.scenario)
+    radio = RadioConfig()
+    sim = ChannelSimulator(scene, radio, pair=args.pair, node=args.node)
+    truth = sim.truth
+    if args.export_paths:
+        from sectormap.firmware_iface.sim.paths import export_paths
+        export_paths(scene, [args.pair], radio.carrier_hz, args.export_paths)
+        log.info("wrote %s", args.export_paths)
+    if args.plot:
+        plot_sector_cirs(sim, args.plot)
+    if args.json:
+        print_json({
+            "scenario": scene.name, "pair": args.pair, "node": args.node,
+            "placement": vars(truth.placement), "walls_node1_m": truth.walls_node1_m,
+            "wall_distances_m": truth.wall_distances_m, "room_size_m": truth.room_size_m,
+            "poses": truth.poses,
+            "paths": [{"range_m": p.delay_s * SPEED_OF_LIGHT_M_S / 2, "delay_s": p.delay_s,
+                       "power_db": 20 * math.log10(abs(p.gain)), "azimuth_deg": p.azimuth_deg,
+                       "elevation_deg": p.elevation_deg, "order": p.order, "kind": p.kind,
+                       "label": p.label} for p in sim.paths]})
+        return 0
+    pl = truth.placement
+    print(f"{scene.name}: pair {args.pair}, node {args.node} at x={pl.x_m:.2f} m "  # noqa: T201
+          f"y={pl.y_m:.2f} m z={pl.z_m:.2f} m heading {pl.heading_deg:.1f} deg")
+    print("wall distances (left, right, bottom, top): "  # noqa: T201
+          + ", ".join(f"{d:.3f} m" for d in truth.wall_distances_m))
+    print(f"{'range m':>8} {'gain dB':>8} {'az deg':>7} {'el deg':>7} {'ord':>3}  kind / surfaces")  # noqa: T201
+    for p in sim.paths:
+        print(f"{p.delay_s * SPEED_OF_LIGHT_M_S / 2:8.3f} {20 * math.log10(abs(p.gain)):8.1f} "  # noqa: T201
+              f"{p.azimuth_deg:7.1f} {p.elevation_deg:7.1f} {p.order:3d}  {p.kind:12s} {p.label}")
+    if args.plot:
+        print(f"wrote {args.plot}")  # noqa: T201
+    return 0
+
+
+def figure2_cell(sector: int) -> tuple[int, int]:
+    """(row, column) of a sector's sub-image in a 3 x 3 grid: the sector's direction."""
+    az = math.radians(sector * SECTOR_SPACING_DEG)
+    return 1 - round(math.sin(az)), 1 + round(math.cos(az))
+
+
+def plot_sector_cirs(sim: ChannelSimulator, path: str) -> None:
+    """Draw the 8 ideal per-sector CIRs in the paper's Figure 2 layout to ``path``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fs = sim.radio.sample_rate_hz
+    n_taps = min(sim.radio.sequence_length, int(2 * PLOT_MAX_RANGE_M / SPEED_OF_LIGHT_M_S * fs) + 1)
+    # 8x FFT upsampling of the band-limited response to show the true peak shapes
+    up = 8
+    n = sim.radio.sequence_length
+    range_m = np.arange(n * up) / (fs * up) * SPEED_OF_LIGHT_M_S / 2
+    keep = range_m <= PLOT_MAX_RANGE_M
+    expected = expected_ranges_m(sim.truth)
+    fig, axes = plt.subplots(3, 3, figsize=(12, 9), sharex=True, sharey=True)
+    floor_ceiling = [r for label, r in sim.path_delays_m(("floor", "ceiling"))]
+    for k in range(N_SECTORS):
+        row, col = figure2_cell(k)
+        ax = axes[row][col]
+        spectrum = np.fft.fft(sim.ideal_cir(k, n))
+        padded = np.zeros(n * up, complex)
+        half = n // 2
+        padded[:half] = spectrum[:half]
+        padded[-half:] = spectrum[-half:]
+        cir = np.fft.ifft(padded) * up
+        power_db = 20 * np.log10(np.abs(cir[keep]) + 1e-15)
+        ax.plot(range_m[keep], power_db, lw=1.0, color="C0")
+        ax.plot(np.arange(n_taps) / fs * SPEED_OF_LIGHT_M_S / 2,
+                20 * np.log10(np.abs(sim.ideal_cir(k, n_taps)) + 1e-15), ".", ms=3, color="C0",
+                alpha=0.6)
+        for label, r in expected[k]:
+            ax.axvline(r, color="C3" if k in CORNER_SECTORS else "C2", ls="--", lw=1.2,
+                       label=f"{label} {r:.2f} m")
+        for r in floor_ceiling:
+            ax.axvline(r, color="0.6", ls=":", lw=1.0)
+        ax.set_title(f"sector {k} ({k * SECTOR_SPACING_DEG:.0f}°)", fontsize=10)
+        ax.legend(fontsize=8, loc="upper right")
+        ax.grid(alpha=0.3)
+        ax.set_ylim(-130, -40)
+    centre = axes[1][1]
+    centre.axis("off")
+    pl, t = sim.truth.placement, sim.truth
+    centre.text(0.5, 0.5, f"{sim.scene.name}\npair {sim.pair_index}, node {sim.node_id}\n"
+                f"x = {pl.x_m:.2f} m, y = {pl.y_m:.2f} m\n"
+                f"walls L/R/B/T:\n" + " / ".join(f"{d:.2f}" for d in t.wall_distances_m) + " m\n"
+                "dashed: true wall (green) / corner (red)\ndotted: floor, ceiling",
+                ha="center", va="center", fontsize=10, transform=centre.transAxes)
+    for ax in axes[2]:
+        ax.set_xlabel("range c·τ/2 (m)")
+    for row in axes:
+        row[0].set_ylabel("|h|² (dB)")
+    fig.suptitle("Self-to-self CIR per sector (ideal, 100 MHz band-limited)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
