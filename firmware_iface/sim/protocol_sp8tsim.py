@@ -17,8 +17,6 @@ import urllib.parse
 import serial
 from serial.serialutil import PortNotOpenError, SerialBase, SerialException
 
-from .. import protocol as p
-
 HANDLER_PACKAGE = "sectormap.firmware_iface.sim"
 SCHEME = "sp8tsim"
 
@@ -178,4 +176,4 @@ class Serial(SerialBase):
         return True
 
 
-__all__ = ["Serial", "register_url_handler", "SCHEME", "p"]
+__all__ = ["SCHEME", "Serial", "register_url_handler"]

@@ -392,25 +392,29 @@ class SimTransceiverFirmware:
                 cap = self._capture
                 if cap is not None and cap.frames is None:
                     cap.frames = self._build_frames(cap)
-                if cap is None or cap.next_frame >= len(cap.frames):
-                    frame = None
-                else:
+                pending = cap is not None and cap.next_frame < len(cap.frames)
+                if pending:
                     ready_at, (hdr, payload) = cap.frames[cap.next_frame]
-                    fault = self.faults.check("bulk")
+                    n_bytes = p.FRAME_HEADER_BYTES + len(payload) + p.FRAME_CRC_BYTES
+                    done = self._bus_done(ready_at, n_bytes)
+            if not pending or (deadline is not None and done > deadline):
+                _sleep_until(deadline)  # nothing (in time): the frame, if any, stays queued
+                raise _timeout_error()
+            with self._lock:
+                fault = self.faults.check("bulk")
+                kind = fault.kind if fault is not None else None
+                if kind == "bulk_timeout":
+                    pass  # the device hangs this once; the frame stays queued
+                else:
                     seq = self.frame_seq
                     self.frame_seq = (self.frame_seq + 1) & 0xFFFFFFFF
-                    frame = (ready_at, hdr, payload, fault, seq)
-                    if fault is not None and fault.kind == "bulk_timeout":
-                        self.frame_seq = seq  # the frame stays queued
+                    cap.next_frame += 1
+                    if cap.next_frame >= len(cap.frames):
+                        self._capture = None
+                    if kind == "sequence_gap":
+                        self.counters["frames_dropped"] += 1
                     else:
-                        cap.next_frame += 1
-                        if cap.next_frame >= len(cap.frames):
-                            self._capture = None
-            if frame is None:
-                _sleep_until(deadline)
-                raise _timeout_error()
-            ready_at, hdr, payload, fault, seq = frame
-            kind = fault.kind if fault is not None else None
+                        self._bus_free_at = done
             if kind == "bulk_timeout":
                 _sleep_until(deadline)
                 raise _timeout_error()
@@ -418,8 +422,7 @@ class SimTransceiverFirmware:
                 self.unplug(fault.params.get("replug_after_s"))
                 raise _no_device()
             if kind == "sequence_gap":
-                self.counters["frames_dropped"] += 1
-                continue
+                continue  # lost on the device: the host sees the next frame's seq jump
             data = p.build_frame(replace(hdr, seq=seq), payload)
             if kind == "short_read":
                 keep = float(fault.params.get("keep_fraction", 0.5))
@@ -428,32 +431,25 @@ class SimTransceiverFirmware:
                 corrupt = bytearray(data)
                 corrupt[p.FRAME_HEADER_BYTES + len(payload) // 2] ^= 0x5A
                 data = bytes(corrupt)
-            if not self._wait_for_bus(ready_at, len(data), deadline):
-                with self._lock:
-                    self.counters["frames_dropped"] += 1  # the host gave up mid-transfer
-                raise _timeout_error()
+            wait_s = done - time.monotonic()
+            if self.realtime and wait_s > BUS_SLEEP_QUANTUM_S:
+                time.sleep(wait_s)
             if not self.plugged:
                 raise _no_device()
             if len(data) > len(buff) * buff.itemsize:
                 raise USBError("Overflow", LIBUSB_ERROR_OVERFLOW, errno_mod.EOVERFLOW)
             memoryview(buff).cast("B")[:len(data)] = data
-            self.counters["frames_sent"] += 1
+            with self._lock:
+                self.counters["frames_sent"] += 1
             return len(data)
 
-    def _wait_for_bus(self, ready_at: float, n_bytes: int, deadline: float | None) -> bool:
-        """Sleep for air time and bus time; False when the deadline comes first."""
-        if not self.realtime:
-            return True
+    def _bus_done(self, ready_at: float, n_bytes: int) -> float:
+        """When a transfer of ``n_bytes`` available at ``ready_at`` would complete."""
         now = time.monotonic()
+        if not self.realtime:
+            return now
         start = max(now, ready_at, self._bus_free_at)
-        done = start + (n_bytes / self.bus_rate_bytes_s if self.bus_rate_bytes_s else 0.0)
-        if deadline is not None and done > deadline:
-            _sleep_until(deadline)
-            return False
-        self._bus_free_at = done
-        if done - now > BUS_SLEEP_QUANTUM_S:
-            time.sleep(done - now)
-        return True
+        return start + (n_bytes / self.bus_rate_bytes_s if self.bus_rate_bytes_s else 0.0)
 
 
 def _sleep(timeout_s: float | None) -> None:

@@ -1,0 +1,204 @@
+"""The simulated bench: named simulated nodes (transceiver + switch) on one pyusb bus.
+
+A :class:`SimNode` couples a :class:`.usb_device.SimTransceiverFirmware` and a
+:class:`.switch_device.SwitchModel` that share one :class:`.faults.FaultPlan` and one
+physical state: the transceiver synthesises the antenna the switch has selected. All
+simulated transceivers of the process sit on one :class:`.usb_device.SimUsbBackend`
+(:func:`usb_backend`), which the host driver searches like a libusb bus; the switches are
+found by the ``sp8tsim://<name>`` URL handler (:func:`find_switch`).
+
+The device args string ``sim:scenario=paper-room,pair=0,node=1,serial=SIM0001`` creates
+(or reuses) the node with those parameters; see :func:`node_from_args`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .. import protocol as p
+from ..errors import ConfigError
+from ..radio import RadioConfig
+from .faults import FaultPlan
+from .switch_device import SwitchModel
+from .usb_device import NoiseSynthesiser, SimTransceiverFirmware, SimUsbBackend, Synthesiser
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SCENARIO = "paper-room"
+NOISE_SCENARIO = "noise"  # no channel model: noise only (fast driver tests, probe)
+SIM_ARG_KEYS = ("scenario", "pair", "node", "serial", "name", "seed", "api", "realtime")
+
+_lock = threading.RLock()
+_backend: SimUsbBackend | None = None
+_nodes: dict[str, SimNode] = {}
+
+
+class ChannelSynthesiser:
+    """Synthesiser backed by the channel simulator, one instance per radio setting."""
+
+    def __init__(self, scenario: str, pair: int, node: int, seed: int) -> None:
+        self.scenario = scenario
+        self.pair, self.node, self.seed = pair, node, seed
+        self._scene = None
+        self._sims: dict[tuple, object] = {}
+
+    @property
+    def scene(self):
+        """The scene, loaded on first use (creating a node needs no channel model)."""
+        if self._scene is None:
+            from .scene import load_scene
+            self._scene = load_scene(self.scenario)
+        return self._scene
+
+    def simulator(self, radio: RadioConfig):
+        """The ChannelSimulator for ``radio`` (built once per setting)."""
+        from .channel import ChannelSimulator
+        key = (radio.carrier_hz, radio.sample_rate_hz, radio.bandwidth_hz, radio.tx_power_dbm,
+               radio.rx_gain_db, radio.sequence_length)
+        sim = self._sims.get(key)
+        if sim is None:
+            sim = ChannelSimulator(self.scene, radio=radio, pair=self.pair, node=self.node,
+                                   seed=self.seed)
+            self._sims = {key: sim}
+        return sim
+
+    def __call__(self, radio: RadioConfig, tx_period: np.ndarray, sector: int | None,
+                 n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:
+        res = self.simulator(radio).dwell(tx_period, sector, n_periods,
+                                          start_sample=start_sample)
+        return res.iq, bool(res.clipped)
+
+
+@dataclass
+class SimNode:
+    """One simulated node: the transceiver firmware and the switch of the same unit."""
+
+    name: str
+    serial: str
+    scenario: str
+    pair: int
+    node: int
+    seed: int
+    firmware: SimTransceiverFirmware
+    switch: SwitchModel
+    faults: FaultPlan = field(default_factory=FaultPlan)
+
+    @property
+    def radio_args(self) -> str:
+        """The args string that opens this node's transceiver."""
+        return (f"sim:scenario={self.scenario},pair={self.pair},node={self.node},"
+                f"serial={self.serial},name={self.name}")
+
+    @property
+    def switch_url(self) -> str:
+        """The pyserial URL of this node's switch."""
+        return f"sp8tsim://{self.name}"
+
+
+def usb_backend() -> SimUsbBackend:
+    """The process-wide simulated USB bus."""
+    global _backend
+    with _lock:
+        if _backend is None:
+            _backend = SimUsbBackend()
+        return _backend
+
+
+def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 1,
+                serial: str | None = None, name: str | None = None, seed: int = 0,
+                api_version: int = p.API_VERSION, synthesiser: Synthesiser | None = None,
+                faults: FaultPlan | None = None, switch_baudrate: int | None = p.SWITCH_BAUDRATE,
+                realtime: bool = True, replace: bool = False) -> SimNode:
+    """Create a simulated node and plug its transceiver into :func:`usb_backend`.
+
+    ``scenario="noise"`` (or an explicit ``synthesiser``) needs no channel model. With
+    ``replace`` an existing node of the same name or serial is unplugged and replaced;
+    otherwise an existing one is returned unchanged.
+    """
+    if node not in (1, 2):
+        raise ConfigError(f"sim node must be 1 or 2, got {node!r}", key="node", value=node)
+    serial = serial or f"SIM{pair:02d}{node:02d}"
+    name = name or f"node{node}"
+    with _lock:
+        existing = _nodes.get(name) or _find_by_serial(serial)
+        if existing is not None:
+            if not replace:
+                return existing
+            remove_node(existing.name)
+        faults = faults if faults is not None else FaultPlan()
+        if synthesiser is None:
+            synthesiser = (NoiseSynthesiser(seed=seed) if scenario == NOISE_SCENARIO
+                           else ChannelSynthesiser(scenario, pair, node, seed))
+        switch = SwitchModel(serial, faults=faults, baudrate=switch_baudrate)
+        fw = SimTransceiverFirmware(serial, switch=switch, synthesiser=synthesiser,
+                                    faults=faults, api_version=api_version, realtime=realtime)
+        sim_node = SimNode(name, serial, scenario, pair, node, seed, fw, switch, faults)
+        _nodes[name] = sim_node
+        usb_backend().attach(fw)
+        return sim_node
+
+
+def _find_by_serial(serial: str) -> SimNode | None:
+    return next((n for n in _nodes.values() if n.serial == serial), None)
+
+
+def get_node(key: str) -> SimNode | None:
+    """The simulated node with this name or serial, or ``None``."""
+    with _lock:
+        return _nodes.get(key) or _find_by_serial(key)
+
+
+def find_switch(key: str) -> SwitchModel | None:
+    """The switch model of node ``key`` (name or serial); ``node1``/``node2`` are created
+    with default parameters when missing."""
+    with _lock:
+        sim_node = get_node(key)
+        if sim_node is None and key in ("node1", "node2"):
+            sim_node = create_node(node=int(key[-1]))
+        return sim_node.switch if sim_node else None
+
+
+def remove_node(key: str) -> None:
+    """Unplug and forget the simulated node ``key`` (name or serial)."""
+    with _lock:
+        sim_node = get_node(key)
+        if sim_node is None:
+            return
+        del _nodes[sim_node.name]
+        usb_backend().detach(sim_node.firmware)
+
+
+def reset() -> None:
+    """Remove every simulated node (for tests)."""
+    with _lock:
+        for name in list(_nodes):
+            remove_node(name)
+
+
+def nodes() -> list[SimNode]:
+    with _lock:
+        return list(_nodes.values())
+
+
+def node_from_args(params: dict[str, str]) -> SimNode:
+    """Create or reuse the node described by ``sim:`` args (already split into a dict)."""
+    unknown = set(params) - set(SIM_ARG_KEYS)
+    if unknown:
+        raise ConfigError(f"unknown sim: argument(s) {sorted(unknown)}; known: "
+                          f"{list(SIM_ARG_KEYS)}", key="args", value=sorted(unknown))
+    try:
+        pair = int(params.get("pair", 0))
+        node = int(params.get("node", 1))
+        seed = int(params.get("seed", 0))
+        api = int(params["api"], 0) if "api" in params else p.API_VERSION
+    except ValueError as exc:
+        raise ConfigError(f"sim: pair, node, seed and api must be integers, got {params}",
+                          key="args", value=params) from exc
+    realtime = params.get("realtime", "1") not in ("0", "false", "off")
+    return create_node(scenario=params.get("scenario", DEFAULT_SCENARIO), pair=pair, node=node,
+                       serial=params.get("serial"), name=params.get("name"), seed=seed,
+                       api_version=api, realtime=realtime)
