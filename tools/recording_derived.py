@@ -39,6 +39,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from sectormap.firmware_iface.errors import RecordingError
 
 log = logging.getLogger(__name__)
@@ -316,3 +317,24 @@ def derived_summary(directory: str | os.PathLike) -> dict:
             raise RecordingError(f"cannot read derived chunk {p}: {exc}") from exc
     return {"chunks": len(paths), "entries": n_entries,
             "bytes": sum(p.stat().st_size for p in paths)}
+
+
+def entry_digest(cir: Any, sector_echoes: Any, room_map: Any) -> str:
+    """SHA-256 over the exact contents of one entry (JSON fields and array bytes).
+
+    Two entries have the same digest exactly when their CIR arrays are bit-identical and
+    every echo and map field is equal to the last bit; replay uses it to check that it
+    reproduces the live run.
+    """
+    import hashlib
+    arrays: dict[str, np.ndarray] = {}
+    doc = {"cir": None if cir is None else _encode_value(cir, "cir", arrays),
+           "sector_echoes": None if sector_echoes is None else [
+               _encode_value(se, f"echoes{j}", arrays) for j, se in enumerate(sector_echoes)],
+           "map": None if room_map is None else _map_to_json(room_map)}
+    h = hashlib.sha256(json.dumps(doc, sort_keys=True, allow_nan=False).encode())
+    for name in sorted(arrays):
+        arr = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()

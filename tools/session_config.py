@@ -23,10 +23,11 @@ from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import ConfigError
 from sectormap.firmware_iface.radio import RadioConfig
 
-DEFAULT_MAP_ENDPOINT = "tcp://127.0.0.1:5560"  # map stream PUB (loopback by default)
-DEFAULT_SNAPSHOT_ENDPOINT = "tcp://127.0.0.1:5561"  # clone-pattern snapshot ROUTER
+from .stream import DEFAULT_MAP_ENDPOINT
+from .stream import DEFAULT_MAP_SNAPSHOT_ENDPOINT as DEFAULT_SNAPSHOT_ENDPOINT
+
 DEFAULT_SCENARIO = "paper-room"
-SEQUENCE_KINDS = ("zadoff-chu", "mls", "golay")
+SEQUENCE_KINDS = ("zc", "mls", "golay")  # as sectormap.dsp.sequences
 ESTIMATOR_METHODS = ("robust", "paper")
 
 
@@ -49,8 +50,7 @@ class SessionConfig:
     """The whole session file, validated. ``to_dict()`` is what a recording stores."""
 
     radio: RadioConfig = field(default_factory=RadioConfig)
-    sequence: dict = field(default_factory=lambda: {"kind": "zadoff-chu",
-                                                    "root": k.DEFAULT_ZC_ROOT})
+    sequence: dict = field(default_factory=lambda: {"kind": "zc", "root": k.DEFAULT_ZC_ROOT})
     nodes: tuple[NodeConfig, ...] = ()
     sweeps: int = 0  # 0 = until --duration or Ctrl-C
     duration_s: float = 0.0  # 0 = no time limit
@@ -172,16 +172,26 @@ def _radio(d: dict) -> RadioConfig:
 
 
 def _sequence(d: dict) -> dict:
-    _no_unknown(d, ("kind", "root", "length", "taper"), "sequence.")
-    out = {"kind": _str(d, "kind", "sequence.", "zadoff-chu", SEQUENCE_KINDS)}
-    if out["kind"] == "zadoff-chu":
-        out["root"] = _int(d, "root", "sequence.", k.DEFAULT_ZC_ROOT, minimum=1)
-    elif "root" in d:
-        raise _bad("sequence.root", d["root"], "absent unless kind = 'zadoff-chu'")
+    """The ``[sequence]`` table as the DSP's ``SequenceSpec.to_dict()`` layout (no length
+    means the radio's ``sequence_length``)."""
+    _no_unknown(d, ("kind", "length", "root", "taps", "member"), "sequence.")
+    out: dict[str, Any] = {"kind": _str(d, "kind", "sequence.", "zc", SEQUENCE_KINDS)}
     if "length" in d:
         out["length"] = _int(d, "length", "sequence.", 0, minimum=2)
-    if "taper" in d:
-        out["taper"] = _str(d, "taper", "sequence.", "none", ("none", "hann", "taylor"))
+    allowed = {"zc": "root", "mls": "taps", "golay": "member"}[out["kind"]]
+    for key in ("root", "taps", "member"):
+        if key in d and key != allowed:
+            raise _bad(f"sequence.{key}", d[key], f"absent for kind = {out['kind']!r}")
+    if out["kind"] == "zc":
+        out["root"] = _int(d, "root", "sequence.", k.DEFAULT_ZC_ROOT, minimum=1)
+    elif out["kind"] == "mls" and "taps" in d:
+        taps = d["taps"]
+        if not isinstance(taps, list) or not all(
+                isinstance(t, int) and not isinstance(t, bool) and t >= 1 for t in taps):
+            raise _bad("sequence.taps", taps, "a list of positive integers")
+        out["taps"] = list(taps)
+    elif out["kind"] == "golay":
+        out["member"] = _str(d, "member", "sequence.", "a", ("a", "b"))
     return out
 
 
@@ -326,8 +336,8 @@ periods = {k.DEFAULT_PERIODS}                  # averaged periods M per sector d
 discard_periods = {k.DEFAULT_DISCARD_PERIODS}           # periods dropped after each sector switch
 
 [sequence]
-kind = "zadoff-chu"            # zadoff-chu | mls | golay
-root = {k.DEFAULT_ZC_ROOT}                       # Zadoff-Chu root (zadoff-chu only)
+kind = "zc"                    # zc (Zadoff-Chu) | mls | golay; length = radio.sequence_length
+root = {k.DEFAULT_ZC_ROOT}                       # Zadoff-Chu root (zc only; mls: taps = [..], golay: member = "a")
 
 [session]
 sweeps = 0                     # sweeps per node; 0 = until duration_s or Ctrl-C

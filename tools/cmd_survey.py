@@ -1,0 +1,780 @@
+"""``sectormap survey | replay | calibrate | info``: field measurement sessions.
+
+A session is a loop over three small interfaces, the same live and in replay:
+
+* a **sweep source** per node: an object with ``node_id`` and ``sweep() -> list[Capture]``
+  (the driver layer's ``Node``; :class:`SimNode` when the simulated radio is used
+  without the driver layer);
+* a **processor**: ``process(captures) -> (CIR, list[SectorEchoes])`` (the DSP's
+  ``process_sweep`` with the session's sequence and calibration);
+* an **estimator**: ``update(node_id, sector_echoes, pose) -> RoomMap | None``.
+
+:class:`SessionPipeline` chains processor and estimator; ``survey`` feeds it live sweeps
+(recording each first), ``replay`` feeds it the recorded sweeps in recorded order, so a
+replay reproduces the live CIRs, echoes and maps bit for bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import importlib
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.capture import Capture, CaptureFlags
+from sectormap.firmware_iface.errors import (
+    ConfigError,
+    RecordingError,
+    SectormapError,
+)
+from sectormap.firmware_iface.radio import RadioConfig
+
+from . import session_config as sc
+
+log = logging.getLogger(__name__)
+
+SIM_DEFAULT_SWEEPS = 10  # sweeps per node of `survey --sim` when no limit is given
+STATUS_INTERVAL_S = 0.5  # refresh of the live status line
+
+
+# --------------------------------------------------------------------------------------
+# interfaces
+# --------------------------------------------------------------------------------------
+class SweepSource(Protocol):
+    node_id: int
+
+    def sweep(self) -> list[Capture]: ...
+
+
+Processor = Callable[[list[Capture]], tuple[Any, list[Any]]]
+
+
+class Estimator(Protocol):
+    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any: ...
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """What one sweep of one node produced."""
+
+    node_id: int
+    sweep_id: int
+    cir: Any
+    sector_echoes: list[Any]
+    room_map: Any
+
+
+class SessionPipeline:
+    """processor → estimator for one sweep at a time; the one code path of live and replay."""
+
+    def __init__(self, process: Processor, estimator: Estimator, poses: dict[int, Any]) -> None:
+        self.process = process
+        self.estimator = estimator
+        self.poses = dict(poses)
+        self.errors: dict[str, int] = {}
+
+    def step(self, captures: list[Capture]) -> StepResult:
+        node_id = captures[0].node_id
+        cir, echoes = self.process(captures)
+        room_map = self.estimator.update(node_id, list(echoes), self.poses.get(node_id))
+        return StepResult(node_id=node_id, sweep_id=captures[0].sweep_id, cir=cir,
+                          sector_echoes=list(echoes), room_map=room_map)
+
+
+# --------------------------------------------------------------------------------------
+# parts: estimator, processor, simulated nodes
+# --------------------------------------------------------------------------------------
+class LatestSweepsEstimator:
+    """Estimates the room from the latest sweep of every node that has reported.
+
+    Used when the estimator package has no live estimator; each update re-solves the
+    chosen method on the newest echoes of each node (deterministic: same inputs → same map).
+    """
+
+    def __init__(self, method: str, radio: RadioConfig) -> None:
+        if method not in sc.ESTIMATOR_METHODS:
+            raise ConfigError(f"estimator method must be one of {sc.ESTIMATOR_METHODS}, got "
+                              f"{method!r}", key="method", value=method)
+        self.method = method
+        self.radio = radio
+        self._latest: dict[int, tuple[list[Any], Any]] = {}
+
+    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any:
+        self._latest[node_id] = (list(sector_echoes), pose)
+        echoes = [se for ses, _ in self._latest.values() for se in ses]
+        poses = [p for _, p in self._latest.values()]
+        if self.method == "paper":
+            from sectormap.estimator.paper import estimate_paper
+            return estimate_paper(echoes, poses, bandwidth_hz=self.radio.bandwidth_hz)
+        from sectormap.estimator.robust import estimate_robust
+        return estimate_robust(echoes, poses, carrier_hz=self.radio.carrier_hz)
+
+
+def make_estimator(method: str, radio: RadioConfig, poses: dict[int, Any]) -> Estimator:
+    """The estimator package's live estimator when present, else :class:`LatestSweepsEstimator`."""
+    try:
+        live = importlib.import_module("sectormap.estimator.live")
+    except ModuleNotFoundError as exc:
+        if exc.name != "sectormap.estimator.live":
+            raise
+        return LatestSweepsEstimator(method, radio)
+    factory = getattr(live, "LiveEstimator", None)
+    if factory is None:
+        return LatestSweepsEstimator(method, radio)
+    return _LiveAdapter(factory, method, radio, poses)
+
+
+class _LiveAdapter:
+    """Calls the live estimator with the arguments its ``update`` declares."""
+
+    def __init__(self, factory: Any, method: str, radio: RadioConfig,
+                 poses: dict[int, Any]) -> None:
+        import inspect
+        params = inspect.signature(factory).parameters
+        kwargs: dict[str, Any] = {}
+        for name, value in (("method", method), ("poses", list(poses.values())),
+                            ("carrier_hz", radio.carrier_hz),
+                            ("bandwidth_hz", radio.bandwidth_hz)):
+            if name in params:
+                kwargs[name] = value
+        self.inner = factory(**kwargs)
+        self._update_params = tuple(inspect.signature(self.inner.update).parameters)
+
+    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any:
+        if len(self._update_params) >= 3:
+            return self.inner.update(node_id, sector_echoes, pose)
+        return self.inner.update(sector_echoes)
+
+
+def make_processor(radio: RadioConfig, sequence: dict, calibration_path: str = "") -> Processor:
+    """The DSP's ``process_sweep`` bound to the session's sequence and calibration."""
+    from sectormap.dsp.sequences import SequenceSpec
+    spec = sequence_spec(sequence, radio)
+    try:
+        pipeline = importlib.import_module("sectormap.dsp.pipeline")
+    except ModuleNotFoundError as exc:
+        if exc.name != "sectormap.dsp.pipeline":
+            raise
+        raise SectormapError("this build has no DSP pipeline (sectormap.dsp.pipeline); "
+                             "survey and replay need it") from exc
+    calibration = None
+    if calibration_path:
+        calibration = load_calibration(calibration_path)
+    assert isinstance(spec, SequenceSpec)
+
+    def process(captures: list[Capture]) -> tuple[Any, list[Any]]:
+        cir, echoes = pipeline.process_sweep(captures, spec, calibration)
+        return cir, list(echoes)
+    return process
+
+
+def load_calibration(path: str) -> Any:
+    """Load a DSP calibration file (CalibrationError from the DSP names the problem)."""
+    cal = importlib.import_module("sectormap.dsp.calibration")
+    for name in ("load_calibration", "load"):
+        fn = getattr(cal, name, None)
+        if fn is not None:
+            return fn(path)
+    loader = getattr(getattr(cal, "Calibration", None), "load", None)
+    if loader is None:
+        raise SectormapError("this build's DSP calibration module has no loader")
+    return loader(path)
+
+
+def sequence_spec(sequence: dict, radio: RadioConfig) -> Any:
+    """The DSP ``SequenceSpec`` of a session's ``[sequence]`` table (length = N by default)."""
+    from sectormap.dsp.sequences import SequenceSpec
+    d = dict(sequence)
+    d.setdefault("length", radio.sequence_length)
+    if d["length"] != radio.sequence_length:
+        raise ConfigError(f"sequence.length {d['length']} differs from radio.sequence_length "
+                          f"{radio.sequence_length}", key="sequence.length", value=d["length"])
+    d.pop("schema", None)
+    d.setdefault("kind", "zc")
+    if d["kind"] == "zc":
+        d.setdefault("root", k.DEFAULT_ZC_ROOT)
+    return SequenceSpec.from_dict(d)
+
+
+class SimNode:
+    """A node on the simulated channel: each ``sweep()`` returns 8 tagged captures.
+
+    Stands in for the driver layer's ``Node`` over the simulated devices when that is not
+    available; it calls the channel simulator directly (no USB/serial protocol), so it
+    exercises the session logic, not the drivers. ``accumulate`` returns ci32 captures
+    summed over the kept periods as on-device accumulation does.
+    """
+
+    def __init__(self, simulator: Any, tx_period: np.ndarray, radio: RadioConfig, *,
+                 accumulate: bool = False) -> None:
+        self.sim = simulator
+        self.node_id = int(simulator.node_id)
+        self.tx_period = tx_period
+        self.radio = radio
+        self.accumulate = accumulate
+        self.sweep_id = 0
+        self.capture_id = 0
+        self.sample_counter = 0
+        self.counters: dict[str, int] = {"sweeps": 0, "clipped": 0}
+
+    def sweep(self) -> list[Capture]:
+        r = self.radio
+        n_periods = r.discard_periods + r.periods
+        caps = []
+        for sector in range(k.N_SECTORS):
+            res = self.sim.dwell(self.tx_period, sector, n_periods,
+                                 start_sample=self.sample_counter)
+            flags = res.flags
+            if self.accumulate:
+                kept = res.iq[r.discard_periods * r.sequence_length:]
+                samples = kept.reshape(r.periods, r.sequence_length, 2).sum(
+                    axis=0, dtype=np.int32)
+                flags |= CaptureFlags.ACCUMULATED
+                fmt = "ci32"
+            else:
+                samples, fmt = res.iq, "ci16"
+            if res.clipped:
+                self.counters["clipped"] += 1
+            caps.append(Capture(
+                node_id=self.node_id, sector=sector, sweep_id=self.sweep_id,
+                capture_id=self.capture_id, sample_offset=self.sample_counter,
+                timestamp_s=time.time(), sample_rate_hz=r.sample_rate_hz, format=fmt,
+                period_length=r.sequence_length, periods=r.periods,
+                discard_periods=r.discard_periods, full_scale=float(k.ADC_FULL_SCALE_CODE),
+                samples=samples, flags=flags))
+            self.capture_id += 1
+            self.sample_counter += n_periods * r.sequence_length
+        self.sweep_id += 1
+        self.counters["sweeps"] += 1
+        return caps
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class SimSetup:
+    nodes: list[Any]
+    poses: dict[int, Any]
+    truth_walls_m: tuple[float, float, float, float] | None
+    truth: dict = field(default_factory=dict)
+
+
+def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> SimSetup:
+    """Both nodes of the configured scenario and pair, with their true poses."""
+    from sectormap.estimator.types import NodePose
+    from sectormap.firmware_iface.sim.channel import pair_simulators
+    from sectormap.firmware_iface.sim.scene import load_scene
+
+    scene = load_scene(config.sim_scenario)
+    sims = pair_simulators(scene, config.radio, pair=config.sim_pair, seed=config.sim_seed)
+    tx = spec.generate()
+    truth = sims[0].truth
+    poses = {p[0]: NodePose(int(p[0]), float(p[1]), float(p[2]), float(p[3]))
+             for p in truth.poses}
+    nodes = [SimNode(s, tx, config.radio, accumulate=config.accumulate) for s in sims]
+    return SimSetup(nodes=nodes, poses=poses, truth_walls_m=tuple(truth.walls_node1_m),
+                    truth={"scenario": config.sim_scenario, "pair": config.sim_pair,
+                           "walls_m": list(truth.walls_node1_m),
+                           "room_size_m": list(truth.room_size_m),
+                           "wall_distances_m": {str(s.node_id): list(s.truth.wall_distances_m)
+                                                for s in sims}})
+
+
+# --------------------------------------------------------------------------------------
+# survey
+# --------------------------------------------------------------------------------------
+class _StopFlag:
+    """Ctrl-C (SIGINT) and SIGTERM ask the loop to stop after the current sweep."""
+
+    def __init__(self) -> None:
+        self.stop = False
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[sig] = signal.signal(sig, self._handler)
+            except ValueError:  # not the main thread
+                pass
+        return self
+
+    def _handler(self, signum: int, frame: object) -> None:
+        if self.stop:  # second Ctrl-C: stop now
+            raise KeyboardInterrupt
+        self.stop = True
+        sys.stderr.write("\nstopping after the current sweep (Ctrl-C again to abort)\n")
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _fmt_walls(room_map: Any) -> str:
+    if room_map is None:
+        return "no map yet"
+    parts = []
+    from sectormap.estimator.types import WALL_NAMES
+    for name, w, s in zip(WALL_NAMES, room_map.walls_m, room_map.sigma_m, strict=True):
+        parts.append(f"{name} {w:+.2f}±{s:.2f}" if math.isfinite(w) else f"{name} ?")
+    size = f"{room_map.width_m:.2f}×{room_map.length_m:.2f} m" if \
+        math.isfinite(room_map.width_m) and math.isfinite(room_map.length_m) else "? m"
+    return f"{size}  " + "  ".join(parts)
+
+
+def map_errors(room_map: Any, truth_walls_m: Sequence[float]) -> dict:
+    """Wall errors (m) and relative room-size errors against ground truth."""
+    from sectormap.estimator.types import WALL_NAMES
+    walls = np.asarray(room_map.walls_m, dtype=float)
+    truth = np.asarray(truth_walls_m, dtype=float)
+    err = walls - truth
+    tw, tl = truth[1] - truth[0], truth[3] - truth[2]
+    return {"wall_error_m": {n: (float(e) if math.isfinite(e) else None)
+                             for n, e in zip(WALL_NAMES, err, strict=True)},
+            "max_abs_wall_error_m": float(np.nanmax(np.abs(err))) if
+            np.isfinite(err).any() else None,
+            "rel_width_error": float((room_map.width_m - tw) / tw)
+            if math.isfinite(room_map.width_m) else None,
+            "rel_length_error": float((room_map.length_m - tl) / tl)
+            if math.isfinite(room_map.length_m) else None}
+
+
+def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = None,
+                max_sweeps: int = 0, duration_s: float = 0.0,
+                status: Callable[[dict], None] | None = None,
+                stop: _StopFlag | None = None,
+                publish: Callable[[StepResult], None] | None = None) -> dict:
+    """Sweep every node in turn until a limit or a stop request; returns the summary.
+
+    Each node's sweep is recorded (committed) before it is processed, so a crash never
+    loses a sweep whose map was shown. ``max_sweeps`` counts sweeps per node.
+    """
+    t0 = time.monotonic()
+    last_status = 0.0
+    counts = {getattr(n, "node_id", i + 1): 0 for i, n in enumerate(nodes)}
+    faults: dict[int, int] = dict.fromkeys(counts, 0)
+    room_map = None
+    steps = 0
+    stopped_by = "limit"
+    while True:
+        if stop is not None and stop.stop:
+            stopped_by = "interrupt"
+            break
+        if max_sweeps and min(counts.values()) >= max_sweeps:
+            break
+        if duration_s and time.monotonic() - t0 >= duration_s:
+            stopped_by = "duration"
+            break
+        for node in nodes:
+            captures = node.sweep()
+            faults[node.node_id] = sum(1 for c in captures if not c.good) + faults[node.node_id]
+            seq = recorder.write_sweep(captures) if recorder is not None else steps
+            result = pipeline.step(captures)
+            if recorder is not None:
+                recorder.write_derived(result.node_id, result.sweep_id, seq, result.cir,
+                                       result.sector_echoes, result.room_map)
+            if publish is not None:
+                publish(result)
+            if result.room_map is not None:
+                room_map = result.room_map
+            counts[node.node_id] += 1
+            steps += 1
+        now = time.monotonic()
+        if status is not None and (now - last_status >= STATUS_INTERVAL_S):
+            last_status = now
+            status({"elapsed_s": now - t0, "sweeps": dict(counts), "faults": dict(faults),
+                    "rate": steps / max(now - t0, 1e-9), "map": room_map,
+                    "recorded_bytes": getattr(recorder, "bytes_written", None)})
+    elapsed = time.monotonic() - t0
+    return {"elapsed_s": elapsed, "sweeps": counts, "faults_flagged_captures": faults,
+            "sweep_rate_per_s": steps / elapsed if elapsed > 0 else 0.0,
+            "stopped_by": stopped_by, "map": room_map}
+
+
+def _status_printer(stream: Any = sys.stderr) -> Callable[[dict], None]:
+    tty = hasattr(stream, "isatty") and stream.isatty()
+
+    def show(s: dict) -> None:
+        rec = s["recorded_bytes"]
+        line = (f"{s['elapsed_s']:6.1f} s  sweeps {sum(s['sweeps'].values()):5d} "
+                f"({s['rate']:.1f}/s)  faults " +
+                ",".join(f"n{n}:{v}" for n, v in s["faults"].items()) +
+                f"  {_fmt_walls(s['map'])}" +
+                (f"  rec {rec / 1e6:.1f} MB" if rec is not None else ""))
+        if tty:
+            stream.write("\r\x1b[2K" + line)
+        else:
+            stream.write(line + "\n")
+        stream.flush()
+    return show
+
+
+def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
+    base = sc.load(args.config) if args.config else sc.SessionConfig()
+    overrides: dict[str, Any] = dict(sc.parse_override(o) for o in args.set or [])
+    overrides.update({
+        "session.sweeps": args.sweeps, "session.duration_s": args.duration,
+        "session.method": args.method, "recording.path": args.record,
+        "calibration.path": args.calibration, "sim.pair": args.pair, "sim.seed": args.seed,
+    })
+    if args.sim:
+        overrides["sim.scenario"] = args.sim
+    if args.accumulate:
+        overrides["session.accumulate"] = True
+    if args.no_fsync:
+        overrides["recording.durable"] = False
+    if args.stream:
+        overrides["stream.enabled"] = True
+    if args.node:
+        overrides["nodes"] = [_parse_node_arg(n) for n in args.node]
+    return sc.with_overrides(base, overrides)
+
+
+def _parse_node_arg(text: str) -> dict:
+    """``--node ID key=value,...`` → a ``[[nodes]]`` table (radio=, switch=, pose=x,y,h)."""
+    parts = text.split(None, 1)
+    try:
+        node_id = int(parts[0])
+    except ValueError as exc:
+        raise ConfigError(f"--node must start with the node id, got {text!r}", key="--node",
+                          value=text) from exc
+    d: dict[str, Any] = {"id": node_id}
+    if len(parts) > 1:
+        rest = parts[1]
+        for key in ("radio", "switch", "pose"):
+            marker = f"{key}="
+            if marker in rest:
+                start = rest.index(marker) + len(marker)
+                nxt = [rest.index(f",{o}=", start) for o in ("radio", "switch", "pose")
+                       if f",{o}=" in rest[start:]]
+                value = rest[start:min(nxt)] if nxt else rest[start:]
+                if key == "pose":
+                    try:
+                        d["pose"] = [float(v) for v in value.split(",")]
+                    except ValueError as exc:
+                        raise ConfigError(f"--node {node_id} pose must be x,y[,heading], got "
+                                          f"{value!r}", key="nodes.pose", value=value) from exc
+                else:
+                    d[key] = value
+    return d
+
+
+def _is_sim(config: sc.SessionConfig) -> bool:
+    return all(n.radio.startswith("sim") or not n.radio for n in config.nodes)
+
+
+def open_real_nodes(config: sc.SessionConfig) -> tuple[list[Any], dict[int, Any]]:
+    """Open the configured nodes through the driver layer (``sectormap.firmware_iface.node``)."""
+    from sectormap.estimator.types import NodePose
+    try:
+        node_mod = importlib.import_module("sectormap.firmware_iface.node")
+    except ModuleNotFoundError as exc:
+        if exc.name != "sectormap.firmware_iface.node":
+            raise
+        raise SectormapError("this build has no driver layer (sectormap.firmware_iface.node); "
+                             "use --sim") from exc
+    opener = getattr(node_mod, "open_node", None)
+    nodes, poses = [], {}
+    for n in config.nodes:
+        if n.pose is None:
+            raise ConfigError(f"node {n.id} needs a pose (x_m, y_m, heading_deg)",
+                              key=f"nodes[{n.id}].pose", value=None)
+        if opener is None:
+            raise SectormapError("sectormap.firmware_iface.node has no open_node()")
+        nodes.append(opener(n.radio, switch=n.switch or None, node_id=n.id,
+                            radio_config=config.radio))
+        poses[n.id] = NodePose(n.id, *n.pose)
+    return nodes, poses
+
+
+def cmd_survey(args: argparse.Namespace) -> int:
+    from .cli import print_json
+    from .recording import SessionRecorder
+
+    if args.write_config:
+        path = sc.write_default(args.write_config)
+        print(f"wrote default session file {path}")  # noqa: T201 - command output
+        return 0
+    config = _config_from_args(args)
+    spec = sequence_spec(config.sequence, config.radio)
+    truth_walls = None
+    truth: dict = {}
+    if args.sim or _is_sim(config):
+        setup = open_sim_nodes(config, spec)
+        nodes, poses, truth_walls, truth = setup.nodes, setup.poses, setup.truth_walls_m, \
+            setup.truth
+        max_sweeps = config.sweeps or (0 if config.duration_s else SIM_DEFAULT_SWEEPS)
+    else:
+        nodes, poses = open_real_nodes(config)
+        max_sweeps = config.sweeps
+    process = make_processor(config.radio, config.sequence, config.calibration_path)
+    estimator = make_estimator(config.method, config.radio, poses)
+    pipeline = SessionPipeline(process, estimator, poses)
+    recorder = None
+    if config.recording_path:
+        recorder = SessionRecorder(
+            config.recording_path, radio=config.radio, sequence=spec.to_dict(), poses=poses,
+            calibration=({"path": str(Path(config.calibration_path).resolve()),
+                          "sha256": _sha256(config.calibration_path)}
+                         if config.calibration_path else None),
+            session_config={**config.to_dict(), "truth": truth or None},
+            durable=config.recording_durable,
+            sweeps_per_segment=config.recording_sweeps_per_segment)
+    status = None if args.json or args.quiet else _status_printer()
+    try:
+        with _StopFlag() as stop:
+            summary = run_session(nodes, pipeline, recorder=recorder, max_sweeps=max_sweeps,
+                                  duration_s=config.duration_s, status=status, stop=stop)
+    finally:
+        if status is not None:
+            sys.stderr.write("\n")
+        if recorder is not None:
+            recorder.close()
+        for n in nodes:
+            close = getattr(n, "close", None)
+            if close is not None:
+                close()
+    room_map = summary.pop("map")
+    out: dict[str, Any] = {"summary": summary, "map": room_map.to_dict() if room_map else None,
+                           "recording": str(recorder.path) if recorder else None}
+    if truth_walls is not None and room_map is not None:
+        out["truth"] = truth
+        out["error"] = map_errors(room_map, truth_walls)
+    if args.json:
+        print_json(out)
+    else:
+        _print_map(out)
+    return 0
+
+
+def _sha256(path: str) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as exc:
+        raise ConfigError(f"cannot read calibration file {path}: {exc.strerror}",
+                          key="calibration.path", value=path) from exc
+
+
+def _print_map(out: dict) -> None:
+    s = out["summary"]
+    lines = [f"session: {sum(s['sweeps'].values())} sweeps in {s['elapsed_s']:.1f} s "
+             f"({s['sweep_rate_per_s']:.1f}/s), stopped by {s['stopped_by']}, flagged "
+             f"captures {s['faults_flagged_captures']}"]
+    m = out["map"]
+    if m is None:
+        lines.append("no map")
+    else:
+        from sectormap.estimator.types import WALL_NAMES
+        lines.append(f"map ({m['method']}, node-1 frame, m): width {m['width_m']:.3f}  "
+                     f"length {m['length_m']:.3f}  quality {m['quality_flags'] or ['OK']}")
+        err = out.get("error")
+        for i, name in enumerate(WALL_NAMES):
+            row = f"  {name:9s} {m['walls_m'][i]:+8.3f} ± {m['sigma_m'][i]:.3f}"
+            if err is not None:
+                e = err["wall_error_m"][name]
+                row += f"   truth {out['truth']['walls_m'][i]:+8.3f}   error " + \
+                    (f"{e:+.3f}" if e is not None else "n/a")
+            lines.append(row)
+        for p in m["poses"]:
+            lines.append(f"  node {p['node_id']}: x {p['x_m']:+.3f}  y {p['y_m']:+.3f}  "
+                         f"heading {p['heading_deg']:.1f}°")
+        if err is not None:
+            rw, rl = err["rel_width_error"], err["rel_length_error"]
+            lines.append("  room-size error: width " +
+                         (f"{rw * 100:+.2f} %" if rw is not None else "n/a") + ", length " +
+                         (f"{rl * 100:+.2f} %" if rl is not None else "n/a") +
+                         f"; max wall error {err['max_abs_wall_error_m']}")
+    if out.get("recording"):
+        lines.append(f"recording: {out['recording']}")
+    print("\n".join(lines))  # noqa: T201 - command output
+
+
+# --------------------------------------------------------------------------------------
+# replay
+# --------------------------------------------------------------------------------------
+def replay_pipeline(reader: Any) -> SessionPipeline:
+    """The pipeline a recording was processed with, rebuilt from its metadata."""
+    from sectormap.estimator.types import NodePose
+    g = reader.global_info
+    radio = reader.radio()
+    try:
+        cfg = sc.from_dict({key: v for key, v in (g.get("sectormap:session_config") or {}).items()
+                            if key in sc._TOP_KEYS})
+    except ConfigError as exc:
+        raise RecordingError(f"{reader.path}: sectormap:session_config invalid: {exc}") from exc
+    seq = dict(g.get("sectormap:sequence") or {})
+    cal = g.get("sectormap:calibration") or {}
+    process = make_processor(radio, seq, cal.get("path", "") if isinstance(cal, dict) else "")
+    poses = {int(p["node_id"]): NodePose(int(p["node_id"]), float(p["x_m"]), float(p["y_m"]),
+                                         float(p.get("heading_deg", 0.0)))
+             for p in g.get("sectormap:poses", [])}
+    return SessionPipeline(process, make_estimator(cfg.method, radio, poses), poses)
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .cli import print_json
+    from .recording import RecordingReader
+    from .recording_derived import entry_digest, load_derived
+
+    reader = RecordingReader(args.recording)
+    pipeline = replay_pipeline(reader)
+    recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived")}
+    total = sum(s.sweeps for s in reader.segments)
+    t0 = time.monotonic()
+    first_ts = None
+    compared = identical = 0
+    mismatches: list[int] = []
+    room_map = None
+    for i, sweep in enumerate(reader.sweeps()):
+        if args.speed == "recorded":
+            ts = sweep.captures[-1].timestamp_s
+            first_ts = ts if first_ts is None else first_ts
+            wait = (ts - first_ts) - (time.monotonic() - t0)
+            if wait > 0:
+                time.sleep(wait)
+        result = pipeline.step(list(sweep.captures))
+        room_map = result.room_map if result.room_map is not None else room_map
+        live = recorded.get(sweep.session_seq)
+        if live is not None:
+            compared += 1
+            if entry_digest(live.cir, live.sector_echoes, live.room_map) == \
+                    entry_digest(result.cir, result.sector_echoes, result.room_map):
+                identical += 1
+            else:
+                mismatches.append(sweep.session_seq)
+        if not args.json and (i + 1) % max(1, total // 20) == 0:
+            el = time.monotonic() - t0
+            eta = el / (i + 1) * (total - i - 1)
+            sys.stderr.write(f"\rreplay {i + 1}/{total} sweeps  {el:.1f} s  ETA {eta:.1f} s")
+            sys.stderr.flush()
+    if not args.json:
+        sys.stderr.write("\n")
+    out = {"recording": str(reader.path), "sweeps": total, "compared": compared,
+           "identical": identical, "mismatched_session_seq": mismatches[:20],
+           "elapsed_s": time.monotonic() - t0,
+           "map": room_map.to_dict() if room_map is not None else None}
+    if args.json:
+        print_json(out)
+    else:
+        print(f"replayed {total} sweeps of {reader.path} in {out['elapsed_s']:.1f} s; "  # noqa: T201
+              f"{identical}/{compared} recorded entries reproduced bit for bit")
+        if room_map is not None:
+            print(f"final map: {_fmt_walls(room_map)}")  # noqa: T201
+    return 0 if identical == compared else 3
+
+
+# --------------------------------------------------------------------------------------
+# info, calibrate
+# --------------------------------------------------------------------------------------
+def cmd_info(args: argparse.Namespace) -> int:
+    from .cli import print_json
+    from .recording import RecordingReader
+
+    reader = RecordingReader(args.recording)
+    if args.verify:
+        reader.verify_checksums()
+    info = reader.info()
+    if args.json:
+        print_json(info)
+        return 0
+    r = info["radio"] or {}
+    lines = [f"recording {info['path']}  (session {info['session_id']}, schema "
+             f"{info['schema_version']}, sectormap {info['software_version']})",
+             f"  {'complete' if info['complete'] else 'INTERRUPTED (not finalised)'}; "
+             f"{info['sweeps']} sweeps over {info['duration_s']:.1f} s from "
+             f"{info['start_utc']}; {info['data_bytes'] / 1e6:.2f} MB of samples",
+             f"  radio: {r.get('carrier_hz', 0) / 1e9:.3f} GHz, "
+             f"{r.get('sample_rate_hz', 0) / 1e6:.1f} Msps, "
+             f"{r.get('bandwidth_hz', 0) / 1e6:.1f} MHz, N={r.get('sequence_length')} "
+             f"M={r.get('periods')} (+{r.get('discard_periods')} discarded), "
+             f"TX {r.get('tx_power_dbm')} dBm, RX gain {r.get('rx_gain_db')} dB",
+             f"  sequence: {json.dumps(info['sequence'])}",
+             f"  calibration: {json.dumps(info['calibration'])}"]
+    for nid, n in info["nodes"].items():
+        pose = n.get("pose") or {}
+        lines.append(f"  node {nid}: {n['sweeps']} sweeps, {n['captures']} captures "
+                     f"({n['flagged_captures']} flagged), {n['segments']} segment(s) "
+                     f"{'/'.join(n['datatypes'])}, pose x {pose.get('x_m')} y {pose.get('y_m')}"
+                     f" heading {pose.get('heading_deg')}" +
+                     (f", {n['uncommitted_bytes']} bytes after the last committed sweep"
+                      if n["uncommitted_bytes"] else ""))
+    d = info["derived"]
+    lines.append(f"  derived: {d['entries']} entries in {d['chunks']} chunk(s), "
+                 f"{d['bytes'] / 1e6:.2f} MB")
+    print("\n".join(lines))  # noqa: T201 - command output
+    return 0
+
+
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    raise SectormapError("calibrate needs the DSP calibration measurement "
+                         "(sectormap.dsp.calibration), not available in this build yet")
+
+
+# --------------------------------------------------------------------------------------
+# registration
+# --------------------------------------------------------------------------------------
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("survey", help="run a measurement session (simulated or real nodes)",
+                       description="Sweep both nodes, record, estimate and show the map live. "
+                       "Ctrl-C stops after the current sweep and finalises the recording.")
+    p.add_argument("--config", metavar="FILE", help="TOML session file (flags override it)")
+    p.add_argument("--write-config", metavar="FILE",
+                   help="write a commented default session file and exit")
+    p.add_argument("--sim", metavar="SCENARIO", nargs="?", const=sc.DEFAULT_SCENARIO,
+                   help="use the simulated radio on SCENARIO (default paper-room)")
+    p.add_argument("--pair", type=int, help="node-pair placement of the scenario")
+    p.add_argument("--seed", type=int, help="simulator noise seed")
+    p.add_argument("--node", action="append", metavar="'ID radio=..,switch=..,pose=x,y,h'",
+                   help="a real node (repeat for node 2)")
+    p.add_argument("--sweeps", type=int, help=f"sweeps per node (--sim default "
+                   f"{SIM_DEFAULT_SWEEPS}; 0 = until Ctrl-C)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--method", choices=sc.ESTIMATOR_METHODS, help="estimator")
+    p.add_argument("--record", metavar="DIR", help="record to DIR (must not exist)")
+    p.add_argument("--no-fsync", action="store_true",
+                   help="do not fsync after every sweep (still safe against a killed "
+                   "process, not against power loss)")
+    p.add_argument("--calibration", metavar="FILE", help="calibration file to apply")
+    p.add_argument("--accumulate", action="store_true",
+                   help="on-device accumulation (ci32 captures)")
+    p.add_argument("--stream", action="store_true", help="publish the map stream")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override any session-file setting (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no live status line")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=cmd_survey)
+
+    r = sub.add_parser("replay", help="rerun DSP and estimator on a recording",
+                       description="Reprocess a recording through the live code path and "
+                       "compare with the derived data recorded live.")
+    r.add_argument("recording", metavar="REC")
+    r.add_argument("--speed", choices=("full", "recorded"), default="full",
+                   help="as fast as possible, or at the recorded pace")
+    r.add_argument("--json", action="store_true", help="print one JSON object")
+    r.set_defaults(func=cmd_replay)
+
+    i = sub.add_parser("info", help="summarise a recording",
+                       description="Validate a recording and summarise it.")
+    i.add_argument("recording", metavar="REC")
+    i.add_argument("--verify", action="store_true", help="check the data files' SHA-512")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=cmd_info)
+
+    c = sub.add_parser("calibrate", help="measure leakage and system-delay calibration",
+                       description="Measure and save a node's calibration.")
+    c.add_argument("--sim", metavar="SCENARIO", nargs="?", const=sc.DEFAULT_SCENARIO)
+    c.add_argument("--node", type=int, default=1)
+    c.add_argument("--out", metavar="FILE")
+    c.set_defaults(func=cmd_calibrate)
