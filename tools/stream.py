@@ -252,11 +252,16 @@ def _get(body: dict, name: str, what: str) -> Any:
     return body[name]
 
 
-def _floats(v: object, n: int | None, what: str) -> tuple[float, ...]:
+def _floats(v: object, n: int | None, what: str, nullable: bool = False) -> tuple[float, ...]:
+    """A list of finite numbers (``null`` read as NaN when ``nullable``)."""
     if not isinstance(v, list) or (n is not None and len(v) != n):
         raise StreamError(f"{what} must be a list of {n if n is not None else 'N'} numbers, "
                           f"got {v!r:.80}")
-    return tuple(_finite(x, what) for x in v)
+    return tuple(math.nan if (x is None and nullable) else _finite(x, what) for x in v)
+
+
+def _null_if_nan(v: float) -> float | None:
+    return float(v) if math.isfinite(v) else None
 
 
 def _int(v: object, what: str, lo: int = 0) -> int:
@@ -304,6 +309,13 @@ def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
     truth when the source is simulated, ``{"walls_m": [4], "poses": [pose…]}``.
     """
     body = room.to_dict()
+    # an unobserved wall is NaN in a RoomMap and null on the wire (JSON has no NaN)
+    body["walls_m"] = [_null_if_nan(v) for v in room.walls_m]
+    body["sigma_m"] = [_null_if_nan(v) for v in room.sigma_m]
+    body["wall_distances_m"] = {str(n): [_null_if_nan(v) for v in d]
+                                for n, d in room.wall_distances_m.items()}
+    body["width_m"] = _null_if_nan(room.width_m)
+    body["length_m"] = _null_if_nan(room.length_m)
     body["poses"] = [pose_to_json(p) for p in room.poses]
     body["sweeps"] = [[int(n), int(s)] for n, s in room.sweeps]
     body["extras"] = _jsonable(room.extras)
@@ -319,8 +331,8 @@ def room_map_from_message(msg: Message) -> RoomMap:
     if msg.topic != TOPIC_MAP:
         raise StreamError(f"expected a {TOPIC_MAP} message, got {msg.topic}")
     b, what = msg.body, "map body"
-    walls = _floats(_get(b, "walls_m", what), 4, f"{what}.walls_m")
-    sigma = _floats(_get(b, "sigma_m", what), 4, f"{what}.sigma_m")
+    walls = _floats(_get(b, "walls_m", what), 4, f"{what}.walls_m", nullable=True)
+    sigma = _floats(_get(b, "sigma_m", what), 4, f"{what}.sigma_m", nullable=True)
     if any(s < 0 for s in sigma):
         raise StreamError(f"{what}.sigma_m must be >= 0, got {list(sigma)}")
     poses_raw = _get(b, "poses", what)
@@ -332,9 +344,10 @@ def room_map_from_message(msg: Message) -> RoomMap:
         raise StreamError(f"{what}.wall_distances_m must be an object, got {wd_raw!r:.60}")
     wall_distances = {}
     for k, v in wd_raw.items():
-        if not k.isdigit():
+        if not (k.isascii() and k.isdigit()):
             raise StreamError(f"{what}.wall_distances_m key must be a node id, got {k!r:.20}")
-        wall_distances[int(k)] = _floats(v, 4, f"{what}.wall_distances_m[{k}]")
+        wall_distances[int(k)] = _floats(v, 4, f"{what}.wall_distances_m[{k}]",
+                                         nullable=True)
     method = _get(b, "method", what)
     if not isinstance(method, str):
         raise StreamError(f"{what}.method must be a string, got {method!r:.60}")

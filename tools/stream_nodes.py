@@ -1,0 +1,429 @@
+"""Node agents and the fusion process of the live map stream.
+
+A **node agent** owns one node: it calls a *sweep source* (``source(want_cir) ->
+SweepResult``) in a loop, publishes every sweep's echoes on its stream (topic ``echoes``,
+key ``node<N>``) and, when a client asked with a ``CIRS?`` request, the next sweeps' CIRs
+(topic ``cirs``).
+
+The **fusion** process subscribes to every agent, feeds each echo frame to a live estimator
+(any object with ``update(node_id, sector_echoes, pose) -> RoomMap | None``) and publishes
+the map (topic ``map``), the node poses (``poses``) and the echoes it used (``echoes``) on
+its own stream, which is what ``sectormap listen`` and ``sectormap view`` read.
+
+Both run in their own processes (``sectormap agent``, ``sectormap fusion``) or together in
+one (:class:`LocalPipeline`). Sources: :class:`SyntheticSweepSource` (geometric echoes of
+a known room, ground truth attached) or the simulated/real node with the DSP when those
+layers are installed (:func:`make_sweep_source`).
+"""
+
+from __future__ import annotations
+
+import collections
+import importlib
+import logging
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from sectormap.dsp.types import CIR, SectorEchoes
+from sectormap.estimator.types import NodePose, RoomMap
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import ConfigError, SectormapError, StreamError
+from sectormap.firmware_iface.radio import RadioConfig
+
+from . import stream as s
+from .stream_net import CurveClientKeys, StreamClient, StreamServer
+
+log = logging.getLogger(__name__)
+
+# Synthetic scenario: a 7 m x 5.5 m room, node 1 at the origin, node 2 2.2 m / 1.1 m away.
+SYNTHETIC_WALLS_M = (-2.0, 5.0, -1.5, 4.0)
+SYNTHETIC_POSES = (NodePose(1, 0.0, 0.0, 0.0), NodePose(2, 2.2, 1.1, 0.0))
+SYNTHETIC_RANGE_SIGMA_M = 0.05  # per-echo range error of the synthetic detector
+SYNTHETIC_CEILING_M = 3.0
+DEFAULT_SWEEP_RATE_HZ = 20.0  # agent pacing; one sweep's air time is ~5.3 ms at defaults
+MAX_CIR_REQUEST_SWEEPS = 1000
+REQ_CIRS = "CIRS?"
+
+
+@dataclass(frozen=True)
+class SweepResult:
+    """What a sweep source returns for one sweep of one node.
+
+    ``sweep_end_wall_s``: wall-clock time (s since epoch) of the sweep's last sample.
+    ``sectors``: one SectorEchoes per sector. ``cir``: the sweep's CIRs when asked for.
+    ``pose``: the node's pose in node 1's frame. ``truth``: ground truth when simulated.
+    """
+
+    node_id: int
+    sweep_id: int
+    sweep_end_wall_s: float
+    sectors: tuple[SectorEchoes, ...]
+    cir: CIR | None = None
+    pose: NodePose | None = None
+    truth: dict | None = None
+
+
+SweepSource = Callable[[bool], SweepResult]
+
+
+class LiveEstimator(Protocol):
+    def update(self, node_id: int, sector_echoes: list[SectorEchoes],
+               pose: NodePose | None) -> RoomMap | None: ...
+
+
+# --- sweep sources -------------------------------------------------------------------------
+class SyntheticSweepSource:
+    """Geometric echoes of a known room for one node, paced at ``sweep_rate_hz``.
+
+    Uses :func:`sectormap.estimator.synthetic.synthetic_sweep` (walls, corners, floor and
+    ceiling, ``range_sigma_m`` Gaussian range error). CIRs, when asked for, are
+    band-limited pulses at the echo delays on the radio's delay grid, shape
+    ``[8, sequence_length]``.
+    """
+
+    def __init__(self, node_id: int, *, walls_m: tuple[float, float, float, float] =
+                 SYNTHETIC_WALLS_M, poses: tuple[NodePose, ...] = SYNTHETIC_POSES,
+                 sweep_rate_hz: float = DEFAULT_SWEEP_RATE_HZ,
+                 range_sigma_m: float = SYNTHETIC_RANGE_SIGMA_M, seed: int = 0,
+                 radio: RadioConfig | None = None) -> None:
+        from sectormap.estimator.synthetic import synthetic_sweep
+        by_id = {p.node_id: p for p in poses}
+        if node_id not in by_id:
+            raise ConfigError(f"no pose for node {node_id} (poses for {sorted(by_id)})",
+                              key="node_id", value=node_id)
+        if not (sweep_rate_hz > 0 and math.isfinite(sweep_rate_hz)):
+            raise ConfigError(f"sweep_rate_hz must be > 0, got {sweep_rate_hz!r}",
+                              key="sweep_rate_hz", value=sweep_rate_hz)
+        self._synth = synthetic_sweep
+        self.node_id = node_id
+        self.walls_m = walls_m
+        self.pose = by_id[node_id]
+        self.poses = poses
+        self.period_s = 1.0 / sweep_rate_hz
+        self.range_sigma_m = range_sigma_m
+        self.radio = radio or RadioConfig()
+        self.rng = np.random.default_rng(seed + 1000 * node_id)
+        self.sweep_id = 0
+        self._next = time.monotonic()
+        self.truth = s.truth_body(walls_m, list(poses))
+
+    def __call__(self, want_cir: bool = False) -> SweepResult:
+        now = time.monotonic()
+        if self._next > now:
+            time.sleep(self._next - now)
+        self._next = max(self._next + self.period_s, time.monotonic() - self.period_s)
+        end_wall_s = time.time()
+        sectors = self._synth(self.walls_m, self.pose, sweep_id=self.sweep_id,
+                              range_sigma_m=self.range_sigma_m, rng=self.rng,
+                              node_height_m=k.DEFAULT_NODE_HEIGHT_M,
+                              ceiling_height_m=SYNTHETIC_CEILING_M)
+        result = SweepResult(node_id=self.node_id, sweep_id=self.sweep_id,
+                             sweep_end_wall_s=end_wall_s, sectors=tuple(sectors),
+                             cir=self._cir(sectors) if want_cir else None, pose=self.pose,
+                             truth=self.truth)
+        self.sweep_id += 1
+        return result
+
+    def _cir(self, sectors: list[SectorEchoes]) -> CIR:
+        n = self.radio.sequence_length
+        rate = self.radio.sample_rate_hz
+        delay_s = np.arange(n) / rate
+        taps = np.zeros((len(sectors), n), dtype=np.complex64)
+        noise = np.empty(len(sectors))
+        for i, se in enumerate(sectors):
+            p_noise = 10.0 ** (se.noise_floor_db / 10.0)
+            noise[i] = p_noise
+            row = (self.rng.standard_normal(n) + 1j * self.rng.standard_normal(n)) \
+                * math.sqrt(p_noise / 2.0)
+            for e in se.echoes:
+                row += e.amplitude * np.sinc((delay_s - e.rtt_s) * self.radio.bandwidth_hz)
+            taps[i] = row
+        return CIR(node_id=self.node_id, sweep_id=self.sweep_id,
+                   sectors=tuple(se.sector for se in sectors), sample_rate_hz=rate,
+                   taps=taps, delay_s=delay_s, noise_power=noise,
+                   flags=tuple(0 for _ in sectors))
+
+
+def make_sweep_source(kind: str, node_id: int, *, sweep_rate_hz: float =
+                      DEFAULT_SWEEP_RATE_HZ, seed: int = 0) -> SweepSource:
+    """A sweep source by name: ``"synthetic"`` (geometric echoes of the built-in room).
+
+    Raises :class:`ConfigError` for unknown kinds or kinds whose layers are not installed.
+    """
+    if kind == "synthetic":
+        return SyntheticSweepSource(node_id, sweep_rate_hz=sweep_rate_hz, seed=seed)
+    raise ConfigError(f"unknown sweep source {kind!r} (available: synthetic)", key="source",
+                      value=kind)
+
+
+# --- estimators ------------------------------------------------------------------------------
+class LatestSweepEstimator:
+    """Live estimator over the latest sweep of every node.
+
+    Keeps each node's newest SectorEchoes and pose; once ``min_nodes`` nodes have reported,
+    every update re-estimates the room with ``method`` (``"paper"``: the paper's method,
+    ~2 ms; ``"robust"``: the joint robust estimator, ~130 ms, too slow for 10 Hz).
+    """
+
+    def __init__(self, method: str = "paper", min_nodes: int = 2) -> None:
+        if method == "paper":
+            from sectormap.estimator.paper import estimate_paper as fn
+        elif method == "robust":
+            from sectormap.estimator.robust import estimate_robust as fn
+        else:
+            raise ConfigError(f"unknown estimator method {method!r} (paper, robust)",
+                              key="method", value=method)
+        self._fn = fn
+        self.method = method
+        self.min_nodes = min_nodes
+        self._echoes: dict[int, list[SectorEchoes]] = {}
+        self._poses: dict[int, NodePose] = {}
+
+    def update(self, node_id: int, sector_echoes: list[SectorEchoes],
+               pose: NodePose | None) -> RoomMap | None:
+        self._echoes[node_id] = list(sector_echoes)
+        if pose is not None:
+            self._poses[node_id] = pose
+        ready = [n for n in self._echoes if n in self._poses]
+        if len(ready) < self.min_nodes:
+            return None
+        echoes = [se for n in sorted(ready) for se in self._echoes[n]]
+        return self._fn(echoes, [self._poses[n] for n in sorted(ready)])
+
+
+def make_estimator(name: str = "auto") -> LiveEstimator:
+    """The fusion's estimator: ``"live"`` (:mod:`sectormap.estimator.live`), ``"paper"``,
+    ``"robust"``, or ``"auto"`` (live when installed, else paper)."""
+    if name in ("auto", "live"):
+        try:
+            live = importlib.import_module("sectormap.estimator.live")
+        except ModuleNotFoundError as exc:
+            if name == "live" or exc.name != "sectormap.estimator.live":
+                raise ConfigError("the live estimator (sectormap.estimator.live) is not "
+                                  "installed", key="estimator", value=name) from exc
+            return LatestSweepEstimator("paper")
+        factory = getattr(live, "LiveEstimator", None)
+        if factory is None:
+            raise ConfigError("sectormap.estimator.live has no LiveEstimator",
+                              key="estimator", value=name)
+        return factory()
+    return LatestSweepEstimator(name)
+
+
+# --- agent -----------------------------------------------------------------------------------
+class NodeAgent:
+    """Publishes one node's sweeps: echoes every sweep, CIRs for sweeps clients asked for.
+
+    ``server`` is the agent's :class:`StreamServer`; its ``CIRS?`` requests (payload
+    ``{"sweeps": n}``) are answered here.
+    """
+
+    def __init__(self, node_id: int, source: SweepSource, server: StreamServer) -> None:
+        self.node_id = node_id
+        self.source = source
+        self.server = server
+        self.server.request_handler = self._on_request
+        self.cir_sweeps_pending = 0
+        self.counters: collections.Counter[str] = collections.Counter()
+
+    def _on_request(self, name: str, payload: dict) -> dict:
+        if name != REQ_CIRS:
+            raise StreamError(f"unknown request {name!r} (agents answer {REQ_CIRS})")
+        n = payload.get("sweeps", 1)
+        if not (isinstance(n, int) and not isinstance(n, bool)
+                and 1 <= n <= MAX_CIR_REQUEST_SWEEPS):
+            raise StreamError(f"CIRS? sweeps must be an integer in 1..{MAX_CIR_REQUEST_SWEEPS}"
+                              f", got {n!r}")
+        self.cir_sweeps_pending += n
+        return {"node_id": self.node_id, "sweeps": n, "pending": self.cir_sweeps_pending}
+
+    def step(self) -> SweepResult | None:
+        """Run one sweep and publish it. Faults of the source are counted and survived."""
+        want_cir = self.cir_sweeps_pending > 0
+        try:
+            result = self.source(want_cir)
+        except SectormapError as exc:
+            self.counters["sweep_errors"] += 1
+            log.warning("node %d sweep failed: %s", self.node_id, exc)
+            self.server.poll(0.0)
+            return None
+        frame = s.EchoFrame(node_id=result.node_id, sweep_id=result.sweep_id,
+                            sweep_end_wall_s=result.sweep_end_wall_s, sectors=result.sectors,
+                            pose=result.pose, truth=result.truth)
+        body, arrays = s.echoes_message_parts(frame)
+        self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(self.node_id))
+        self.counters["sweeps"] += 1
+        if want_cir and result.cir is not None:
+            cbody, carrays = s.cir_message_parts(result.cir)
+            self.server.publish(s.TOPIC_CIRS, cbody, carrays, key=s.node_key(self.node_id))
+            self.cir_sweeps_pending -= 1
+        self.server.poll(0.0)
+        return result
+
+    def run(self, *, duration_s: float | None = None, max_sweeps: int | None = None,
+            stop: Callable[[], bool] = lambda: False) -> None:
+        """Sweep until ``stop()`` is true, ``duration_s`` passed or ``max_sweeps`` done."""
+        t_end = time.monotonic() + duration_s if duration_s is not None else math.inf
+        while not stop() and time.monotonic() < t_end:
+            if max_sweeps is not None and self.counters["sweeps"] >= max_sweeps:
+                break
+            self.step()
+
+
+# --- fusion ----------------------------------------------------------------------------------
+class Fusion:
+    """Turns the agents' echo frames into maps on ``server``.
+
+    ``clients``: one :class:`StreamClient` per agent (topic ``echoes``). ``poses``: known
+    poses used when a frame carries none. ``forward_echoes``: republish every echo frame on
+    the map stream (for viewers).
+    """
+
+    def __init__(self, clients: list[StreamClient], server: StreamServer,
+                 estimator: LiveEstimator, *, poses: Iterable[NodePose] = (),
+                 forward_echoes: bool = True) -> None:
+        self.clients = clients
+        self.server = server
+        self.estimator = estimator
+        self.poses = {p.node_id: p for p in poses}
+        self.forward_echoes = forward_echoes
+        self.counters: collections.Counter[str] = collections.Counter()
+        self._truth_walls: list[float] | None = None
+        self._truth_poses: dict[int, dict] = {}
+        self._published_poses: tuple[NodePose, ...] | None = None
+
+    def step(self, timeout_s: float = 0.1) -> int:
+        """Wait up to ``timeout_s`` for input, process all of it; return maps published."""
+        import zmq
+        poller = zmq.Poller()
+        for c in self.clients:
+            poller.register(c.sub, zmq.POLLIN)
+        for sock in self.server.sockets():
+            poller.register(sock, zmq.POLLIN)
+        ready = dict(poller.poll(int(timeout_s * 1000)))
+        self.server.handle_ready(ready)
+        maps = 0
+        for c in self.clients:
+            if c.sub in ready:
+                c.drain()
+            for ev in c.events():
+                maps += self._on_event(ev)
+        self.server.poll(0.0)
+        return maps
+
+    def _on_event(self, ev) -> int:
+        if ev.kind in ("gap", "restart", "heartbeat_missing", "malformed"):
+            self.counters[f"input_{ev.kind}"] += 1
+            log.info("fusion input %s: %s", ev.kind, ev.detail)
+            return 0
+        if ev.kind not in ("update", "snapshot") or ev.message.topic != s.TOPIC_ECHOES:
+            return 0
+        msg = ev.message
+        try:
+            frame = s.echo_frame_from_message(msg)
+        except StreamError as exc:
+            self.counters["input_malformed"] += 1
+            log.info("fusion dropped an echo frame: %s", exc)
+            return 0
+        if self.forward_echoes:
+            self.server.publish(s.TOPIC_ECHOES, msg.body, dict(msg.arrays), key=msg.key)
+        if frame.truth is not None:
+            self._absorb_truth(frame.truth)
+        pose = frame.pose or self.poses.get(frame.node_id)
+        if pose is not None:
+            self.poses[frame.node_id] = pose
+        try:
+            room = self.estimator.update(frame.node_id, list(frame.sectors), pose)
+        except SectormapError as exc:
+            self.counters["estimator_errors"] += 1
+            log.info("estimator refused sweep %d of node %d: %s", frame.sweep_id,
+                     frame.node_id, exc)
+            return 0
+        if room is None:
+            return 0
+        truth = None
+        if self._truth_walls is not None:
+            truth = {"walls_m": self._truth_walls,
+                     "poses": [self._truth_poses[n] for n in sorted(self._truth_poses)]}
+        self.server.publish(s.TOPIC_MAP, s.room_map_body(
+            room, source_wall_s=frame.sweep_end_wall_s, truth=truth))
+        self.counters["maps"] += 1
+        if room.poses != self._published_poses:
+            self.server.publish(s.TOPIC_POSES, s.poses_body(room.poses))
+            self._published_poses = room.poses
+        return 1
+
+    def _absorb_truth(self, truth: dict) -> None:
+        try:
+            parsed = s.truth_from_body({"truth": truth})
+        except StreamError:
+            self.counters["input_malformed"] += 1
+            return
+        if parsed is not None:
+            self._truth_walls = list(parsed[0])
+            for p in parsed[1]:
+                self._truth_poses[p.node_id] = s.pose_to_json(p)
+
+    def run(self, *, duration_s: float | None = None,
+            stop: Callable[[], bool] = lambda: False) -> None:
+        t_end = time.monotonic() + duration_s if duration_s is not None else math.inf
+        while not stop() and time.monotonic() < t_end:
+            self.step(0.05)
+
+
+def connect_agents(endpoints: list[tuple[str, str | None]], *,
+                   curve: CurveClientKeys | None = None,
+                   sync_timeout_s: float = s.DEFAULT_SNAPSHOT_TIMEOUT_S) -> list[StreamClient]:
+    """One echoes client per agent ``(pub, snapshot)`` endpoint, synchronised."""
+    clients = []
+    try:
+        for pub, snap in endpoints:
+            c = StreamClient(pub, snap, topics=(s.TOPIC_ECHOES,), curve=curve)
+            clients.append(c)
+        for c in clients:
+            c.sync(sync_timeout_s)
+    except BaseException:
+        for c in clients:
+            c.close()
+        raise
+    return clients
+
+
+class LocalPipeline:
+    """Agents and fusion in one process (``sectormap survey``'s live mode): every sweep of
+    every source goes straight to the estimator and the map is published on ``server``."""
+
+    def __init__(self, sources: list[SweepSource], server: StreamServer,
+                 estimator: LiveEstimator) -> None:
+        self.sources = sources
+        self.server = server
+        self.estimator = estimator
+        self.maps = 0
+
+    def step(self) -> list[RoomMap]:
+        """One sweep of each source; return the maps published."""
+        out = []
+        for src in self.sources:
+            r = src(False)
+            frame = s.EchoFrame(node_id=r.node_id, sweep_id=r.sweep_id,
+                                sweep_end_wall_s=r.sweep_end_wall_s, sectors=r.sectors,
+                                pose=r.pose, truth=r.truth)
+            body, arrays = s.echoes_message_parts(frame)
+            self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(r.node_id))
+            room = self.estimator.update(r.node_id, list(r.sectors), r.pose)
+            if room is not None:
+                truth = None
+                if r.truth is not None:
+                    truth = r.truth
+                self.server.publish(s.TOPIC_MAP, s.room_map_body(
+                    room, source_wall_s=r.sweep_end_wall_s, truth=truth))
+                self.server.publish(s.TOPIC_POSES, s.poses_body(room.poses))
+                self.maps += 1
+                out.append(room)
+        self.server.poll(0.0)
+        return out

@@ -1,0 +1,205 @@
+"""Drawing the live map of a stream with matplotlib (``sectormap view``).
+
+:func:`draw_state` renders a client's state (latest ``map`` and ``echoes`` messages) onto
+an axes: the estimated room rectangle with a ±σ band on every wall, the true room dashed
+when the source is simulated, node poses, and each sector's strongest echo as a ray from
+its node, coloured by the echo's SNR. :func:`map_errors` gives the error against truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from sectormap.estimator.types import RoomMap
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import StreamError
+
+from . import stream as s
+
+log = logging.getLogger(__name__)
+
+SNR_COLOUR_RANGE_DB = (0.0, 40.0)  # colour scale of the sector rays
+VIEW_MARGIN_M = 1.0
+
+
+def map_errors(room: RoomMap, truth_walls_m: tuple[float, ...]) -> dict:
+    """Errors of an estimate against the true walls: per-wall error (m, estimate − truth)
+    and the relative room-size errors (%)."""
+    err = [w - t for w, t in zip(room.walls_m, truth_walls_m, strict=True)]
+    true_w = truth_walls_m[1] - truth_walls_m[0]
+    true_l = truth_walls_m[3] - truth_walls_m[2]
+    return {"wall_error_m": dict(zip(s.WALLS, err, strict=True)),
+            "width_error_pct": 100.0 * (room.width_m - true_w) / true_w,
+            "length_error_pct": 100.0 * (room.length_m - true_l) / true_l}
+
+
+def draw_state(ax, state: dict) -> dict:
+    """Draw a client's ``state`` (``{(topic, key): Message}``) on ``ax``; return what was
+    drawn: ``{"map_seq", "errors", "rays"}``."""
+    from matplotlib import cm, colors
+    from matplotlib.patches import Rectangle
+
+    ax.clear()
+    ax.set_aspect("equal")
+    ax.set_xlabel("x in node-1 frame (m)")
+    ax.set_ylabel("y in node-1 frame (m)")
+    ax.grid(True, alpha=0.3)
+    out: dict = {"map_seq": None, "errors": None, "rays": 0}
+    msg = state.get((s.TOPIC_MAP, ""))
+    room = truth = None
+    if msg is not None:
+        try:
+            room = s.room_map_from_message(msg)
+            truth = s.truth_from_body(msg.body)
+        except StreamError as exc:
+            log.info("cannot draw map #%d: %s", msg.seq, exc)
+    xs, ys = [0.0], [0.0]
+    if truth is not None:
+        tw = truth[0]
+        ax.add_patch(Rectangle((tw[0], tw[2]), tw[1] - tw[0], tw[3] - tw[2], fill=False,
+                               ls="--", lw=1.5, ec="0.4", label="true room"))
+        xs += [tw[0], tw[1]]
+        ys += [tw[2], tw[3]]
+        for p in truth[1]:
+            ax.plot(p.x_m, p.y_m, "o", mfc="none", mec="0.4", ms=11)
+    if room is not None and all(math.isfinite(w) for w in room.walls_m):
+        x0, x1, y0, y1 = room.walls_m
+        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=2.0, ec="C3",
+                               label=f"estimate ({room.method})"))
+        for i, (w, sd) in enumerate(zip(room.walls_m, room.sigma_m, strict=True)):
+            if not math.isfinite(sd):
+                continue
+            if i < 2:  # x walls: vertical band
+                ax.add_patch(Rectangle((w - sd, y0), 2 * sd, y1 - y0, color="C3", alpha=0.18,
+                                       lw=0))
+            else:
+                ax.add_patch(Rectangle((x0, w - sd), x1 - x0, 2 * sd, color="C3", alpha=0.18,
+                                       lw=0))
+        xs += [x0, x1]
+        ys += [y0, y1]
+        out["map_seq"] = msg.seq
+    elif room is not None:
+        ax.text(0.02, 0.02, "some walls unobserved", transform=ax.transAxes, color="C3")
+    poses = {p.node_id: p for p in (room.poses if room is not None else ())}
+    norm = colors.Normalize(*SNR_COLOUR_RANGE_DB)
+    cmap = cm.viridis
+    for (topic, _key), m in sorted(state.items()):
+        if topic != s.TOPIC_ECHOES:
+            continue
+        try:
+            frame = s.echo_frame_from_message(m)
+        except StreamError:
+            continue
+        pose = frame.pose or poses.get(frame.node_id)
+        if pose is None:
+            continue
+        poses.setdefault(frame.node_id, pose)
+        for se in frame.sectors:
+            if not se.echoes:
+                continue
+            best = max(se.echoes, key=lambda e: abs(e.amplitude))
+            az = math.radians(pose.heading_deg + se.sector * k.SECTOR_SPACING_DEG)
+            r = best.range_m
+            x1r, y1r = pose.x_m + r * math.cos(az), pose.y_m + r * math.sin(az)
+            ax.plot([pose.x_m, x1r], [pose.y_m, y1r], "-", lw=2.0,
+                    color=cmap(norm(best.snr_db)), alpha=0.85)
+            out["rays"] += 1
+    for p in poses.values():
+        ax.plot(p.x_m, p.y_m, "k^", ms=9)
+        ax.annotate(f"node {p.node_id}", (p.x_m, p.y_m), textcoords="offset points",
+                    xytext=(6, 6), fontsize=9)
+        xs.append(p.x_m)
+        ys.append(p.y_m)
+    sm = cm.ScalarMappable(norm=norm, cmap=cmap)
+    if not getattr(ax, "_sectormap_colorbar", False):
+        ax.figure.colorbar(sm, ax=ax, label="strongest echo of sector, SNR (dB)")
+        ax._sectormap_colorbar = True
+    ax.set_xlim(min(xs) - VIEW_MARGIN_M, max(xs) + VIEW_MARGIN_M)
+    ax.set_ylim(min(ys) - VIEW_MARGIN_M, max(ys) + VIEW_MARGIN_M)
+    title = "sectormap live map"
+    if room is not None:
+        title += (f" — #{msg.seq}, {room.width_m:.2f} m × {room.length_m:.2f} m"
+                  if math.isfinite(room.width_m) and math.isfinite(room.length_m) else "")
+        flags = [f.name for f in type(room.quality) if f and f in room.quality]
+        if flags:
+            title += " [" + ", ".join(flags) + "]"
+    ax.set_title(title, fontsize=10)
+    if room is not None and truth is not None:
+        e = map_errors(room, truth[0])
+        out["errors"] = e
+        lines = ["error vs truth:"] + [f"  {n}: {v:+.2f} m" for n, v in
+                                       e["wall_error_m"].items()]
+        lines += [f"  width {e['width_error_pct']:+.1f} %, length "
+                  f"{e['length_error_pct']:+.1f} %"]
+        ax.text(0.99, 0.99, "\n".join(lines), transform=ax.transAxes, ha="right", va="top",
+                fontsize=8, family="monospace",
+                bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8})
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower left", fontsize=8)
+    return out
+
+
+def run_view(client, *, save: Path | None, duration_s: float, frame_interval_s: float,
+             stop: Callable[[], bool]) -> int:
+    """Draw ``client``'s stream: live in a window, or into ``save`` (.png: the state after
+    ``duration_s``; .gif: one frame every ``frame_interval_s``)."""
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(8, 6.5))
+    gif = None
+    if save is not None and save.suffix.lower() == ".gif":
+        from matplotlib.animation import PillowWriter
+        gif = PillowWriter(fps=max(1, round(1.0 / frame_interval_s)))
+        gif.setup(fig, str(save), dpi=90)
+    interactive = save is None
+    if interactive:
+        plt.ion()
+        fig.show()
+    t_end = time.monotonic() + duration_s
+    next_frame = time.monotonic()
+    drawn: dict = {}
+    try:
+        while not stop() and (interactive or time.monotonic() < t_end):
+            client.recv(min(0.05, frame_interval_s))
+            client.events()
+            if time.monotonic() >= next_frame:
+                next_frame += frame_interval_s
+                drawn = draw_state(ax, client.state)
+                if gif is not None:
+                    gif.grab_frame()
+                if interactive:
+                    plt.pause(0.001)
+                    if not plt.fignum_exists(fig.number):
+                        break
+        drawn = draw_state(ax, client.state)
+        if gif is not None:
+            gif.grab_frame()
+            gif.finish()
+        elif save is not None:
+            fig.savefig(save, dpi=110, bbox_inches="tight")
+    finally:
+        plt.close(fig)
+    if save is not None and drawn.get("map_seq") is None:
+        log.warning("no map arrived within %.1f s; %s shows what did", duration_s, save)
+    return 0
+
+
+def figure_png_bytes(state: dict) -> bytes:
+    """Render ``state`` to PNG bytes (Agg), for tests and reports."""
+    import io
+
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6, 5))
+    try:
+        draw_state(ax, state)
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=80)
+        return buf.getvalue()
+    finally:
+        plt.close(fig)
+
