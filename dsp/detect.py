@@ -1,0 +1,395 @@
+"""Echoes in CIRs: noise floor, OS-CFAR, CLEAN-style successive subtraction, sub-sample RTT
+with its Cramér–Rao σ, flags; and the paper's strongest-peak rule.
+
+Detection of one sweep (all sectors at once, rows of ``[S, N]`` arrays):
+
+1. Noise power per tap σ² from the CIR tail (:func:`~sectormap.dsp.correlate.
+   noise_power_from_tail`), so the floor never includes an echo.
+2. CLEAN: the strongest local maximum of the residual |r|² is a candidate if it exceeds
+   both the global threshold ``α_g·σ²`` (``α_g = −ln Pfa``: exponential noise power) and the
+   OS-CFAR threshold of the residual around it (``α_os`` from Pfa for the rank-k order
+   statistic of the training cells, Rohling 1983). Further local maxima within
+   ``pick_within_db`` of it and ``min_separation`` taps apart are taken in the same
+   iteration. Each candidate's delay and complex amplitude are fitted by Newton steps on
+   the matched-filter statistic of the known pulse (ML in white noise; no parabolic bias),
+   then the fitted pulse is subtracted from the residual spectrum. Weak echoes behind strong
+   ones appear once the strong ones are gone.
+3. Refinement: every component (and the leakage component, when a template is given) is
+   re-fitted on the residual plus itself (Gauss–Seidel), which separates components closer
+   than 1/B (leakage residue and a near wall, floor and wall).
+4. Per echo: RTT = τ / f_s (circular: τ > N/2 is negative), SNR = |a|²·E_p/σ² with
+   ``E_p = Σ_k |p[k]|²`` of the unit-peak pulse (the energy SNR; = peak SNR for a flat
+   spectrum), σ = CRB ``1/(2πβ√(2·SNR))`` with β the pulse's RMS bandwidth; flags.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.fft as sfft
+
+from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
+from sectormap.firmware_iface.errors import ConfigError, EstimatorError
+
+from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from .types import CIR, Echo, EchoFlags, SectorEchoes
+
+FFT_WORKERS = 1
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """Settings of :func:`detect_echoes`.
+
+    ``pfa``: false-alarm probability per tap (global and OS-CFAR thresholds);
+    ``max_echoes``: echoes per sector at most; ``os_train``/``os_guard``: OS-CFAR training
+    and guard cells on each side; ``os_rank_fraction``: order statistic k = fraction × cells;
+    ``low_snr_db``: echoes below this SNR are flagged LOW_SNR; ``pick_within_db``,
+    ``min_separation_taps``: several candidates per CLEAN iteration; ``max_delay_s``:
+    search echoes up to this RTT (None: half the period); ``negative_taps``: also search
+    this many taps before 0 (pre-cursor / leakage residue); ``newton_iterations``,
+    ``refine_passes``: fit effort.
+    """
+
+    pfa: float = 1e-4
+    max_echoes: int = 8
+    os_train: int = 16
+    os_guard: int = 2
+    os_rank_fraction: float = 0.75
+    low_snr_db: float = 15.0
+    pick_within_db: float = 10.0
+    min_separation_taps: float = 2.5
+    max_delay_s: float | None = None
+    negative_taps: int = 4
+    newton_iterations: int = 3
+    refine_passes: int = 1
+
+    def __post_init__(self) -> None:
+        if not (0.0 < self.pfa < 1.0):
+            raise ConfigError(f"detector pfa must be in (0, 1), got {self.pfa!r}", key="pfa",
+                              value=self.pfa)
+        if not (isinstance(self.max_echoes, int) and self.max_echoes >= 1):
+            raise ConfigError(f"max_echoes must be an integer >= 1, got {self.max_echoes!r}",
+                              key="max_echoes", value=self.max_echoes)
+        if not (isinstance(self.os_train, int) and self.os_train >= 2 and self.os_guard >= 0):
+            raise ConfigError(f"os_train must be >= 2 and os_guard >= 0, got "
+                              f"{self.os_train!r}, {self.os_guard!r}", key="os_train",
+                              value=self.os_train)
+        if not (0.0 < self.os_rank_fraction <= 1.0):
+            raise ConfigError(f"os_rank_fraction must be in (0, 1], got "
+                              f"{self.os_rank_fraction!r}", key="os_rank_fraction",
+                              value=self.os_rank_fraction)
+
+    @property
+    def global_alpha(self) -> float:
+        """Threshold over σ² for exponential noise power at ``pfa``: −ln Pfa."""
+        return -math.log(self.pfa)
+
+    @property
+    def os_cells(self) -> int:
+        return 2 * self.os_train
+
+    @property
+    def os_rank(self) -> int:
+        return max(1, min(self.os_cells, round(self.os_rank_fraction * self.os_cells)))
+
+    @property
+    def os_alpha(self) -> float:
+        return os_cfar_alpha(self.os_cells, self.os_rank, self.pfa)
+
+
+@dataclass(frozen=True)
+class LeakageModel:
+    """Leakage component of each row for the joint fit: ``shape`` complex ``[S, N]``
+    (unit-peak template spectra, centred at delay 0), ``tau`` ``[S]`` samples and ``amp``
+    ``[S]`` complex of the current fit. ``active`` ``[S]`` bool."""
+
+    shape: np.ndarray
+    tau: np.ndarray
+    amp: np.ndarray
+    active: np.ndarray
+
+
+@lru_cache(maxsize=64)
+def os_cfar_alpha(n_cells: int, rank: int, pfa: float) -> float:
+    """Scale α of the OS-CFAR threshold ``α·x_(k)`` for exponential noise:
+    ``Pfa = Π_{i=0}^{k−1} (n−i)/(n−i+α)``, solved by bisection (n cells, rank k, 1-based)."""
+    if not (1 <= rank <= n_cells and 0 < pfa < 1):
+        raise ConfigError(f"OS-CFAR needs 1 <= rank <= cells and 0 < pfa < 1, got rank "
+                          f"{rank}, cells {n_cells}, pfa {pfa}", key="os_rank", value=rank)
+    i = np.arange(rank)
+    target = math.log(pfa)
+
+    def log_pfa(alpha: float) -> float:
+        return float(np.sum(np.log((n_cells - i) / (n_cells - i + alpha))))
+
+    lo, hi = 0.0, 1.0
+    while log_pfa(hi) > target:
+        hi *= 2.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if log_pfa(mid) > target:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def os_cfar_threshold(power: np.ndarray, n_train: int, n_guard: int, rank: int,
+                      alpha: float) -> np.ndarray:
+    """OS-CFAR threshold for every tap of circular power profiles ``[..., N]``: α times the
+    rank-th smallest of the ``n_train`` cells each side beyond ``n_guard`` guard cells.
+    Returns float64 ``[..., N]``."""
+    p = np.asarray(power, dtype=np.float64)
+    n = p.shape[-1]
+    offsets = np.concatenate([np.arange(-n_guard - n_train, -n_guard),
+                              np.arange(n_guard + 1, n_guard + 1 + n_train)])
+    idx = (np.arange(n)[:, None] + offsets[None, :]) % n
+    cells = p[..., idx]  # [..., N, 2·n_train]
+    kth = np.partition(cells, rank - 1, axis=-1)[..., rank - 1]
+    return alpha * kth
+
+
+def paper_rule(cir: CIR, *, bandwidth_hz: float, min_delay_s: float = 0.0
+               ) -> list[tuple[float, float]]:
+    """The paper's rule per sector: the RTT of the strongest tap (at or after
+    ``min_delay_s``) and RTT + 1/BW. Returns ``[(rtt_s, rtt_s + 1/bandwidth_hz)]`` per row
+    of ``cir.taps``; the distance interval is ``(c/2)·rtt`` … ``(c/2)·(rtt + 1/BW)``."""
+    if not (np.isfinite(bandwidth_hz) and bandwidth_hz > 0):
+        raise ConfigError(f"bandwidth_hz must be positive, got {bandwidth_hz!r}",
+                          key="bandwidth_hz", value=bandwidth_hz)
+    power = np.abs(cir.taps) ** 2
+    usable = cir.delay_s >= min_delay_s
+    if not usable.any():
+        raise EstimatorError(f"no tap at or after min_delay_s={min_delay_s!r}")
+    masked = np.where(usable[None, :], power, -1.0)
+    k = np.argmax(masked, axis=-1)
+    return [(float(cir.delay_s[i]), float(cir.delay_s[i] + 1.0 / bandwidth_hz)) for i in k]
+
+
+def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None = None,
+                  leakage: LeakageModel | None = None, spectrum: np.ndarray | None = None
+                  ) -> tuple[list[SectorEchoes], LeakageModel | None]:
+    """Echoes of every sector of ``cir``.
+
+    ``pulse``: complex ``[N]`` spectrum of a unit path at delay 0 as it appears in the CIR
+    (``Correlator.pulse``). ``leakage``: the leakage component to fit jointly (its taps must
+    already be subtracted from ``cir``); ``spectrum``: ``fft(cir.taps)`` in complex128 if the
+    caller has it. Returns the echo lists (one per row, sorted by RTT) and the re-fitted
+    leakage model (None if none was given).
+    """
+    cfg = config or DetectorConfig()
+    taps = cir.taps
+    s_rows, n = taps.shape
+    pulse = np.asarray(pulse, dtype=np.complex128)
+    if pulse.shape != (n,):
+        raise ConfigError(f"pulse must have shape ({n},), got {pulse.shape}", key="pulse",
+                          value=pulse.shape)
+    resid = (np.array(spectrum, dtype=np.complex128) if spectrum is not None
+             else sfft.fft(taps.astype(np.complex128), axis=-1, workers=FFT_WORKERS))
+    fs = cir.sample_rate_hz
+    sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
+    pulse_conj = np.conj(pulse)
+    pulse_energy = float(np.sum(np.abs(pulse) ** 2))
+    e_p = pulse_energy / n  # Σ_k |p[k]|² (Parseval, numpy's ifft normalisation)
+    beta = rms_bandwidth(pulse)
+
+    max_tap = n // 2 if cfg.max_delay_s is None else min(n // 2, int(cfg.max_delay_s * fs) + 1)
+    search = np.zeros(n, bool)
+    search[:max_tap] = True
+    if cfg.negative_taps:
+        search[n - cfg.negative_taps:] = True
+    search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
+    half_ramp = phase_ramp(np.array([0.5]), n)[0]
+    thr_global = cfg.global_alpha * sigma2  # [S]
+    alive = (sigma2 > 0) & np.isfinite(sigma2)
+
+    comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
+    comp_amp: list[list[complex]] = [[] for _ in range(s_rows)]
+
+    leak = None
+    if leakage is not None:
+        leak = LeakageModel(np.asarray(leakage.shape, np.complex128),
+                            np.array(leakage.tau, np.float64), np.array(leakage.amp, complex),
+                            np.array(leakage.active, bool))
+        # put the leakage back, fit it first on the residual plus itself
+        rows = np.flatnonzero(leak.active)
+        if rows.size:
+            _fit_leak(resid, leak, rows, cfg.newton_iterations)
+
+    for _ in range(cfg.max_echoes):
+        pw = _power_2x(resid, half_ramp)
+        rows_l, taus_l = _pick(pw, search2, thr_global, alive, comp_tau, cfg)
+        if not rows_l:
+            break
+        rows = np.array(rows_l)
+        tau0 = np.array(taus_l)
+        tau, amp, ramp = newton_fit(resid[rows], pulse_conj, pulse_energy, tau0,
+                                    cfg.newton_iterations)
+        for j, s in enumerate(rows):
+            resid[s] -= amp[j] * pulse * np.conj(ramp[j])
+            comp_tau[s].append(float(tau[j]))
+            comp_amp[s].append(complex(amp[j]))
+
+    for _ in range(cfg.refine_passes):
+        if leak is not None:
+            rows = np.flatnonzero(leak.active)
+            if rows.size:
+                _fit_leak(resid, leak, rows, cfg.newton_iterations - 1)
+        k_max = max((len(t) for t in comp_tau), default=0)
+        for j in range(k_max):
+            rows = np.array([s for s in range(s_rows) if len(comp_tau[s]) > j])
+            old_tau = np.array([comp_tau[s][j] for s in rows])
+            old_amp = np.array([comp_amp[s][j] for s in rows])
+            old = old_amp[:, None] * pulse[None, :] * np.conj(phase_ramp(old_tau, n))
+            x = resid[rows] + old
+            tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, old_tau,
+                                        max(1, cfg.newton_iterations - 1))
+            resid[rows] = x - amp[:, None] * pulse[None, :] * np.conj(ramp)
+            for i, s in enumerate(rows):
+                comp_tau[s][j] = float(tau[i])
+                comp_amp[s][j] = complex(amp[i])
+
+    out = []
+    for s in range(s_rows):
+        out.append(_sector_echoes(cir, s, comp_tau[s], comp_amp[s], sigma2[s], e_p, beta, n,
+                                  cfg, taps[s]))
+    return out, leak
+
+
+def _fit_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray, n_iter: int) -> None:
+    n = resid.shape[-1]
+    shape = leak.shape[rows]
+    old = leak.amp[rows, None] * shape * np.conj(phase_ramp(leak.tau[rows], n))
+    x = resid[rows] + old
+    energy = np.sum(np.abs(shape) ** 2, axis=-1)
+    tau, amp, ramp = newton_fit(x, np.conj(shape), energy, leak.tau[rows], max(1, n_iter))
+    resid[rows] = x - amp[:, None] * shape * np.conj(ramp)
+    leak.tau[rows] = tau
+    leak.amp[rows] = amp
+
+
+def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
+    """|r|² of the residual on a half-sample grid, ``[S, 2N]`` (straddle loss ≤ 0.9 dB
+    instead of 3.9 dB at integer taps only)."""
+    s_rows, n = resid.shape
+    both = np.empty((s_rows, 2, n), np.complex128)
+    both[:, 0] = resid
+    both[:, 1] = resid * half_ramp
+    r = sfft.ifft(both, axis=-1, workers=FFT_WORKERS)
+    out = np.empty((s_rows, n, 2))
+    out[:, :, 0] = r[:, 0].real ** 2 + r[:, 0].imag ** 2
+    out[:, :, 1] = r[:, 1].real ** 2 + r[:, 1].imag ** 2
+    return out.reshape(s_rows, 2 * n)
+
+
+def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.ndarray,
+          comp_tau: list[list[float]], cfg: DetectorConfig) -> tuple[list[int], list[float]]:
+    """Candidates of one CLEAN iteration: (row, starting delay in samples) pairs, picked on
+    the half-sample grid ``pw`` ``[S, 2N]``."""
+    n = pw.shape[-1]
+    left = np.roll(pw, 1, axis=-1)
+    right = np.roll(pw, -1, axis=-1)
+    is_max = (pw >= left) & (pw > right) & search[None, :]
+    rows_out: list[int] = []
+    taus_out: list[float] = []
+    within = 10.0 ** (-cfg.pick_within_db / 10.0)
+    alpha_os = cfg.os_alpha
+    for s in np.flatnonzero(alive):
+        room = cfg.max_echoes - len(comp_tau[s])
+        if room <= 0:
+            continue
+        cand = np.flatnonzero(is_max[s] & (pw[s] > thr_global[s]))
+        if cand.size == 0:
+            continue
+        order = cand[np.argsort(pw[s, cand])[::-1]]
+        floor = pw[s, order[0]] * within
+        chosen: list[int] = []
+        for kk in order:
+            if pw[s, kk] < floor or len(chosen) >= room:
+                break
+            if any(_circ_dist(kk, c, n) < 2 * cfg.min_separation_taps for c in chosen):
+                continue
+            if pw[s, kk] <= alpha_os * _os_stat(pw[s, kk % 2::2], kk // 2, cfg):
+                continue
+            chosen.append(int(kk))
+        for kk in chosen:
+            rows_out.append(int(s))
+            off = _parabolic(pw[s, kk - 1], pw[s, kk], pw[s, (kk + 1) % n])
+            taus_out.append(0.5 * (kk + off))
+    return rows_out, taus_out
+
+
+def _os_stat(p: np.ndarray, k: int, cfg: DetectorConfig) -> float:
+    n = p.size
+    g, t = cfg.os_guard, cfg.os_train
+    idx = np.concatenate([np.arange(k - g - t, k - g), np.arange(k + g + 1, k + g + 1 + t)]) % n
+    return float(np.partition(p[idx], cfg.os_rank - 1)[cfg.os_rank - 1])
+
+
+def _circ_dist(a: float, b: float, n: int) -> float:
+    d = abs(a - b) % n
+    return min(d, n - d)
+
+
+def _parabolic(pm: float, p0: float, pp: float) -> float:
+    """Vertex offset (samples, |·| ≤ 0.5) of the parabola through three amplitude samples."""
+    am, a0, ap = math.sqrt(pm), math.sqrt(p0), math.sqrt(pp)
+    den = am - 2.0 * a0 + ap
+    if den >= 0:
+        return 0.0
+    return max(-0.5, min(0.5, 0.5 * (am - ap) / den))
+
+
+def _sector_echoes(cir: CIR, s: int, taus: list[float], amps: list[complex], sigma2: float,
+                   e_p: float, beta: float, n: int, cfg: DetectorConfig,
+                   taps_row: np.ndarray) -> SectorEchoes:
+    fs = cir.sample_rate_hz
+    cap_flags = CaptureFlags(cir.flags[s]) if s < len(cir.flags) else CaptureFlags.NONE
+    base = EchoFlags.NONE
+    if cap_flags & CaptureFlags.CLIPPED:
+        base |= EchoFlags.CLIPPED
+    if cap_flags & BAD_CAPTURE_FLAGS or cap_flags & CaptureFlags.SECTOR_UNVERIFIED:
+        base |= EchoFlags.BAD_CAPTURE
+    sector_flags = base
+    p_tap = np.abs(taps_row) ** 2
+    k_max = int(np.argmax(p_tap))
+    zero_delay = k_max == 0 or k_max == n - 1 and p_tap[-1] > p_tap[0]
+    if zero_delay:
+        sector_flags |= EchoFlags.ZERO_DELAY_MAX
+    tau = np.array(taus, dtype=np.float64)
+    amp = np.array(amps, dtype=np.complex128)
+    tau = np.where(tau > n / 2, tau - n, tau)
+    power = np.abs(amp) ** 2
+    snr = power * e_p / sigma2 if sigma2 > 0 else np.full(tau.shape, np.inf)
+    sig = crb_delay_samples(snr, beta) / fs
+    order = np.argsort(tau)
+    strongest = int(np.argmax(power)) if power.size else -1
+    first = next((int(i) for i in order if 10 * math.log10(max(snr[i], 1e-30))
+                  >= cfg.low_snr_db), int(order[0]) if order.size else -1)
+    echoes = []
+    for i in order:
+        fl = base
+        snr_db = 10.0 * math.log10(snr[i]) if snr[i] > 0 else -math.inf
+        if snr_db < cfg.low_snr_db:
+            fl |= EchoFlags.LOW_SNR
+        if i == strongest:
+            fl |= EchoFlags.STRONGEST
+            if zero_delay or abs(tau[i]) < 0.5:
+                fl |= EchoFlags.ZERO_DELAY_MAX
+        if i == first:
+            fl |= EchoFlags.FIRST_PATH
+        stronger_near = (np.abs(tau - tau[i]) < 1.0) & (power > power[i])
+        if stronger_near.any():
+            fl |= EchoFlags.UNRESOLVED
+        echoes.append(Echo(sector=cir.sectors[s], rtt_s=float(tau[i] / fs),
+                           sigma_s=float(sig[i]), snr_db=float(snr_db),
+                           amplitude=complex(amp[i]), flags=fl))
+    if not echoes or all(e.flags & EchoFlags.LOW_SNR for e in echoes):
+        sector_flags |= EchoFlags.LOW_SNR
+    floor_db = 10.0 * math.log10(sigma2) if sigma2 > 0 else -math.inf
+    return SectorEchoes(node_id=cir.node_id, sweep_id=cir.sweep_id, sector=cir.sectors[s],
+                        echoes=tuple(echoes), noise_floor_db=floor_db, flags=sector_flags)
