@@ -19,6 +19,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
 
@@ -151,7 +152,8 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
     """Check node poses and return them by node id.
 
     Raises :class:`EstimatorError` for a non-finite pose, duplicate node ids, node 1 not at
-    the origin of its own frame with heading 0, or two nodes at the same place.
+    the origin of its own frame, or two nodes at the same place. The frame's axes are the
+    walls' directions; node headings are relative to them.
     """
     items = list(poses.values()) if isinstance(poses, dict) else list(poses)
     by_id: dict[int, NodePose] = {}
@@ -167,10 +169,9 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
         by_id[p.node_id] = p
     if 1 in by_id:
         p1 = by_id[1]
-        if abs(p1.x_m) > 1e-6 or abs(p1.y_m) > 1e-6 or abs(float(wrap_deg(p1.heading_deg))) > 1e-6:
+        if abs(p1.x_m) > 1e-6 or abs(p1.y_m) > 1e-6:
             raise EstimatorError(
-                f"node 1 defines the frame and must be at (0, 0) with heading 0, got "
-                f"({p1.x_m}, {p1.y_m}, {p1.heading_deg}°)")
+                f"node 1 defines the frame and must be at (0, 0), got ({p1.x_m}, {p1.y_m})")
     ids = sorted(by_id)
     for i, a in enumerate(ids):
         for b in ids[i + 1:]:

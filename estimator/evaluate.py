@@ -1,0 +1,342 @@
+"""Evaluation: simulator → echoes → estimator over many node pairs, with the paper's
+statistics (its Figs. 5 and 6).
+
+Statistics per pair:
+
+* relative room-dimension error, horizontal (x extent, width) and vertical (y extent,
+  length): ``|est − true| / true``;
+* node-to-wall absolute error: ``|d_est − d_true|`` for each of the 4 walls of each node.
+
+A wall the estimator could not place (NaN) counts as an infinite error: the percentiles are
+honest about failures.
+
+Chains (``chain``):
+
+* ``"cir"`` (default, fast): the simulator's noise-free band-limited CIR per sector
+  (``ChannelSimulator.ideal_cir``) plus complex Gaussian noise at the post-correlation level
+  of the configured radio (thermal kT·F·B at the RX over the TX power, divided by the
+  processing gain N·M), then :mod:`.cir_echoes`. Leakage and its calibration residue and the
+  ADC are not modelled on this path.
+* ``"full"``: simulated dwells (int16 ADC samples with leakage, system delay, switch
+  transient) → :func:`sectormap.dsp.process_sweep` → estimator, when the DSP package
+  provides it.
+
+``rtt_binning="floor"`` reproduces the paper's data: each path's delay is binned *down*
+into its 1/f_s tap (as the WHERE2 ray tracer's CIRs are) instead of band-limited, so the
+strongest tap's RTT and RTT + 1/BW bracket the true delay.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from sectormap.dsp.types import SectorEchoes
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import ConfigError, EstimatorError, SectormapError
+from sectormap.firmware_iface.radio import RadioConfig
+
+from . import cir_echoes
+from .types import NodePose, RoomMap
+
+log = logging.getLogger(__name__)
+
+METHODS = ("paper", "robust")
+RTT_BINNINGS = ("none", "floor")
+CHAINS = ("cir", "full")
+EXTRA_SCENARIOS = ("random-rooms", "empty-room")
+DEFAULT_N_TAPS = 96  # 144 m of one-way range: every room path and its pulse tail
+# The paper's reference points (Figs. 5 and 6).
+PAPER_REL_DIM = {"p50": 0.07, "p85": 0.15}
+PAPER_WALL_ERROR_M = {"p70": 0.6, "p75": 0.7, "p95": 1.2, "max": 1.8}
+
+# Random rooms: ranges of the generated rooms (m) and furniture.
+RANDOM_WIDTH_M = (3.5, 9.0)
+RANDOM_LENGTH_M = (4.0, 12.0)
+RANDOM_HEIGHT_M = (2.4, 3.4)
+RANDOM_WALL_MATERIALS = ("concrete", "brick", "plasterboard", "glass")
+RANDOM_FURNITURE_MATERIALS = ("wood", "chipboard", "metal")
+
+
+@dataclass
+class PairResult:
+    """One pair's outcome: truth and estimate (node-1 frame, m) and the errors."""
+
+    pair: int
+    truth_walls_m: tuple[float, float, float, float]
+    walls_m: tuple[float, float, float, float]
+    sigma_m: tuple[float, float, float, float]
+    rel_dim_error: tuple[float, float]  # (horizontal, vertical)
+    wall_errors_m: list[float]  # 4 per node
+    quality: int
+    error: str = ""
+    extras: dict = field(default_factory=dict)
+
+
+def _scene_for(scenario: str, pair: int, seed: int, paths_file: str | None):
+    """The scene and pair index inside it for evaluation pair ``pair``."""
+    from sectormap.firmware_iface.sim.scene import scene_from_dict
+    if paths_file:
+        return _cached_scene(paths_file), pair
+    if scenario == "random-rooms":
+        return scene_from_dict(random_room(seed * 100_003 + pair), f"random-room-{pair}"), 0
+    if scenario == "empty-room":
+        base = _cached_scene("paper-room")
+        return replace(base, furniture=(), name="empty-room", _generated=[]), pair
+    return _cached_scene(scenario), pair
+
+
+_SCENES: dict = {}
+
+
+def _cached_scene(name: str):
+    from sectormap.firmware_iface.sim.scene import load_scene
+    if name not in _SCENES:
+        _SCENES[name] = load_scene(name)
+    return _SCENES[name]
+
+
+def random_room(seed: int) -> dict:
+    """A random furnished rectangular room with one generated node pair (scene dict)."""
+    rng = np.random.default_rng(seed)
+    w = float(rng.uniform(*RANDOM_WIDTH_M))
+    length = float(rng.uniform(*RANDOM_LENGTH_M))
+    h = float(rng.uniform(*RANDOM_HEIGHT_M))
+    walls = {s: str(rng.choice(RANDOM_WALL_MATERIALS)) for s in ("left", "right", "bottom", "top")}
+    furniture = []
+    for i in range(int(rng.integers(0, 5))):
+        mat = str(rng.choice(RANDOM_FURNITURE_MATERIALS))
+        if rng.random() < 0.5:  # against a wall: a cabinet or bookcase
+            depth = float(rng.uniform(0.3, 0.6))
+            span = float(rng.uniform(0.8, 2.5))
+            height = float(rng.uniform(0.8, 2.2))
+            side = int(rng.integers(4))
+            if side in (0, 1):
+                y0 = float(rng.uniform(0, max(length - span, 0.01)))
+                x0 = 0.0 if side == 0 else w - depth
+                box = (x0, y0, 0.0, depth, min(span, length - y0), height)
+            else:
+                x0 = float(rng.uniform(0, max(w - span, 0.01)))
+                y0 = 0.0 if side == 2 else length - depth
+                box = (x0, y0, 0.0, min(span, w - x0), depth, height)
+        else:  # a table top in the room
+            sx, sy = float(rng.uniform(0.8, 1.8)), float(rng.uniform(0.6, 1.0))
+            x0 = float(rng.uniform(0.3, max(w - sx - 0.3, 0.31)))
+            y0 = float(rng.uniform(0.3, max(length - sy - 0.3, 0.31)))
+            box = (x0, y0, 0.72, min(sx, w - x0), min(sy, length - y0), 0.04)
+        furniture.append({"name": f"f{i}", "material": mat, "x_m": box[0], "y_m": box[1],
+                          "z_m": box[2], "size_x_m": box[3], "size_y_m": box[4],
+                          "size_z_m": box[5]})
+    return {"schema": "sectormap.scene/1", "name": f"random-{seed}",
+            "room": {"width_m": w, "length_m": length, "height_m": h,
+                     "materials": {**walls, "floor": "concrete", "ceiling": "ceiling-board"}},
+            "furniture": furniture,
+            "pairs": {"generator": {"count": 1, "seed": int(seed % (2**31))}}}
+
+
+def scenario_pair_count(scenario: str, paths_file: str | None = None) -> int | None:
+    """Pairs available in a scenario (None: unlimited, generated)."""
+    if paths_file:
+        return _cached_scene(paths_file).pair_count
+    if scenario == "random-rooms":
+        return None
+    if scenario == "empty-room":
+        return _cached_scene("paper-room").pair_count
+    return _cached_scene(scenario).pair_count
+
+
+def noise_power_per_tap(sim, radio: RadioConfig) -> float:
+    """Post-correlation noise power per CIR tap relative to TX power (|tap|² units):
+    kT·F·B / P_tx / (N · M)."""
+    tx_mw = 10 ** (radio.tx_power_dbm / 10)
+    return sim.noise_power_mw / tx_mw / (radio.sequence_length * radio.periods)
+
+
+def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
+                    rng: np.random.Generator, n_taps: int = DEFAULT_N_TAPS,
+                    sweep_id: int = 0, sectors: tuple[int, ...] = tuple(range(k.N_SECTORS))
+                    ) -> list[SectorEchoes]:
+    """The fast chain for one node: per-sector CIR + noise → echoes (see module doc)."""
+    noise = noise_power_per_tap(sim, radio)
+    fs = radio.sample_rate_hz
+    out = []
+    if rtt_binning == "floor":
+        taps = np.floor(np.array([p.delay_s for p in sim.paths]) * fs).astype(int)
+        keep = taps < n_taps
+    for s in sectors:
+        if rtt_binning == "floor":
+            cir = np.zeros(n_taps, complex)
+            np.add.at(cir, taps[keep], sim.path_gains[s][keep])
+        else:
+            cir = sim.ideal_cir(s, radio.sequence_length)
+        cir = cir + (rng.standard_normal(len(cir)) + 1j * rng.standard_normal(len(cir))) \
+            * math.sqrt(noise / 2)
+        common = dict(node_id=sim.node_id, sweep_id=sweep_id, sector=s, sample_rate_hz=fs)
+        if method == "paper":
+            out.append(cir_echoes.strongest_tap_echo(cir[:n_taps], noise, **common))
+        elif rtt_binning == "floor":
+            out.append(cir_echoes.binned_echoes(cir, noise, **common))
+        else:
+            out.append(cir_echoes.clean_echoes(cir, noise, bandwidth_hz=radio.bandwidth_hz,
+                                               n_taps=n_taps, **common))
+    return out
+
+
+def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
+                     ) -> list[SectorEchoes]:
+    """The full chain for one node: simulated dwells → DSP (needs ``dsp.process_sweep``)."""
+    try:
+        from sectormap import dsp
+        process_sweep = dsp.process_sweep
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError("chain 'full' needs sectormap.dsp.process_sweep, which this build "
+                          "does not provide; use chain 'cir'", key="chain",
+                          value="full") from exc
+    raise ConfigError("chain 'full' is not wired to this DSP version yet", key="chain",
+                      value=process_sweep.__name__)
+
+
+def estimate(method: str, echoes: list[SectorEchoes], poses: list[NodePose],
+             radio: RadioConfig) -> RoomMap:
+    """Run one estimator by name on the echoes of both nodes."""
+    from .paper import estimate_paper
+    from .robust import estimate_robust
+    if method == "paper":
+        return estimate_paper(echoes, poses, bandwidth_hz=radio.bandwidth_hz)
+    if method == "robust":
+        return estimate_robust(echoes, poses, carrier_hz=radio.carrier_hz)
+    raise ConfigError(f"method must be one of {METHODS}, got {method!r}", key="method",
+                      value=method)
+
+
+def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
+                  seed: int = 0, paths_file: str | None = None, chain: str = "cir",
+                  radio: RadioConfig | None = None) -> PairResult:
+    """Simulate, detect and estimate one pair; errors against the simulator's truth."""
+    from sectormap.firmware_iface.sim.channel import pair_simulators
+    radio = radio or RadioConfig()
+    scene, index = _scene_for(scenario, pair, seed, paths_file)
+    sims = pair_simulators(scene, radio, index, seed=seed + pair)
+    truth = sims[0].truth
+    poses = [NodePose(nid, x, y, h) for nid, x, y, h in truth.poses]
+    rng = np.random.default_rng([seed, pair, 0xE7])
+    echoes: list[SectorEchoes] = []
+    for sim in sims:
+        if chain == "full":
+            echoes += node_echoes_full(sim, method, radio)
+        else:
+            echoes += node_echoes_cir(sim, method, rtt_binning, radio, rng)
+    tw = truth.walls_node1_m
+    true_dims = (tw[1] - tw[0], tw[3] - tw[2])
+    try:
+        m = estimate(method, echoes, poses, radio)
+    except EstimatorError as exc:
+        return PairResult(pair, tw, (math.nan,) * 4, (math.nan,) * 4, (math.inf, math.inf),
+                          [math.inf] * 8, -1, str(exc))
+    dims = (m.width_m, m.length_m)
+    rel = tuple(abs(d - t) / t if math.isfinite(d) else math.inf
+                for d, t in zip(dims, true_dims, strict=True))
+    errs = []
+    for sim in sims:
+        est = m.wall_distances_m.get(sim.node_id, (math.nan,) * 4)
+        for e, t in zip(est, sim.truth.wall_distances_m, strict=True):
+            errs.append(abs(e - t) if math.isfinite(e) else math.inf)
+    return PairResult(pair, tw, m.walls_m, m.sigma_m, rel, errs, int(m.quality),
+                      extras={"notes": m.extras.get("notes", [])})
+
+
+def percentiles(values: list[float], qs: dict[str, float]) -> dict[str, float]:
+    """Named percentiles (``{"p50": 50, …}``, ``"max"`` = 100) of ``values``; inf stays inf."""
+    a = np.asarray(values, dtype=float)
+    if a.size == 0:
+        return {name: math.nan for name in qs}
+    return {name: float(np.percentile(a, q, method="linear")) for name, q in qs.items()}
+
+
+def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning: str,
+              seed: int, chain: str) -> dict:
+    """The statistics object printed by ``sectormap evaluate --json``."""
+    rel_h = [r.rel_dim_error[0] for r in results]
+    rel_v = [r.rel_dim_error[1] for r in results]
+    rel = rel_h + rel_v
+    wall = [e for r in results for e in r.wall_errors_m]
+    # σ calibration: share of wall coordinates within 1σ and 2σ of the truth
+    z = []
+    for r in results:
+        for est, s, t in zip(r.walls_m, r.sigma_m, r.truth_walls_m, strict=True):
+            if math.isfinite(est) and math.isfinite(s) and s > 0:
+                z.append(abs(est - t) / s)
+    za = np.asarray(z)
+    qrel = {"p50": 50, "p85": 85}
+    qwall = {"p50": 50, "p70": 70, "p75": 75, "p95": 95, "max": 100}
+    return {
+        "method": method, "scenario": scenario, "pairs": len(results),
+        "rtt_binning": rtt_binning, "seed": seed, "chain": chain,
+        "rel_dim_error": percentiles(rel, qrel),
+        "rel_dim_error_horizontal": percentiles(rel_h, qrel),
+        "rel_dim_error_vertical": percentiles(rel_v, qrel),
+        "wall_error_m": percentiles(wall, qwall),
+        "failed_pairs": sum(1 for r in results if r.error),
+        "flagged_pairs": sum(1 for r in results if r.quality > 0),
+        "unobserved_walls": sum(1 for r in results for w in r.walls_m if not math.isfinite(w)),
+        "sigma_coverage": {"within_1sigma": float(np.mean(za <= 1)) if za.size else math.nan,
+                           "within_2sigma": float(np.mean(za <= 2)) if za.size else math.nan},
+        "paper_reference": {"rel_dim_error": PAPER_REL_DIM, "wall_error_m": PAPER_WALL_ERROR_M},
+    }
+
+
+def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
+                   seed: int = 0, paths_file: str | None = None, chain: str = "cir",
+                   radio: RadioConfig | None = None,
+                   progress: Callable[[int, int, float], None] | None = None
+                   ) -> tuple[dict, list[PairResult]]:
+    """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results)."""
+    if method not in METHODS:
+        raise ConfigError(f"method must be one of {METHODS}, got {method!r}", key="method",
+                          value=method)
+    if rtt_binning not in RTT_BINNINGS:
+        raise ConfigError(f"rtt_binning must be one of {RTT_BINNINGS}, got {rtt_binning!r}",
+                          key="rtt_binning", value=rtt_binning)
+    if chain not in CHAINS:
+        raise ConfigError(f"chain must be one of {CHAINS}, got {chain!r}", key="chain",
+                          value=chain)
+    if not (isinstance(pairs, int) and pairs >= 1):
+        raise ConfigError(f"pairs must be an integer >= 1, got {pairs!r}", key="pairs",
+                          value=pairs)
+    available = scenario_pair_count(scenario, paths_file)
+    if available is not None and pairs > available:
+        raise ConfigError(f"scenario {paths_file or scenario!r} has {available} pairs, "
+                          f"{pairs} asked", key="pairs", value=pairs)
+    results = []
+    t0 = time.monotonic()
+    for i in range(pairs):
+        try:
+            results.append(evaluate_pair(scenario, i, method, rtt_binning=rtt_binning,
+                                         seed=seed, paths_file=paths_file, chain=chain,
+                                         radio=radio))
+        except ConfigError:
+            raise
+        except SectormapError as exc:
+            log.warning("pair %d failed: %s", i, exc)
+            results.append(PairResult(i, (math.nan,) * 4, (math.nan,) * 4, (math.nan,) * 4,
+                                      (math.inf, math.inf), [math.inf] * 8, -1, str(exc)))
+        if progress:
+            progress(i + 1, pairs, time.monotonic() - t0)
+    summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain)
+    summary["elapsed_s"] = time.monotonic() - t0
+    return summary, results
+
+
+def stderr_progress(done: int, total: int, elapsed_s: float) -> None:
+    """Progress with ETA on stderr (the evaluate command's progress line)."""
+    eta = elapsed_s / done * (total - done)
+    sys.stderr.write(f"\r  {done}/{total} pairs  {elapsed_s:6.1f} s  ETA {eta:6.1f} s")
+    if done == total:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
