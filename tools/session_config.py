@@ -302,6 +302,11 @@ def with_overrides(config: SessionConfig, overrides: dict[str, Any]) -> SessionC
     ``None`` values are skipped, so unset command-line flags leave the file's value.
     """
     d = config.to_dict()
+    new_kind = overrides.get("sequence.kind")
+    if new_kind is not None and new_kind != d["sequence"].get("kind"):
+        # the kind-specific keys of the old kind do not carry over to a new kind
+        for key in ("root", "taps", "member"):
+            d["sequence"].pop(key, None)
     for key, value in overrides.items():
         if value is None:
             continue
