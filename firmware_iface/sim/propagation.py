@@ -36,6 +36,10 @@ FURNITURE_MAX_ORDER = 2
 # normal-incidence power reflectivity. About a 90° wedge of 0.5 m seen broadside at 3.5 GHz.
 EDGE_RCS_M2 = 0.1
 _EPS = 1e-9
+# Walls are extended past their ends by the path's first Fresnel-zone radius when a specular
+# point is validated: a corner a fraction of a degree off square still returns its double
+# bounce to a monostatic node (the ray misses the apex by much less than a Fresnel zone),
+# where exact geometric optics would lose it.
 
 
 @dataclass(frozen=True)
@@ -98,10 +102,11 @@ def _room_faces(scene: Scene) -> list[Face]:
         origin = {"left": fp[0], "right": fp[1], "bottom": fp[0], "top": fp[3]}[wall]
         length = float(np.linalg.norm(b - a))
 
-        def contains(p: np.ndarray, a=a, d=d, length=length, doors=doors, origin=origin,
-                     wall=wall) -> Material | None:
+        def contains(p: np.ndarray, margin: float = 0.0, a=a, d=d, length=length, doors=doors,
+                     origin=origin, wall=wall) -> Material | None:
             t = float(np.dot(p[:2] - a, d))
-            if not (-_EPS <= t <= length + _EPS and -_EPS <= p[2] <= room.height_m + _EPS):
+            if not (-margin - _EPS <= t <= length + margin + _EPS
+                    and -_EPS <= p[2] <= room.height_m + _EPS):
                 return None
             s = float(np.linalg.norm(p[:2] - origin))
             for door in doors:
@@ -112,16 +117,16 @@ def _room_faces(scene: Scene) -> list[Face]:
         faces.append(Face(wall, np.array([a[0], a[1], 0.0]), normal, True,
                           room.materials[wall], None, contains))
 
-    def in_footprint(p: np.ndarray, material: Material) -> Material | None:
+    def in_footprint(p: np.ndarray, material: Material, margin: float = 0.0) -> Material | None:
         x, y = float(p[0]), float(p[1])
         return material if room.contains(x, y, -1e-6) else None
 
     faces.append(Face("floor", np.zeros(3), np.array([0.0, 0.0, 1.0]), False,
                       room.materials["floor"], None,
-                      lambda p, m=room.materials["floor"]: in_footprint(p, m)))
+                      lambda p, margin=0.0, m=room.materials["floor"]: in_footprint(p, m)))
     faces.append(Face("ceiling", np.array([0.0, 0.0, room.height_m]), np.array([0.0, 0.0, -1.0]),
                       False, room.materials["ceiling"], None,
-                      lambda p, m=room.materials["ceiling"]: in_footprint(p, m)))
+                      lambda p, margin=0.0, m=room.materials["ceiling"]: in_footprint(p, m)))
     return faces
 
 
@@ -138,7 +143,8 @@ def _box_faces(box: Box) -> list[Face]:
             point[axis] = value
             others = [i for i in range(3) if i != axis]
 
-            def contains(p: np.ndarray, others=others, m=box.material) -> Material | None:
+            def contains(p: np.ndarray, margin: float = 0.0, others=others,
+                         m=box.material) -> Material | None:
                 ok = all(lo[i] - _EPS <= p[i] <= hi[i] + _EPS for i in others)
                 return m if ok else None
 
@@ -205,6 +211,7 @@ def trace_paths(scene: Scene, node: NodePlacement, carrier_hz: float,
     all_faces = room_faces + furniture_faces
     x = node.position
     paths: list[Path] = []
+    seen_images: set = set()
 
     def sequences():
         for order in range(1, max_order + 1):
@@ -220,6 +227,7 @@ def trace_paths(scene: Scene, node: NodePlacement, carrier_hz: float,
         images = [x]
         for face in seq:
             images.append(_reflect(images[-1], face))
+        fresnel_m = math.sqrt(wavelength * float(np.linalg.norm(images[-1] - x)) / 4)
         # back-trace from the receiver (at x) to the last image, face by face
         points: list[np.ndarray] = []
         start = x
@@ -229,17 +237,20 @@ def trace_paths(scene: Scene, node: NodePlacement, carrier_hz: float,
             face, target = seq[j], images[j + 1]
             d = target - start
             denom = float(np.dot(d, face.normal))
-            if abs(denom) < _EPS:
+            if denom >= -_EPS:  # the ray must travel toward the face's reflecting side
                 valid = False
                 break
             t = float(np.dot(face.point - start, face.normal)) / denom
-            if not (1e-9 < t < 1 - 1e-9):
+            # t == 0: the previous bounce lies on this face too (a 90-degree corner seen by
+            # a monostatic node: both bounces degenerate into the corner's apex); a corner
+            # slightly off square puts it a little behind, within the Fresnel zone
+            slack = fresnel_m / float(np.linalg.norm(d)) if face.box is None else 1e-9
+            if not (-slack <= t < 1 - 1e-9):
                 valid = False
                 break
             p = start + t * d
-            material = face.contains(p)
-            # the incoming point must be on the reflecting side of the face
-            if material is None or np.dot(start - face.point, face.normal) <= _EPS:
+            material = face.contains(p, fresnel_m if face.box is None else 0.0)
+            if material is None:
                 valid = False
                 break
             cos_i = abs(denom) / float(np.linalg.norm(d))
@@ -265,6 +276,17 @@ def trace_paths(scene: Scene, node: NodePlacement, carrier_hz: float,
                 break
         if math.isinf(loss_db):
             continue
+        # reflections across perpendicular planes commute: (left, top) and (top, left)
+        # are one image, hence one path
+        # and a corner of two adjacent walls a little off square gives two nearly equal
+        # images that are one return: keep the first
+        adjacent_walls = (len(seq) == 2 and all(f.name in WALLS for f in seq)
+                          and abs(float(np.dot(seq[0].normal, seq[1].normal))) < 0.1)
+        key = (None if adjacent_walls else tuple(np.round(images[-1], 9)),
+               frozenset(f.name for f in seq))
+        if key in seen_images:
+            continue
+        seen_images.add(key)
         length = float(np.linalg.norm(images[-1] - x))
         amplitude = wavelength / (4 * math.pi * length) * 10 ** (-loss_db / 20)
         gain = amplitude * gamma * np.exp(-1j * k0 * length)

@@ -1,0 +1,162 @@
+"""Scenes, pair generation, paths files and their validation."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sectormap.firmware_iface.errors import SceneError
+from sectormap.firmware_iface.sim.channel import ChannelSimulator
+from sectormap.firmware_iface.sim.paths import export_paths
+from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES, load_scene, scene_from_dict
+
+BASE = {"schema": "sectormap.scene/1", "name": "t",
+        "room": {"width_m": 4.0, "length_m": 5.0, "height_m": 2.5},
+        "pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]]}}
+
+
+def with_changes(**changes) -> dict:
+    doc = json.loads(json.dumps(BASE))
+    for dotted, value in changes.items():
+        target = doc
+        keys = dotted.split("__")
+        for key in keys[:-1]:
+            target = target.setdefault(key, {})
+        target[keys[-1]] = value
+    return doc
+
+
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_shipped_scenarios_offer_at_least_200_valid_pairs(name):
+    scene = load_scene(name)
+    assert scene.pair_count >= 200
+    corner = 0
+    for i in range(scene.pair_count):
+        a, b = scene.pair(i)
+        for node in (a, b):
+            assert min(scene.room.wall_distances(node.x_m, node.y_m)) >= 0.3 - 1e-9
+            assert not any(box.contains_xy(node.x_m, node.y_m) and box.hi[2] > 0.3
+                           for box in scene.furniture)
+        if i > 0:  # the explicit pair 0 is hand-placed; the generator's pairs obey 1-4 m
+            assert 1.0 - 1e-9 <= math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) <= 4.0 + 1e-9
+        for node in (a, b):
+            d = sorted(scene.room.wall_distances(node.x_m, node.y_m))
+            if d[1] <= 1.0:
+                corner += 1
+                break
+    assert 0.15 <= corner / scene.pair_count <= 0.4
+
+
+def test_pair_generation_is_seeded_and_repeatable():
+    assert load_scene("paper-room").pair(150) == load_scene("paper-room").pair(150)
+
+
+def test_paper_pair_has_one_node_near_the_upper_left_corner_and_one_near_the_centre():
+    scene = load_scene("paper-room")
+    upper, centre = scene.pair(0)
+    left, _, _, top = scene.room.wall_distances(upper.x_m, upper.y_m)
+    assert left < 1.2 and top < 1.2
+    assert abs(centre.x_m - scene.room.width_m / 2) < 0.5
+    assert abs(centre.y_m - scene.room.length_m / 2) < 0.5
+
+
+@pytest.mark.parametrize(("changes", "key"), [
+    ({"room__materials": {"left": "unobtainium"}}, "room.materials.left"),
+    ({"room__width_m": -3.0}, "room.width_m"),
+    ({"room__height_m": 0}, "room.height_m"),
+    ({"room__length_m": "long"}, "room.length_m"),
+    ({"pairs": {"explicit": [[{"x_m": 9.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]]}},
+     "pairs.explicit[0][0]"),
+    ({"furniture": [{"name": "box", "material": "metal", "x_m": 0.5, "y_m": 0.5, "z_m": 0.0,
+                     "size_x_m": 1.0, "size_y_m": 1.0, "size_z_m": 2.0}]},
+     "pairs.explicit[0][0]"),
+    ({"furniture": [{"name": "big", "material": "wood", "x_m": 3.5, "y_m": 0.5, "z_m": 0.0,
+                     "size_x_m": 1.0, "size_y_m": 1.0, "size_z_m": 1.0}]}, "furniture[0]"),
+    ({"room__wall_rotation_deg": {"left": 30.0}}, "room.wall_rotation_deg.left"),
+    ({"room__doors": [{"wall": "north", "offset_m": 0, "width_m": 1, "height_m": 2,
+                       "material": "wood"}]}, "room.doors[0].wall"),
+    ({"schema": "sectormap.scene/9"}, "schema"),
+])
+def test_invalid_scene_names_the_field_and_value(changes, key):
+    with pytest.raises(SceneError) as info:
+        scene_from_dict(with_changes(**changes), "test-scene")
+    assert info.value.key == key
+    assert key.split(".")[-1].split("[")[0] in str(info.value)
+
+
+def test_unknown_scenario_and_malformed_file_are_clear_errors(tmp_path):
+    with pytest.raises(SceneError, match="no scenario named 'paper-rom'"):
+        load_scene("paper-rom")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[room\nwidth_m = 3")
+    with pytest.raises(SceneError, match="not valid TOML"):
+        load_scene(bad)
+
+
+def test_exported_paths_drive_the_simulator_to_the_same_channel(tmp_path):
+    scene = load_scene("paper-room")
+    out = tmp_path / "paths.json"
+    export_paths(scene, [0, 5], 3.5e9, out)
+    external = load_scene(out)
+    assert external.external_paths is not None and external.pair_count == 2
+    for ext_pair, pair in ((0, 0), (1, 5)):
+        for node in (1, 2):
+            a = ChannelSimulator(scene, pair=pair, node=node, noise=False)
+            b = ChannelSimulator(external, pair=ext_pair, node=node, noise=False)
+            assert np.max(np.abs(a.ideal_cir(3, 200) - b.ideal_cir(3, 200))) < 1e-12
+            assert a.truth.wall_distances_m == pytest.approx(b.truth.wall_distances_m,
+                                                             abs=0.05)
+
+
+@pytest.mark.parametrize(("mutate", "key"), [
+    (lambda d: d.update(schema="sectormap.paths/0"), "schema"),
+    (lambda d: d["pairs"][0]["nodes"][0]["paths"][0].update(delay_s=-1e-9),
+     "pairs[0].nodes[0].paths[0].delay_s"),
+    (lambda d: d["pairs"][0]["nodes"][0]["paths"][0].update(gain_re="x"),
+     "pairs[0].nodes[0].paths[0].gain_re"),
+    (lambda d: d["pairs"][0]["nodes"][1]["paths"][0].update(elevation_deg=120.0),
+     "pairs[0].nodes[1].paths[0].elevation_deg"),
+    (lambda d: d["pairs"][0]["nodes"].pop(), "pairs[0].nodes"),
+    (lambda d: d["pairs"][0]["nodes"][0].update(x_m=99.0), "pairs[0].nodes[0]"),
+])
+def test_malformed_paths_file_names_the_field(tmp_path, mutate, key):
+    out = tmp_path / "paths.json"
+    export_paths(load_scene("concrete-room"), [0], 3.5e9, out, max_order=1)
+    doc = json.loads(out.read_text())
+    mutate(doc)
+    out.write_text(json.dumps(doc))
+    with pytest.raises(SceneError) as info:
+        load_scene(out)
+    assert info.value.key == key
+
+
+def test_sim_command_reports_truth_as_json_and_draws_figure_2(tmp_path):
+    png = tmp_path / "fig2.png"
+    res = subprocess.run([sys.executable, "-m", "sectormap.tools.cli", "sim", "--scenario",
+                          "paper-room", "--pair", "0", "--plot", str(png), "--json"],
+                         capture_output=True, text=True, timeout=120, check=True)
+    doc = json.loads(res.stdout)
+    scene = load_scene("paper-room")
+    node = scene.pair(0)[0]
+    assert doc["wall_distances_m"] == pytest.approx(
+        list(scene.room.wall_distances(node.x_m, node.y_m)))
+    assert any(p["kind"] == "corner" for p in doc["paths"])
+    data = png.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    import matplotlib.image as mpimg
+    img = mpimg.imread(png)
+    assert img.shape[0] > 500 and img.shape[1] > 700
+    assert img[..., :3].std() > 0.05  # drawn, not blank
+
+
+def test_sim_command_rejects_a_bad_scenario_with_a_clear_message():
+    res = subprocess.run([sys.executable, "-m", "sectormap.tools.cli", "sim", "--scenario",
+                          "nowhere"], capture_output=True, text=True, timeout=60)
+    assert res.returncode == 1
+    assert "no scenario named 'nowhere'" in res.stderr
+    assert "Traceback" not in res.stderr
