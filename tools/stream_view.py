@@ -37,13 +37,14 @@ def map_errors(room: RoomMap, truth_walls_m: tuple[float, ...]) -> dict:
             "length_error_pct": 100.0 * (room.length_m - true_l) / true_l}
 
 
-def draw_state(ax, state: dict) -> dict:
-    """Draw a client's ``state`` (``{(topic, key): Message}``) on ``ax``; return what was
-    drawn: ``{"map_seq", "errors", "rays"}``."""
+def draw_state(fig, state: dict) -> dict:
+    """Draw a client's ``state`` (``{(topic, key): Message}``) on figure ``fig`` (cleared
+    first); return what was drawn: ``{"map_seq", "errors", "rays"}``."""
     from matplotlib import cm, colors
     from matplotlib.patches import Rectangle
 
-    ax.clear()
+    fig.clf()
+    ax = fig.add_subplot(1, 1, 1)
     ax.set_aspect("equal")
     ax.set_xlabel("x in node-1 frame (m)")
     ax.set_ylabel("y in node-1 frame (m)")
@@ -85,8 +86,7 @@ def draw_state(ax, state: dict) -> dict:
     elif room is not None:
         ax.text(0.02, 0.02, "some walls unobserved", transform=ax.transAxes, color="C3")
     poses = {p.node_id: p for p in (room.poses if room is not None else ())}
-    norm = colors.Normalize(*SNR_COLOUR_RANGE_DB)
-    cmap = cm.viridis
+    rays = []  # (pose, sector, strongest echo)
     for (topic, _key), m in sorted(state.items()):
         if topic != s.TOPIC_ECHOES:
             continue
@@ -99,25 +99,30 @@ def draw_state(ax, state: dict) -> dict:
             continue
         poses.setdefault(frame.node_id, pose)
         for se in frame.sectors:
-            if not se.echoes:
-                continue
-            best = max(se.echoes, key=lambda e: abs(e.amplitude))
-            az = math.radians(pose.heading_deg + se.sector * k.SECTOR_SPACING_DEG)
-            r = best.range_m
-            x1r, y1r = pose.x_m + r * math.cos(az), pose.y_m + r * math.sin(az)
-            ax.plot([pose.x_m, x1r], [pose.y_m, y1r], "-", lw=2.0,
-                    color=cmap(norm(best.snr_db)), alpha=0.85)
-            out["rays"] += 1
+            if se.echoes:
+                rays.append((pose, se.sector, max(se.echoes, key=lambda e: abs(e.amplitude))))
+    snrs = [e.snr_db for _, _, e in rays]
+    lo, hi = SNR_COLOUR_RANGE_DB
+    if snrs:  # colour scale on 10 dB steps around what is shown
+        lo = min(lo, 10.0 * math.floor(min(snrs) / 10.0))
+        hi = max(lo + 10.0, 10.0 * math.ceil(max(snrs) / 10.0))
+    norm = colors.Normalize(lo, hi)
+    cmap = cm.viridis
+    for pose, sector, best in rays:
+        az = math.radians(pose.heading_deg + sector * k.SECTOR_SPACING_DEG)
+        r = best.range_m
+        x1r, y1r = pose.x_m + r * math.cos(az), pose.y_m + r * math.sin(az)
+        ax.plot([pose.x_m, x1r], [pose.y_m, y1r], "-", lw=2.0, color=cmap(norm(best.snr_db)),
+                alpha=0.85)
+        out["rays"] += 1
     for p in poses.values():
         ax.plot(p.x_m, p.y_m, "k^", ms=9)
         ax.annotate(f"node {p.node_id}", (p.x_m, p.y_m), textcoords="offset points",
                     xytext=(6, 6), fontsize=9)
         xs.append(p.x_m)
         ys.append(p.y_m)
-    sm = cm.ScalarMappable(norm=norm, cmap=cmap)
-    if not getattr(ax, "_sectormap_colorbar", False):
-        ax.figure.colorbar(sm, ax=ax, label="strongest echo of sector, SNR (dB)")
-        ax._sectormap_colorbar = True
+    fig.colorbar(cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
+                 label="strongest echo of each sector, SNR (dB)")
     ax.set_xlim(min(xs) - VIEW_MARGIN_M, max(xs) + VIEW_MARGIN_M)
     ax.set_ylim(min(ys) - VIEW_MARGIN_M, max(ys) + VIEW_MARGIN_M)
     title = "sectormap live map"
@@ -127,17 +132,13 @@ def draw_state(ax, state: dict) -> dict:
         flags = [f.name for f in type(room.quality) if f and f in room.quality]
         if flags:
             title += " [" + ", ".join(flags) + "]"
-    ax.set_title(title, fontsize=10)
     if room is not None and truth is not None:
         e = map_errors(room, truth[0])
         out["errors"] = e
-        lines = ["error vs truth:"] + [f"  {n}: {v:+.2f} m" for n, v in
-                                       e["wall_error_m"].items()]
-        lines += [f"  width {e['width_error_pct']:+.1f} %, length "
-                  f"{e['length_error_pct']:+.1f} %"]
-        ax.text(0.99, 0.99, "\n".join(lines), transform=ax.transAxes, ha="right", va="top",
-                fontsize=8, family="monospace",
-                bbox={"boxstyle": "round", "fc": "white", "alpha": 0.8})
+        title += ("\nerror vs truth: " + ", ".join(
+            f"{n} {v:+.2f}" for n, v in e["wall_error_m"].items()) + " m; width "
+            f"{e['width_error_pct']:+.1f} %, length {e['length_error_pct']:+.1f} %")
+    ax.set_title(title, fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="lower left", fontsize=8)
     return out
@@ -148,7 +149,7 @@ def run_view(client, *, save: Path | None, duration_s: float, frame_interval_s: 
     """Draw ``client``'s stream: live in a window, or into ``save`` (.png: the state after
     ``duration_s``; .gif: one frame every ``frame_interval_s``)."""
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(8, 6.5))
+    fig = plt.figure(figsize=(8, 6.5))
     gif = None
     if save is not None and save.suffix.lower() == ".gif":
         from matplotlib.animation import PillowWriter
@@ -167,14 +168,14 @@ def run_view(client, *, save: Path | None, duration_s: float, frame_interval_s: 
             client.events()
             if time.monotonic() >= next_frame:
                 next_frame += frame_interval_s
-                drawn = draw_state(ax, client.state)
+                drawn = draw_state(fig, client.state)
                 if gif is not None:
                     gif.grab_frame()
                 if interactive:
                     plt.pause(0.001)
                     if not plt.fignum_exists(fig.number):
                         break
-        drawn = draw_state(ax, client.state)
+        drawn = draw_state(fig, client.state)
         if gif is not None:
             gif.grab_frame()
             gif.finish()
@@ -194,9 +195,9 @@ def figure_png_bytes(state: dict) -> bytes:
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    fig, ax = plt.subplots(figsize=(6, 5))
+    fig = plt.figure(figsize=(6, 5))
     try:
-        draw_state(ax, state)
+        draw_state(fig, state)
         buf = io.BytesIO()
         fig.savefig(buf, format="png", dpi=80)
         return buf.getvalue()
