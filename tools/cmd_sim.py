@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pair", type=int, default=0, help="pair placement index (default 0)")
     p.add_argument("--node", type=int, choices=(1, 2), default=1, help="node of the pair")
     p.add_argument("--plot", metavar="FILE.png", help="draw the per-sector CIRs (Figure 2 layout)")
+    p.add_argument("--plot-antennas", metavar="FILE.png",
+                   help="draw the sector and TX antenna patterns (azimuth and elevation)")
     p.add_argument("--export-paths", metavar="FILE.json",
                    help="write the built-in model's paths of this pair as a paths file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
@@ -66,6 +68,8 @@ def run(args: argparse.Namespace) -> int:
         log.info("wrote %s", args.export_paths)
     if args.plot:
         plot_sector_cirs(sim, args.plot)
+    if args.plot_antennas:
+        plot_antenna_patterns(sim, args.plot_antennas)
     if args.json:
         print_json({
             "scenario": scene.name, "pair": args.pair, "node": args.node,
@@ -149,6 +153,44 @@ def plot_sector_cirs(sim: ChannelSimulator, path: str) -> None:
     for row in axes:
         row[0].set_ylabel("|h|² (dB)")
     fig.suptitle("Self-to-self CIR per sector (ideal, 100 MHz band-limited)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_antenna_patterns(sim: ChannelSimulator, path: str) -> None:
+    """Draw the eight sector patterns in azimuth (polar, dBi) and the sector and TX
+    elevation patterns to ``path``."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    az = np.arange(-180.0, 180.0, 0.25)
+    el = np.arange(-90.0, 90.25, 0.25)
+    gains = sim.sectors.all_gains_dbi(az, np.zeros_like(az))
+    fig = plt.figure(figsize=(12, 5.5))
+    ax = fig.add_subplot(1, 2, 1, projection="polar")
+    floor_dbi = sim.sectors.peak_gain_dbi + sim.sectors.sidelobe_db - 5
+    for k in range(N_SECTORS):
+        ax.plot(np.radians(az), gains[k] - floor_dbi, lw=1.2, label=f"sector {k}")
+    ax.plot(np.radians(az), gains.max(axis=0) - floor_dbi, "k:", lw=1.0, label="best sector")
+    ticks = np.arange(floor_dbi + 5, sim.sectors.peak_gain_dbi + 1, 5.0)
+    ax.set_rticks(ticks - floor_dbi)
+    ax.set_yticklabels([f"{t:.0f}" for t in ticks], fontsize=8)
+    ax.set_title("Sector gain vs azimuth (dBi, node frame)", fontsize=10)
+    ax.legend(fontsize=7, loc="lower left", bbox_to_anchor=(-0.25, -0.12))
+    ax2 = fig.add_subplot(1, 2, 2)
+    ax2.plot(el, sim.sectors.gain_dbi(0, 0.0, el), label="sector, at boresight azimuth")
+    ax2.plot(el, sim.tx_antenna.gain_dbi(el), label="TX omni (any azimuth)")
+    ax2.axvline(-90, color="0.5", ls=":")
+    ax2.axvline(90, color="0.5", ls=":")
+    ax2.text(-88, sim.sectors.peak_gain_dbi - 2, "floor", fontsize=8)
+    ax2.text(75, sim.sectors.peak_gain_dbi - 2, "ceiling", fontsize=8)
+    ax2.set_xlabel("elevation above the horizon (deg)")
+    ax2.set_ylabel("gain (dBi)")
+    ax2.set_title("Elevation patterns", fontsize=10)
+    ax2.grid(alpha=0.3)
+    ax2.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
