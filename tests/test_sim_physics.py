@@ -199,3 +199,22 @@ def test_first_period_carries_the_switch_transient_and_later_periods_repeat():
     p0, p1, p2 = z[:1024], z[1024:2048], z[2048:]
     assert np.array_equal(p1, p2)
     assert np.abs(p0[:10]).max() < np.abs(p1[:10]).max()
+
+
+def test_node_heading_rotates_which_sector_sees_a_wall():
+    # heading 90 deg: the node's sector 2 (90 deg in the node frame) points along room -x,
+    # at the left wall
+    scene = load_scene("concrete-room")
+    a, b = scene.pair(0)
+    from dataclasses import replace
+
+    from sectormap.firmware_iface.sim.scene import Scene
+    turned = Scene(scene.name, scene.description, scene.room, scene.furniture,
+                   ((replace(a, heading_deg=90.0), b),), {}, None, scene.source)
+    sim = ChannelSimulator(turned, pair=0, node=1, noise=False)
+    left = next(i for i, p in enumerate(sim.paths) if p.label == "left")
+    gains_db = 20 * np.log10(np.abs(sim.path_gains[:, left]))
+    assert int(np.argmax(gains_db)) == 2
+    straight = ChannelSimulator(scene, pair=0, node=1, noise=False)
+    left0 = next(i for i, p in enumerate(straight.paths) if p.label == "left")
+    assert int(np.argmax(np.abs(straight.path_gains[:, left0]))) == 4
