@@ -121,14 +121,21 @@ def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 
     """
     if node not in (1, 2):
         raise ConfigError(f"sim node must be 1 or 2, got {node!r}", key="node", value=node)
-    serial = serial or f"SIM{pair:02d}{node:02d}"
-    name = name or f"node{node}"
     with _lock:
-        existing = _nodes.get(name) or _find_by_serial(serial)
+        existing = _find_by_serial(serial) if serial else None
+        if existing is None and name in _nodes:
+            existing = _nodes[name]
+        if existing is None and serial is None and name is None:
+            existing = _nodes.get(f"node{node}")
+        if existing is not None and not replace:
+            return existing
         if existing is not None:
-            if not replace:
-                return existing
             remove_node(existing.name)
+        serial = serial or f"SIM{pair:02d}{node:02d}"
+        name = name or (f"node{node}" if f"node{node}" not in _nodes else serial)
+        if name in _nodes:
+            raise ConfigError(f"simulated node name {name!r} is taken by serial "
+                              f"{_nodes[name].serial}", key="name", value=name)
         faults = faults if faults is not None else FaultPlan()
         if synthesiser is None:
             synthesiser = (NoiseSynthesiser(seed=seed) if scenario == NOISE_SCENARIO

@@ -25,7 +25,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import usb.backend
@@ -93,8 +93,11 @@ class NoiseSynthesiser:
     def __call__(self, radio: RadioConfig, tx_period: np.ndarray, sector: int | None,
                  n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:
         n = n_periods * len(tx_period)
-        iq = self._rng.normal(0.0, self.rms_codes, size=(n, 2))
-        return np.clip(np.rint(iq), -32768, 32767).astype(np.int16), False
+        iq = self._rng.standard_normal((n, 2), dtype=np.float32)
+        iq *= np.float32(self.rms_codes)
+        np.rint(iq, out=iq)
+        np.clip(iq, -32768, 32767, out=iq)
+        return iq.astype(np.int16), False
 
 
 class _Stall(Exception):
@@ -117,8 +120,10 @@ class _Capture:
     start_sample: int
     rf_sector: int | None  # what the switch had selected at trigger
     overflow: bool
-    frames: list[tuple[float, bytes]] | None = None  # (ready time, frame bytes)
+    frames: list[tuple[float, tuple]] | None = None  # (ready time, (header, payload))
     next_frame: int = 0
+    ready: threading.Event = field(default_factory=threading.Event)
+    error: BaseException | None = None
 
 
 class SimTransceiverFirmware:
@@ -339,6 +344,18 @@ class SimTransceiverFirmware:
         self.counters["captures"] += 1
         if overflow:
             self.counters["overflows"] += 1
+        # the radio captures in the background while the host goes on (air time)
+        threading.Thread(target=self._synthesise, args=(self._capture,), daemon=True,
+                         name=f"sim-capture-{self.serial}").start()
+
+    def _synthesise(self, cap: _Capture) -> None:
+        try:
+            cap.frames = self._build_frames(cap)
+        except BaseException as exc:  # surfaced to the host as an EIO stall on next read
+            log.exception("sim %s: synthesis failed", self.serial)
+            cap.error = exc
+        finally:
+            cap.ready.set()
 
     def _req_capture_abort(self, req, w_value, data):
         self._capture = None
@@ -388,10 +405,16 @@ class SimTransceiverFirmware:
         """Deliver the next capture frame into ``buff``; honours ``timeout_s``."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while True:
+            cap = self._capture
+            if cap is not None and not cap.ready.is_set():
+                left = None if deadline is None else max(0.0, deadline - time.monotonic())
+                if not cap.ready.wait(left):
+                    raise _timeout_error()
+            if cap is not None and cap.error is not None:
+                raise USBError(f"capture synthesis failed: {cap.error}", -1, errno_mod.EIO)
             with self._lock:
-                cap = self._capture
-                if cap is not None and cap.frames is None:
-                    cap.frames = self._build_frames(cap)
+                if cap is not self._capture:
+                    continue  # aborted or replaced meanwhile
                 pending = cap is not None and cap.next_frame < len(cap.frames)
                 if pending:
                     ready_at, (hdr, payload) = cap.frames[cap.next_frame]

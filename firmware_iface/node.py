@@ -1,0 +1,244 @@
+"""A node: one transceiver, one sector switch and an optional calibration handle.
+
+:meth:`Node.sweep` selects each sector (acknowledged and read back), captures it and
+returns one tagged :class:`Capture` per sector. Faults are survived where they can be:
+a lost or bad capture (timeout, short read, CRC error, sequence gap, overflow, transient
+device errno) is retried, an unplugged transceiver is reconnected, and everything is
+counted in :attr:`Node.counters`; a capture that is still bad after the last retry is
+delivered with its flags, never dropped and never marked good. A sector the switch cannot
+reach raises :class:`SwitchStateError` rather than being passed on under a wrong tag.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import constants as k
+from .capture import BAD_CAPTURE_FLAGS, Capture, CaptureFlags
+from .errors import (
+    CommandFailedError,
+    ConfigError,
+    DeviceDisconnectedError,
+    DeviceTimeoutError,
+    ProtocolError,
+)
+from .protocol import is_transient
+from .radio import RadioConfig
+from .switch import SectorSwitch
+from .transceiver import DEFAULT_RECONNECT_TIMEOUT_S, RawCapture, Transceiver
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CAPTURE_RETRIES = 2  # extra attempts for one sector dwell within a sweep
+VERIFY_MODES = ("during", "before", "none")
+NOT_GOOD_FLAGS = BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED
+
+COUNTER_NAMES = ("sweeps", "captures", "retries", "bad_captures", "delivered_bad",
+                 "timeouts", "device_errors", "disconnects", "reconnects", "sector_mismatches")
+
+
+@dataclass(frozen=True)
+class SweepTiming:
+    """Wall-clock timing of the last sweep, in seconds."""
+
+    started_s: float
+    duration_s: float
+
+
+class Node:
+    """Transceiver + switch of one node, sweeping the eight sectors.
+
+    ``fmt`` is ``"ci16"`` (raw periods) or ``"ci32"`` (on-device accumulation).
+    ``verify`` says when the switch position is read back: ``"during"`` (default) sends the
+    query right after the trigger and checks its reply after the capture, so the serial
+    round trip overlaps the dwell; ``"before"`` reads back before triggering; ``"none"``
+    trusts the acknowledgement and flags every capture ``SECTOR_UNVERIFIED`` (not good).
+    A capture read back on another sector is flagged ``SECTOR_MISMATCH`` and redone.
+    ``calibration`` is an opaque object for the DSP, carried along.
+    """
+
+    def __init__(self, node_id: int, transceiver: Transceiver, switch: SectorSwitch, *,
+                 calibration: object | None = None, fmt: str = "ci16",
+                 retries: int = DEFAULT_CAPTURE_RETRIES, verify: str = "during",
+                 capture_timeout_s: float | None = None,
+                 reconnect_timeout_s: float = DEFAULT_RECONNECT_TIMEOUT_S) -> None:
+        if fmt not in ("ci16", "ci32"):
+            raise ConfigError(f"node format must be ci16 or ci32, got {fmt!r}", key="format",
+                              value=fmt)
+        if verify not in VERIFY_MODES:
+            raise ConfigError(f"node verify must be one of {VERIFY_MODES}, got {verify!r}",
+                              key="verify", value=verify)
+        if not (isinstance(retries, int) and retries >= 0):
+            raise ConfigError(f"node retries must be an integer >= 0, got {retries!r}",
+                              key="retries", value=retries)
+        self.node_id = node_id
+        self.transceiver = transceiver
+        self.switch = switch
+        self.calibration = calibration
+        self.fmt = fmt
+        self.retries = retries
+        self.verify = verify
+        self.capture_timeout_s = capture_timeout_s
+        self.reconnect_timeout_s = reconnect_timeout_s
+        self.counters: Counter[str] = Counter({name: 0 for name in COUNTER_NAMES})
+        self.last_timing: SweepTiming | None = None
+        self._sweep_id = 0
+        self._radio: RadioConfig | None = None
+
+    @classmethod
+    def open(cls, node_id: int, radio_args: str, switch_url: str, **kwargs) -> Node:
+        """Open the transceiver (args string) and the switch (pyserial URL) of a node."""
+        switch_kwargs = {key: kwargs.pop(key) for key in ("baudrate", "switch_timeout_s",
+                                                          "switch_retries") if key in kwargs}
+        if "switch_timeout_s" in switch_kwargs:
+            switch_kwargs["timeout_s"] = switch_kwargs.pop("switch_timeout_s")
+        if "switch_retries" in switch_kwargs:
+            switch_kwargs["retries"] = switch_kwargs.pop("switch_retries")
+        control_timeout = kwargs.pop("control_timeout_s", None)
+        trx = (Transceiver.open(radio_args) if control_timeout is None
+               else Transceiver.open(radio_args, control_timeout_s=control_timeout))
+        try:
+            sw = SectorSwitch.open(switch_url, **switch_kwargs)
+        except Exception:
+            trx.close()
+            raise
+        return cls(node_id, trx, sw, **kwargs)
+
+    def __enter__(self) -> Node:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self.transceiver.close()
+        self.switch.close()
+
+    @property
+    def radio(self) -> RadioConfig | None:
+        return self._radio
+
+    def configure(self, radio: RadioConfig, sequence: np.ndarray) -> None:
+        """Apply ``radio`` and upload one period of the sounding sequence (complex [N])."""
+        if len(sequence) != radio.sequence_length:
+            raise ConfigError(f"sequence has {len(sequence)} samples but radio.sequence_length "
+                              f"is {radio.sequence_length}", key="sequence_length",
+                              value=len(sequence))
+        self.transceiver.configure(radio)
+        self.transceiver.upload_sequence(sequence)
+        self._radio = radio
+
+    def all_counters(self) -> dict[str, int]:
+        """Node, transceiver and switch counters in one flat dict (prefixed)."""
+        out = {f"node.{key}": v for key, v in self.counters.items()}
+        out.update({f"usb.{key}": v for key, v in self.transceiver.counters.items()})
+        out.update({f"switch.{key}": v for key, v in self.switch.counters.items()})
+        return out
+
+    # --- sweeping -------------------------------------------------------------------------
+    def sweep(self, sectors: tuple[int, ...] | range = range(k.N_SECTORS)) -> tuple[Capture, ...]:
+        """One capture per sector, in order, each tagged with node, sector and sweep id."""
+        if self._radio is None:
+            raise ConfigError("node not configured: call configure(radio, sequence) first",
+                              key="radio", value=None)
+        sweep_id = self._sweep_id
+        self._sweep_id += 1
+        started = time.time()
+        t0 = time.perf_counter()
+        captures = tuple(self._capture_sector(sector, sweep_id) for sector in sectors)
+        self.last_timing = SweepTiming(started, time.perf_counter() - t0)
+        self.counters["sweeps"] += 1
+        return captures
+
+    def _capture_sector(self, sector: int, sweep_id: int) -> Capture:
+        radio = self._radio
+        last_exc: Exception | None = None
+        raw: RawCapture | None = None
+        flags = CaptureFlags.NONE
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self.counters["retries"] += 1
+            try:
+                raw, flags = self._dwell(sector, radio)
+            except DeviceDisconnectedError as exc:
+                if exc.device == self.switch.url:
+                    raise
+                last_exc = exc
+                self.counters["disconnects"] += 1
+                self.transceiver.reconnect(self.reconnect_timeout_s)
+                self.counters["reconnects"] += 1
+                raw = None
+                continue
+            except DeviceTimeoutError as exc:
+                if exc.device == self.switch.url:
+                    raise  # the switch driver already retried
+                last_exc = exc
+                self.counters["timeouts"] += 1
+                self.transceiver.abort_quietly()
+                raw = None
+                continue
+            except CommandFailedError as exc:
+                if not is_transient(exc.errno):
+                    raise
+                last_exc = exc
+                self.counters["device_errors"] += 1
+                raw = None
+                continue
+            if flags & NOT_GOOD_FLAGS:
+                self.counters["bad_captures"] += 1
+                if attempt < self.retries:
+                    continue
+                self.counters["delivered_bad"] += 1
+            break
+        if raw is None:
+            assert last_exc is not None
+            raise last_exc
+        if attempt:
+            flags |= CaptureFlags.RETRIED
+        self.counters["captures"] += 1
+        return Capture(node_id=self.node_id, sector=sector, sweep_id=sweep_id,
+                       capture_id=raw.capture_id, sample_offset=raw.sample_offset,
+                       timestamp_s=raw.timestamp_s, sample_rate_hz=raw.sample_rate_hz,
+                       format=raw.format, period_length=raw.period_length,
+                       periods=raw.periods, discard_periods=raw.discard_periods,
+                       full_scale=raw.full_scale, samples=raw.samples, flags=flags)
+
+    def _dwell(self, sector: int, radio: RadioConfig) -> tuple[RawCapture, CaptureFlags]:
+        """Select, capture and verify one sector once; the flags include the verification."""
+        trx, sw = self.transceiver, self.switch
+        sw.set_sector(sector, verify=self.verify == "before")
+        trx.arm(sector, periods=radio.periods, discard=radio.discard_periods, fmt=self.fmt)
+        trx.trigger()
+        if self.verify == "during":
+            sw.begin_readback()  # the reply travels while the capture runs
+        try:
+            raw = trx.read_capture(timeout_s=self.capture_timeout_s)
+        except Exception:
+            if self.verify == "during":
+                self._drain_readback()
+            raise
+        flags = raw.flags
+        if self.verify == "during":
+            try:
+                seen = sw.end_readback()
+            except (DeviceTimeoutError, ProtocolError):
+                flags |= CaptureFlags.SECTOR_UNVERIFIED
+            else:
+                if seen != sector:
+                    self.counters["sector_mismatches"] += 1
+                    flags |= CaptureFlags.SECTOR_MISMATCH
+        elif self.verify == "none":
+            flags |= CaptureFlags.SECTOR_UNVERIFIED
+        return raw, flags
+
+    def _drain_readback(self) -> None:
+        """Collect the pending read-back reply so it cannot answer the next command."""
+        try:
+            self.switch.end_readback()
+        except (DeviceTimeoutError, ProtocolError):
+            pass

@@ -1,0 +1,546 @@
+"""Host driver of the sectormap transceiver over USB (pyusb), docs/protocol.md section 1.
+
+:class:`Transceiver` opens a device by args string (``usb:serial=…`` or ``sim:…``), checks
+its API version (``bcdDevice``) before anything else, applies radio settings, uploads the
+sounding sequence and runs captures: arm with a sector tag and period count, trigger, then
+read bulk frames until the capture is complete or its timeout expires. Every pyusb error is
+re-raised as a sectormap error ``from`` it; every timeout is honoured; bad frames (short,
+CRC, sequence gaps, overflow) become :class:`CaptureFlags` and counters, never exceptions.
+The driver does not know whether the device is real or simulated.
+"""
+
+from __future__ import annotations
+
+import array
+import errno as errno_mod
+import logging
+import math
+import time
+import zlib
+from collections import Counter
+from dataclasses import dataclass, replace
+
+import numpy as np
+import usb.core
+import usb.util
+
+from . import constants as k
+from . import protocol as p
+from .capture import CaptureFlags
+from .devices import find_devices, find_one
+from .errors import (
+    ConfigError,
+    DeviceBusyError,
+    DeviceDisconnectedError,
+    DeviceError,
+    DeviceTimeoutError,
+    ProtocolError,
+)
+from .radio import RadioConfig
+
+log = logging.getLogger(__name__)
+
+# Host-side timing defaults of the driver (seconds).
+DEFAULT_CONTROL_TIMEOUT_S = 0.5  # one vendor control request
+CAPTURE_TIMEOUT_MARGIN_S = 0.25  # added to a capture's air time and bus time
+MIN_BUS_RATE_BYTES_S = 40e6  # slowest bus the default capture timeout allows for
+DEFAULT_RECONNECT_TIMEOUT_S = 5.0  # wait for an unplugged device to come back
+RECONNECT_POLL_S = 0.02
+SETTING_TOLERANCE = 1e-9  # relative; GET_SETTINGS must echo what was set
+
+LIBUSB_ERROR_ACCESS = -3
+LIBUSB_ERROR_NO_DEVICE = -4
+LIBUSB_ERROR_BUSY = -6
+LIBUSB_ERROR_TIMEOUT = -7
+LIBUSB_ERROR_PIPE = -9
+
+COUNTER_NAMES = ("captures", "frames", "control_timeouts", "bulk_timeouts", "stalls",
+                 "short_reads", "crc_errors", "bad_frames", "seq_gaps", "stale_frames",
+                 "overflows", "clipped", "incomplete_captures", "disconnects", "reconnects")
+
+
+@dataclass(frozen=True)
+class DeviceIdentity:
+    """GET_INFO of an opened transceiver."""
+
+    serial: str
+    api_version: int
+    firmware_version: str
+    capabilities: int
+    full_scale: int
+    max_sequence_length: int
+    frame_max_samples: int
+    max_periods: int
+
+    @property
+    def can_accumulate(self) -> bool:
+        return bool(self.capabilities & p.CAPABILITY_ACCUMULATE)
+
+
+@dataclass(frozen=True)
+class RawCapture:
+    """One capture as read from the device, before the node tags it.
+
+    ``samples``: int16 ``[(discard + periods) * period_length, 2]`` for ``ci16``, int32
+    ``[period_length, 2]`` for ``ci32``; missing samples are zero and flagged.
+    """
+
+    capture_id: int
+    sector: int
+    format: str
+    periods: int
+    discard_periods: int
+    period_length: int
+    sample_offset: int
+    sample_rate_hz: float
+    full_scale: float
+    timestamp_s: float
+    samples: np.ndarray
+    flags: CaptureFlags
+
+
+class Transceiver:
+    """An opened sectormap transceiver. Use :meth:`open`; close with :meth:`close`."""
+
+    def __init__(self, device: usb.core.Device, backend: object, args: str, *,
+                 control_timeout_s: float = DEFAULT_CONTROL_TIMEOUT_S) -> None:
+        if not control_timeout_s > 0:
+            raise ConfigError(f"control_timeout_s must be > 0, got {control_timeout_s!r}",
+                              key="control_timeout_s", value=control_timeout_s)
+        self.args = args
+        self.control_timeout_s = control_timeout_s
+        self.counters: Counter[str] = Counter({name: 0 for name in COUNTER_NAMES})
+        self._backend = backend
+        self._dev: usb.core.Device | None = None
+        self._name = args
+        self._radio: RadioConfig | None = None
+        self._sequence: np.ndarray | None = None
+        self._next_seq: int | None = None
+        self._next_capture_id = 1
+        self.identity: DeviceIdentity
+        self._attach(device)
+
+    # --- open / close -------------------------------------------------------------------
+    @classmethod
+    def open(cls, args: str, **kwargs: float) -> Transceiver:
+        """Find and open the device ``args`` names (see :mod:`.devices`)."""
+        device, backend, _ = find_one(args)
+        return cls(device, backend, args, **kwargs)
+
+    def __enter__(self) -> Transceiver:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Release the interface and the handle (never raises for a vanished device)."""
+        if self._dev is not None:
+            try:
+                usb.util.release_interface(self._dev, p.INTERFACE_NUMBER)
+            except (usb.core.USBError, ValueError):
+                pass
+            try:
+                usb.util.dispose_resources(self._dev)
+            except usb.core.USBError:
+                pass
+            self._dev = None
+
+    @property
+    def serial(self) -> str:
+        return self.identity.serial
+
+    @property
+    def radio(self) -> RadioConfig | None:
+        """The radio settings last applied (``None`` before :meth:`configure`)."""
+        return self._radio
+
+    def _attach(self, device: usb.core.Device) -> None:
+        bcd = int(device.bcdDevice)
+        try:
+            serial = device.serial_number
+        except (usb.core.USBError, ValueError) as exc:
+            raise self._translate(exc, "reading the serial number") from exc
+        self._name = serial or self.args
+        p.check_api_version(bcd, self._name)  # before any vendor request (libhackrf habit)
+        self._dev = device
+        try:
+            try:
+                cfg = device.get_active_configuration()
+            except usb.core.USBError:
+                cfg = None
+            if cfg is None:
+                device.set_configuration()
+            usb.util.claim_interface(device, p.INTERFACE_NUMBER)
+        except usb.core.USBError as exc:
+            self._dev = None
+            raise self._translate(exc, "claiming the interface") from exc
+        info = self._control("GET_INFO")
+        if info["api_version"] != bcd:
+            raise ProtocolError(f"{self._name}: GET_INFO reports API "
+                                f"{p.api_version_str(info['api_version'])} but bcdDevice is "
+                                f"{p.api_version_str(bcd)}", device=self._name)
+        reported = info["serial"].rstrip(b"\0").decode("ascii", errors="replace")
+        if reported != serial:
+            raise ProtocolError(f"{self._name}: GET_INFO serial {reported!r} differs from the "
+                                f"string descriptor {serial!r}", device=self._name)
+        self.identity = DeviceIdentity(
+            serial=serial, api_version=bcd,
+            firmware_version=f"{info['fw_major']}.{info['fw_minor']}.{info['fw_patch']}",
+            capabilities=info["capabilities"], full_scale=info["full_scale"],
+            max_sequence_length=info["max_sequence_length"],
+            frame_max_samples=info["frame_max_samples"], max_periods=info["max_periods"])
+        self._buf = array.array("B", bytes(p.read_buffer_bytes(info["frame_max_samples"])))
+        self.reset()
+
+    # --- error translation ----------------------------------------------------------------
+    def _translate(self, exc: usb.core.USBError, what: str) -> DeviceError:
+        code = getattr(exc, "backend_error_code", None)
+        err = exc.errno
+        name = self._name
+        if isinstance(exc, usb.core.USBTimeoutError) or code == LIBUSB_ERROR_TIMEOUT \
+                or err == errno_mod.ETIMEDOUT:
+            return DeviceTimeoutError(f"{name}: {what} timed out", device=name)
+        if code == LIBUSB_ERROR_NO_DEVICE or err == errno_mod.ENODEV:
+            self.counters["disconnects"] += 1
+            return DeviceDisconnectedError(f"{name}: device disconnected while {what}; "
+                                           f"call reconnect() or replug it", device=name)
+        if code == LIBUSB_ERROR_BUSY or err == errno_mod.EBUSY:
+            return DeviceBusyError(f"{name}: busy while {what}: claimed by another process?",
+                                   device=name)
+        if code == LIBUSB_ERROR_ACCESS or err == errno_mod.EACCES:
+            return DeviceError(f"{name}: access denied while {what}; install the udev rules "
+                               f"(docs/protocol.md section 3)", device=name)
+        return DeviceError(f"{name}: USB error while {what}: {exc}", device=name)
+
+    # --- control requests ------------------------------------------------------------------
+    def _timeout_ms(self, timeout_s: float | None) -> int:
+        t = self.control_timeout_s if timeout_s is None else timeout_s
+        return max(1, math.ceil(t * 1000))  # 0 would mean "forever" to libusb
+
+    def _control(self, name: str, *values: object, w_value: int = 0, data: bytes | None = None,
+                 timeout_s: float | None = None):
+        """Issue vendor request ``name``; IN requests return their decoded fields."""
+        if self._dev is None:
+            raise DeviceDisconnectedError(f"{self._name}: not open", device=self._name)
+        req = p.REQUESTS[name]
+        timeout = self._timeout_ms(timeout_s)
+        try:
+            if req.direction is p.Direction.IN:
+                ret = self._dev.ctrl_transfer(req.request_type, req.code, w_value, 0, req.size,
+                                              timeout=timeout)
+                raw = bytes(ret)
+                if len(raw) != req.size:
+                    raise ProtocolError(f"{self._name}: {name} returned {len(raw)} bytes, "
+                                        f"expected {req.size}", device=self._name)
+                return req.unpack(raw)
+            payload = data if data is not None else req.pack(*values)
+            self._dev.ctrl_transfer(req.request_type, req.code, w_value, 0, payload or None,
+                                    timeout=timeout)
+            return None
+        except usb.core.USBError as exc:
+            if isinstance(exc, usb.core.USBTimeoutError) or \
+                    getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_TIMEOUT:
+                self.counters["control_timeouts"] += 1
+            if getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_PIPE or \
+                    exc.errno == errno_mod.EPIPE:
+                self.counters["stalls"] += 1
+                raise self._stall_error(name, exc) from exc
+            raise self._translate(exc, name) from exc
+
+    def _stall_error(self, name: str, exc: usb.core.USBError) -> DeviceError:
+        """The device stalled ``name``: fetch its errno (libgreat habit) and map it."""
+        try:
+            last = self._control("GET_LAST_ERROR")
+        except DeviceError as inner:
+            return DeviceError(f"{self._name}: {name} stalled and GET_LAST_ERROR failed: "
+                               f"{inner}", device=self._name)
+        return p.command_error(int(last["errno"]), name, self._name)
+
+    # --- device state ---------------------------------------------------------------------
+    def reset(self) -> None:
+        """RESET: abort captures, flush frames, restart the frame sequence numbers."""
+        self._control("RESET")
+        self._next_seq = 0
+
+    def abort(self) -> None:
+        """CAPTURE_ABORT; frames of the aborted capture still in flight count as stale."""
+        self._control("CAPTURE_ABORT")
+
+    def status(self) -> dict[str, int]:
+        """GET_STATUS: the device's own counters and state."""
+        return dict(self._control("GET_STATUS"))
+
+    def configure(self, radio: RadioConfig) -> None:
+        """Apply carrier, rate, bandwidth, TX power and RX gain; verify by read-back."""
+        for field_name, req_name in p.SETTING_REQUESTS.items():
+            self._control(req_name, float(getattr(radio, field_name)))
+        applied = self._control("GET_SETTINGS")
+        for field_name, value in applied.items():
+            want = float(getattr(radio, field_name))
+            if abs(value - want) > SETTING_TOLERANCE * max(1.0, abs(want)):
+                raise ProtocolError(f"{self._name}: {field_name} read back {value!r} after "
+                                    f"setting {want!r}", device=self._name)
+        self._radio = radio
+
+    def upload_sequence(self, sequence: np.ndarray) -> None:
+        """Upload one period of the sounding sequence.
+
+        ``sequence``: complex ``[N]`` in ADC-code units, or int16 ``[N, 2]`` I/Q. Complex
+        values are rounded to int16; values outside int16 are a :class:`ConfigError`.
+        """
+        iq = _sequence_to_ci16(sequence)
+        n = iq.shape[0]
+        if n > self.identity.max_sequence_length:
+            raise ConfigError(f"sequence of {n} samples exceeds the device maximum "
+                              f"{self.identity.max_sequence_length}", key="sequence_length",
+                              value=n)
+        data = iq.astype("<i2").tobytes()
+        for chunk, start in enumerate(range(0, len(data), p.SEQ_CHUNK_BYTES)):
+            self._control("SEQ_WRITE", w_value=chunk,
+                          data=data[start:start + p.SEQ_CHUNK_BYTES])
+        self._control("SEQ_COMMIT", n, zlib.crc32(data) & 0xFFFFFFFF)
+        self._sequence = iq
+        if self._radio is not None:
+            self._radio = replace(self._radio, sequence_length=n)
+
+    # --- captures -------------------------------------------------------------------------
+    def capture_timeout_s(self, periods: int, discard: int, fmt: str) -> float:
+        """Default time allowed for a capture: air time + bus time at a slow bus + margin."""
+        n = self._period_length()
+        rate = self._radio.sample_rate_hz if self._radio else k.DEFAULT_SAMPLE_RATE_HZ
+        samples = (periods + discard) * n
+        sent = samples if fmt == "ci16" else n
+        return (samples / rate + sent * p.BYTES_PER_SAMPLE[fmt] / MIN_BUS_RATE_BYTES_S
+                + CAPTURE_TIMEOUT_MARGIN_S)
+
+    def _period_length(self) -> int:
+        if self._sequence is None:
+            raise ConfigError("no sounding sequence uploaded: call upload_sequence() first",
+                              key="sequence", value=None)
+        return int(self._sequence.shape[0])
+
+    def arm(self, sector: int, *, periods: int | None = None, discard: int | None = None,
+            fmt: str = "ci16") -> int:
+        """CAPTURE_ARM with a sector tag; returns the capture id."""
+        radio = self._radio or RadioConfig()
+        periods = radio.periods if periods is None else periods
+        discard = radio.discard_periods if discard is None else discard
+        if not (isinstance(sector, int) and 0 <= sector < k.N_SECTORS):
+            raise ConfigError(f"sector must be 0..{k.N_SECTORS - 1}, got {sector!r}",
+                              key="sector", value=sector)
+        if fmt not in p.FORMAT_CODES:
+            raise ConfigError(f"format must be ci16 or ci32, got {fmt!r}", key="format",
+                              value=fmt)
+        if fmt == "ci32" and not self.identity.can_accumulate:
+            raise ConfigError(f"{self._name} firmware cannot accumulate on the device (ci32)",
+                              key="format", value=fmt)
+        if not 1 <= periods <= self.identity.max_periods or not 0 <= discard <= 0xFFFF:
+            raise ConfigError(f"periods must be 1..{self.identity.max_periods} and discard "
+                              f"0..65535, got {periods}, {discard}", key="periods",
+                              value=(periods, discard))
+        self._period_length()
+        capture_id = self._next_capture_id
+        self._next_capture_id = (self._next_capture_id + 1) & 0xFFFFFFFF or 1
+        self._control("CAPTURE_ARM", capture_id, sector, p.FORMAT_CODES[fmt], periods, discard)
+        self._armed = (capture_id, sector, fmt, periods, discard)
+        return capture_id
+
+    def trigger(self) -> None:
+        self._control("CAPTURE_TRIGGER")
+
+    def capture(self, sector: int, *, periods: int | None = None, discard: int | None = None,
+                fmt: str = "ci16", timeout_s: float | None = None) -> RawCapture:
+        """Arm, trigger and read one capture (see :meth:`read_capture`)."""
+        self.arm(sector, periods=periods, discard=discard, fmt=fmt)
+        self.trigger()
+        return self.read_capture(timeout_s=timeout_s)
+
+    def read_capture(self, *, timeout_s: float | None = None) -> RawCapture:
+        """Read the frames of the capture armed last, within ``timeout_s`` in total.
+
+        Bad frames set flags and counters. When no frame of the capture arrived in time
+        :class:`DeviceTimeoutError` is raised; an incomplete capture is returned flagged
+        ``SHORT_READ`` after the device was told to abort it.
+        """
+        capture_id, sector, fmt, periods, discard = self._armed
+        n = self._period_length()
+        total = n if fmt == "ci32" else (periods + discard) * n
+        bps = p.BYTES_PER_SAMPLE[fmt]
+        if timeout_s is None:
+            timeout_s = self.capture_timeout_s(periods, discard, fmt)
+        deadline = time.monotonic() + timeout_s
+        samples = np.zeros((total, 2), dtype=p.SAMPLE_DTYPES[fmt])
+        dst = samples.view(np.uint8).reshape(-1)
+        flags = CaptureFlags.ACCUMULATED if fmt == "ci32" else CaptureFlags.NONE
+        covered = 0
+        frames = 0
+        ours = 0  # transfers that belong to this capture, good or bad
+        expected_frames = -(-total // self.identity.frame_max_samples)
+        sample_offset = -1
+        done = False
+        while not done:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            try:
+                got = self._dev.read(p.EP_CAPTURE_IN, self._buf, timeout=self._timeout_ms(left))
+            except usb.core.USBError as exc:
+                if isinstance(exc, usb.core.USBTimeoutError) or \
+                        getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_TIMEOUT:
+                    self.counters["bulk_timeouts"] += 1
+                    break
+                raise self._translate(exc, f"reading capture {capture_id}") from exc
+            frame = memoryview(self._buf)[:got]
+            frames += 1
+            result = self._check_frame(frame, capture_id, sector, fmt, total)
+            if result is None:
+                continue
+            ours += 1
+            hdr, frame_flags = result
+            flags |= frame_flags
+            if frame_flags & (CaptureFlags.SHORT_READ | CaptureFlags.CRC_ERROR):
+                done = ours >= expected_frames
+                continue
+            start = p.FRAME_HEADER_BYTES
+            dst[hdr.sample_index * bps:(hdr.sample_index + hdr.sample_count) * bps] = \
+                np.frombuffer(frame, np.uint8, hdr.sample_count * bps, start)
+            covered += hdr.sample_count
+            sample_offset = hdr.sample_offset
+            done = (bool(hdr.flags & p.FrameFlags.LAST) or covered >= total
+                    or ours >= expected_frames)
+        self.counters["frames"] += frames
+        if covered == 0 and frames == 0:
+            self.abort_quietly()
+            raise DeviceTimeoutError(f"{self._name}: no frame of capture {capture_id} within "
+                                     f"{timeout_s:.3f} s", device=self._name)
+        if covered < total:
+            flags |= CaptureFlags.SHORT_READ
+            self.counters["incomplete_captures"] += 1
+            self.abort_quietly()
+        self.counters["captures"] += 1
+        radio = self._radio or RadioConfig()
+        return RawCapture(capture_id, sector, fmt, periods, discard, n, sample_offset,
+                          radio.sample_rate_hz, float(self.identity.full_scale), time.time(),
+                          samples, flags)
+
+    def abort_quietly(self) -> None:
+        """CAPTURE_ABORT when the state of the device is in doubt; failures only logged."""
+        try:
+            self.abort()
+        except DeviceError as exc:
+            log.debug("%s: abort after incomplete capture failed: %s", self._name, exc)
+
+    def _check_frame(self, frame: memoryview, capture_id: int, sector: int, fmt: str,
+                     total: int) -> tuple[p.FrameHeader, CaptureFlags] | None:
+        """Validate one frame; ``None`` drops it (stale), else its header and flags."""
+        if len(frame) < p.FRAME_HEADER_BYTES:
+            self.counters["short_reads"] += 1
+            self._advance_seq(None)
+            return p.FrameHeader(p.FrameFlags.NONE, 0, capture_id, 0, 0, 0, total, fmt,
+                                 sector, 0), CaptureFlags.SHORT_READ
+        try:
+            hdr = p.parse_frame_header(frame)
+        except ProtocolError:
+            self.counters["bad_frames"] += 1
+            self._advance_seq(None)
+            return p.FrameHeader(p.FrameFlags.NONE, 0, capture_id, 0, 0, 0, total, fmt,
+                                 sector, 0), CaptureFlags.CRC_ERROR
+        flags = CaptureFlags.NONE
+        expected = p.frame_bytes(hdr.sample_count, hdr.format)
+        if len(frame) < expected:
+            self.counters["short_reads"] += 1
+            self._advance_seq(hdr.seq)
+            return hdr, CaptureFlags.SHORT_READ
+        crc = p.FRAME_CRC.unpack_from(frame, expected - p.FRAME_CRC_BYTES)[0]
+        if len(frame) != expected or p.frame_crc(frame[:expected - p.FRAME_CRC_BYTES]) != crc:
+            self.counters["crc_errors"] += 1
+            self._advance_seq(None)
+            return hdr, CaptureFlags.CRC_ERROR
+        if hdr.capture_id != capture_id:
+            self.counters["stale_frames"] += 1
+            self._advance_seq(hdr.seq)
+            return None
+        if self._advance_seq(hdr.seq):
+            flags |= CaptureFlags.SEQUENCE_GAP
+        if (hdr.format != fmt or hdr.sector != sector or hdr.capture_samples != total
+                or hdr.sample_index + hdr.sample_count > total):
+            self.counters["bad_frames"] += 1
+            return hdr, CaptureFlags.CRC_ERROR  # a frame that contradicts the arm: untrusted
+        if hdr.flags & p.FrameFlags.OVERFLOW:
+            self.counters["overflows"] += 1
+            flags |= CaptureFlags.OVERFLOW
+        if hdr.flags & p.FrameFlags.CLIPPED:
+            self.counters["clipped"] += 1
+            flags |= CaptureFlags.CLIPPED
+        return hdr, flags
+
+    def _advance_seq(self, seq: int | None) -> bool:
+        """Track frame sequence numbers; True when frames were skipped before ``seq``.
+
+        ``seq=None`` (header not trustworthy) assumes the frame was the expected one.
+        """
+        expected = self._next_seq
+        if seq is None:
+            if expected is not None:
+                self._next_seq = (expected + 1) & 0xFFFFFFFF
+            return False
+        self._next_seq = (seq + 1) & 0xFFFFFFFF
+        if expected is None or seq == expected:
+            return False
+        self.counters["seq_gaps"] += (seq - expected) & 0xFFFFFFFF
+        return True
+
+    # --- reconnect ------------------------------------------------------------------------
+    def reconnect(self, timeout_s: float = DEFAULT_RECONNECT_TIMEOUT_S) -> None:
+        """Wait for the device with this serial to come back, reopen and restore it.
+
+        Re-checks the API version, re-applies the radio settings and re-uploads the
+        sequence. :class:`DeviceDisconnectedError` if it does not return in ``timeout_s``.
+        """
+        serial = self.identity.serial
+        self.close()
+        deadline = time.monotonic() + timeout_s
+        while True:
+            found = find_devices(self._backend, {"serial": serial})
+            if found:
+                try:
+                    self._attach(found[0])
+                    break
+                except (DeviceDisconnectedError, DeviceTimeoutError) as exc:
+                    log.debug("%s: reattach failed, retrying: %s", serial, exc)
+                    self.close()
+            if time.monotonic() >= deadline:
+                raise DeviceDisconnectedError(f"{serial}: did not reappear within "
+                                              f"{timeout_s:.2f} s", device=serial)
+            time.sleep(RECONNECT_POLL_S)
+        if self._radio is not None:
+            self.configure(self._radio)
+        if self._sequence is not None:
+            self.upload_sequence(self._sequence)
+        self.counters["reconnects"] += 1
+        log.info("%s: reconnected", serial)
+
+
+def _sequence_to_ci16(sequence: np.ndarray) -> np.ndarray:
+    seq = np.asarray(sequence)
+    if np.iscomplexobj(seq):
+        if seq.ndim != 1:
+            raise ConfigError(f"complex sequence must have shape [N], got {seq.shape}",
+                              key="sequence", value=seq.shape)
+        iq = np.stack([seq.real, seq.imag], axis=-1)
+    else:
+        if seq.ndim != 2 or seq.shape[1] != 2:
+            raise ConfigError(f"I/Q sequence must have shape [N, 2], got {seq.shape}",
+                              key="sequence", value=seq.shape)
+        iq = seq
+    if iq.shape[0] < 1:
+        raise ConfigError("sequence is empty", key="sequence", value=0)
+    if not np.all(np.isfinite(iq)):
+        raise ConfigError("sequence contains NaN or inf", key="sequence", value="non-finite")
+    rounded = np.rint(iq)
+    peak = float(np.max(np.abs(rounded)))
+    if peak > k.ADC_FULL_SCALE_CODE:
+        raise ConfigError(f"sequence peak {peak:g} exceeds int16 full scale "
+                          f"{k.ADC_FULL_SCALE_CODE}; scale it down", key="sequence", value=peak)
+    return rounded.astype(np.int16)
