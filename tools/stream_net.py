@@ -28,8 +28,9 @@ from pathlib import Path
 import numpy as np
 import zmq
 import zmq.auth
-from sectormap.firmware_iface.errors import ConfigError, StreamError
 from zmq.auth.thread import ThreadAuthenticator
+
+from sectormap.firmware_iface.errors import ConfigError, StreamError
 
 from . import stream as s
 
@@ -576,7 +577,8 @@ class StreamClient:
             self.counters["malformed"] += 1
             self._events.append(StreamEvent("malformed", detail={"error": str(exc)}))
             return
-        self._sequence(s.TOPIC_HEARTBEAT, msg.seq)
+        # heartbeats are not data: a lost one is not a gap (silence is reported instead)
+        self.last_seq[s.TOPIC_HEARTBEAT] = max(msg.seq, self.last_seq.get(s.TOPIC_HEARTBEAT, 0))
         self.counters["heartbeats"] += 1
         self.heartbeat_interval_s = interval
         self._last_heartbeat = time.monotonic()
