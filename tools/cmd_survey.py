@@ -378,6 +378,8 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
             stopped_by = "duration"
             break
         for node in nodes:
+            if stop is not None and stop.stop:
+                break
             captures = node.sweep()
             faults[node.node_id] = sum(1 for c in captures if not c.good) + faults[node.node_id]
             seq = recorder.write_sweep(captures) if recorder is not None else steps
