@@ -54,7 +54,7 @@ LIBUSB_ERROR_BUSY = -6
 LIBUSB_ERROR_TIMEOUT = -7
 LIBUSB_ERROR_PIPE = -9
 
-COUNTER_NAMES = ("captures", "frames", "control_timeouts", "bulk_timeouts", "stalls",
+COUNTER_NAMES = ("captures", "frames", "bytes", "control_timeouts", "bulk_timeouts", "stalls",
                  "short_reads", "crc_errors", "bad_frames", "seq_gaps", "stale_frames",
                  "overflows", "clipped", "incomplete_captures", "disconnects", "reconnects")
 
@@ -393,6 +393,7 @@ class Transceiver:
                 raise self._translate(exc, f"reading capture {capture_id}") from exc
             frame = memoryview(self._buf)[:got]
             frames += 1
+            self.counters["bytes"] += got
             result = self._check_frame(frame, capture_id, sector, fmt, total)
             if result is None:
                 continue

@@ -112,7 +112,8 @@ def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 
                 serial: str | None = None, name: str | None = None, seed: int = 0,
                 api_version: int = p.API_VERSION, synthesiser: Synthesiser | None = None,
                 faults: FaultPlan | None = None, switch_baudrate: int | None = p.SWITCH_BAUDRATE,
-                realtime: bool = True, replace: bool = False) -> SimNode:
+                realtime: bool = True, frame_max_samples: int = p.DEFAULT_FRAME_MAX_SAMPLES,
+                replace: bool = False) -> SimNode:
     """Create a simulated node and plug its transceiver into :func:`usb_backend`.
 
     ``scenario="noise"`` (or an explicit ``synthesiser``) needs no channel model. With
@@ -142,7 +143,8 @@ def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 
                            else ChannelSynthesiser(scenario, pair, node, seed))
         switch = SwitchModel(serial, faults=faults, baudrate=switch_baudrate)
         fw = SimTransceiverFirmware(serial, switch=switch, synthesiser=synthesiser,
-                                    faults=faults, api_version=api_version, realtime=realtime)
+                                    faults=faults, api_version=api_version, realtime=realtime,
+                                    frame_max_samples=frame_max_samples)
         sim_node = SimNode(name, serial, scenario, pair, node, seed, fw, switch, faults)
         _nodes[name] = sim_node
         usb_backend().attach(fw)

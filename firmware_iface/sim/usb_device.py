@@ -51,6 +51,7 @@ FIRMWARE_VERSION = (1, 0, 0)
 USB3_BULK_RATE_BYTES_S = 350e6  # sustained SuperSpeed bulk payload rate
 BUS_SLEEP_QUANTUM_S = 300e-6  # bus time owed below this is carried, not slept (timer slack)
 SWITCH_OFF_NOISE_CODES = 4.0  # rms ADC codes seen with all switch ports off
+PATTERN_SECTOR_STEP = 1000  # Q code step between sectors in the test pattern
 
 # libusb error codes as the libusb1 backend reports them (backend_error_code)
 LIBUSB_ERROR_ACCESS = -3
@@ -98,6 +99,24 @@ class NoiseSynthesiser:
         np.rint(iq, out=iq)
         np.clip(iq, -32768, 32767, out=iq)
         return iq.astype(np.int16), False
+
+
+class PatternSynthesiser:
+    """Test-pattern synthesiser (like an SDR's test mode): samples that say where they
+    come from, so the data path can be checked exactly.
+
+    I of sample ``n`` of period ``m`` = the uploaded sequence's I code ``n``; Q =
+    ``PATTERN_SECTOR_STEP * (sector + 1) + m``. Returns int16 ``[n_periods * N, 2]``.
+    """
+
+    def __call__(self, radio: RadioConfig, tx_period: np.ndarray, sector: int | None,
+                 n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:
+        n = len(tx_period)
+        if n_periods >= PATTERN_SECTOR_STEP:
+            raise ValueError(f"pattern mode supports < {PATTERN_SECTOR_STEP} periods")
+        i = np.tile(np.rint(tx_period.real), n_periods)
+        q = np.repeat(PATTERN_SECTOR_STEP * ((sector or 0) + 1) + np.arange(n_periods), n)
+        return np.stack([i, q], axis=-1).astype(np.int16), False
 
 
 class _Stall(Exception):

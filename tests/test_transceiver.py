@@ -1,0 +1,285 @@
+"""The pyusb transceiver driver against the simulated firmware, through real pyusb calls."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import numpy as np
+import pytest
+import usb.core
+
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.capture import CaptureFlags
+from sectormap.firmware_iface.errors import (
+    CommandFailedError,
+    ConfigError,
+    DeviceBusyError,
+    DeviceDisconnectedError,
+    DeviceNotFoundError,
+    DeviceTimeoutError,
+    VersionMismatchError,
+)
+from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.sim import testbed
+from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
+from sectormap.firmware_iface.transceiver import Transceiver
+
+TIME_BOUND_S = 10
+N = 256  # short sequence: fast tests
+M = 8
+D = 1
+
+
+class TimeBoundExceeded(BaseException):
+    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
+
+
+@pytest.fixture(autouse=True)
+def _time_bound_and_clean_bench():
+    def expire(signum, frame):
+        raise TimeBoundExceeded(f"test exceeded {TIME_BOUND_S} s")
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(TIME_BOUND_S)
+    testbed.reset()
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+    testbed.reset()
+
+
+def sequence(n: int = N) -> np.ndarray:
+    """A Zadoff-Chu period in ADC codes (root 1)."""
+    k = np.arange(n)
+    return 8000 * np.exp(-1j * np.pi * k * (k + 1) / n)
+
+
+def make(serial="T0001", frame_max_samples=512, radio=None, **kwargs):
+    node = testbed.create_node(serial=serial, name=serial, synthesiser=PatternSynthesiser(),
+                               frame_max_samples=frame_max_samples, switch_baudrate=None,
+                               **kwargs)
+    trx = Transceiver.open(node.radio_args, control_timeout_s=0.2)
+    trx.configure(radio or RadioConfig(sequence_length=N, periods=M, discard_periods=D))
+    trx.upload_sequence(sequence())
+    node.switch.handle_line(b":SP8T:STATE:4")  # RF port 4 = sector 3
+    return node, trx
+
+
+def test_open_by_sim_args_reads_serial_api_and_firmware_versions():
+    node, trx = make()
+    assert trx.serial == "T0001"
+    assert trx.identity.api_version == p.API_VERSION
+    assert trx.identity.firmware_version == "1.0.0"
+    assert trx.identity.can_accumulate
+    assert trx.identity.full_scale == 32767
+    trx.close()
+
+
+def test_sim_device_is_found_by_plain_pyusb_find_with_vid_pid_and_serial():
+    testbed.create_node(serial="T0002", name="T0002", scenario="noise")
+    dev = usb.core.find(backend=testbed.usb_backend(), idVendor=p.USB_VENDOR_ID,
+                        idProduct=p.USB_PRODUCT_ID)
+    assert dev is not None and dev.serial_number == "T0002"
+    assert dev.bcdDevice == p.API_VERSION
+    assert dev.product == "sectormap transceiver"
+
+
+def test_missing_serial_on_the_real_usb_bus_is_device_not_found():
+    with pytest.raises(DeviceNotFoundError, match="NOPE"):
+        Transceiver.open("usb:serial=NOPE")
+
+
+def test_malformed_args_are_config_errors_naming_the_bad_part():
+    with pytest.raises(ConfigError, match="flavour"):
+        Transceiver.open("usb:flavour=x")
+    with pytest.raises(ConfigError, match="'pcie'"):
+        Transceiver.open("pcie:serial=1")
+
+
+def test_incompatible_api_version_is_refused_naming_both_versions():
+    node = testbed.create_node(serial="OLD1", name="OLD1", scenario="noise", api_version=0x0200)
+    with pytest.raises(VersionMismatchError) as err:
+        Transceiver.open(node.radio_args)
+    assert "2.0" in str(err.value) and "1.0" in str(err.value) and "OLD1" in str(err.value)
+
+
+def test_second_open_of_a_claimed_device_is_busy():
+    node, trx = make()
+    with pytest.raises(DeviceBusyError):
+        Transceiver.open(node.radio_args)
+    trx.close()
+    Transceiver.open(node.radio_args).close()  # free again after close
+
+
+def test_settings_reach_the_device_and_are_read_back():
+    radio = RadioConfig(carrier_hz=2.4e9, sample_rate_hz=50e6, bandwidth_hz=40e6,
+                        tx_power_dbm=3.0, rx_gain_db=22.0, sequence_length=N)
+    node, trx = make(radio=radio)
+    fw = node.firmware.radio
+    assert (fw.carrier_hz, fw.sample_rate_hz, fw.bandwidth_hz, fw.tx_power_dbm,
+            fw.rx_gain_db, fw.sequence_length) == (2.4e9, 50e6, 40e6, 3.0, 22.0, N)
+
+
+def test_out_of_range_setting_stalls_and_raises_the_device_errno():
+    node, trx = make()
+    with pytest.raises(CommandFailedError) as err:
+        trx.configure(RadioConfig(carrier_hz=9e9, sequence_length=N))
+    assert err.value.errno == p.ERRNO_BY_NAME["ERANGE"]
+    assert "SET_CARRIER" in str(err.value) and "ERANGE" in str(err.value)
+    assert isinstance(err.value.__cause__, usb.core.USBError)
+    assert trx.counters["stalls"] == 1
+
+
+def test_raw_capture_carries_the_uploaded_sequence_and_the_switched_sector_in_order():
+    node, trx = make()
+    raw = trx.capture(3, periods=M, discard=D, fmt="ci16")
+    assert raw.flags == CaptureFlags.NONE
+    assert raw.samples.shape == ((M + D) * N, 2) and raw.samples.dtype == np.int16
+    seq_i = np.rint(sequence().real).astype(np.int16)
+    np.testing.assert_array_equal(raw.samples[:, 0], np.tile(seq_i, M + D))
+    period_tags = raw.samples[::N, 1] - PATTERN_SECTOR_STEP * (3 + 1)
+    np.testing.assert_array_equal(period_tags, np.arange(M + D))
+    assert trx.counters["frames"] == -(-(M + D) * N // 512)  # several frames, none lost
+
+
+def test_accumulated_capture_is_the_sum_of_kept_periods_with_far_less_usb_traffic():
+    node, trx = make()
+    trx.capture(3, periods=M, discard=D, fmt="ci16")
+    raw_bytes = trx.counters["bytes"]
+    acc = trx.capture(3, periods=M, discard=D, fmt="ci32")
+    acc_bytes = trx.counters["bytes"] - raw_bytes
+    assert acc.flags == CaptureFlags.ACCUMULATED
+    assert acc.samples.shape == (N, 2) and acc.samples.dtype == np.int32
+    seq_i = np.rint(sequence().real).astype(np.int64)
+    np.testing.assert_array_equal(acc.samples[:, 0], M * seq_i)
+    expected_q = sum(PATTERN_SECTOR_STEP * 4 + m for m in range(D, D + M))
+    assert np.all(acc.samples[:, 1] == expected_q)
+    # payload shrinks by (M + D) periods of 4 B -> one period of 8 B
+    assert acc_bytes - (40 + 4) == N * 8
+    assert raw_bytes > 4 * acc_bytes
+
+
+def test_capture_without_sequence_is_refused_before_touching_the_device():
+    node = testbed.create_node(serial="T0003", name="T0003", scenario="noise")
+    trx = Transceiver.open(node.radio_args)
+    with pytest.raises(ConfigError, match="upload_sequence"):
+        trx.capture(0)
+
+
+def test_sequence_too_loud_for_int16_is_a_config_error_naming_the_peak():
+    node, trx = make()
+    with pytest.raises(ConfigError, match="40000"):
+        trx.upload_sequence(np.full(N, 40000 + 0j))
+
+
+def test_control_timeout_is_a_timeout_error_within_its_bound():
+    node, trx = make()
+    node.faults.add("control_timeout", request="CAPTURE_TRIGGER")
+    trx.arm(3, periods=M, discard=D)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeoutError) as err:
+        trx.trigger()
+    elapsed = time.monotonic() - t0
+    assert isinstance(err.value, TimeoutError)
+    assert isinstance(err.value.__cause__, usb.core.USBTimeoutError)
+    assert 0.19 <= elapsed < 0.6  # control_timeout_s = 0.2
+    assert trx.counters["control_timeouts"] == 1
+
+
+def test_bulk_timeout_with_no_frame_raises_within_the_capture_timeout():
+    node, trx = make(frame_max_samples=4096)  # one frame a capture
+    node.faults.add("bulk_timeout")
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeoutError, match="no frame"):
+        trx.capture(3, periods=M, discard=D, timeout_s=0.1)
+    assert time.monotonic() - t0 < 0.5
+    assert trx.counters["bulk_timeouts"] == 1
+    good = trx.capture(3, periods=M, discard=D)  # the device was told to abort: clean again
+    assert good.flags == CaptureFlags.NONE
+
+
+def test_timeout_shorter_than_the_air_time_is_honoured():
+    radio = RadioConfig(sample_rate_hz=1e6, bandwidth_hz=1e6, sequence_length=N, periods=200)
+    node, trx = make(radio=radio)
+    t0 = time.monotonic()
+    with pytest.raises(DeviceTimeoutError):  # 201 periods of 256 at 1 Msps: 51 ms on air
+        trx.capture(3, periods=200, discard=1, fmt="ci32", timeout_s=0.02)
+    assert time.monotonic() - t0 < 0.045
+    t0 = time.monotonic()
+    raw = trx.capture(3, periods=200, discard=1, fmt="ci16", timeout_s=0.02)
+    assert time.monotonic() - t0 < 0.045
+    assert raw.flags & CaptureFlags.SHORT_READ  # the frames captured so far, flagged
+    assert trx.counters["incomplete_captures"] == 1
+
+
+def test_stall_with_busy_errno_raises_command_failed_with_that_errno():
+    node, trx = make()
+    node.faults.add("stall", request="CAPTURE_ARM", errno=p.ERRNO_BY_NAME["EBUSY"])
+    with pytest.raises(CommandFailedError) as err:
+        trx.arm(3, periods=M, discard=D)
+    assert err.value.errno == 16 and "CAPTURE_ARM" in str(err.value)
+
+
+@pytest.mark.parametrize("kind, flag, counter", [
+    ("short_read", CaptureFlags.SHORT_READ, "short_reads"),
+    ("crc_error", CaptureFlags.CRC_ERROR, "crc_errors"),
+    ("sequence_gap", CaptureFlags.SEQUENCE_GAP, "seq_gaps"),
+])
+def test_damaged_frame_is_flagged_and_counted_not_raised(kind, flag, counter):
+    node, trx = make()
+    fault = node.faults.add(kind, after=1)  # the second frame of the capture
+    raw = trx.capture(3, periods=M, discard=D, timeout_s=0.3)
+    assert fault.fired == 1
+    assert raw.flags & flag
+    assert trx.counters[counter] == 1
+    if kind != "sequence_gap":
+        assert raw.flags & (CaptureFlags.SHORT_READ | flag)
+    # the samples of the damaged frame are missing (zero), never garbage
+    assert np.all(raw.samples[512:1024] == 0)
+    assert trx.capture(3, periods=M, discard=D).flags == CaptureFlags.NONE
+
+
+def test_device_overflow_is_flagged_and_counted():
+    node, trx = make()
+    node.faults.add("overflow")
+    raw = trx.capture(3, periods=M, discard=D)
+    assert raw.flags & CaptureFlags.OVERFLOW
+    assert trx.counters["overflows"] >= 1
+
+
+def test_unplug_raises_disconnected_and_reconnect_restores_settings_and_sequence():
+    radio = RadioConfig(carrier_hz=2.4e9, sequence_length=N)
+    node, trx = make(radio=radio)
+    node.faults.add("unplug", request="CAPTURE_TRIGGER", replug_after_s=0.05)
+    old_address = node.firmware.address
+    trx.arm(3, periods=M, discard=D)
+    with pytest.raises(DeviceDisconnectedError):
+        trx.trigger()
+    trx.reconnect(timeout_s=2.0)
+    assert node.firmware.address != old_address
+    assert node.firmware.radio.carrier_hz == 2.4e9  # re-applied after the power cycle
+    raw = trx.capture(3, periods=M, discard=D)
+    seq_i = np.rint(sequence().real).astype(np.int16)
+    np.testing.assert_array_equal(raw.samples[:N, 0], seq_i)  # sequence re-uploaded
+    assert trx.counters["reconnects"] == 1 and trx.counters["disconnects"] == 1
+
+
+def test_reconnect_gives_up_with_disconnected_error_when_the_device_stays_away():
+    node, trx = make()
+    node.faults.add("unplug", request="CAPTURE_TRIGGER", replug_after_s=None)
+    trx.arm(3, periods=M, discard=D)
+    with pytest.raises(DeviceDisconnectedError):
+        trx.trigger()
+    t0 = time.monotonic()
+    with pytest.raises(DeviceDisconnectedError, match="did not reappear"):
+        trx.reconnect(timeout_s=0.2)
+    assert time.monotonic() - t0 < 0.6
+
+
+def test_status_reports_device_counters():
+    node, trx = make()
+    trx.capture(3, periods=M, discard=D)
+    status = trx.status()
+    assert status["captures"] == 1
+    assert status["frames_sent"] == trx.counters["frames"]
+    assert status["last_errno"] == 0
