@@ -6,7 +6,8 @@ a lost or bad capture (timeout, short read, CRC error, sequence gap, overflow, t
 device errno) is retried, an unplugged transceiver is reconnected, and everything is
 counted in :attr:`Node.counters`; a capture that is still bad after the last retry is
 delivered with its flags, never dropped and never marked good. A sector the switch cannot
-reach raises :class:`SwitchStateError` rather than being passed on under a wrong tag.
+reach (read back as another one on every attempt) raises :class:`SwitchStateError` rather
+than being passed on under a wrong tag.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from .errors import (
     DeviceDisconnectedError,
     DeviceTimeoutError,
     ProtocolError,
+    SwitchStateError,
 )
 from .protocol import is_transient
 from .radio import RadioConfig
@@ -193,6 +195,11 @@ class Node:
                 self.counters["bad_captures"] += 1
                 if attempt < self.retries:
                     continue
+                if flags & CaptureFlags.SECTOR_MISMATCH:
+                    raise SwitchStateError(
+                        f"switch {self.switch.url}: sector {sector} read back as another "
+                        f"sector during {attempt + 1} capture(s); no capture passed on under "
+                        f"a wrong tag", device=self.switch.url)
                 self.counters["delivered_bad"] += 1
             break
         if raw is None:
