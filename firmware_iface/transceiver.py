@@ -47,6 +47,7 @@ MIN_BUS_RATE_BYTES_S = 40e6  # slowest bus the default capture timeout allows fo
 DEFAULT_RECONNECT_TIMEOUT_S = 5.0  # wait for an unplugged device to come back
 RECONNECT_POLL_S = 0.02
 SETTING_TOLERANCE = 1e-9  # relative; GET_SETTINGS must echo what was set
+SEQUENCE_PEAK_CODE = 16384  # complex sequences are uploaded 6 dB below DAC full scale
 
 LIBUSB_ERROR_ACCESS = -3
 LIBUSB_ERROR_NO_DEVICE = -4
@@ -286,8 +287,10 @@ class Transceiver:
     def upload_sequence(self, sequence: np.ndarray) -> None:
         """Upload one period of the sounding sequence.
 
-        ``sequence``: complex ``[N]`` in ADC-code units, or int16 ``[N, 2]`` I/Q. Complex
-        values are rounded to int16; values outside int16 are a :class:`ConfigError`.
+        ``sequence``: complex ``[N]`` of any scale, scaled so its largest I or Q magnitude is
+        :data:`SEQUENCE_PEAK_CODE` and rounded to int16; or integer I/Q ``[N, 2]`` codes,
+        sent exactly (outside int16 is a :class:`ConfigError`). The TX power is set by
+        ``RadioConfig.tx_power_dbm``, not by the codes.
         """
         iq = _sequence_to_ci16(sequence)
         n = iq.shape[0]
@@ -529,7 +532,17 @@ def _sequence_to_ci16(sequence: np.ndarray) -> np.ndarray:
         if seq.ndim != 1:
             raise ConfigError(f"complex sequence must have shape [N], got {seq.shape}",
                               key="sequence", value=seq.shape)
+        if not np.all(np.isfinite(seq)):
+            raise ConfigError("sequence contains NaN or inf", key="sequence",
+                              value="non-finite")
         iq = np.stack([seq.real, seq.imag], axis=-1)
+        peak = float(np.max(np.abs(iq))) if iq.size else 0.0
+        if peak <= 0:
+            raise ConfigError("sequence is all zero", key="sequence", value=0.0)
+        iq = iq * (SEQUENCE_PEAK_CODE / peak)
+    elif not np.issubdtype(seq.dtype, np.integer):
+        raise ConfigError(f"I/Q sequence codes must be integers (or pass complex [N]), got "
+                          f"dtype {seq.dtype}", key="sequence", value=str(seq.dtype))
     else:
         if seq.ndim != 2 or seq.shape[1] != 2:
             raise ConfigError(f"I/Q sequence must have shape [N, 2], got {seq.shape}",

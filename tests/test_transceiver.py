@@ -49,9 +49,10 @@ def _time_bound_and_clean_bench():
 
 
 def sequence(n: int = N) -> np.ndarray:
-    """A Zadoff-Chu period in ADC codes (root 1)."""
+    """A Zadoff-Chu period (root 1) as int16 I/Q codes ``[n, 2]``, uploaded exactly."""
     k = np.arange(n)
-    return 8000 * np.exp(-1j * np.pi * k * (k + 1) / n)
+    zc = 8000 * np.exp(-1j * np.pi * k * (k + 1) / n)
+    return np.rint(np.stack([zc.real, zc.imag], axis=-1)).astype(np.int16)
 
 
 def make(serial="T0001", frame_max_samples=512, radio=None, **kwargs):
@@ -135,7 +136,7 @@ def test_raw_capture_carries_the_uploaded_sequence_and_the_switched_sector_in_or
     raw = trx.capture(3, periods=M, discard=D, fmt="ci16")
     assert raw.flags == CaptureFlags.NONE
     assert raw.samples.shape == ((M + D) * N, 2) and raw.samples.dtype == np.int16
-    seq_i = np.rint(sequence().real).astype(np.int16)
+    seq_i = sequence()[:, 0]
     np.testing.assert_array_equal(raw.samples[:, 0], np.tile(seq_i, M + D))
     period_tags = raw.samples[::N, 1] - PATTERN_SECTOR_STEP * (3 + 1)
     np.testing.assert_array_equal(period_tags, np.arange(M + D))
@@ -150,7 +151,7 @@ def test_accumulated_capture_is_the_sum_of_kept_periods_with_far_less_usb_traffi
     acc_bytes = trx.counters["bytes"] - raw_bytes
     assert acc.flags == CaptureFlags.ACCUMULATED
     assert acc.samples.shape == (N, 2) and acc.samples.dtype == np.int32
-    seq_i = np.rint(sequence().real).astype(np.int64)
+    seq_i = sequence()[:, 0].astype(np.int64)
     np.testing.assert_array_equal(acc.samples[:, 0], M * seq_i)
     expected_q = sum(PATTERN_SECTOR_STEP * 4 + m for m in range(D, D + M))
     assert np.all(acc.samples[:, 1] == expected_q)
@@ -169,7 +170,16 @@ def test_capture_without_sequence_is_refused_before_touching_the_device():
 def test_sequence_too_loud_for_int16_is_a_config_error_naming_the_peak():
     node, trx = make()
     with pytest.raises(ConfigError, match="40000"):
-        trx.upload_sequence(np.full(N, 40000 + 0j))
+        trx.upload_sequence(np.full((N, 2), 40000, dtype=np.int32))
+
+
+def test_complex_sequence_of_any_scale_is_uploaded_6_db_below_full_scale():
+    node, trx = make()
+    k = np.arange(N)
+    trx.upload_sequence(1e-3 * np.exp(-1j * np.pi * k * (k + 1) / N))
+    peak = np.max(np.abs(np.stack([node.firmware.tx_period.real,
+                                   node.firmware.tx_period.imag])))
+    assert abs(20 * np.log10(peak / 32767) - (-6.02)) < 0.01  # dBFS
 
 
 def test_control_timeout_is_a_timeout_error_within_its_bound():
@@ -259,7 +269,7 @@ def test_unplug_raises_disconnected_and_reconnect_restores_settings_and_sequence
     assert node.firmware.address != old_address
     assert node.firmware.radio.carrier_hz == 2.4e9  # re-applied after the power cycle
     raw = trx.capture(3, periods=M, discard=D)
-    seq_i = np.rint(sequence().real).astype(np.int16)
+    seq_i = sequence()[:, 0]
     np.testing.assert_array_equal(raw.samples[:N, 0], seq_i)  # sequence re-uploaded
     assert trx.counters["reconnects"] == 1 and trx.counters["disconnects"] == 1
 

@@ -1,0 +1,119 @@
+"""Sweeps per second of one node against the simulated devices (real pyusb and pyserial paths).
+
+A simulated node (channel simulator, pyusb backend with air time and a ~350 MB/s USB 3
+bus, ``sp8tsim://`` switch with a 115200 Bd line model) is swept with the default radio
+(N = 1024, M = 64, one discarded period) in raw (``ci16``) and on-device accumulated
+(``ci32``) mode. Reported: sweeps per second and USB bytes per sweep of each mode, and as
+the in-run baseline the time the same sweep needs on the wire alone (air time + bus time
++ serial line time) and the time the channel simulator alone needs to synthesise it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.node import VERIFY_MODES, Node
+from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.sim import testbed
+from sectormap.firmware_iface.sim.usb_device import USB3_BULK_RATE_BYTES_S
+
+TARGET_SWEEPS_PER_S = 20.0  # issue 4: at least 20 sweeps/s per node
+SET_BYTES = len(p.SWITCH_SET.format(port=1)) + 2 + len(p.SWITCH_ACK) + 2
+QUERY_BYTES = len(p.SWITCH_QUERY) + 2 + 1 + 2
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="paper-room", help="simulated scenario")
+    parser.add_argument("--sweeps", type=int, default=30, help="timed sweeps per mode")
+    parser.add_argument("--periods", type=int, default=k.DEFAULT_PERIODS, help="M")
+    parser.add_argument("--length", type=int, default=k.DEFAULT_SEQUENCE_LENGTH, help="N")
+    parser.add_argument("--baud", type=int, default=p.SWITCH_BAUDRATE,
+                        help="switch line rate modelled (0: no line model)")
+    parser.add_argument("--verify", choices=VERIFY_MODES, default="during",
+                        help="switch read-back mode")
+
+
+def _zadoff_chu(n: int) -> np.ndarray:
+    i = np.arange(n)
+    return np.exp(-1j * np.pi * i * (i + n % 2) / n)
+
+
+def _time_mode(node: Node, fmt: str, sweeps: int) -> tuple[float, float, int]:
+    node.fmt = fmt
+    node.sweep()  # warm-up: caches, first frames
+    before = node.transceiver.counters["bytes"]
+    times = []
+    t_all = time.perf_counter()
+    for _ in range(sweeps):
+        t0 = time.perf_counter()
+        caps = node.sweep()
+        times.append(time.perf_counter() - t0)
+        if not all(c.good for c in caps):
+            raise RuntimeError(f"bench sweep produced bad captures: {[c.flags for c in caps]}")
+    total = time.perf_counter() - t_all
+    per_sweep_bytes = (node.transceiver.counters["bytes"] - before) // sweeps
+    return sweeps / total, statistics.median(times), per_sweep_bytes
+
+
+def run(args: argparse.Namespace) -> dict:
+    radio = RadioConfig(sequence_length=args.length, periods=args.periods)
+    sim = testbed.create_node(scenario=args.scenario, serial="BENCH01", name="bench",
+                              switch_baudrate=args.baud or None, replace=True)
+    node = Node.open(1, sim.radio_args, sim.switch_url, verify=args.verify,
+                     baudrate=args.baud or p.SWITCH_BAUDRATE)
+    try:
+        seq = _zadoff_chu(args.length)
+        node.configure(radio, seq)
+        raw_rate, raw_median, raw_bytes = _time_mode(node, "ci16", args.sweeps)
+        acc_rate, acc_median, acc_bytes = _time_mode(node, "ci32", args.sweeps)
+        counters = {key: v for key, v in node.all_counters().items() if v and (
+            "sweeps" not in key and "captures" not in key and "frames" not in key
+            and "bytes" not in key and "commands" not in key and "sets" not in key
+            and "resyncs" not in key)}
+        # in-run baselines: wire time alone, and synthesis alone
+        line_s = 0.0
+        if args.baud:
+            per_sector = SET_BYTES + (QUERY_BYTES if args.verify != "none" else 0)
+            line_s = k.N_SECTORS * per_sector * 10 / args.baud
+        air_s = k.N_SECTORS * radio.dwell_s
+        synth = sim.firmware.synthesiser
+        tx = sim.firmware.tx_period
+        t0 = time.perf_counter()
+        reps = 5
+        for rep in range(reps):
+            for sector in range(k.N_SECTORS):
+                synth(radio, tx, sector, radio.periods + radio.discard_periods, rep * 10**6)
+        synth_s = (time.perf_counter() - t0) / reps
+    finally:
+        node.close()
+        testbed.remove_node("bench")
+    wire_raw_s = air_s + line_s + raw_bytes / USB3_BULK_RATE_BYTES_S
+    wire_acc_s = air_s + line_s + acc_bytes / USB3_BULK_RATE_BYTES_S
+    return {
+        "sweeps_per_s": round(raw_rate, 2),
+        "sweeps_per_s_raw": round(raw_rate, 2),
+        "sweeps_per_s_accumulated": round(acc_rate, 2),
+        "median_sweep_ms_raw": round(raw_median * 1e3, 2),
+        "median_sweep_ms_accumulated": round(acc_median * 1e3, 2),
+        "usb_bytes_per_sweep_raw": raw_bytes,
+        "usb_bytes_per_sweep_accumulated": acc_bytes,
+        "usb_traffic_ratio": round(raw_bytes / acc_bytes, 1),
+        "usb_mb_per_s_raw": round(raw_bytes * raw_rate / 1e6, 1),
+        "baseline_wire_only_sweeps_per_s_raw": round(1 / wire_raw_s, 1),
+        "baseline_wire_only_sweeps_per_s_accumulated": round(1 / wire_acc_s, 1),
+        "baseline_synthesis_ms_per_sweep": round(synth_s * 1e3, 2),
+        "serial_line_ms_per_sweep": round(line_s * 1e3, 2),
+        "air_time_ms_per_sweep": round(air_s * 1e3, 2),
+        "target_sweeps_per_s": TARGET_SWEEPS_PER_S,
+        "meets_target": bool(min(raw_rate, acc_rate) >= TARGET_SWEEPS_PER_S),
+        "fault_counters": counters,
+        "config": {"N": args.length, "M": args.periods, "sweeps": args.sweeps,
+                   "scenario": args.scenario, "switch_baud": args.baud,
+                   "verify": args.verify},
+    }
