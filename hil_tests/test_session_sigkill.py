@@ -3,11 +3,14 @@
 A child process records both simulated nodes of paper-room sweep after sweep and reports
 each committed sweep on stdout; the parent SIGKILLs it mid-sweep, reopens the recording
 with sigmf's own reader and with :class:`RecordingReader`, and checks that every sweep the
-child reported is there with exactly the samples the simulator produces.
+child reported is there with exactly the samples the node delivered. The child drives the
+nodes through the driver layer (pyusb on the simulated USB bus, pyserial on the simulated
+switch).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import select
@@ -19,16 +22,14 @@ import time
 import warnings
 from pathlib import Path
 
-import numpy as np
 import pytest
 import sigmf
 
-from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.tools.recording import RecordingReader
 
 RADIO_KW = {"periods": 8}  # fewer periods than the default keep the test fast
 CHILD = textwrap.dedent("""
-    import sys
+    import hashlib
     from sectormap.firmware_iface.radio import RadioConfig
     from sectormap.tools import session_config as sc
     from sectormap.tools.cmd_survey import open_sim_nodes, sequence_spec
@@ -42,19 +43,23 @@ CHILD = textwrap.dedent("""
     print("ready", flush=True)
     while True:
         for node in setup.nodes:
-            caps = node.sweep()
+            caps = list(node.sweep())
             rec.write_sweep(caps)
-            print(caps[0].node_id, caps[0].sweep_id, flush=True)
+            digest = hashlib.sha256(b"".join(c.samples.tobytes() for c in caps)).hexdigest()
+            print(caps[0].node_id, caps[0].sweep_id, digest, flush=True)
 """)
 STARTUP_TIMEOUT_S = 60.0
 
 
 def _run_and_kill(path: Path, n_reported: int, extra_delay_s: float,
-                  per_segment: int = 256) -> list[tuple[int, int]]:
+                  per_segment: int = 256) -> tuple[list[tuple[int, int]], dict]:
+    """Run the child until it reported ``n_reported`` committed sweeps, wait, SIGKILL it.
+    Returns the reported (node, sweep) ids and their sample digests."""
     code = CHILD.format(radio_kw=RADIO_KW, path=str(path), per_segment=per_segment)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     reported: list[tuple[int, int]] = []
+    digests: dict[tuple[int, int], str] = {}
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     try:
         while len(reported) < n_reported:
@@ -66,8 +71,9 @@ def _run_and_kill(path: Path, n_reported: int, extra_delay_s: float,
             if not ready:
                 continue
             line = proc.stdout.readline().split()
-            if len(line) == 2:
+            if len(line) == 3:
                 reported.append((int(line[0]), int(line[1])))
+                digests[reported[-1]] = line[2]
         time.sleep(extra_delay_s)  # land somewhere inside a later sweep
     finally:
         proc.send_signal(signal.SIGKILL)
@@ -75,7 +81,7 @@ def _run_and_kill(path: Path, n_reported: int, extra_delay_s: float,
         proc.stdout.close()
         proc.stderr.close()
     assert proc.returncode == -signal.SIGKILL
-    return reported
+    return reported, digests
 
 
 def _check_recording(path: Path, reported: list[tuple[int, int]]) -> RecordingReader:
@@ -104,41 +110,22 @@ def _check_recording(path: Path, reported: list[tuple[int, int]]) -> RecordingRe
     return reader
 
 
-def _simulated_dwell(node_id: int, sector: int, start_sample: int) -> np.ndarray:
-    from sectormap.firmware_iface.sim.channel import pair_simulators
-    from sectormap.firmware_iface.sim.scene import load_scene
-    from sectormap.tools import session_config as sc
-    from sectormap.tools.cmd_survey import sequence_spec
-    radio = RadioConfig(**RADIO_KW)
-    key = (node_id,)
-    if key not in _SIMS:
-        sims = pair_simulators(load_scene(sc.DEFAULT_SCENARIO), radio, pair=0, seed=0)
-        _SIMS[(1,)], _SIMS[(2,)] = sims
-        _SIMS["tx"] = sequence_spec(sc.SessionConfig().sequence, radio).generate()
-    res = _SIMS[key].dwell(_SIMS["tx"], sector, radio.discard_periods + radio.periods,
-                           start_sample=start_sample)
-    return res.iq
-
-
-_SIMS: dict = {}
-
-
 @pytest.mark.parametrize("extra_delay_s", [0.0, 0.004, 0.021])
 def test_sigkill_mid_sweep_leaves_every_completed_sweep_readable(tmp_path, extra_delay_s):
     rec = tmp_path / "rec"
-    reported = _run_and_kill(rec, n_reported=6, extra_delay_s=extra_delay_s)
+    reported, digests = _run_and_kill(rec, n_reported=6, extra_delay_s=extra_delay_s)
     reader = _check_recording(rec, reported)
-    # the samples are exactly what the simulated radio produced for those dwells
-    sweeps = list(reader.sweeps())
-    for sweep in (sweeps[0], sweeps[-1]):
-        for cap in sweep.captures[::3]:
-            want = _simulated_dwell(cap.node_id, cap.sector, cap.sample_offset)
-            np.testing.assert_array_equal(cap.samples, want)
+    # the samples read back are exactly those the node delivered to the recorder
+    for sweep in reader.sweeps():
+        key = (sweep.node_id, sweep.sweep_id)
+        if key in digests:
+            got = hashlib.sha256(b"".join(c.samples.tobytes() for c in sweep.captures))
+            assert got.hexdigest() == digests[key], key
 
 
 def test_sigkill_across_segment_rotation_keeps_all_segments(tmp_path):
     rec = tmp_path / "rec"
-    reported = _run_and_kill(rec, n_reported=9, extra_delay_s=0.002, per_segment=2)
+    reported, _ = _run_and_kill(rec, n_reported=9, extra_delay_s=0.002, per_segment=2)
     reader = _check_recording(rec, reported)
     assert len({s.index for s in reader.segments}) >= 2
     assert os.path.getsize(reader.segments[0].data_path) == reader.segments[0].data_bytes

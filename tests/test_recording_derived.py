@@ -8,19 +8,20 @@ import zipfile
 import numpy as np
 import pytest
 
-from sectormap.dsp.correlate import correlate_captures, make_correlator
-from sectormap.dsp.detect import detect_echoes
 from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface.errors import RecordingError
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.tools import session_config as sc
 from sectormap.tools.cmd_survey import (
-    LatestSweepsEstimator,
+    LiveEstimatorAdapter,
     SessionPipeline,
+    make_processor,
     open_sim_nodes,
+    replay_pipeline,
     run_session,
     sequence_spec,
+    session_calibrations,
 )
 from sectormap.tools.recording import RecordingReader, SessionRecorder
 from sectormap.tools.recording_derived import (
@@ -36,13 +37,13 @@ RADIO = RadioConfig(periods=4)
 
 
 def _entries(n: int):
-    est = LatestSweepsEstimator("robust", RADIO)
+    est = LiveEstimatorAdapter("robust", RADIO, POSES)
     out = []
     for i in range(n):
         node = 1 + i % 2
         echoes = synthetic_sweep(WALLS, POSES[node], sweep_id=i // 2, range_sigma_m=0.02,
                                  rng=np.random.default_rng(i))
-        room_map = est.update(node, echoes, POSES[node])
+        room_map = est.update(node, echoes, POSES[node], now_s=100.0 + i)
         out.append((node, i // 2, i, echoes, room_map))
     return out
 
@@ -71,9 +72,11 @@ def test_entries_read_back_equal_to_the_last_bit(tmp_path):
 def test_chunks_open_with_numpy_without_pickle_and_carry_a_versioned_manifest(tmp_path):
     cfg = sc.SessionConfig(radio=RADIO)
     spec = sequence_spec(cfg.sequence, cfg.radio)
-    node = open_sim_nodes(cfg, spec).nodes[0]
-    corr = make_correlator(spec, RADIO.sample_rate_hz)
-    cir = correlate_captures(node.sweep(), corr)
+    setup = open_sim_nodes(cfg, spec)
+    try:
+        cir, _ = make_processor(spec, {})(list(setup.nodes[0].sweep()))
+    finally:
+        setup.close()
     w = DerivedWriter(tmp_path / "derived", flush_entries=1)
     w.add(node_id=1, sweep_id=0, session_seq=0, cir=cir)
     path = next((tmp_path / "derived").iterdir())
@@ -131,26 +134,28 @@ def test_truncated_chunk_is_a_recording_error(tmp_path):
 
 
 def test_replay_of_a_recorded_session_reproduces_live_results_bit_for_bit(tmp_path):
-    # the session loop with real DSP stages (correlation, echo detection) and the robust
-    # estimator; replay feeds the recorded captures through a fresh pipeline
+    # the live session path (driver-layer nodes on the simulated radio, calibration measured
+    # at start, DSP process_sweep, live estimator) against replay_pipeline, which rebuilds
+    # everything from the recording's metadata alone
     cfg = sc.SessionConfig(radio=RADIO)
     spec = sequence_spec(cfg.sequence, cfg.radio)
     setup = open_sim_nodes(cfg, spec)
-    corr = make_correlator(spec, RADIO.sample_rate_hz)
-
-    def process(captures):
-        cir = correlate_captures(captures, corr)
-        return cir, detect_echoes(cir, corr.pulse)[0]
-
-    live = SessionPipeline(process, LatestSweepsEstimator("robust", RADIO), setup.poses)
-    with SessionRecorder(tmp_path / "rec", radio=RADIO, sequence=spec.to_dict(),
-                         poses=setup.poses, derived_flush_entries=3) as rec:
-        summary = run_session(setup.nodes, live, recorder=rec, max_sweeps=3)
+    try:
+        cals, cal_ref = session_calibrations(cfg, setup, spec, simulated=True)
+        live = SessionPipeline(make_processor(spec, cals),
+                               LiveEstimatorAdapter("robust", RADIO, setup.poses), setup.poses)
+        with SessionRecorder(tmp_path / "rec", radio=RADIO, sequence=spec.to_dict(),
+                             poses=setup.poses, calibration=cal_ref,
+                             session_config=cfg.to_dict(), derived_flush_entries=3) as rec:
+            summary = run_session(setup.nodes, live, recorder=rec, max_sweeps=3)
+    finally:
+        setup.close()
     assert summary["sweeps"] == {1: 3, 2: 3}
     recorded = {e.session_seq: e for e in load_derived(tmp_path / "rec" / "derived")}
     assert sorted(recorded) == list(range(6))
-    replay = SessionPipeline(process, LatestSweepsEstimator("robust", RADIO), setup.poses)
-    for sweep in RecordingReader(tmp_path / "rec").sweeps():
+    reader = RecordingReader(tmp_path / "rec")
+    replay = replay_pipeline(reader)
+    for sweep in reader.sweeps():
         r = replay.step(list(sweep.captures))
         e = recorded[sweep.session_seq]
         assert (r.node_id, r.sweep_id) == (e.node_id, e.sweep_id)

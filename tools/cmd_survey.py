@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib
 import json
 import logging
 import math
@@ -33,11 +32,10 @@ from typing import Any, Protocol
 import numpy as np
 
 from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.capture import Capture, CaptureFlags
+from sectormap.firmware_iface.capture import Capture
 from sectormap.firmware_iface.errors import (
     ConfigError,
     RecordingError,
-    SectormapError,
 )
 from sectormap.firmware_iface.radio import RadioConfig
 
@@ -55,14 +53,15 @@ STATUS_INTERVAL_S = 0.5  # refresh of the live status line
 class SweepSource(Protocol):
     node_id: int
 
-    def sweep(self) -> list[Capture]: ...
+    def sweep(self) -> Sequence[Capture]: ...
 
 
 Processor = Callable[[list[Capture]], tuple[Any, list[Any]]]
 
 
 class Estimator(Protocol):
-    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any: ...
+    def update(self, node_id: int, sector_echoes: list[Any], pose: Any,
+               now_s: float) -> Any: ...
 
 
 @dataclass(frozen=True)
@@ -71,126 +70,64 @@ class StepResult:
 
     node_id: int
     sweep_id: int
+    sweep_end_wall_s: float
     cir: Any
     sector_echoes: list[Any]
     room_map: Any
 
 
 class SessionPipeline:
-    """processor → estimator for one sweep at a time; the one code path of live and replay."""
+    """processor → estimator for one sweep at a time; the one code path of live and replay.
+
+    The estimator's clock is the capture timestamp of the sweep's last dwell, not the host
+    clock, so a replay sees the same node ages (staleness) as the live run did.
+    """
 
     def __init__(self, process: Processor, estimator: Estimator, poses: dict[int, Any]) -> None:
         self.process = process
         self.estimator = estimator
         self.poses = dict(poses)
-        self.errors: dict[str, int] = {}
 
     def step(self, captures: list[Capture]) -> StepResult:
         node_id = captures[0].node_id
         cir, echoes = self.process(captures)
-        room_map = self.estimator.update(node_id, list(echoes), self.poses.get(node_id))
-        return StepResult(node_id=node_id, sweep_id=captures[0].sweep_id, cir=cir,
-                          sector_echoes=list(echoes), room_map=room_map)
+        now_s = float(captures[-1].timestamp_s)
+        room_map = self.estimator.update(node_id, list(echoes), self.poses.get(node_id), now_s)
+        return StepResult(node_id=node_id, sweep_id=captures[0].sweep_id,
+                          sweep_end_wall_s=now_s, cir=cir, sector_echoes=list(echoes),
+                          room_map=room_map)
 
 
 # --------------------------------------------------------------------------------------
-# parts: estimator, processor, simulated nodes
+# parts: estimator, processor, nodes, calibration
 # --------------------------------------------------------------------------------------
-class LatestSweepsEstimator:
-    """Estimates the room from the latest sweep of every node that has reported.
+class LiveEstimatorAdapter:
+    """:class:`sectormap.estimator.live.LiveEstimator` behind the :class:`Estimator` interface."""
 
-    Used when the estimator package has no live estimator; each update re-solves the
-    chosen method on the newest echoes of each node (deterministic: same inputs → same map).
-    """
-
-    def __init__(self, method: str, radio: RadioConfig) -> None:
+    def __init__(self, method: str, radio: RadioConfig, poses: dict[int, Any]) -> None:
+        from sectormap.estimator.live import LiveEstimator
         if method not in sc.ESTIMATOR_METHODS:
             raise ConfigError(f"estimator method must be one of {sc.ESTIMATOR_METHODS}, got "
                               f"{method!r}", key="method", value=method)
-        self.method = method
-        self.radio = radio
-        self._latest: dict[int, tuple[list[Any], Any]] = {}
+        self.inner = LiveEstimator(list(poses.values()), method, carrier_hz=radio.carrier_hz,
+                                   bandwidth_hz=radio.bandwidth_hz)
 
-    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any:
-        self._latest[node_id] = (list(sector_echoes), pose)
-        echoes = [se for ses, _ in self._latest.values() for se in ses]
-        poses = [p for _, p in self._latest.values()]
-        if self.method == "paper":
-            from sectormap.estimator.paper import estimate_paper
-            return estimate_paper(echoes, poses, bandwidth_hz=self.radio.bandwidth_hz)
-        from sectormap.estimator.robust import estimate_robust
-        return estimate_robust(echoes, poses, carrier_hz=self.radio.carrier_hz)
+    @property
+    def counters(self) -> dict:
+        return dict(self.inner.counters)
+
+    def update(self, node_id: int, sector_echoes: list[Any], pose: Any, now_s: float) -> Any:
+        return self.inner.update(sector_echoes, now_s=now_s)
 
 
-def make_estimator(method: str, radio: RadioConfig, poses: dict[int, Any]) -> Estimator:
-    """The estimator package's live estimator when present, else :class:`LatestSweepsEstimator`."""
-    try:
-        live = importlib.import_module("sectormap.estimator.live")
-    except ModuleNotFoundError as exc:
-        if exc.name != "sectormap.estimator.live":
-            raise
-        return LatestSweepsEstimator(method, radio)
-    factory = getattr(live, "LiveEstimator", None)
-    if factory is None:
-        return LatestSweepsEstimator(method, radio)
-    return _LiveAdapter(factory, method, radio, poses)
-
-
-class _LiveAdapter:
-    """Calls the live estimator with the arguments its ``update`` declares."""
-
-    def __init__(self, factory: Any, method: str, radio: RadioConfig,
-                 poses: dict[int, Any]) -> None:
-        import inspect
-        params = inspect.signature(factory).parameters
-        kwargs: dict[str, Any] = {}
-        for name, value in (("method", method), ("poses", list(poses.values())),
-                            ("carrier_hz", radio.carrier_hz),
-                            ("bandwidth_hz", radio.bandwidth_hz)):
-            if name in params:
-                kwargs[name] = value
-        self.inner = factory(**kwargs)
-        self._update_params = tuple(inspect.signature(self.inner.update).parameters)
-
-    def update(self, node_id: int, sector_echoes: list[Any], pose: Any) -> Any:
-        if len(self._update_params) >= 3:
-            return self.inner.update(node_id, sector_echoes, pose)
-        return self.inner.update(sector_echoes)
-
-
-def make_processor(radio: RadioConfig, sequence: dict, calibration_path: str = "") -> Processor:
-    """The DSP's ``process_sweep`` bound to the session's sequence and calibration."""
-    from sectormap.dsp.sequences import SequenceSpec
-    spec = sequence_spec(sequence, radio)
-    try:
-        pipeline = importlib.import_module("sectormap.dsp.pipeline")
-    except ModuleNotFoundError as exc:
-        if exc.name != "sectormap.dsp.pipeline":
-            raise
-        raise SectormapError("this build has no DSP pipeline (sectormap.dsp.pipeline); "
-                             "survey and replay need it") from exc
-    calibration = None
-    if calibration_path:
-        calibration = load_calibration(calibration_path)
-    assert isinstance(spec, SequenceSpec)
+def make_processor(spec: Any, calibrations: dict[int, Any]) -> Processor:
+    """The DSP's ``process_sweep`` with the session's sequence and each node's calibration."""
+    from sectormap.dsp.pipeline import process_sweep
 
     def process(captures: list[Capture]) -> tuple[Any, list[Any]]:
-        cir, echoes = pipeline.process_sweep(captures, spec, calibration)
+        cir, echoes = process_sweep(captures, spec, calibrations.get(captures[0].node_id))
         return cir, list(echoes)
     return process
-
-
-def load_calibration(path: str) -> Any:
-    """Load a DSP calibration file (CalibrationError from the DSP names the problem)."""
-    cal = importlib.import_module("sectormap.dsp.calibration")
-    for name in ("load_calibration", "load"):
-        fn = getattr(cal, name, None)
-        if fn is not None:
-            return fn(path)
-    loader = getattr(getattr(cal, "Calibration", None), "load", None)
-    if loader is None:
-        raise SectormapError("this build's DSP calibration module has no loader")
-    return loader(path)
 
 
 def sequence_spec(sequence: dict, radio: RadioConfig) -> Any:
@@ -201,96 +138,147 @@ def sequence_spec(sequence: dict, radio: RadioConfig) -> Any:
     if d["length"] != radio.sequence_length:
         raise ConfigError(f"sequence.length {d['length']} differs from radio.sequence_length "
                           f"{radio.sequence_length}", key="sequence.length", value=d["length"])
-    d.pop("schema", None)
     d.setdefault("kind", "zc")
     if d["kind"] == "zc":
         d.setdefault("root", k.DEFAULT_ZC_ROOT)
     return SequenceSpec.from_dict(d)
 
 
-class SimNode:
-    """A node on the simulated channel: each ``sweep()`` returns 8 tagged captures.
-
-    Stands in for the driver layer's ``Node`` over the simulated devices when that is not
-    available; it calls the channel simulator directly (no USB/serial protocol), so it
-    exercises the session logic, not the drivers. ``accumulate`` returns ci32 captures
-    summed over the kept periods as on-device accumulation does.
-    """
-
-    def __init__(self, simulator: Any, tx_period: np.ndarray, radio: RadioConfig, *,
-                 accumulate: bool = False) -> None:
-        self.sim = simulator
-        self.node_id = int(simulator.node_id)
-        self.tx_period = tx_period
-        self.radio = radio
-        self.accumulate = accumulate
-        self.sweep_id = 0
-        self.capture_id = 0
-        self.sample_counter = 0
-        self.counters: dict[str, int] = {"sweeps": 0, "clipped": 0}
-
-    def sweep(self) -> list[Capture]:
-        r = self.radio
-        n_periods = r.discard_periods + r.periods
-        caps = []
-        for sector in range(k.N_SECTORS):
-            res = self.sim.dwell(self.tx_period, sector, n_periods,
-                                 start_sample=self.sample_counter)
-            flags = res.flags
-            if self.accumulate:
-                kept = res.iq[r.discard_periods * r.sequence_length:]
-                samples = kept.reshape(r.periods, r.sequence_length, 2).sum(
-                    axis=0, dtype=np.int32)
-                flags |= CaptureFlags.ACCUMULATED
-                fmt = "ci32"
-            else:
-                samples, fmt = res.iq, "ci16"
-            if res.clipped:
-                self.counters["clipped"] += 1
-            caps.append(Capture(
-                node_id=self.node_id, sector=sector, sweep_id=self.sweep_id,
-                capture_id=self.capture_id, sample_offset=self.sample_counter,
-                timestamp_s=time.time(), sample_rate_hz=r.sample_rate_hz, format=fmt,
-                period_length=r.sequence_length, periods=r.periods,
-                discard_periods=r.discard_periods, full_scale=float(k.ADC_FULL_SCALE_CODE),
-                samples=samples, flags=flags))
-            self.capture_id += 1
-            self.sample_counter += n_periods * r.sequence_length
-        self.sweep_id += 1
-        self.counters["sweeps"] += 1
-        return caps
-
-    def close(self) -> None:
-        pass
-
-
 @dataclass
-class SimSetup:
+class NodeSetup:
+    """The opened nodes of a session with what is known about them."""
+
     nodes: list[Any]
     poses: dict[int, Any]
-    truth_walls_m: tuple[float, float, float, float] | None
+    system_gains: dict[int, complex] = field(default_factory=dict)  # known (simulated) gains
+    truth_walls_m: tuple[float, float, float, float] | None = None
     truth: dict = field(default_factory=dict)
 
+    def close(self) -> None:
+        for n in self.nodes:
+            n.close()
 
-def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> SimSetup:
-    """Both nodes of the configured scenario and pair, with their true poses."""
+
+def sim_radio_args(scenario: str, pair: int, node: int, seed: int) -> str:
+    """The driver-layer args string of a simulated transceiver (docs/protocol.md §4)."""
+    return (f"sim:scenario={scenario},pair={pair},node={node},seed={seed},"
+            f"serial=SIM{pair:03d}{node}")
+
+
+def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> NodeSetup:
+    """Both nodes of the configured scenario and pair, opened through the driver layer
+    (pyusb on the simulated USB bus, pyserial on the simulated switch), with their true
+    poses and the simulated boards' system gain."""
     from sectormap.estimator.types import NodePose
+    from sectormap.firmware_iface.node import Node
     from sectormap.firmware_iface.sim.channel import pair_simulators
     from sectormap.firmware_iface.sim.scene import load_scene
 
-    scene = load_scene(config.sim_scenario)
-    sims = pair_simulators(scene, config.radio, pair=config.sim_pair, seed=config.sim_seed)
-    tx = spec.generate()
+    sims = pair_simulators(load_scene(config.sim_scenario), config.radio,
+                           pair=config.sim_pair, seed=config.sim_seed)
     truth = sims[0].truth
-    poses = {p[0]: NodePose(int(p[0]), float(p[1]), float(p[2]), float(p[3]))
+    poses = {int(p[0]): NodePose(int(p[0]), float(p[1]), float(p[2]), float(p[3]))
              for p in truth.poses}
-    nodes = [SimNode(s, tx, config.radio, accumulate=config.accumulate) for s in sims]
-    return SimSetup(nodes=nodes, poses=poses, truth_walls_m=tuple(truth.walls_node1_m),
-                    truth={"scenario": config.sim_scenario, "pair": config.sim_pair,
-                           "walls_m": list(truth.walls_node1_m),
-                           "room_size_m": list(truth.room_size_m),
-                           "wall_distances_m": {str(s.node_id): list(s.truth.wall_distances_m)
-                                                for s in sims}})
+    nodes: list[Any] = []
+    try:
+        for sim in sims:
+            args = sim_radio_args(config.sim_scenario, config.sim_pair, sim.node_id,
+                                  config.sim_seed)
+            node = Node.open(sim.node_id, args, f"sp8tsim://SIM{config.sim_pair:03d}"
+                             f"{sim.node_id}", fmt="ci32" if config.accumulate else "ci16")
+            nodes.append(node)
+            node.configure(config.radio, spec.generate())
+    except BaseException:
+        for n in nodes:
+            n.close()
+        raise
+    return NodeSetup(
+        nodes=nodes, poses=poses,
+        system_gains={s.node_id: complex(s.adc_scale) / k.ADC_FULL_SCALE_CODE for s in sims},
+        truth_walls_m=tuple(truth.walls_node1_m),
+        truth={"scenario": config.sim_scenario, "pair": config.sim_pair,
+               "walls_m": [float(w) for w in truth.walls_node1_m],
+               "room_size_m": [float(v) for v in truth.room_size_m],
+               "wall_distances_m": {str(s.node_id): [float(v) for v in s.truth.wall_distances_m]
+                                    for s in sims}})
+
+
+def open_real_nodes(config: sc.SessionConfig, spec: Any) -> NodeSetup:
+    """Open the configured real nodes through the driver layer."""
+    from sectormap.estimator.types import NodePose
+    from sectormap.firmware_iface.node import Node
+    nodes: list[Any] = []
+    poses: dict[int, Any] = {}
+    try:
+        for n in config.nodes:
+            if n.pose is None:
+                raise ConfigError(f"node {n.id} needs a pose [x_m, y_m, heading_deg]",
+                                  key=f"nodes[{n.id}].pose", value=None)
+            if not n.switch:
+                raise ConfigError(f"node {n.id} needs a switch URL", key=f"nodes[{n.id}].switch",
+                                  value=n.switch)
+            node = Node.open(n.id, n.radio, n.switch,
+                             fmt="ci32" if config.accumulate else "ci16")
+            nodes.append(node)
+            node.configure(config.radio, spec.generate())
+            poses[n.id] = NodePose(n.id, *n.pose)
+    except BaseException:
+        for node in nodes:
+            node.close()
+        raise
+    return NodeSetup(nodes=nodes, poses=poses)
+
+
+CALIBRATION_SWEEPS = 4  # sweeps averaged into a calibration measured at session start
+
+
+def measure_node_calibration(node: Any, spec: Any, *, sweeps: int = CALIBRATION_SWEEPS,
+                             system_gain: complex | None = None) -> Any:
+    """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps."""
+    from sectormap.dsp.calibration import measure_calibration
+    data = [list(node.sweep()) for _ in range(sweeps)]
+    device = getattr(getattr(node, "transceiver", None), "serial", "") or f"node{node.node_id}"
+    return measure_calibration(data, spec, device=str(device), system_gain=system_gain)
+
+
+def session_calibrations(config: sc.SessionConfig, setup: NodeSetup, spec: Any, *,
+                         simulated: bool) -> tuple[dict[int, Any], dict]:
+    """Each node's calibration (file, or measured now) and the reference to record.
+
+    The reference embeds every calibration's full contents, so a replay applies exactly the
+    calibration the live run used even if the file changes or was never written.
+    """
+    from sectormap.dsp.calibration import load_calibration
+    by_id = {n.id: n for n in config.nodes}
+    cals: dict[int, Any] = {}
+    ref: dict[str, Any] = {}
+    for node in setup.nodes:
+        nc = by_id.get(node.node_id)
+        path = (nc.calibration if nc is not None and nc.calibration else "") or \
+            config.calibration_path
+        if path and not config.calibration_run:
+            cal = load_calibration(path)
+            ref[str(node.node_id)] = {"source": "file", "path": str(Path(path).resolve()),
+                                      "sha256": _sha256(path), "calibration": cal.to_dict()}
+        elif simulated or config.calibration_run:
+            cal = measure_node_calibration(node, spec,
+                                           system_gain=setup.system_gains.get(node.node_id))
+            ref[str(node.node_id)] = {"source": "measured at session start",
+                                      "calibration": cal.to_dict()}
+        else:
+            cal = None
+            ref[str(node.node_id)] = None
+            log.warning("node %d runs uncalibrated (no calibration file): leakage and "
+                        "system delay stay in its CIRs", node.node_id)
+        cals[node.node_id] = cal
+    return cals, ref
+
+
+def _fault_count(node: Any) -> int:
+    counters = getattr(node, "counters", {})
+    return int(sum(counters.get(key, 0) for key in (
+        "retries", "bad_captures", "timeouts", "device_errors", "disconnects",
+        "sector_mismatches")))
 
 
 # --------------------------------------------------------------------------------------
@@ -359,12 +347,11 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
     """Sweep every node in turn until a limit or a stop request; returns the summary.
 
     Each node's sweep is recorded (committed) before it is processed, so a crash never
-    loses a sweep whose map was shown. ``max_sweeps`` counts sweeps per node.
+    loses a sweep whose map was shown. ``max_sweeps`` counts sweeps per node (0 = none).
     """
     t0 = time.monotonic()
-    last_status = 0.0
-    counts = {getattr(n, "node_id", i + 1): 0 for i, n in enumerate(nodes)}
-    faults: dict[int, int] = dict.fromkeys(counts, 0)
+    last_status = -math.inf
+    counts = {n.node_id: 0 for n in nodes}
     room_map = None
     steps = 0
     stopped_by = "limit"
@@ -380,8 +367,7 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
         for node in nodes:
             if stop is not None and stop.stop:
                 break
-            captures = node.sweep()
-            faults[node.node_id] = sum(1 for c in captures if not c.good) + faults[node.node_id]
+            captures = list(node.sweep())
             seq = recorder.write_sweep(captures) if recorder is not None else steps
             result = pipeline.step(captures)
             if recorder is not None:
@@ -396,11 +382,13 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
         now = time.monotonic()
         if status is not None and (now - last_status >= STATUS_INTERVAL_S):
             last_status = now
-            status({"elapsed_s": now - t0, "sweeps": dict(counts), "faults": dict(faults),
+            status({"elapsed_s": now - t0, "sweeps": dict(counts),
+                    "faults": {n.node_id: _fault_count(n) for n in nodes},
                     "rate": steps / max(now - t0, 1e-9), "map": room_map,
                     "recorded_bytes": getattr(recorder, "bytes_written", None)})
     elapsed = time.monotonic() - t0
-    return {"elapsed_s": elapsed, "sweeps": counts, "faults_flagged_captures": faults,
+    return {"elapsed_s": elapsed, "sweeps": counts,
+            "node_counters": {str(n.node_id): dict(getattr(n, "counters", {})) for n in nodes},
             "sweep_rate_per_s": steps / elapsed if elapsed > 0 else 0.0,
             "stopped_by": stopped_by, "map": room_map}
 
@@ -477,28 +465,38 @@ def _is_sim(config: sc.SessionConfig) -> bool:
     return all(n.radio.startswith("sim") or not n.radio for n in config.nodes)
 
 
-def open_real_nodes(config: sc.SessionConfig) -> tuple[list[Any], dict[int, Any]]:
-    """Open the configured nodes through the driver layer (``sectormap.firmware_iface.node``)."""
-    from sectormap.estimator.types import NodePose
-    try:
-        node_mod = importlib.import_module("sectormap.firmware_iface.node")
-    except ModuleNotFoundError as exc:
-        if exc.name != "sectormap.firmware_iface.node":
-            raise
-        raise SectormapError("this build has no driver layer (sectormap.firmware_iface.node); "
-                             "use --sim") from exc
-    opener = getattr(node_mod, "open_node", None)
-    nodes, poses = [], {}
-    for n in config.nodes:
-        if n.pose is None:
-            raise ConfigError(f"node {n.id} needs a pose (x_m, y_m, heading_deg)",
-                              key=f"nodes[{n.id}].pose", value=None)
-        if opener is None:
-            raise SectormapError("sectormap.firmware_iface.node has no open_node()")
-        nodes.append(opener(n.radio, switch=n.switch or None, node_id=n.id,
-                            radio_config=config.radio))
-        poses[n.id] = NodePose(n.id, *n.pose)
-    return nodes, poses
+class MapPublisher:
+    """Publishes each step's echoes, map and poses on the map stream (``--stream``)."""
+
+    def __init__(self, config: sc.SessionConfig, truth: dict | None, poses: dict[int, Any]
+                 ) -> None:
+        from . import stream as st
+        from .stream_net import StreamServer
+        self.st = st
+        self.server = StreamServer(config.stream_map_endpoint, config.stream_snapshot_endpoint)
+        self.truth = (st.truth_body(truth["walls_m"], [poses[n] for n in sorted(poses)])
+                      if truth else None)
+        self.poses = poses
+        self._published_poses: Any = None
+
+    def __call__(self, r: StepResult) -> None:
+        st = self.st
+        frame = st.EchoFrame(node_id=r.node_id, sweep_id=r.sweep_id,
+                             sweep_end_wall_s=r.sweep_end_wall_s,
+                             sectors=tuple(r.sector_echoes), pose=self.poses.get(r.node_id),
+                             truth=self.truth)
+        body, arrays = st.echoes_message_parts(frame)
+        self.server.publish(st.TOPIC_ECHOES, body, arrays, key=st.node_key(r.node_id))
+        if r.room_map is not None:
+            self.server.publish(st.TOPIC_MAP, st.room_map_body(
+                r.room_map, source_wall_s=r.sweep_end_wall_s, truth=self.truth))
+            if r.room_map.poses != self._published_poses:
+                self.server.publish(st.TOPIC_POSES, st.poses_body(r.room_map.poses))
+                self._published_poses = r.room_map.poses
+        self.server.poll(0.0)
+
+    def close(self) -> None:
+        self.server.close()
 
 
 def cmd_survey(args: argparse.Namespace) -> int:
@@ -511,49 +509,50 @@ def cmd_survey(args: argparse.Namespace) -> int:
         return 0
     config = _config_from_args(args)
     spec = sequence_spec(config.sequence, config.radio)
-    truth_walls = None
-    truth: dict = {}
-    if args.sim or _is_sim(config):
+    simulated = bool(args.sim) or _is_sim(config)
+    if simulated:
         setup = open_sim_nodes(config, spec)
-        nodes, poses, truth_walls, truth = setup.nodes, setup.poses, setup.truth_walls_m, \
-            setup.truth
         max_sweeps = config.sweeps or (0 if config.duration_s else SIM_DEFAULT_SWEEPS)
     else:
-        nodes, poses = open_real_nodes(config)
+        setup = open_real_nodes(config, spec)
         max_sweeps = config.sweeps
-    process = make_processor(config.radio, config.sequence, config.calibration_path)
-    estimator = make_estimator(config.method, config.radio, poses)
-    pipeline = SessionPipeline(process, estimator, poses)
-    recorder = None
-    if config.recording_path:
-        recorder = SessionRecorder(
-            config.recording_path, radio=config.radio, sequence=spec.to_dict(), poses=poses,
-            calibration=({"path": str(Path(config.calibration_path).resolve()),
-                          "sha256": _sha256(config.calibration_path)}
-                         if config.calibration_path else None),
-            session_config={**config.to_dict(), "truth": truth or None},
-            durable=config.recording_durable,
-            sweeps_per_segment=config.recording_sweeps_per_segment)
+    recorder = publisher = None
     status = None if args.json or args.quiet else _status_printer()
     try:
+        calibrations, cal_ref = session_calibrations(config, setup, spec, simulated=simulated)
+        pipeline = SessionPipeline(make_processor(spec, calibrations),
+                                   LiveEstimatorAdapter(config.method, config.radio,
+                                                        setup.poses), setup.poses)
+        if config.stream_enabled:
+            publisher = MapPublisher(config, setup.truth or None, setup.poses)
+        if config.recording_path:
+            recorder = SessionRecorder(
+                config.recording_path, radio=config.radio, sequence=spec.to_dict(),
+                poses=setup.poses, calibration=cal_ref,
+                session_config={**config.to_dict(), "truth": setup.truth or None},
+                durable=config.recording_durable,
+                sweeps_per_segment=config.recording_sweeps_per_segment)
         with _StopFlag() as stop:
-            summary = run_session(nodes, pipeline, recorder=recorder, max_sweeps=max_sweeps,
-                                  duration_s=config.duration_s, status=status, stop=stop)
+            summary = run_session(setup.nodes, pipeline, recorder=recorder,
+                                  max_sweeps=max_sweeps, duration_s=config.duration_s,
+                                  status=status, stop=stop, publish=publisher)
+        summary["estimator_counters"] = pipeline.estimator.counters
     finally:
         if status is not None:
             sys.stderr.write("\n")
-        if recorder is not None:
-            recorder.close()
-        for n in nodes:
-            close = getattr(n, "close", None)
-            if close is not None:
-                close()
+        try:
+            if recorder is not None:
+                recorder.close()
+        finally:
+            if publisher is not None:
+                publisher.close()
+            setup.close()
     room_map = summary.pop("map")
     out: dict[str, Any] = {"summary": summary, "map": room_map.to_dict() if room_map else None,
                            "recording": str(recorder.path) if recorder else None}
-    if truth_walls is not None and room_map is not None:
-        out["truth"] = truth
-        out["error"] = map_errors(room_map, truth_walls)
+    if setup.truth_walls_m is not None and room_map is not None:
+        out["truth"] = setup.truth
+        out["error"] = map_errors(room_map, setup.truth_walls_m)
     if args.json:
         print_json(out)
     else:
@@ -572,8 +571,11 @@ def _sha256(path: str) -> str:
 def _print_map(out: dict) -> None:
     s = out["summary"]
     lines = [f"session: {sum(s['sweeps'].values())} sweeps in {s['elapsed_s']:.1f} s "
-             f"({s['sweep_rate_per_s']:.1f}/s), stopped by {s['stopped_by']}, flagged "
-             f"captures {s['faults_flagged_captures']}"]
+             f"({s['sweep_rate_per_s']:.1f}/s), stopped by {s['stopped_by']}; node "
+             f"faults " + ", ".join(
+                 f"{n}: {c.get('retries', 0)} retries, {c.get('delivered_bad', 0)} bad captures"
+                 for n, c in s["node_counters"].items()) +
+             f"; estimator rejected {s['estimator_counters'].get('rejected_sweeps', 0)} sweeps"]
     m = out["map"]
     if m is None:
         lines.append("no map")
@@ -607,22 +609,37 @@ def _print_map(out: dict) -> None:
 # replay
 # --------------------------------------------------------------------------------------
 def replay_pipeline(reader: Any) -> SessionPipeline:
-    """The pipeline a recording was processed with, rebuilt from its metadata."""
+    """The pipeline a recording was processed with, rebuilt from its metadata: the same
+    sequence, the embedded calibrations, the same estimator method and poses."""
+    from sectormap.dsp.calibration import Calibration
     from sectormap.estimator.types import NodePose
+    from sectormap.firmware_iface.errors import CalibrationError
     g = reader.global_info
     radio = reader.radio()
+    where = reader.segments[0].meta_path
+    cfg_dict = g.get("sectormap:session_config") or {}
     try:
-        cfg = sc.from_dict({key: v for key, v in (g.get("sectormap:session_config") or {}).items()
-                            if key in sc._TOP_KEYS})
+        cfg = sc.from_dict({key: v for key, v in cfg_dict.items() if key in sc._TOP_KEYS})
+        spec = sequence_spec(g.get("sectormap:sequence") or {}, radio)
     except ConfigError as exc:
-        raise RecordingError(f"{reader.path}: sectormap:session_config invalid: {exc}") from exc
-    seq = dict(g.get("sectormap:sequence") or {})
-    cal = g.get("sectormap:calibration") or {}
-    process = make_processor(radio, seq, cal.get("path", "") if isinstance(cal, dict) else "")
-    poses = {int(p["node_id"]): NodePose(int(p["node_id"]), float(p["x_m"]), float(p["y_m"]),
-                                         float(p.get("heading_deg", 0.0)))
-             for p in g.get("sectormap:poses", [])}
-    return SessionPipeline(process, make_estimator(cfg.method, radio, poses), poses)
+        raise RecordingError(f"{where}: session config or sequence invalid: {exc}") from exc
+    cals: dict[int, Any] = {}
+    for node_id, ref in (g.get("sectormap:calibration") or {}).items():
+        if ref is None:
+            continue
+        try:
+            cals[int(node_id)] = Calibration.from_dict(ref["calibration"])
+        except (CalibrationError, KeyError, TypeError, ValueError) as exc:
+            raise RecordingError(f"{where}: sectormap:calibration of node {node_id} "
+                                 f"invalid: {exc}") from exc
+    try:
+        poses = {int(p["node_id"]): NodePose(int(p["node_id"]), float(p["x_m"]),
+                                             float(p["y_m"]), float(p.get("heading_deg", 0.0)))
+                 for p in g.get("sectormap:poses", [])}
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RecordingError(f"{where}: sectormap:poses invalid: {exc!r}") from exc
+    return SessionPipeline(make_processor(spec, cals),
+                           LiveEstimatorAdapter(cfg.method, radio, poses), poses)
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
@@ -720,8 +737,54 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def cmd_calibrate(args: argparse.Namespace) -> int:
-    raise SectormapError("calibrate needs the DSP calibration measurement "
-                         "(sectormap.dsp.calibration), not available in this build yet")
+    """Measure one node's calibration and save it (never over an existing file)."""
+    from .cli import print_json
+    out = Path(args.out)
+    if out.exists():
+        raise ConfigError(f"{out} already exists; not overwriting a calibration", key="--out",
+                          value=str(out))
+    base = sc.load(args.config) if args.config else sc.SessionConfig()
+    config = sc.with_overrides(base, {"sim.pair": args.pair, "sim.seed": args.seed,
+                                      **({"sim.scenario": args.sim} if args.sim else {})})
+    spec = sequence_spec(config.sequence, config.radio)
+    if args.radio:
+        from sectormap.firmware_iface.node import Node
+        if not args.switch:
+            raise ConfigError("--radio needs --switch URL", key="--switch", value=None)
+        node = Node.open(args.node, args.radio, args.switch)
+        try:
+            node.configure(config.radio, spec.generate())
+            cal = measure_node_calibration(node, spec, sweeps=args.sweeps)
+        finally:
+            node.close()
+    else:
+        setup = open_sim_nodes(config, spec)
+        try:
+            node = next((n for n in setup.nodes if n.node_id == args.node), None)
+            if node is None:
+                raise ConfigError(f"--node must be 1 or 2, got {args.node}", key="--node",
+                                  value=args.node)
+            cal = measure_node_calibration(node, spec, sweeps=args.sweeps,
+                                           system_gain=setup.system_gains[args.node])
+        finally:
+            setup.close()
+    try:
+        with open(out, "x", encoding="utf-8") as fp:
+            fp.write(json.dumps(cal.to_dict(), indent=1) + "\n")
+    except OSError as exc:
+        raise ConfigError(f"cannot write calibration {out}: {exc.strerror or exc}",
+                          key="--out", value=str(out)) from exc
+    summary = {"path": str(out), "node": args.node, "device": cal.device,
+               "system_delay_s": cal.system_delay_s,
+               "system_delay_method": cal.system_delay_method,
+               "leakage_sectors": [t.sector for t in cal.leakage]}
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"calibration of node {args.node} ({cal.device}) saved to {out}: system delay "  # noqa: T201
+              f"{cal.system_delay_s * 1e9:.3f} ns ({cal.system_delay_method}), leakage "
+              f"templates for sectors {summary['leakage_sectors']}")
+    return 0
 
 
 # --------------------------------------------------------------------------------------
@@ -775,8 +838,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     i.set_defaults(func=cmd_info)
 
     c = sub.add_parser("calibrate", help="measure leakage and system-delay calibration",
-                       description="Measure and save a node's calibration.")
-    c.add_argument("--sim", metavar="SCENARIO", nargs="?", const=sc.DEFAULT_SCENARIO)
-    c.add_argument("--node", type=int, default=1)
-    c.add_argument("--out", metavar="FILE")
+                       description="Measure a node's calibration (leakage templates, system "
+                       "delay by loopback) and save it as JSON for --calibration.")
+    c.add_argument("--out", metavar="FILE", required=True, help="calibration file to write")
+    c.add_argument("--node", type=int, default=1, help="node id (default 1)")
+    c.add_argument("--radio", metavar="ARGS", help="real transceiver args (default: simulated)")
+    c.add_argument("--switch", metavar="URL", help="real switch URL")
+    c.add_argument("--sim", metavar="SCENARIO", help="simulated scenario (default paper-room)")
+    c.add_argument("--pair", type=int, help="simulated node-pair placement")
+    c.add_argument("--seed", type=int, help="simulator noise seed")
+    c.add_argument("--config", metavar="FILE", help="TOML session file (radio settings)")
+    c.add_argument("--sweeps", type=int, default=CALIBRATION_SWEEPS,
+                   help=f"calibration sweeps averaged (default {CALIBRATION_SWEEPS})")
+    c.add_argument("--json", action="store_true", help="print one JSON object")
     c.set_defaults(func=cmd_calibrate)

@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.capture import Capture, CaptureFlags
 from sectormap.firmware_iface.errors import RecordingError
@@ -867,9 +868,27 @@ class RecordingReader:
             "data_bytes": sum(s.data_bytes for s in self.segments),
             "radio": g.get("sectormap:radio"),
             "sequence": g.get("sectormap:sequence"),
-            "calibration": g.get("sectormap:calibration"),
+            "calibration": _calibration_summary(g.get("sectormap:calibration")),
             "derived": derived_summary(self.path / "derived"),
         }
+
+
+def _calibration_summary(ref: object) -> object:
+    """Per node: where the calibration came from and its key figures (not the templates)."""
+    if not isinstance(ref, dict):
+        return ref
+    out: dict[str, object] = {}
+    for node, r in ref.items():
+        if not isinstance(r, dict):
+            out[node] = r
+            continue
+        cal = r.get("calibration") if isinstance(r.get("calibration"), dict) else {}
+        out[node] = {key: v for key, v in {
+            "source": r.get("source"), "path": r.get("path"), "device": cal.get("device"),
+            "system_delay_s": cal.get("system_delay_s"),
+            "system_delay_method": cal.get("system_delay_method"),
+            "gain_calibrated": cal.get("gain_calibrated")}.items() if v is not None}
+    return out
 
 
 def _check_fields(obj: Mapping, spec: Mapping[str, type | tuple[type, ...]], where: str) -> None:

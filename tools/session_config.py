@@ -43,6 +43,7 @@ class NodeConfig:
     radio: str = ""
     switch: str = ""
     pose: tuple[float, float, float] | None = None
+    calibration: str = ""  # this node's calibration file ("" = calibration.path or measure)
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,7 @@ class SessionConfig:
             "sim": {"scenario": self.sim_scenario, "pair": self.sim_pair,
                     "seed": self.sim_seed},
             "nodes": [{"id": n.id, "radio": n.radio, "switch": n.switch,
+                       "calibration": n.calibration,
                        **({"pose": list(n.pose)} if n.pose is not None else {})}
                       for n in self.nodes],
         }
@@ -213,13 +215,14 @@ def _nodes(v: Any) -> tuple[NodeConfig, ...]:
         prefix = f"nodes[{i}]."
         if not isinstance(n, dict):
             raise _bad(f"nodes[{i}]", n, "a table")
-        _no_unknown(n, ("id", "radio", "switch", "pose"), prefix)
+        _no_unknown(n, ("id", "radio", "switch", "pose", "calibration"), prefix)
         node_id = _int(n, "id", prefix, i + 1, minimum=1)
         if any(o.id == node_id for o in out):
             raise _bad(f"{prefix}id", node_id, "unique among the nodes")
         out.append(NodeConfig(id=node_id, radio=_str(n, "radio", prefix, ""),
                               switch=_str(n, "switch", prefix, ""),
-                              pose=_pose(n.get("pose"), f"{prefix}pose")))
+                              pose=_pose(n.get("pose"), f"{prefix}pose"),
+                              calibration=_str(n, "calibration", prefix, "")))
     return tuple(out)
 
 
@@ -351,8 +354,9 @@ method = "robust"              # estimator: robust | paper
 accumulate = false             # on-device accumulation (ci32 captures, 1/M of the USB traffic)
 
 [calibration]
-path = ""                      # calibration file to apply; "" = none
-run = false                    # measure a calibration before the session
+path = ""                      # calibration file for nodes without their own; "" = none
+run = false                    # measure a calibration before the session (always done for
+                               # simulated nodes that have no calibration file)
 
 [recording]
 path = ""                      # recording directory (must not exist); "" = do not record
@@ -370,7 +374,8 @@ pair = 0                       # node-pair placement of the scenario
 seed = 0                       # noise seed
 
 # Nodes. With no [[nodes]] tables both nodes are simulated. A real node:
-#   radio = "usb:serial=ABC123", switch = "/dev/ttyUSB0", pose = [x_m, y_m, heading_deg]
+#   radio = "usb:serial=ABC123", switch = "/dev/ttyUSB0", pose = [x_m, y_m, heading_deg],
+#   calibration = "node1-cal.json"
 # (pose in node 1's frame; simulated nodes take their pose from the scenario).
 [[nodes]]
 id = 1
