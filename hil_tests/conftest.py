@@ -1,0 +1,80 @@
+"""Hardware-in-the-loop options: the same tests on simulated devices (default) or real ones.
+
+``pytest hil_tests --radio usb:serial=ABC123 --switch /dev/ttyUSB0`` runs the driver tests
+against a real transceiver and switch; without the options they run against the simulated
+node (channel simulator behind the pyusb backend, ``sp8tsim://`` switch). Tests that need
+the simulator (fault injection, ground truth) use the ``sim_node`` fixture and skip on
+hardware; tests marked ``hardware`` run only when ``--radio`` and ``--switch`` are given.
+"""
+
+from __future__ import annotations
+
+import signal
+
+import pytest
+
+HIL_TIME_BOUND_S = 60  # per test, enforced with SIGALRM
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("sectormap hardware")
+    group.addoption("--radio", default=None, metavar="ARGS",
+                    help="transceiver args string, e.g. usb:serial=ABC123 (default: simulated)")
+    group.addoption("--switch", default=None, metavar="URL",
+                    help="switch pyserial URL, e.g. /dev/ttyUSB0 or socket://host:23")
+
+
+class TimeBoundExceeded(BaseException):
+    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
+
+
+@pytest.fixture
+def time_bound():
+    """Fail a test that runs longer than :data:`HIL_TIME_BOUND_S` instead of hanging."""
+    def expire(signum, frame):
+        raise TimeBoundExceeded(f"test exceeded {HIL_TIME_BOUND_S} s")
+    old = signal.signal(signal.SIGALRM, expire)
+    signal.alarm(HIL_TIME_BOUND_S)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+@pytest.fixture(scope="session")
+def hardware(request) -> tuple[str, str] | None:
+    """``(radio_args, switch_url)`` when real devices were given, else ``None``."""
+    radio = request.config.getoption("--radio")
+    switch = request.config.getoption("--switch")
+    if bool(radio) != bool(switch):
+        pytest.skip("give both --radio and --switch to run on hardware")
+    return (radio, switch) if radio else None
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    if config.getoption("--radio") and config.getoption("--switch"):
+        return
+    skip = pytest.mark.skip(reason="needs real radios: --radio ARGS --switch URL")
+    for item in items:
+        if "hardware" in item.keywords:
+            item.add_marker(skip)
+
+
+@pytest.fixture
+def sim_node(hardware):
+    """A fresh simulated node on paper-room (pair 0, node 1); skipped on hardware."""
+    if hardware is not None:
+        pytest.skip("needs the simulator (fault injection / ground truth)")
+    from sectormap.firmware_iface.sim import testbed
+    node = testbed.create_node(scenario="paper-room", pair=0, node=1, serial="HIL0001",
+                               name="hil1", replace=True)
+    yield node
+    testbed.remove_node("hil1")
+
+
+@pytest.fixture
+def device_pair(hardware, request) -> tuple[str, str]:
+    """``(radio_args, switch_url)`` of the devices under test: real ones or the simulated."""
+    if hardware is not None:
+        return hardware
+    node = request.getfixturevalue("sim_node")
+    return node.radio_args, node.switch_url
