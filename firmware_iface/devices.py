@@ -38,6 +38,29 @@ class DeviceArgs:
         return f"{self.kind}:" + ",".join(f"{k}={v}" for k, v in self.params.items())
 
 
+def _usb_backend(params: dict[str, str]) -> tuple[object, dict[str, str]]:
+    return libusb_backend(), dict(params)
+
+
+def _sim_backend(params: dict[str, str]) -> tuple[object, dict[str, str]]:
+    from .sim import testbed
+    sim_node = testbed.node_from_args(params)
+    return testbed.usb_backend(), {"serial": sim_node.serial}
+
+
+# kind -> (resolver returning (pyusb backend, match criteria), allowed keys or None = any)
+# (python-can's interface registry habit: implementations chosen by name)
+BACKENDS: dict[str, tuple] = {
+    "usb": (_usb_backend, USB_ARG_KEYS),
+    "sim": (_sim_backend, None),  # the sim validates its own keys
+}
+
+
+def register_backend(kind: str, resolver, keys: tuple[str, ...] | None = None) -> None:
+    """Add an args-string kind: ``resolver(params) -> (pyusb backend, match dict)``."""
+    BACKENDS[kind.lower()] = (resolver, keys)
+
+
 def parse_args(args: str) -> DeviceArgs:
     """Split ``kind:key=value,…``; :class:`ConfigError` naming the bad part otherwise."""
     if not isinstance(args, str) or not args.strip():
@@ -45,9 +68,9 @@ def parse_args(args: str) -> DeviceArgs:
                           f"or 'sim:node=1', got {args!r}", key="args", value=args)
     kind, _, rest = args.strip().partition(":")
     kind = kind.lower()
-    if kind not in ("usb", "sim"):
-        raise ConfigError(f"device args {args!r}: kind must be 'usb' or 'sim', got {kind!r}",
-                          key="args", value=args)
+    if kind not in BACKENDS:
+        raise ConfigError(f"device args {args!r}: kind must be one of {sorted(BACKENDS)}, "
+                          f"got {kind!r}", key="args", value=args)
     params: dict[str, str] = {}
     for item in filter(None, (s.strip() for s in rest.split(","))):
         key, eq, value = item.partition("=")
@@ -55,11 +78,12 @@ def parse_args(args: str) -> DeviceArgs:
             raise ConfigError(f"device args {args!r}: {item!r} is not key=value",
                               key="args", value=args)
         params[key.strip().lower()] = value.strip()
-    if kind == "usb":
-        unknown = set(params) - set(USB_ARG_KEYS)
+    keys = BACKENDS[kind][1]
+    if keys is not None:
+        unknown = set(params) - set(keys)
         if unknown:
             raise ConfigError(f"device args {args!r}: unknown key(s) {sorted(unknown)}; known: "
-                              f"{list(USB_ARG_KEYS)}", key="args", value=args)
+                              f"{list(keys)}", key="args", value=args)
     return DeviceArgs(kind, params)
 
 
@@ -75,11 +99,7 @@ def libusb_backend():
 
 def backend_for(dargs: DeviceArgs) -> tuple[object, dict[str, str]]:
     """The pyusb backend to search and the match criteria (serial/bus/address)."""
-    if dargs.kind == "sim":
-        from .sim import testbed
-        sim_node = testbed.node_from_args(dargs.params)
-        return testbed.usb_backend(), {"serial": sim_node.serial}
-    return libusb_backend(), dict(dargs.params)
+    return BACKENDS[dargs.kind][0](dargs.params)
 
 
 def find_devices(backend, match: dict[str, str] | None = None) -> list[usb.core.Device]:
