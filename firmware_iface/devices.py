@@ -135,7 +135,7 @@ def find_one(args: str) -> tuple[usb.core.Device, object, DeviceArgs]:
         raise DeviceNotFoundError(
             f"no sectormap transceiver matches {args!r} (VID:PID "
             f"{p.USB_VENDOR_ID:04x}:{p.USB_PRODUCT_ID:04x}); check the cable, `sectormap "
-            f"probe`, and the udev rules (docs/protocol.md section 3)", device=args)
+            f"probe`, and the udev rules (docs/protocol.md section 4)", device=args)
     return devices[0], backend, dargs
 
 

@@ -211,7 +211,7 @@ class Transceiver:
                                    device=name)
         if code == LIBUSB_ERROR_ACCESS or err == errno_mod.EACCES:
             return DeviceError(f"{name}: access denied while {what}; install the udev rules "
-                               f"(docs/protocol.md section 3)", device=name)
+                               f"(docs/protocol.md section 4)", device=name)
         return DeviceError(f"{name}: USB error while {what}: {exc}", device=name)
 
     # --- control requests ------------------------------------------------------------------
