@@ -1,0 +1,148 @@
+"""`sectormap survey` end to end on the simulated radio, as a separate process.
+
+The README's main-job command, a session killed with SIGKILL and replayed to the same
+estimates, and a session stopped with Ctrl-C (SIGINT) that finalises its recording.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import sigmf
+
+from sectormap.tools.recording import RecordingReader
+from sectormap.tools.recording_derived import load_derived
+
+CLI = [sys.executable, "-m", "sectormap.tools.cli"]
+SESSION_TIMEOUT_S = 120.0  # hard bound on any child session
+FAST = ["--set", "radio.periods=16"]  # fewer averaged periods keep the sessions short
+
+
+def _committed_sweeps(rec: Path) -> int:
+    total = 0
+    for meta in rec.glob("node*-*.sigmf-meta"):
+        try:
+            total += json.loads(meta.read_text())["global"]["sectormap:committed"]["sweeps"]
+        except (OSError, ValueError, KeyError):
+            pass  # not written yet
+    return total
+
+
+def _start(args: list[str]) -> subprocess.Popen:
+    return subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def _wait_for(proc: subprocess.Popen, cond, what: str) -> None:
+    deadline = time.monotonic() + SESSION_TIMEOUT_S
+    while not cond():
+        if proc.poll() is not None:
+            raise AssertionError(f"survey exited early ({proc.returncode}) waiting for {what}:"
+                                 f" {proc.stderr.read()[-2000:]}")
+        if time.monotonic() > deadline:
+            proc.kill()
+            proc.wait(timeout=30)
+            raise AssertionError(f"timed out waiting for {what}")
+        time.sleep(0.05)
+
+
+def test_main_job_command_prints_the_map_with_its_error_against_truth():
+    out = subprocess.run(CLI + ["survey", "--sim", "paper-room", "--quiet"],
+                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr[-2000:]
+    text = out.stdout
+    for wall in ("x_left", "x_right", "y_bottom", "y_top"):
+        line = next(ln for ln in text.splitlines() if ln.strip().startswith(wall))
+        assert "truth" in line and "error" in line
+    assert "room-size error" in text
+
+
+def test_main_job_json_reports_walls_truth_and_error():
+    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "4", "--json"] + FAST,
+                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout)
+    assert result["summary"]["sweeps"] == {"1": 4, "2": 4}
+    assert len(result["truth"]["walls_m"]) == 4
+    errors = result["error"]["wall_error_m"]
+    assert set(errors) == {"x_left", "x_right", "y_bottom", "y_top"}
+
+
+def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_path):
+    rec = tmp_path / "rec"
+    proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet"]
+                  + FAST)
+    try:
+        # the first derived chunk (16 processed sweeps) is on disk: kill in a later sweep
+        _wait_for(proc, lambda: (rec / "derived" / "d-000000.npz").exists()
+                  and _committed_sweeps(rec) >= 17, "16 processed sweeps")
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+        proc.stdout.close()
+        proc.stderr.close()
+    assert proc.returncode == -signal.SIGKILL
+    committed = _committed_sweeps(rec)
+    for meta_path in rec.glob("node*-*.sigmf-meta"):
+        meta = sigmf.fromfile(str(meta_path))  # sigmf's own reader
+        assert len(meta.get_annotations()) % 8 == 0
+    reader = RecordingReader(rec)
+    assert not reader.complete
+    ids = {n: [s.sweep_id for s in reader.sweeps(node_id=n)] for n in reader.node_ids}
+    # no sweep missing (ids start after the node's calibration sweeps)
+    assert all(v == list(range(v[0], v[0] + len(v))) for v in ids.values())
+    assert sum(len(v) for v in ids.values()) == committed
+    live = load_derived(rec / "derived")
+    assert len(live) >= 16
+    out = subprocess.run(CLI + ["replay", str(rec), "--json"], capture_output=True, text=True,
+                         timeout=SESSION_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout)
+    assert result["sweeps"] == committed
+    assert result["compared"] == len(live)
+    assert result["identical"] == result["compared"]
+
+
+def test_ctrl_c_stops_after_the_current_sweep_and_finalises_the_recording(tmp_path):
+    rec = tmp_path / "rec"
+    proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet",
+                   "--json"] + FAST)
+    try:
+        _wait_for(proc, lambda: _committed_sweeps(rec) >= 4, "4 committed sweeps")
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=SESSION_TIMEOUT_S)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    assert proc.returncode == 0, stderr[-2000:]
+    result = json.loads(stdout)
+    assert result["summary"]["stopped_by"] == "interrupt"
+    reader = RecordingReader(rec)
+    assert reader.complete
+    reader.verify_checksums()
+    n = sum(s.sweeps for s in reader.segments)
+    assert n == sum(result["summary"]["sweeps"].values())
+    assert len(load_derived(rec / "derived")) == n  # every processed sweep flushed
+    coll = sigmf.fromfile(str(rec / "session.sigmf-collection"))  # verifies stream hashes
+    assert sorted(coll.get_stream_names()) == ["node1-000", "node2-000"]
+    data = (rec / "node1-000.sigmf-data").read_bytes()
+    meta = json.loads((rec / "node1-000.sigmf-meta").read_text())
+    assert meta["global"]["core:sha512"] == hashlib.sha512(data).hexdigest()
+
+
+def test_survey_refuses_to_overwrite_an_existing_recording(tmp_path):
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / "keep.txt").write_text("earlier")
+    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "1", "--record", str(rec)]
+                         + FAST, capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    assert out.returncode == 1
+    assert "already exists" in out.stderr and str(rec) in out.stderr
+    assert [p.name for p in rec.iterdir()] == ["keep.txt"]
