@@ -21,7 +21,7 @@ delays (leakage residue, pre-cursor sidelobes).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
@@ -42,6 +42,7 @@ TAYLOR_SLL_DB = 35.0  # Taylor taper: peak sidelobe level below the main lobe
 TAIL_START_FRACTION = 0.5
 TAIL_STOP_FRACTION = 0.875
 _LN2 = float(np.log(2.0))
+_CLIPPED = int(CaptureFlags.CLIPPED)  # plain int: enum arithmetic is slow in the hot path
 FFT_WORKERS = 1  # single-threaded FFT: the DSP runs on one core per node
 
 
@@ -85,10 +86,21 @@ class Correlator:
     scale: complex  # taps are divided by this (full_scale × system gain)
     reference: np.ndarray
     pulse: np.ndarray
+    _r64: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
 
     @property
     def n(self) -> int:
         return self.sequence.length
+
+    @property
+    def reference64(self) -> np.ndarray:
+        """``reference`` as complex64 (for the single-precision fast path)."""
+        r = self._r64.get("r")
+        if r is None:
+            r = self.reference.astype(np.complex64)
+            r.setflags(write=False)
+            self._r64["r"] = r
+        return r
 
 
 def make_correlator(sequence: SequenceSpec, sample_rate_hz: float, *, taper: str = "none",
@@ -177,7 +189,7 @@ def average_periods(capture: Capture, *, check_clipping: bool = True
     check_capture(capture)
     n = capture.period_length
     s = capture.samples
-    clipped = bool(capture.flags & CaptureFlags.CLIPPED)
+    clipped = bool(int(capture.flags) & _CLIPPED)
     if capture.format == "ci16":
         kept = s[capture.discard_periods * n:]
         if check_clipping and not clipped:
@@ -221,26 +233,52 @@ def noise_power_from_tail(taps: np.ndarray) -> np.ndarray:
     lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
     tail = taps[..., lo:hi]
     p = tail.real ** 2 + tail.imag ** 2
-    return np.median(p, axis=-1) / _LN2
+    m = p.shape[-1]
+    half = np.partition(p, [(m - 1) // 2, m // 2], axis=-1)
+    median = 0.5 * (half[..., (m - 1) // 2] + half[..., m // 2])
+    return median.astype(np.float64) / _LN2
 
 
-def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = True
-                   ) -> tuple[np.ndarray, np.ndarray, list[int]]:
+EXACT_FLOAT32_PERIODS = 512  # int16 sums of up to 512 periods fit float32's 24-bit mantissa
+
+
+def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = True,
+                   dtype: type = np.complex128) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Average every capture and divide by its full scale.
 
-    Returns (complex128 ``[len(captures), N]`` in full-scale units, bool ``[len]`` clipped,
-    CaptureFlags per capture as ints, CLIPPED added where found).
+    Returns (``dtype`` ``[len(captures), N]`` in full-scale units, bool ``[len]`` clipped,
+    CaptureFlags per capture as ints with CLIPPED added where found). The period sums are
+    exact integers; ``complex64`` is exact for ci16 sums of up to
+    :data:`EXACT_FLOAT32_PERIODS` periods, otherwise complex128 is used.
     """
-    y = np.empty((len(captures), n), np.complex128)
-    clipped = np.zeros(len(captures), bool)
+    s_rows = len(captures)
+    acc = np.empty((s_rows, 2 * n), np.int64 if any(c.format == "ci32" for c in captures)
+                   else np.int32)
+    clipped = np.zeros(s_rows, bool)
+    scale = np.empty(s_rows)
     flags: list[int] = []
     for i, cap in enumerate(captures):
         check_capture(cap, n)
-        avg, clip = average_periods(cap, check_clipping=check_clipping)
-        y[i] = avg
-        y[i] *= 1.0 / cap.full_scale
+        samples = cap.samples
+        clip = bool(int(cap.flags) & _CLIPPED)
+        if cap.format == "ci16":
+            kept = samples[cap.discard_periods * n:]
+            if check_clipping and not clip:
+                clip = bool(kept.max() >= cap.full_scale or kept.min() <= -cap.full_scale)
+            np.add.reduce(kept.reshape(cap.periods, 2 * n), axis=0, dtype=acc.dtype,
+                          out=acc[i])
+        else:
+            acc[i] = samples.reshape(2 * n)
+        scale[i] = 1.0 / (cap.periods * cap.full_scale)
         clipped[i] = clip
-        flags.append(int(cap.flags | (CaptureFlags.CLIPPED if clip else CaptureFlags.NONE)))
+        flags.append(int(cap.flags) | (_CLIPPED if clip else 0))
+    exact32 = acc.dtype == np.int32 and all(c.periods <= EXACT_FLOAT32_PERIODS for c in captures)
+    if np.dtype(dtype) == np.complex64 and exact32:
+        y = acc.astype(np.float32).view(np.complex64)
+        y *= scale.astype(np.float32)[:, None]
+    else:
+        y = acc.astype(np.float64).view(np.complex128)
+        y *= scale[:, None]
     return y, clipped, flags
 
 

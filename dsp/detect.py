@@ -38,6 +38,7 @@ from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
 FFT_WORKERS = 1
+SIDELOBE_MARGIN = 4.0  # a same-iteration pick must exceed 4× (6 dB) the sidelobe envelope
 
 
 @dataclass(frozen=True)
@@ -51,7 +52,8 @@ class DetectorConfig:
     ``min_separation_taps``: several candidates per CLEAN iteration; ``max_delay_s``:
     search echoes up to this RTT (None: half the period); ``negative_taps``: also search
     this many taps before 0 (pre-cursor / leakage residue); ``newton_iterations``,
-    ``refine_passes``: fit effort.
+    ``refine_passes``: Jacobi passes re-fitting every component (and the leakage) on the
+    residual plus itself.
     """
 
     pfa: float = 1e-4
@@ -60,12 +62,13 @@ class DetectorConfig:
     os_guard: int = 2
     os_rank_fraction: float = 0.75
     low_snr_db: float = 15.0
-    pick_within_db: float = 10.0
+    pick_within_db: float = 25.0
     min_separation_taps: float = 2.5
     max_delay_s: float | None = None
     negative_taps: int = 4
-    newton_iterations: int = 3
-    refine_passes: int = 1
+    newton_iterations: int = 1
+    leak_iterations: int = 3
+    refine_passes: int = 2
 
     def __post_init__(self) -> None:
         if not (0.0 < self.pfa < 1.0):
@@ -193,6 +196,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     fs = cir.sample_rate_hz
     sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
     pulse_conj = np.conj(pulse)
+    pulse64 = pulse.astype(np.complex64)
     pulse_energy = float(np.sum(np.abs(pulse) ** 2))
     e_p = pulse_energy / n  # Σ_k |p[k]|² (Parseval, numpy's ifft normalisation)
     beta = rms_bandwidth(pulse)
@@ -207,57 +211,112 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     thr_global = cfg.global_alpha * sigma2  # [S]
     alive = (sigma2 > 0) & np.isfinite(sigma2)
 
-    comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
-    comp_amp: list[list[complex]] = [[] for _ in range(s_rows)]
-
+    comps = _Components(n)
     leak = None
     if leakage is not None:
         leak = LeakageModel(np.asarray(leakage.shape, np.complex128),
                             np.array(leakage.tau, np.float64), np.array(leakage.amp, complex),
                             np.array(leakage.active, bool))
-        # put the leakage back, fit it first on the residual plus itself
         rows = np.flatnonzero(leak.active)
-        if rows.size:
-            _fit_leak(resid, leak, rows, cfg.newton_iterations)
+        subtracted = getattr(leakage, "subtracted", None)
+        if subtracted is not None and rows.size:
+            # the calibration subtracted its linearised model: swap it for the exact pulse
+            exact = leak.amp[rows, None] * leak.shape[rows] * np.conj(
+                phase_ramp(leak.tau[rows], n))
+            resid[rows] += subtracted()[rows] - exact
+        if rows.size:  # fit the leakage first, on the residual plus itself
+            _fit_leak(resid, leak, rows, cfg.leak_iterations)
 
+    counts = np.zeros(s_rows, int)
     for _ in range(cfg.max_echoes):
         pw = _power_2x(resid, half_ramp)
-        rows_l, taus_l = _pick(pw, search2, thr_global, alive, comp_tau, cfg)
-        if not rows_l:
+        picks = _pick(pw, search2, thr_global, alive, counts, cfg)
+        if not any(picks):
             break
-        rows = np.array(rows_l)
-        tau0 = np.array(taus_l)
+        rows = np.array([r for r in range(s_rows) for _ in picks[r]], dtype=int)
+        tau0 = np.array([t for r in range(s_rows) for t in picks[r]])
+        # all picks of this iteration at once; picks are never sidelobes of each other
+        # (see _pick) and the refinement below removes their mutual bias
         tau, amp, ramp = newton_fit(resid[rows], pulse_conj, pulse_energy, tau0,
-                                    cfg.newton_iterations)
-        for j, s in enumerate(rows):
-            resid[s] -= amp[j] * pulse * np.conj(ramp[j])
-            comp_tau[s].append(float(tau[j]))
-            comp_amp[s].append(complex(amp[j]))
+                                    cfg.newton_iterations, single=True)
+        contrib = _contrib(amp, ramp, pulse64)
+        _scatter_sub(resid, rows, contrib)
+        comps.add(rows, tau, amp, ramp, contrib)
+        counts += np.bincount(rows, minlength=s_rows)
 
     for _ in range(cfg.refine_passes):
         if leak is not None:
             rows = np.flatnonzero(leak.active)
             if rows.size:
-                _fit_leak(resid, leak, rows, cfg.newton_iterations - 1)
-        k_max = max((len(t) for t in comp_tau), default=0)
-        for j in range(k_max):
-            rows = np.array([s for s in range(s_rows) if len(comp_tau[s]) > j])
-            old_tau = np.array([comp_tau[s][j] for s in rows])
-            old_amp = np.array([comp_amp[s][j] for s in rows])
-            old = old_amp[:, None] * pulse[None, :] * np.conj(phase_ramp(old_tau, n))
-            x = resid[rows] + old
-            tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, old_tau,
-                                        max(1, cfg.newton_iterations - 1))
-            resid[rows] = x - amp[:, None] * pulse[None, :] * np.conj(ramp)
-            for i, s in enumerate(rows):
-                comp_tau[s][j] = float(tau[i])
-                comp_amp[s][j] = complex(amp[i])
+                _fit_leak(resid, leak, rows, 1)
+        if comps.size == 0:
+            continue
+        # Jacobi pass: every component re-fitted on the residual plus itself
+        x = resid[comps.rows] + comps.contrib
+        tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, comps.tau,
+                                    cfg.newton_iterations, ramp0=comps.ramp, single=True)
+        contrib = _contrib(amp, ramp, pulse64)
+        _scatter_sub(resid, comps.rows, contrib - comps.contrib)
+        comps.tau, comps.amp, comps.ramp, comps.contrib = tau, amp, ramp, contrib
+    if leak is not None and comps.size:
+        rows = np.flatnonzero(leak.active)
+        if rows.size:
+            _fit_leak(resid, leak, rows, 1)
+
+    comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
+    comp_amp: list[list[complex]] = [[] for _ in range(s_rows)]
+    for r, t, a in zip(comps.rows.tolist(), comps.tau.tolist(), comps.amp.tolist(),
+                       strict=True):
+        comp_tau[r].append(t)
+        comp_amp[r].append(a)
 
     out = []
     for s in range(s_rows):
         out.append(_sector_echoes(cir, s, comp_tau[s], comp_amp[s], sigma2[s], e_p, beta, n,
                                   cfg, taps[s]))
     return out, leak
+
+
+class _Components:
+    """The fitted echo components of a sweep, kept sorted by row (sector index): τ
+    (samples), amplitude, their ramps ``e^{j2πfτ}`` and spectra ``[K, N]`` (complex64, what
+    was subtracted from the residual)."""
+
+    def __init__(self, n: int) -> None:
+        self.rows = np.zeros(0, int)
+        self.tau = np.zeros(0)
+        self.amp = np.zeros(0, complex)
+        self.ramp = np.zeros((0, n), np.complex64)
+        self.contrib = np.zeros((0, n), np.complex64)
+
+    @property
+    def size(self) -> int:
+        return int(self.rows.size)
+
+    def add(self, rows: np.ndarray, tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
+            contrib: np.ndarray) -> None:
+        all_rows = np.concatenate([self.rows, rows])
+        order = np.argsort(all_rows, kind="stable")
+        self.rows = all_rows[order]
+        self.tau = np.concatenate([self.tau, tau])[order]
+        self.amp = np.concatenate([self.amp, amp])[order]
+        self.ramp = np.concatenate([self.ramp, ramp])[order]
+        self.contrib = np.concatenate([self.contrib, contrib])[order]
+
+
+def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray) -> np.ndarray:
+    """Spectra ``a·P·e^{−j2πfτ}`` ``[R, N]`` complex64 of fitted components."""
+    out = np.conj(ramp)
+    out *= amp.astype(np.complex64)[:, None]
+    out *= pulse64
+    return out
+
+
+def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
+    """``resid[rows[i]] -= values[i]`` for every i; ``rows`` sorted (may repeat)."""
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
+    sums = np.add.reduceat(values, starts, axis=0)
+    resid[rows[starts]] -= sums
 
 
 def _fit_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray, n_iter: int) -> None:
@@ -287,40 +346,51 @@ def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
 
 
 def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.ndarray,
-          comp_tau: list[list[float]], cfg: DetectorConfig) -> tuple[list[int], list[float]]:
-    """Candidates of one CLEAN iteration: (row, starting delay in samples) pairs, picked on
-    the half-sample grid ``pw`` ``[S, 2N]``."""
-    n = pw.shape[-1]
-    left = np.roll(pw, 1, axis=-1)
-    right = np.roll(pw, -1, axis=-1)
-    is_max = (pw >= left) & (pw > right) & search[None, :]
-    rows_out: list[int] = []
-    taus_out: list[float] = []
+          counts: np.ndarray, cfg: DetectorConfig) -> list[list[float]]:
+    """Candidates of one CLEAN iteration on the half-sample grid ``pw`` ``[S, 2N]``: per
+    row, starting delays in samples, strongest first."""
+    n2 = pw.shape[-1]
+    left = np.empty_like(pw)
+    left[:, 1:] = pw[:, :-1]
+    left[:, 0] = pw[:, -1]
+    right = np.empty_like(pw)
+    right[:, :-1] = pw[:, 1:]
+    right[:, -1] = pw[:, 0]
+    ok = (pw >= left) & (pw > right) & search[None, :] & (pw > thr_global[:, None]) \
+        & alive[:, None]
+    out: list[list[float]] = [[] for _ in range(pw.shape[0])]
     within = 10.0 ** (-cfg.pick_within_db / 10.0)
     alpha_os = cfg.os_alpha
-    for s in np.flatnonzero(alive):
-        room = cfg.max_echoes - len(comp_tau[s])
+    sep2 = 2.0 * cfg.min_separation_taps
+    for s in np.flatnonzero(ok.any(axis=-1)):
+        room = cfg.max_echoes - int(counts[s])
         if room <= 0:
             continue
-        cand = np.flatnonzero(is_max[s] & (pw[s] > thr_global[s]))
-        if cand.size == 0:
-            continue
+        cand = np.flatnonzero(ok[s])
+        if cand.size > 4 * room:
+            cand = cand[np.argpartition(pw[s, cand], -4 * room)[-4 * room:]]
         order = cand[np.argsort(pw[s, cand])[::-1]]
         floor = pw[s, order[0]] * within
         chosen: list[int] = []
-        for kk in order:
+        for kk in order.tolist():
             if pw[s, kk] < floor or len(chosen) >= room:
                 break
-            if any(_circ_dist(kk, c, n) < 2 * cfg.min_separation_taps for c in chosen):
+            dist = [min(abs(kk - c), n2 - abs(kk - c)) for c in chosen]
+            if any(d < sep2 for d in dist):
+                continue
+            # not a sidelobe of a stronger pick: above the flat-spectrum sidelobe envelope
+            # 1/(π·d)² of every pick made so far, with margin
+            envelope = sum(pw[s, c] / (math.pi * 0.5 * d) ** 2 for c, d in zip(chosen, dist,
+                                                                             strict=True))
+            if pw[s, kk] <= SIDELOBE_MARGIN * envelope:
                 continue
             if pw[s, kk] <= alpha_os * _os_stat(pw[s, kk % 2::2], kk // 2, cfg):
                 continue
-            chosen.append(int(kk))
+            chosen.append(kk)
         for kk in chosen:
-            rows_out.append(int(s))
-            off = _parabolic(pw[s, kk - 1], pw[s, kk], pw[s, (kk + 1) % n])
-            taus_out.append(0.5 * (kk + off))
-    return rows_out, taus_out
+            off = _parabolic(pw[s, kk - 1], pw[s, kk], pw[s, (kk + 1) % n2])
+            out[s].append(0.5 * (kk + off))
+    return out
 
 
 def _os_stat(p: np.ndarray, k: int, cfg: DetectorConfig) -> float:

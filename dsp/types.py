@@ -19,6 +19,8 @@ class EchoFlags(enum.IntFlag):
     FIRST_PATH = 1 << 4  # earliest echo above threshold
     STRONGEST = 1 << 5  # strongest echo of the sector
     BAD_CAPTURE = 1 << 6  # the capture behind it was flagged (gap, overflow, …)
+    LEAKAGE_MISFIT = 1 << 7  # leakage re-fit far from the calibration: another sequence in
+    #                          the capture than the one processed, or the RF path changed
 
 
 @dataclass(frozen=True)
