@@ -53,6 +53,7 @@ LIBUSB_ERROR_ACCESS = -3
 LIBUSB_ERROR_NO_DEVICE = -4
 LIBUSB_ERROR_BUSY = -6
 LIBUSB_ERROR_TIMEOUT = -7
+LIBUSB_ERROR_OVERFLOW = -8
 LIBUSB_ERROR_PIPE = -9
 
 COUNTER_NAMES = ("captures", "frames", "bytes", "control_timeouts", "bulk_timeouts", "stalls",
@@ -172,10 +173,23 @@ class Transceiver:
                 cfg = None
             if cfg is None:
                 device.set_configuration()
+            try:
+                if device.is_kernel_driver_active(p.INTERFACE_NUMBER):
+                    device.detach_kernel_driver(p.INTERFACE_NUMBER)
+            except NotImplementedError:
+                pass  # backends without kernel drivers (Windows, macOS, the simulator)
             usb.util.claim_interface(device, p.INTERFACE_NUMBER)
         except usb.core.USBError as exc:
             self._dev = None
             raise self._translate(exc, "claiming the interface") from exc
+        try:
+            self._identify(bcd, serial)
+        except BaseException:
+            self.close()
+            raise
+
+    def _identify(self, bcd: int, serial: str) -> None:
+        """GET_INFO, cross-checked against the descriptors; then RESET."""
         info = self._control("GET_INFO")
         if info["api_version"] != bcd:
             raise ProtocolError(f"{self._name}: GET_INFO reports API "
@@ -389,10 +403,14 @@ class Transceiver:
             try:
                 got = self._dev.read(p.EP_CAPTURE_IN, self._buf, timeout=self._timeout_ms(left))
             except usb.core.USBError as exc:
-                if isinstance(exc, usb.core.USBTimeoutError) or \
-                        getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_TIMEOUT:
+                code = getattr(exc, "backend_error_code", None)
+                if isinstance(exc, usb.core.USBTimeoutError) or code == LIBUSB_ERROR_TIMEOUT:
                     self.counters["bulk_timeouts"] += 1
                     break
+                if code == LIBUSB_ERROR_OVERFLOW:  # babble: more than any frame can be
+                    self.counters["bad_frames"] += 1
+                    flags |= CaptureFlags.CRC_ERROR
+                    continue
                 raise self._translate(exc, f"reading capture {capture_id}") from exc
             frame = memoryview(self._buf)[:got]
             frames += 1
