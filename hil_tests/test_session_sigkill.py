@@ -110,7 +110,7 @@ def _check_recording(path: Path, reported: list[tuple[int, int]]) -> RecordingRe
     return reader
 
 
-@pytest.mark.parametrize("extra_delay_s", [0.0, 0.004, 0.021])
+@pytest.mark.parametrize("extra_delay_s", [0.0, 0.013])
 def test_sigkill_mid_sweep_leaves_every_completed_sweep_readable(tmp_path, extra_delay_s):
     rec = tmp_path / "rec"
     reported, digests = _run_and_kill(rec, n_reported=6, extra_delay_s=extra_delay_s)

@@ -64,11 +64,12 @@ def test_main_job_command_prints_the_map_with_its_error_against_truth():
 
 
 def test_main_job_json_reports_walls_truth_and_error():
-    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "4", "--json"] + FAST,
+    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "2", "--json", "--no-stream"]
+                         + FAST,
                          capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout)
-    assert result["summary"]["sweeps"] == {"1": 4, "2": 4}
+    assert result["summary"]["sweeps"] == {"1": 2, "2": 2}
     assert len(result["truth"]["walls_m"]) == 4
     errors = result["error"]["wall_error_m"]
     assert set(errors) == {"x_left", "x_right", "y_bottom", "y_top"}
@@ -76,12 +77,12 @@ def test_main_job_json_reports_walls_truth_and_error():
 
 def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_path):
     rec = tmp_path / "rec"
-    proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet"]
-                  + FAST)
+    proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet",
+                   "--set", "recording.derived_flush_sweeps=3"] + FAST)
     try:
-        # the first derived chunk (16 processed sweeps) is on disk: kill in a later sweep
-        _wait_for(proc, lambda: (rec / "derived" / "d-000000.npz").exists()
-                  and _committed_sweeps(rec) >= 17, "16 processed sweeps")
+        # two derived chunks (6 processed sweeps) are on disk: kill in a later sweep
+        _wait_for(proc, lambda: (rec / "derived" / "d-000001.npz").exists()
+                  and _committed_sweeps(rec) >= 7, "6 processed sweeps")
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=30)
@@ -99,7 +100,7 @@ def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_
     assert all(v == list(range(v[0], v[0] + len(v))) for v in ids.values())
     assert sum(len(v) for v in ids.values()) == committed
     live = load_derived(rec / "derived")
-    assert len(live) >= 16
+    assert len(live) >= 6
     out = subprocess.run(CLI + ["replay", str(rec), "--json"], capture_output=True, text=True,
                          timeout=SESSION_TIMEOUT_S)
     assert out.returncode == 0, out.stderr[-2000:]

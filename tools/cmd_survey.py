@@ -441,8 +441,8 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
         overrides["session.accumulate"] = True
     if args.no_fsync:
         overrides["recording.durable"] = False
-    if args.stream:
-        overrides["stream.enabled"] = True
+    if args.stream is not None:
+        overrides["stream.enabled"] = args.stream
     if args.node:
         overrides["nodes"] = [_parse_node_arg(n) for n in args.node]
     return sc.with_overrides(base, overrides)
@@ -540,14 +540,19 @@ def cmd_survey(args: argparse.Namespace) -> int:
                                    LiveEstimatorAdapter(config.method, config.radio,
                                                         setup.poses), setup.poses)
         if config.stream_enabled:
-            publisher = MapPublisher(config, setup.truth or None, setup.poses)
+            from sectormap.firmware_iface.errors import StreamError
+            try:
+                publisher = MapPublisher(config, setup.truth or None, setup.poses)
+            except StreamError as exc:  # e.g. the port is taken: map still printed, recorded
+                log.warning("map stream not published: %s", exc)
         if config.recording_path:
             recorder = SessionRecorder(
                 config.recording_path, radio=config.radio, sequence=spec.to_dict(),
                 poses=setup.poses, calibration=cal_ref,
                 session_config={**config.to_dict(), "truth": setup.truth or None},
                 durable=config.recording_durable,
-                sweeps_per_segment=config.recording_sweeps_per_segment)
+                sweeps_per_segment=config.recording_sweeps_per_segment,
+                derived_flush_entries=config.recording_derived_flush_sweeps)
         with _StopFlag() as stop:
             summary = run_session(setup.nodes, pipeline, recorder=recorder,
                                   max_sweeps=max_sweeps, duration_s=config.duration_s,
@@ -832,7 +837,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--calibration", metavar="FILE", help="calibration file to apply")
     p.add_argument("--accumulate", action="store_true",
                    help="on-device accumulation (ci32 captures)")
-    p.add_argument("--stream", action="store_true", help="publish the map stream")
+    p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
+                   help="publish the map stream on stream.map_endpoint (default: on; "
+                   "--no-stream to disable)")
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override any session-file setting (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no live status line")

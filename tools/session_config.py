@@ -62,7 +62,8 @@ class SessionConfig:
     recording_path: str = ""
     recording_durable: bool = True
     recording_sweeps_per_segment: int = 256
-    stream_enabled: bool = False
+    recording_derived_flush_sweeps: int = 16
+    stream_enabled: bool = True
     stream_map_endpoint: str = DEFAULT_MAP_ENDPOINT
     stream_snapshot_endpoint: str = DEFAULT_SNAPSHOT_ENDPOINT
     sim_scenario: str = DEFAULT_SCENARIO
@@ -78,7 +79,8 @@ class SessionConfig:
                         "method": self.method, "accumulate": self.accumulate},
             "calibration": {"path": self.calibration_path, "run": self.calibration_run},
             "recording": {"path": self.recording_path, "durable": self.recording_durable,
-                          "sweeps_per_segment": self.recording_sweeps_per_segment},
+                          "sweeps_per_segment": self.recording_sweeps_per_segment,
+                          "derived_flush_sweeps": self.recording_derived_flush_sweeps},
             "stream": {"enabled": self.stream_enabled,
                        "map_endpoint": self.stream_map_endpoint,
                        "snapshot_endpoint": self.stream_snapshot_endpoint},
@@ -236,7 +238,8 @@ def from_dict(d: dict) -> SessionConfig:
     cal = _table(d, "calibration")
     _no_unknown(cal, ("path", "run"), "calibration.")
     rec = _table(d, "recording")
-    _no_unknown(rec, ("path", "durable", "sweeps_per_segment"), "recording.")
+    _no_unknown(rec, ("path", "durable", "sweeps_per_segment", "derived_flush_sweeps"),
+                "recording.")
     stream = _table(d, "stream")
     _no_unknown(stream, ("enabled", "map_endpoint", "snapshot_endpoint"), "stream.")
     sim = _table(d, "sim")
@@ -255,7 +258,9 @@ def from_dict(d: dict) -> SessionConfig:
         recording_durable=_bool(rec, "durable", "recording.", True),
         recording_sweeps_per_segment=_int(rec, "sweeps_per_segment", "recording.", 256,
                                           minimum=1),
-        stream_enabled=_bool(stream, "enabled", "stream.", False),
+        recording_derived_flush_sweeps=_int(rec, "derived_flush_sweeps", "recording.", 16,
+                                            minimum=1),
+        stream_enabled=_bool(stream, "enabled", "stream.", True),
         stream_map_endpoint=_endpoint(stream, "map_endpoint", "stream.",
                                       DEFAULT_MAP_ENDPOINT),
         stream_snapshot_endpoint=_endpoint(stream, "snapshot_endpoint", "stream.",
@@ -362,9 +367,10 @@ run = false                    # measure a calibration before the session (alway
 path = ""                      # recording directory (must not exist); "" = do not record
 durable = true                 # fsync after every sweep (survives power loss, not only kill)
 sweeps_per_segment = 256       # sweeps per SigMF file before a new segment starts
+derived_flush_sweeps = 16      # processed sweeps buffered per derived-data chunk
 
 [stream]
-enabled = false                # publish the map stream
+enabled = true                 # publish the map stream (ZeroMQ, loopback by default)
 map_endpoint = "{DEFAULT_MAP_ENDPOINT}"
 snapshot_endpoint = "{DEFAULT_SNAPSHOT_ENDPOINT}"
 
