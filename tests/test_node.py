@@ -19,6 +19,7 @@ from sectormap.firmware_iface.errors import (
 from sectormap.firmware_iface.node import Node
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim import testbed
+from sectormap.firmware_iface.sim.switch_device import PtySwitch
 from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
 
 TIME_BOUND_S = 15
@@ -213,3 +214,14 @@ def test_counters_cover_node_transceiver_and_switch():
     assert counters["node.captures"] == 8
     assert counters["usb.captures"] == 8
     assert counters["switch.sets"] == 8
+
+
+def test_node_sweeps_through_a_real_pty_switch():
+    sim = testbed.create_node(serial="PTY01", name="pty1", synthesiser=PatternSynthesiser(),
+                              switch_baudrate=None)
+    with PtySwitch(sim.switch) as pty:
+        node = Node.open(1, sim.radio_args, pty.port, switch_timeout_s=0.1)
+        node.configure(RADIO, sequence())
+        caps = node.sweep()
+        node.close()
+    assert_sweep_truthful(caps, 0)

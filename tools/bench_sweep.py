@@ -26,6 +26,7 @@ from sectormap.firmware_iface.sim.usb_device import USB3_BULK_RATE_BYTES_S
 TARGET_SWEEPS_PER_S = 20.0  # issue 4: at least 20 sweeps/s per node
 SET_BYTES = len(p.SWITCH_SET.format(port=1)) + 2 + len(p.SWITCH_ACK) + 2
 QUERY_BYTES = len(p.SWITCH_QUERY) + 2 + 1 + 2
+BENCH_THREAD_TIMEOUT_S = 300.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -37,11 +38,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="switch line rate modelled (0: no line model)")
     parser.add_argument("--verify", choices=VERIFY_MODES, default="during",
                         help="switch read-back mode")
+    parser.add_argument("--both-nodes", action="store_true",
+                        help="also sweep both nodes of the pair at once (one thread each)")
 
 
 def _zadoff_chu(n: int) -> np.ndarray:
     i = np.arange(n)
     return np.exp(-1j * np.pi * i * (i + n % 2) / n)
+
+
+def _switch_url(sim, args: argparse.Namespace) -> str:
+    return sim.switch_url + ("" if args.baud else "?line=0")
 
 
 def _time_mode(node: Node, fmt: str, sweeps: int) -> tuple[float, float, int]:
@@ -61,11 +68,46 @@ def _time_mode(node: Node, fmt: str, sweeps: int) -> tuple[float, float, int]:
     return sweeps / total, statistics.median(times), per_sweep_bytes
 
 
+def _concurrent_rate(args: argparse.Namespace, radio: RadioConfig, fmt: str) -> float:
+    """Sweeps per second per node with both simulated nodes sweeping in parallel threads."""
+    import threading
+    nodes = []
+    for node_id in (1, 2):
+        sim = testbed.create_node(scenario=args.scenario, node=node_id,
+                                  serial=f"BENCH0{node_id}", name=f"bench{node_id}",
+                                  switch_baudrate=args.baud or None, replace=True)
+        node = Node.open(node_id, sim.radio_args, _switch_url(sim, args), verify=args.verify,
+                         fmt=fmt,
+                         baudrate=args.baud or p.SWITCH_BAUDRATE)
+        node.configure(radio, _zadoff_chu(args.length))
+        node.sweep()
+        nodes.append(node)
+    rates: dict[int, float] = {}
+
+    def sweep_many(node: Node) -> None:
+        t0 = time.perf_counter()
+        for _ in range(args.sweeps):
+            node.sweep()
+        rates[node.node_id] = args.sweeps / (time.perf_counter() - t0)
+
+    threads = [threading.Thread(target=sweep_many, args=(n,), daemon=True) for n in nodes]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(BENCH_THREAD_TIMEOUT_S)
+    for node_id, node in enumerate(nodes, start=1):
+        node.close()
+        testbed.remove_node(f"bench{node_id}")
+    if len(rates) != 2:
+        raise RuntimeError(f"concurrent sweeps did not finish within {BENCH_THREAD_TIMEOUT_S} s")
+    return min(rates.values())
+
+
 def run(args: argparse.Namespace) -> dict:
     radio = RadioConfig(sequence_length=args.length, periods=args.periods)
     sim = testbed.create_node(scenario=args.scenario, serial="BENCH01", name="bench",
                               switch_baudrate=args.baud or None, replace=True)
-    node = Node.open(1, sim.radio_args, sim.switch_url, verify=args.verify,
+    node = Node.open(1, sim.radio_args, _switch_url(sim, args), verify=args.verify,
                      baudrate=args.baud or p.SWITCH_BAUDRATE)
     try:
         seq = _zadoff_chu(args.length)
@@ -75,7 +117,7 @@ def run(args: argparse.Namespace) -> dict:
         counters = {key: v for key, v in node.all_counters().items() if v and (
             "sweeps" not in key and "captures" not in key and "frames" not in key
             and "bytes" not in key and "commands" not in key and "sets" not in key
-            and "resyncs" not in key)}
+            and "resyncs" not in key)}  # only the fault counters, which should all be 0
         # in-run baselines: wire time alone, and synthesis alone
         line_s = 0.0
         if args.baud:
@@ -93,6 +135,11 @@ def run(args: argparse.Namespace) -> dict:
     finally:
         node.close()
         testbed.remove_node("bench")
+    both = {}
+    if args.both_nodes:
+        both = {"sweeps_per_s_per_node_both_raw": round(_concurrent_rate(args, radio, "ci16"), 2),
+                "sweeps_per_s_per_node_both_accumulated":
+                    round(_concurrent_rate(args, radio, "ci32"), 2)}
     wire_raw_s = air_s + line_s + raw_bytes / USB3_BULK_RATE_BYTES_S
     wire_acc_s = air_s + line_s + acc_bytes / USB3_BULK_RATE_BYTES_S
     return {
@@ -112,6 +159,7 @@ def run(args: argparse.Namespace) -> dict:
         "air_time_ms_per_sweep": round(air_s * 1e3, 2),
         "target_sweeps_per_s": TARGET_SWEEPS_PER_S,
         "meets_target": bool(min(raw_rate, acc_rate) >= TARGET_SWEEPS_PER_S),
+        **both,
         "fault_counters": counters,
         "config": {"N": args.length, "M": args.periods, "sweeps": args.sweeps,
                    "scenario": args.scenario, "switch_baud": args.baud,
