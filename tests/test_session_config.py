@@ -128,3 +128,16 @@ def test_survey_write_config_and_bad_config_through_the_cli(tmp_path, capsys):
     assert "radio.periods" in err and "-4" in err
     assert main(["survey", "--sim", "--set", "radio.periods=0"]) == 1
     assert "radio.periods" in capsys.readouterr().err
+
+
+def test_node_flag_parses_radio_switch_and_pose_with_commas():
+    from sectormap.tools.cmd_survey import _parse_node_arg
+    d = _parse_node_arg("2 radio=usb:serial=AB12,switch=socket://10.0.0.5:23,pose=1.5,-3,90")
+    assert d == {"id": 2, "radio": "usb:serial=AB12", "switch": "socket://10.0.0.5:23",
+                 "pose": [1.5, -3.0, 90.0]}
+    cfg = sc.with_overrides(sc.SessionConfig(), {"nodes": [d]})
+    assert cfg.nodes[0].pose == (1.5, -3.0, 90.0)
+    with pytest.raises(ConfigError, match="pose must be x,y"):
+        _parse_node_arg("1 radio=usb:,pose=a,b")
+    with pytest.raises(ConfigError, match="node id"):
+        _parse_node_arg("one radio=usb:")

@@ -333,8 +333,10 @@ def _fmt_walls(room_map: Any) -> str:
     from sectormap.estimator.types import WALL_NAMES
     for name, w, s in zip(WALL_NAMES, room_map.walls_m, room_map.sigma_m, strict=True):
         parts.append(f"{name} {w:+.2f}±{s:.2f}" if math.isfinite(w) else f"{name} ?")
-    size = f"{room_map.width_m:.2f}×{room_map.length_m:.2f} m" if \
-        math.isfinite(room_map.width_m) and math.isfinite(room_map.length_m) else "? m"
+    sl, sr, sb, st = room_map.sigma_m
+    size = (f"{room_map.width_m:.2f}±{math.hypot(sl, sr):.2f} × "
+            f"{room_map.length_m:.2f}±{math.hypot(sb, st):.2f} m"
+            if math.isfinite(room_map.width_m) and math.isfinite(room_map.length_m) else "? m")
     return f"{size}  " + "  ".join(parts)
 
 
@@ -666,12 +668,27 @@ def replay_pipeline(reader: Any) -> SessionPipeline:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from .cli import print_json
     from .recording import RecordingReader
-    from .recording_derived import entry_digest, load_derived
 
     reader = RecordingReader(args.recording)
     pipeline = replay_pipeline(reader)
+    publisher = None
+    if args.stream:
+        cfg = sc.with_overrides(sc.SessionConfig(), {"stream.map_endpoint": args.endpoint,
+                                                      "stream.snapshot_endpoint": args.snapshot})
+        truth = (reader.global_info.get("sectormap:session_config") or {}).get("truth")
+        publisher = MapPublisher(cfg, truth, pipeline.poses)
+    try:
+        return _replay_loop(args, reader, pipeline, publisher)
+    finally:
+        if publisher is not None:
+            publisher.close()
+
+
+def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipeline,
+                 publisher: MapPublisher | None) -> int:
+    from .cli import print_json
+    from .recording_derived import entry_digest, load_derived
     recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived")}
     total = sum(s.sweeps for s in reader.segments)
     t0 = time.monotonic()
@@ -687,6 +704,8 @@ def cmd_replay(args: argparse.Namespace) -> int:
             if wait > 0:
                 time.sleep(wait)
         result = pipeline.step(list(sweep.captures))
+        if publisher is not None:
+            publisher(result)
         room_map = result.room_map if result.room_map is not None else room_map
         live = recorded.get(sweep.session_seq)
         if live is not None:
@@ -852,6 +871,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("recording", metavar="REC")
     r.add_argument("--speed", choices=("full", "recorded"), default="full",
                    help="as fast as possible, or at the recorded pace")
+    r.add_argument("--stream", action="store_true",
+                   help="publish echoes and maps on the map stream while replaying")
+    r.add_argument("--endpoint", metavar="ENDPOINT", default=None,
+                   help=f"stream publisher endpoint (default {sc.DEFAULT_MAP_ENDPOINT})")
+    r.add_argument("--snapshot", metavar="ENDPOINT", default=None,
+                   help=f"stream snapshot endpoint (default {sc.DEFAULT_SNAPSHOT_ENDPOINT})")
     r.add_argument("--json", action="store_true", help="print one JSON object")
     r.set_defaults(func=cmd_replay)
 
