@@ -87,6 +87,8 @@ class FaultPlan:
         if command not in (None, "set", "query", "info"):
             raise ConfigError(f"fault {kind}: command must be set, query or info, got "
                               f"{command!r}", key="command", value=command)
+        if kind == "switch_wrong_state" and command is None:
+            command = "set"  # only a set can land on the wrong port
         fault = Fault(kind, after, times, request, command, dict(params))
         with self._lock:
             self._faults.append(fault)
