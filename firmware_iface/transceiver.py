@@ -119,6 +119,7 @@ class Transceiver:
         self._sequence: np.ndarray | None = None
         self._next_seq: int | None = None
         self._next_capture_id = 1
+        self._armed: tuple[int, int, str, int, int] | None = None
         self.identity: DeviceIdentity
         self._attach(device)
 
@@ -380,7 +381,11 @@ class Transceiver:
         :class:`DeviceTimeoutError` is raised; an incomplete capture is returned flagged
         ``SHORT_READ`` after the device was told to abort it.
         """
+        if self._armed is None:
+            raise ConfigError("no capture armed: call arm() and trigger() first", key="capture",
+                              value=None)
         capture_id, sector, fmt, periods, discard = self._armed
+        self._armed = None
         n = self._period_length()
         total = n if fmt == "ci32" else (periods + discard) * n
         bps = p.BYTES_PER_SAMPLE[fmt]

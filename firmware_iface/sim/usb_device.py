@@ -34,6 +34,7 @@ from usb.core import USBError, USBTimeoutError
 
 from .. import constants as k
 from .. import protocol as p
+from ..errors import ConfigError
 from ..radio import RadioConfig
 from .faults import FaultPlan
 from .switch_device import SwitchModel
@@ -113,7 +114,8 @@ class PatternSynthesiser:
                  n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:
         n = len(tx_period)
         if n_periods >= PATTERN_SECTOR_STEP:
-            raise ValueError(f"pattern mode supports < {PATTERN_SECTOR_STEP} periods")
+            raise ConfigError(f"pattern mode supports fewer than {PATTERN_SECTOR_STEP} "
+                              f"periods, got {n_periods}", key="n_periods", value=n_periods)
         i = np.tile(np.rint(tx_period.real), n_periods)
         q = np.repeat(PATTERN_SECTOR_STEP * ((sector or 0) + 1) + np.arange(n_periods), n)
         return np.stack([i, q], axis=-1).astype(np.int16), False
@@ -154,9 +156,9 @@ class SimTransceiverFirmware:
                  frame_max_samples: int = p.DEFAULT_FRAME_MAX_SAMPLES,
                  bus_rate_bytes_s: float | None = USB3_BULK_RATE_BYTES_S,
                  realtime: bool = True) -> None:
-        if len(serial) > p.SERIAL_MAX_CHARS or not serial.isascii():
-            raise ValueError(f"serial must be ASCII of at most {p.SERIAL_MAX_CHARS} "
-                             f"characters, got {serial!r}")
+        if not serial or len(serial) > p.SERIAL_MAX_CHARS or not serial.isascii():
+            raise ConfigError(f"serial must be 1..{p.SERIAL_MAX_CHARS} ASCII characters, got "
+                              f"{serial!r}", key="serial", value=serial)
         self.serial = serial
         self.switch = switch
         self.synthesiser: Synthesiser = synthesiser or NoiseSynthesiser()
