@@ -301,7 +301,8 @@ def test_info_summarises_nodes_sweeps_and_radio(rec_dir):
     assert info["complete"] is True
     assert info["sweeps"] == 4
     assert info["nodes"]["1"]["captures"] == 16
-    assert info["nodes"]["2"]["flagged_captures"] == 2  # sector 5 clipped in each sweep
+    assert info["nodes"]["2"]["flag_counts"] == {"CLIPPED": 2}  # sector 5 of each sweep
+    assert info["nodes"]["2"]["flagged_captures"] == 0  # clipped captures are still good
     assert info["data_bytes"] == 4 * 8 * 320 * 4
     assert info["radio"]["sequence_length"] == N
     assert info["nodes"]["2"]["pose"]["heading_deg"] == 90.0

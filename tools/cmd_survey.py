@@ -765,8 +765,10 @@ def cmd_info(args: argparse.Namespace) -> int:
              f"  calibration: {json.dumps(info['calibration'])}"]
     for nid, n in info["nodes"].items():
         pose = n.get("pose") or {}
+        flags = ", ".join(f"{name} {c}" for name, c in sorted(n["flag_counts"].items()))
         lines.append(f"  node {nid}: {n['sweeps']} sweeps, {n['captures']} captures "
-                     f"({n['flagged_captures']} flagged), {n['segments']} segment(s) "
+                     f"({n['flagged_captures']} not good; flags: {flags or 'none'}), "
+                     f"{n['segments']} segment(s) "
                      f"{'/'.join(n['datatypes'])}, pose x {pose.get('x_m')} y {pose.get('y_m')}"
                      f" heading {pose.get('heading_deg')}" +
                      (f", {n['uncommitted_bytes']} bytes after the last committed sweep"

@@ -44,7 +44,7 @@ from pathlib import Path
 import numpy as np
 
 from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.capture import Capture, CaptureFlags
+from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, Capture, CaptureFlags
 from sectormap.firmware_iface.errors import RecordingError
 from sectormap.firmware_iface.radio import RadioConfig
 
@@ -61,6 +61,7 @@ COLLECTION_NAME = "session"
 
 _FORMAT_TO_DATATYPE = {"ci16": "ci16_le", "ci32": "ci32_le"}
 _DATATYPE_TO_DTYPE = {"ci16_le": np.dtype("<i2"), "ci32_le": np.dtype("<i4")}
+_NOT_GOOD_FLAGS = int(BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED)  # as Capture.good
 _SEGMENT_RE = re.compile(r"^node(\d+)-(\d{3,})\.sigmf-meta$")
 
 
@@ -840,6 +841,7 @@ class RecordingReader:
             n = nodes.setdefault(str(seg.node_id), {
                 "sweeps": 0, "captures": 0, "segments": 0, "data_bytes": 0,
                 "uncommitted_bytes": 0, "datatypes": [], "flagged_captures": 0,
+                "flag_counts": {},
                 "pose": g.get("sectormap:node_pose") if seg is self.segments[0]
                 else seg.global_info.get("sectormap:node_pose")})
             n["sweeps"] += seg.sweeps
@@ -849,7 +851,11 @@ class RecordingReader:
             n["uncommitted_bytes"] += seg.uncommitted_bytes
             if seg.datatype not in n["datatypes"]:
                 n["datatypes"].append(seg.datatype)
-            n["flagged_captures"] += sum(1 for a in seg.annotations if a["sectormap:flags"])
+            n["flagged_captures"] += sum(1 for a in seg.annotations
+                                         if a["sectormap:flags"] & _NOT_GOOD_FLAGS)
+            for a in seg.annotations:
+                for name in _flag_names(a["sectormap:flags"]):
+                    n["flag_counts"][name] = n["flag_counts"].get(name, 0) + 1
             for a in seg.annotations:
                 ts = float(a["sectormap:timestamp_s"])
                 t_first = ts if t_first is None else min(t_first, ts)
