@@ -64,6 +64,15 @@ def check_api_version(bcd: int, device: str) -> None:
             f"or flash firmware with API {SUPPORTED_API_MAJOR}.x", device=device)
 
 
+# libusb error codes as pyusb's libusb1 backend reports them (USBError.backend_error_code)
+LIBUSB_ERROR_ACCESS = -3
+LIBUSB_ERROR_NO_DEVICE = -4
+LIBUSB_ERROR_BUSY = -6
+LIBUSB_ERROR_TIMEOUT = -7
+LIBUSB_ERROR_OVERFLOW = -8
+LIBUSB_ERROR_PIPE = -9
+
+
 # --- vendor requests ----------------------------------------------------------------------
 class Direction(enum.Enum):
     OUT = "out"  # host to device

@@ -49,12 +49,6 @@ RECONNECT_POLL_S = 0.02
 SETTING_TOLERANCE = 1e-9  # relative; GET_SETTINGS must echo what was set
 SEQUENCE_PEAK_CODE = 16384  # complex sequences are uploaded 6 dB below DAC full scale
 
-LIBUSB_ERROR_ACCESS = -3
-LIBUSB_ERROR_NO_DEVICE = -4
-LIBUSB_ERROR_BUSY = -6
-LIBUSB_ERROR_TIMEOUT = -7
-LIBUSB_ERROR_OVERFLOW = -8
-LIBUSB_ERROR_PIPE = -9
 
 COUNTER_NAMES = ("captures", "frames", "bytes", "control_timeouts", "bulk_timeouts", "stalls",
                  "short_reads", "crc_errors", "bad_frames", "seq_gaps", "stale_frames",
@@ -214,17 +208,17 @@ class Transceiver:
         code = getattr(exc, "backend_error_code", None)
         err = exc.errno
         name = self._name
-        if isinstance(exc, usb.core.USBTimeoutError) or code == LIBUSB_ERROR_TIMEOUT \
+        if isinstance(exc, usb.core.USBTimeoutError) or code == p.LIBUSB_ERROR_TIMEOUT \
                 or err == errno_mod.ETIMEDOUT:
             return DeviceTimeoutError(f"{name}: {what} timed out", device=name)
-        if code == LIBUSB_ERROR_NO_DEVICE or err == errno_mod.ENODEV:
+        if code == p.LIBUSB_ERROR_NO_DEVICE or err == errno_mod.ENODEV:
             self.counters["disconnects"] += 1
             return DeviceDisconnectedError(f"{name}: device disconnected while {what}; "
                                            f"call reconnect() or replug it", device=name)
-        if code == LIBUSB_ERROR_BUSY or err == errno_mod.EBUSY:
+        if code == p.LIBUSB_ERROR_BUSY or err == errno_mod.EBUSY:
             return DeviceBusyError(f"{name}: busy while {what}: claimed by another process?",
                                    device=name)
-        if code == LIBUSB_ERROR_ACCESS or err == errno_mod.EACCES:
+        if code == p.LIBUSB_ERROR_ACCESS or err == errno_mod.EACCES:
             return DeviceError(f"{name}: access denied while {what}; install the udev rules "
                                f"(docs/protocol.md section 4)", device=name)
         return DeviceError(f"{name}: USB error while {what}: {exc}", device=name)
@@ -256,9 +250,9 @@ class Transceiver:
             return None
         except usb.core.USBError as exc:
             if isinstance(exc, usb.core.USBTimeoutError) or \
-                    getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_TIMEOUT:
+                    getattr(exc, "backend_error_code", None) == p.LIBUSB_ERROR_TIMEOUT:
                 self.counters["control_timeouts"] += 1
-            if getattr(exc, "backend_error_code", None) == LIBUSB_ERROR_PIPE or \
+            if getattr(exc, "backend_error_code", None) == p.LIBUSB_ERROR_PIPE or \
                     exc.errno == errno_mod.EPIPE:
                 self.counters["stalls"] += 1
                 raise self._stall_error(name, exc) from exc
@@ -409,10 +403,10 @@ class Transceiver:
                 got = self._dev.read(p.EP_CAPTURE_IN, self._buf, timeout=self._timeout_ms(left))
             except usb.core.USBError as exc:
                 code = getattr(exc, "backend_error_code", None)
-                if isinstance(exc, usb.core.USBTimeoutError) or code == LIBUSB_ERROR_TIMEOUT:
+                if isinstance(exc, usb.core.USBTimeoutError) or code == p.LIBUSB_ERROR_TIMEOUT:
                     self.counters["bulk_timeouts"] += 1
                     break
-                if code == LIBUSB_ERROR_OVERFLOW:  # babble: more than any frame can be
+                if code == p.LIBUSB_ERROR_OVERFLOW:  # babble: more than any frame can be
                     self.counters["bad_frames"] += 1
                     flags |= CaptureFlags.CRC_ERROR
                     continue

@@ -138,3 +138,43 @@ def test_hardware_switch_reports_model_and_serial(hardware):
     from sectormap.firmware_iface.switch import SectorSwitch
     with SectorSwitch.open(hardware[1]) as sw:
         assert sw.model() and sw.serial_number()
+
+
+def test_both_nodes_of_a_pair_sweep_concurrently_each_with_its_own_channel(hardware):
+    if hardware is not None:
+        pytest.skip("needs the simulator (ground truth of both nodes)")
+    import threading
+
+    from sectormap.firmware_iface.sim import testbed
+    sims = [testbed.create_node(scenario="paper-room", pair=0, node=i, serial=f"HILP0{i}",
+                                name=f"hilp{i}", replace=True) for i in (1, 2)]
+    sims[1].faults.add("crc_error", after=1)  # a fault on node 2 only
+    results: dict[int, tuple] = {}
+
+    def sweep(sim) -> None:
+        with open_node(sim.radio_args, sim.switch_url, fmt="ci32") as node:
+            results[sim.node] = (node.sweep(), node.all_counters())
+
+    threads = [threading.Thread(target=sweep, args=(s,), daemon=True) for s in sims]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    try:
+        assert sorted(results) == [1, 2]
+        for sim in sims:
+            caps, counters = results[sim.node]
+            channel = sim.firmware.synthesiser.simulator(sim.firmware.radio)
+            for cap in caps:
+                assert cap.good
+                own = np.mean(np.abs(to_complex(cap.samples) - RADIO.periods * channel.rx_period(
+                    sim.firmware.tx_period, cap.sector, cap.sample_offset)) ** 2)
+                other_sim = sims[2 - sim.node].firmware
+                other = other_sim.synthesiser.simulator(other_sim.radio)
+                foreign = np.mean(np.abs(to_complex(cap.samples) - RADIO.periods * other.rx_period(
+                    sim.firmware.tx_period, cap.sector, cap.sample_offset)) ** 2)
+                assert own < foreign  # node 1's samples are node 1's room, not node 2's
+        assert results[2][1]["usb.crc_errors"] == 1 and results[1][1]["usb.crc_errors"] == 0
+    finally:
+        for sim in sims:
+            testbed.remove_node(sim.name)

@@ -54,13 +54,6 @@ BUS_SLEEP_QUANTUM_S = 300e-6  # bus time owed below this is carried, not slept (
 SWITCH_OFF_NOISE_CODES = 4.0  # rms ADC codes seen with all switch ports off
 PATTERN_SECTOR_STEP = 1000  # Q code step between sectors in the test pattern
 
-# libusb error codes as the libusb1 backend reports them (backend_error_code)
-LIBUSB_ERROR_ACCESS = -3
-LIBUSB_ERROR_NO_DEVICE = -4
-LIBUSB_ERROR_BUSY = -6
-LIBUSB_ERROR_TIMEOUT = -7
-LIBUSB_ERROR_OVERFLOW = -8
-LIBUSB_ERROR_PIPE = -9
 
 STATE_IDLE, STATE_ARMED, STATE_CAPTURING = 0, 1, 2
 
@@ -69,16 +62,16 @@ Synthesiser = Callable[[RadioConfig, np.ndarray, int | None, int, int], tuple[np
 
 
 def _no_device() -> USBError:
-    return USBError("No such device (it may have been disconnected)", LIBUSB_ERROR_NO_DEVICE,
+    return USBError("No such device (it may have been disconnected)", p.LIBUSB_ERROR_NO_DEVICE,
                     errno_mod.ENODEV)
 
 
 def _pipe_error() -> USBError:
-    return USBError("Pipe error", LIBUSB_ERROR_PIPE, errno_mod.EPIPE)
+    return USBError("Pipe error", p.LIBUSB_ERROR_PIPE, errno_mod.EPIPE)
 
 
 def _timeout_error() -> USBTimeoutError:
-    return USBTimeoutError("Operation timed out", LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+    return USBTimeoutError("Operation timed out", p.LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
 
 
 class NoiseSynthesiser:
@@ -481,7 +474,7 @@ class SimTransceiverFirmware:
             if not self.plugged:
                 raise _no_device()
             if len(data) > len(buff) * buff.itemsize:
-                raise USBError("Overflow", LIBUSB_ERROR_OVERFLOW, errno_mod.EOVERFLOW)
+                raise USBError("Overflow", p.LIBUSB_ERROR_OVERFLOW, errno_mod.EOVERFLOW)
             memoryview(buff).cast("B")[:len(data)] = data
             with self._lock:
                 self.counters["frames_sent"] += 1
@@ -499,14 +492,14 @@ class SimTransceiverFirmware:
 def _sleep(timeout_s: float | None) -> None:
     if timeout_s is None:
         raise USBError("infinite timeout requested from a faulty simulated device",
-                       LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+                       p.LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
     time.sleep(timeout_s)
 
 
 def _sleep_until(deadline: float | None) -> None:
     if deadline is None:
         raise USBError("infinite timeout requested from an idle simulated device",
-                       LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
+                       p.LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
     left = deadline - time.monotonic()
     if left > 0:
         time.sleep(left)
@@ -628,7 +621,7 @@ class SimUsbBackend(usb.backend.IBackend):
         fw = dev_handle.check()
         with fw._lock:
             if fw.claimed_by is not None and fw.claimed_by is not dev_handle:
-                raise USBError("Resource busy", LIBUSB_ERROR_BUSY, errno_mod.EBUSY)
+                raise USBError("Resource busy", p.LIBUSB_ERROR_BUSY, errno_mod.EBUSY)
             fw.claimed_by = dev_handle
 
     def release_interface(self, dev_handle, intf):
