@@ -59,7 +59,7 @@ from sectormap.firmware_iface.errors import (
 )
 
 from .correlate import Correlator, make_correlator, stack_averages
-from .detect import DetectorConfig, LeakageModel, detect_echoes
+from .detect import DetectorConfig, LeakageModel, detect_echoes, leak_fit_weight
 from .fit import TWO_PI, phase_ramp
 from .sequences import SequenceSpec
 from .types import CIR
@@ -301,14 +301,15 @@ class _LeakBasis:
             shape[i] = corr.pulse * rel.sum(axis=0)
             tau0[i], amp0[i], active[i] = d[ref], g[ref], True
         f = np.fft.fftfreq(n)
+        wgt = leak_fit_weight(n)  # weighted LS: echoes ≥ 2 taps away barely pull the fit
         b1 = shape * np.conj(phase_ramp(tau0, n))
         b2 = b1 * (-1j * TWO_PI * f)
-        g11 = np.sum(np.abs(b1) ** 2, axis=-1)
-        g22 = np.sum(np.abs(b2) ** 2, axis=-1)
-        g12 = np.sum(np.conj(b1) * b2, axis=-1)
+        g11 = np.sum(wgt * np.abs(b1) ** 2, axis=-1)
+        g22 = np.sum(wgt * np.abs(b2) ** 2, axis=-1)
+        g12 = np.sum(wgt * np.conj(b1) * b2, axis=-1)
         gram = np.empty((s_rows, 2, 2), np.complex128)
         gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 0], gram[:, 1, 1] = g11, g12, np.conj(g12), g22
-        return cls(shape, tau0, amp0, active, np.conj(b1), np.conj(b2), b1, b2,
+        return cls(shape, tau0, amp0, active, wgt * np.conj(b1), wgt * np.conj(b2), b1, b2,
                    np.linalg.inv(gram))
 
     def single(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -34,6 +34,7 @@ import scipy.fft as sfft
 from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
 from sectormap.firmware_iface.errors import ConfigError, EstimatorError
 
+from .correlate import noise_power_from_tail
 from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
@@ -66,9 +67,12 @@ class DetectorConfig:
     min_separation_taps: float = 2.5
     max_delay_s: float | None = None
     negative_taps: int = 4
-    newton_iterations: int = 1
-    leak_iterations: int = 3
-    refine_passes: int = 2
+    newton_iterations: int = 2
+    leak_iterations: int = 2
+    leak_alternations: int = 2
+    leak_coupling_taps: float = 8.0
+    leak_guard_taps: float = 1.5
+    refine_passes: int = 1
 
     def __post_init__(self) -> None:
         if not (0.0 < self.pfa < 1.0):
@@ -226,11 +230,19 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             resid[rows] += subtracted()[rows] - exact
         if rows.size:  # fit the leakage first, on the residual plus itself
             _fit_leak(resid, leak, rows, cfg.leak_iterations)
+            # the floor of the CIR handed in still holds the sidelobes of its leakage residue
+            sigma2 = noise_power_from_tail(sfft.ifft(resid, axis=-1, workers=FFT_WORKERS))
+            thr_global = cfg.global_alpha * sigma2
+            alive = (sigma2 > 0) & np.isfinite(sigma2)
 
     counts = np.zeros(s_rows, int)
-    for _ in range(cfg.max_echoes):
+    for it in range(cfg.max_echoes):
         pw = _power_2x(resid, half_ramp)
-        picks = _pick(pw, search2, thr_global, alive, counts, cfg)
+        guard = None
+        if it == 0 and leak is not None:
+            # the leakage fit is still pulled by the echoes: its residue is not an echo yet
+            guard = np.where(leak.active, leak.tau, np.nan)
+        picks = _pick(pw, search2, thr_global, alive, counts, cfg, guard)
         if not any(picks):
             break
         rows = np.array([r for r in range(s_rows) for _ in picks[r]], dtype=int)
@@ -241,6 +253,12 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                                     cfg.newton_iterations, single=True)
         contrib = _contrib(amp, ramp, pulse64)
         _scatter_sub(resid, rows, contrib)
+        if leak is not None:
+            # leakage and the new echoes near it pull each other's fits; alternate until the
+            # residue near 0 is gone, before CLEAN can mistake it for echoes
+            tau, amp, ramp, contrib = _alternate_with_leak(
+                resid, leak, rows, tau, amp, ramp, contrib, pulse_conj, pulse_energy,
+                pulse64, cfg)
         comps.add(rows, tau, amp, ramp, contrib)
         counts += np.bincount(rows, minlength=s_rows)
 
@@ -319,147 +337,209 @@ def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> Non
     resid[rows[starts]] -= sums
 
 
+def leak_fit_weight(n: int) -> np.ndarray:
+    """Spectral weight of every leakage fit, float64 ``[n]``: a Hann window. Weighted least
+    squares stays unbiased for the exact model, and the weighted pulse's sidelobes fall as
+    1/d³ instead of 1/d, so echoes two or more taps away barely pull the leakage fit."""
+    from .correlate import spectral_taper
+    return spectral_taper(n, "hann")
+
+
 def _fit_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray, n_iter: int) -> None:
     n = resid.shape[-1]
     shape = leak.shape[rows]
     old = leak.amp[rows, None] * shape * np.conj(phase_ramp(leak.tau[rows], n))
     x = resid[rows] + old
-    energy = np.sum(np.abs(shape) ** 2, axis=-1)
-    tau, amp, ramp = newton_fit(x, np.conj(shape), energy, leak.tau[rows], max(1, n_iter))
+    wq = np.conj(shape) * leak_fit_weight(n)
+    energy = np.sum((wq * shape).real, axis=-1)
+    tau, amp, ramp = newton_fit(x, wq, energy, leak.tau[rows], max(1, n_iter))
     resid[rows] = x - amp[:, None] * shape * np.conj(ramp)
     leak.tau[rows] = tau
     leak.amp[rows] = amp
 
 
+def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,
+                         tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
+                         contrib: np.ndarray, pulse_conj: np.ndarray, pulse_energy: float,
+                         pulse64: np.ndarray, cfg: DetectorConfig
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss–Seidel between the leakage and the components just fitted within
+    ``leak_coupling_taps`` of it (``rows``/``tau``… of this CLEAN iteration, sorted by
+    row; ``resid`` has them subtracted). Returns the updated components."""
+    n = resid.shape[-1]
+    lrows = np.flatnonzero(leak.active & np.isin(np.arange(resid.shape[0]), rows))
+    if lrows.size == 0:
+        return tau, amp, ramp, contrib
+    d = np.abs(tau - leak.tau[rows]) % n
+    near = np.flatnonzero(np.minimum(d, n - d) < cfg.leak_coupling_taps)
+    for _ in range(cfg.leak_alternations):
+        _fit_leak(resid, leak, lrows, 1)
+        if near.size == 0:
+            break
+        r = rows[near]
+        x = resid[r] + contrib[near]
+        t2, a2, ramp2 = newton_fit(x, pulse_conj, pulse_energy, tau[near],
+                                   cfg.newton_iterations, ramp0=ramp[near], single=True)
+        c2 = _contrib(a2, ramp2, pulse64)
+        _scatter_sub(resid, r, c2 - contrib[near])
+        tau, amp, ramp, contrib = tau.copy(), amp.copy(), ramp.copy(), contrib.copy()
+        tau[near], amp[near], ramp[near], contrib[near] = t2, a2, ramp2, c2
+    if near.size:
+        _fit_leak(resid, leak, lrows, 1)
+    return tau, amp, ramp, contrib
+
+
 def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
-    """|r|² of the residual on a half-sample grid, ``[S, 2N]`` (straddle loss ≤ 0.9 dB
-    instead of 3.9 dB at integer taps only)."""
+    """|r|² of the residual on a half-sample grid, float32 ``[S, 2N]`` (straddle loss
+    ≤ 0.9 dB instead of 3.9 dB at integer taps only). Single precision: it only ranks."""
     s_rows, n = resid.shape
-    both = np.empty((s_rows, 2, n), np.complex128)
+    both = np.empty((s_rows, 2, n), np.complex64)
     both[:, 0] = resid
     both[:, 1] = resid * half_ramp
     r = sfft.ifft(both, axis=-1, workers=FFT_WORKERS)
-    out = np.empty((s_rows, n, 2))
+    out = np.empty((s_rows, n, 2), np.float32)
     out[:, :, 0] = r[:, 0].real ** 2 + r[:, 0].imag ** 2
     out[:, :, 1] = r[:, 1].real ** 2 + r[:, 1].imag ** 2
     return out.reshape(s_rows, 2 * n)
 
 
 def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.ndarray,
-          counts: np.ndarray, cfg: DetectorConfig) -> list[list[float]]:
+          counts: np.ndarray, cfg: DetectorConfig, guard: np.ndarray | None = None
+          ) -> list[list[float]]:
     """Candidates of one CLEAN iteration on the half-sample grid ``pw`` ``[S, 2N]``: per
-    row, starting delays in samples, strongest first."""
+    row, starting delays in samples, strongest first. ``guard`` ``[S]``: skip cells within
+    ``leak_guard_taps`` of this delay (NaN: none)."""
     n2 = pw.shape[-1]
-    left = np.empty_like(pw)
-    left[:, 1:] = pw[:, :-1]
-    left[:, 0] = pw[:, -1]
-    right = np.empty_like(pw)
-    right[:, :-1] = pw[:, 1:]
-    right[:, -1] = pw[:, 0]
+    left = np.roll(pw, 1, axis=-1)
+    right = np.roll(pw, -1, axis=-1)
     ok = (pw >= left) & (pw > right) & search[None, :] & (pw > thr_global[:, None]) \
         & alive[:, None]
-    out: list[list[float]] = [[] for _ in range(pw.shape[0])]
+    if guard is not None:
+        cell_tau = np.arange(n2) * 0.5
+        d = np.abs(cell_tau[None, :] - np.nan_to_num(guard, nan=-1e9)[:, None]) % (n2 / 2)
+        d = np.minimum(d, n2 / 2 - d)
+        ok &= ~((d < cfg.leak_guard_taps) & ~np.isnan(guard)[:, None])
     within = 10.0 ** (-cfg.pick_within_db / 10.0)
-    alpha_os = cfg.os_alpha
     sep2 = 2.0 * cfg.min_separation_taps
-    for s in np.flatnonzero(ok.any(axis=-1)):
+    sel_rows: list[int] = []
+    sel_cells: list[int] = []
+    for s in np.flatnonzero(ok.any(axis=-1)).tolist():
         room = cfg.max_echoes - int(counts[s])
         if room <= 0:
             continue
         cand = np.flatnonzero(ok[s])
         if cand.size > 4 * room:
             cand = cand[np.argpartition(pw[s, cand], -4 * room)[-4 * room:]]
-        order = cand[np.argsort(pw[s, cand])[::-1]]
-        floor = pw[s, order[0]] * within
+        vals = pw[s, cand].astype(np.float64)
+        order = np.argsort(vals)[::-1]
+        cells = cand[order].tolist()
+        powers = vals[order].tolist()
+        floor = powers[0] * within
         chosen: list[int] = []
-        for kk in order.tolist():
-            if pw[s, kk] < floor or len(chosen) >= room:
+        chosen_p: list[float] = []
+        for kk, pk in zip(cells, powers, strict=True):
+            if pk < floor or len(chosen) >= room:
                 break
-            dist = [min(abs(kk - c), n2 - abs(kk - c)) for c in chosen]
-            if any(d < sep2 for d in dist):
-                continue
+            ok_pick = True
+            envelope = 0.0
+            for c, pc in zip(chosen, chosen_p, strict=True):
+                d = abs(kk - c)
+                d = min(d, n2 - d)
+                if d < sep2:
+                    ok_pick = False
+                    break
+                envelope += pc / (math.pi * 0.5 * d) ** 2
             # not a sidelobe of a stronger pick: above the flat-spectrum sidelobe envelope
             # 1/(π·d)² of every pick made so far, with margin
-            envelope = sum(pw[s, c] / (math.pi * 0.5 * d) ** 2 for c, d in zip(chosen, dist,
-                                                                             strict=True))
-            if pw[s, kk] <= SIDELOBE_MARGIN * envelope:
-                continue
-            if pw[s, kk] <= alpha_os * _os_stat(pw[s, kk % 2::2], kk // 2, cfg):
-                continue
-            chosen.append(kk)
-        for kk in chosen:
-            off = _parabolic(pw[s, kk - 1], pw[s, kk], pw[s, (kk + 1) % n2])
-            out[s].append(0.5 * (kk + off))
+            if ok_pick and pk > SIDELOBE_MARGIN * envelope:
+                chosen.append(kk)
+                chosen_p.append(pk)
+        sel_rows += [s] * len(chosen)
+        sel_cells += chosen
+    out: list[list[float]] = [[] for _ in range(pw.shape[0])]
+    if not sel_rows:
+        return out
+    rows = np.array(sel_rows)
+    cells = np.array(sel_cells)
+    # OS-CFAR on the residual around every pick (same-parity cells = integer-tap spacing)
+    g, t = cfg.os_guard, cfg.os_train
+    offs = 2 * np.concatenate([np.arange(-g - t, -g), np.arange(g + 1, g + 1 + t)])
+    ref = pw[rows[:, None], (cells[:, None] + offs[None, :]) % n2].astype(np.float64)
+    kth = np.partition(ref, cfg.os_rank - 1, axis=-1)[:, cfg.os_rank - 1]
+    centre = pw[rows, cells].astype(np.float64)
+    passed = centre > cfg.os_alpha * kth
+    pm = pw[rows, cells - 1].astype(np.float64)
+    pp = pw[rows, (cells + 1) % n2].astype(np.float64)
+    offs_v = _parabolic_v(pm, centre, pp)
+    for r, c, o, keep in zip(rows.tolist(), cells.tolist(), offs_v.tolist(), passed.tolist(),
+                             strict=True):
+        if keep:
+            out[r].append(0.5 * (c + o))
     return out
 
 
-def _os_stat(p: np.ndarray, k: int, cfg: DetectorConfig) -> float:
-    n = p.size
-    g, t = cfg.os_guard, cfg.os_train
-    idx = np.concatenate([np.arange(k - g - t, k - g), np.arange(k + g + 1, k + g + 1 + t)]) % n
-    return float(np.partition(p[idx], cfg.os_rank - 1)[cfg.os_rank - 1])
-
-
-def _circ_dist(a: float, b: float, n: int) -> float:
-    d = abs(a - b) % n
-    return min(d, n - d)
-
-
-def _parabolic(pm: float, p0: float, pp: float) -> float:
-    """Vertex offset (samples, |·| ≤ 0.5) of the parabola through three amplitude samples."""
-    am, a0, ap = math.sqrt(pm), math.sqrt(p0), math.sqrt(pp)
+def _parabolic_v(pm: np.ndarray, p0: np.ndarray, pp: np.ndarray) -> np.ndarray:
+    """Vertex offsets (cells, |·| ≤ 0.5) of parabolas through three amplitude samples."""
+    am, a0, ap = np.sqrt(pm), np.sqrt(p0), np.sqrt(pp)
     den = am - 2.0 * a0 + ap
-    if den >= 0:
-        return 0.0
-    return max(-0.5, min(0.5, 0.5 * (am - ap) / den))
+    safe = np.where(den < 0, den, -1.0)
+    return np.where(den < 0, np.clip(0.5 * (am - ap) / safe, -0.5, 0.5), 0.0)
+
+
+_F_CLIPPED = int(EchoFlags.CLIPPED)
+_F_BAD = int(EchoFlags.BAD_CAPTURE)
+_F_ZERO = int(EchoFlags.ZERO_DELAY_MAX)
+_F_LOW = int(EchoFlags.LOW_SNR)
+_F_STRONG = int(EchoFlags.STRONGEST)
+_F_FIRST = int(EchoFlags.FIRST_PATH)
+_F_UNRES = int(EchoFlags.UNRESOLVED)
+_C_CLIPPED = int(CaptureFlags.CLIPPED)
+_C_BAD = int(BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED)
 
 
 def _sector_echoes(cir: CIR, s: int, taus: list[float], amps: list[complex], sigma2: float,
                    e_p: float, beta: float, n: int, cfg: DetectorConfig,
                    taps_row: np.ndarray) -> SectorEchoes:
     fs = cir.sample_rate_hz
-    cap_flags = CaptureFlags(cir.flags[s]) if s < len(cir.flags) else CaptureFlags.NONE
-    base = EchoFlags.NONE
-    if cap_flags & CaptureFlags.CLIPPED:
-        base |= EchoFlags.CLIPPED
-    if cap_flags & BAD_CAPTURE_FLAGS or cap_flags & CaptureFlags.SECTOR_UNVERIFIED:
-        base |= EchoFlags.BAD_CAPTURE
+    cap_flags = int(cir.flags[s]) if s < len(cir.flags) else 0
+    base = (_F_CLIPPED if cap_flags & _C_CLIPPED else 0) | (_F_BAD if cap_flags & _C_BAD else 0)
     sector_flags = base
-    p_tap = np.abs(taps_row) ** 2
+    p_tap = taps_row.real ** 2 + taps_row.imag ** 2
     k_max = int(np.argmax(p_tap))
-    zero_delay = k_max == 0 or k_max == n - 1 and p_tap[-1] > p_tap[0]
+    zero_delay = k_max == 0 or (k_max == n - 1 and p_tap[-1] > p_tap[0])
     if zero_delay:
-        sector_flags |= EchoFlags.ZERO_DELAY_MAX
+        sector_flags |= _F_ZERO
     tau = np.array(taus, dtype=np.float64)
-    amp = np.array(amps, dtype=np.complex128)
     tau = np.where(tau > n / 2, tau - n, tau)
-    power = np.abs(amp) ** 2
-    snr = power * e_p / sigma2 if sigma2 > 0 else np.full(tau.shape, np.inf)
+    amp = np.array(amps, dtype=np.complex128)
+    power = amp.real ** 2 + amp.imag ** 2
+    with np.errstate(divide="ignore"):
+        snr = power * e_p / sigma2 if sigma2 > 0 else np.full(tau.shape, np.inf)
+        snr_db = 10.0 * np.log10(snr)
     sig = crb_delay_samples(snr, beta) / fs
-    order = np.argsort(tau)
-    strongest = int(np.argmax(power)) if power.size else -1
-    first = next((int(i) for i in order if 10 * math.log10(max(snr[i], 1e-30))
-                  >= cfg.low_snr_db), int(order[0]) if order.size else -1)
-    echoes = []
-    for i in order:
-        fl = base
-        snr_db = 10.0 * math.log10(snr[i]) if snr[i] > 0 else -math.inf
-        if snr_db < cfg.low_snr_db:
-            fl |= EchoFlags.LOW_SNR
-        if i == strongest:
-            fl |= EchoFlags.STRONGEST
-            if zero_delay or abs(tau[i]) < 0.5:
-                fl |= EchoFlags.ZERO_DELAY_MAX
-        if i == first:
-            fl |= EchoFlags.FIRST_PATH
-        stronger_near = (np.abs(tau - tau[i]) < 1.0) & (power > power[i])
-        if stronger_near.any():
-            fl |= EchoFlags.UNRESOLVED
-        echoes.append(Echo(sector=cir.sectors[s], rtt_s=float(tau[i] / fs),
-                           sigma_s=float(sig[i]), snr_db=float(snr_db),
-                           amplitude=complex(amp[i]), flags=fl))
-    if not echoes or all(e.flags & EchoFlags.LOW_SNR for e in echoes):
-        sector_flags |= EchoFlags.LOW_SNR
+    order = np.argsort(tau, kind="stable")
+    flags = np.full(tau.shape, base, dtype=np.int64)
+    low = snr_db < cfg.low_snr_db
+    flags[low] |= _F_LOW
+    if tau.size:
+        strongest = int(np.argmax(power))
+        flags[strongest] |= _F_STRONG
+        if zero_delay or abs(tau[strongest]) < 0.5:
+            flags[strongest] |= _F_ZERO
+        eligible = np.flatnonzero(~low[order] & (tau[order] >= -0.5))
+        if eligible.size:
+            flags[order[eligible[0]]] |= _F_FIRST
+        near = (np.abs(tau[:, None] - tau[None, :]) < 1.0) & (power[None, :] > power[:, None])
+        flags[near.any(axis=1)] |= _F_UNRES
+    sector = cir.sectors[s]
+    rtt = (tau / fs).tolist()
+    echoes = tuple(Echo(sector=sector, rtt_s=rtt[i], sigma_s=float(sig[i]),
+                        snr_db=float(snr_db[i]), amplitude=complex(amp[i]),
+                        flags=EchoFlags(int(flags[i])))
+                   for i in order.tolist())
+    if not echoes or bool(low.all()):
+        sector_flags |= _F_LOW
     floor_db = 10.0 * math.log10(sigma2) if sigma2 > 0 else -math.inf
-    return SectorEchoes(node_id=cir.node_id, sweep_id=cir.sweep_id, sector=cir.sectors[s],
-                        echoes=tuple(echoes), noise_floor_db=floor_db, flags=sector_flags)
+    return SectorEchoes(node_id=cir.node_id, sweep_id=cir.sweep_id, sector=sector,
+                        echoes=echoes, noise_floor_db=floor_db,
+                        flags=EchoFlags(sector_flags))

@@ -24,6 +24,7 @@ from .correlate import (
     _check_same_sweep,
     make_cir,
     make_correlator,
+    noise_power_from_tail,
     stack_averages,
 )
 from .detect import DetectorConfig, LeakageModel, detect_echoes
@@ -104,7 +105,9 @@ def process_sweep(captures: list[Capture], sequence: SequenceSpec,
             leak_final.amp[rows, None] * leak_final.shape[rows]
             * np.conj(phase_ramp(leak_final.tau[rows], n)))
         taps = sfft.ifft(corrected, axis=-1, workers=FFT_WORKERS)
-        cir = dataclasses.replace(cir, taps=np.ascontiguousarray(taps, dtype=np.complex64))
+        taps64 = np.ascontiguousarray(taps, dtype=np.complex64)
+        cir = dataclasses.replace(cir, taps=taps64,
+                                  noise_power=noise_power_from_tail(taps64).astype(np.float64))
     if cs.leakage_misfit.any():
         echoes = [_flag(se, EchoFlags.LEAKAGE_MISFIT | EchoFlags.BAD_CAPTURE) if bad else se
                   for se, bad in zip(echoes, cs.leakage_misfit, strict=True)]
