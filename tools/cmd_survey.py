@@ -35,7 +35,10 @@ from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.capture import Capture
 from sectormap.firmware_iface.errors import (
     ConfigError,
+    DeviceError,
+    ProtocolError,
     RecordingError,
+    SectormapError,
 )
 from sectormap.firmware_iface.radio import RadioConfig
 
@@ -357,6 +360,26 @@ def map_errors(room_map: Any, truth_walls_m: Sequence[float]) -> dict:
             if math.isfinite(room_map.length_m) else None}
 
 
+MAX_CONSECUTIVE_SWEEP_ERRORS = 3  # a node failing this many sweeps in a row is dropped
+
+
+def _safe_step(pipeline: SessionPipeline, captures: list[Capture],
+               errors: dict[str, int]) -> StepResult | None:
+    """``pipeline.step`` with processing failures counted (the raw sweep stays recorded)."""
+    from sectormap.firmware_iface.errors import (
+        CalibrationError,
+        CaptureFormatError,
+        EstimatorError,
+    )
+    try:
+        return pipeline.step(captures)
+    except (CaptureFormatError, CalibrationError, EstimatorError) as exc:
+        errors["processing_errors"] = errors.get("processing_errors", 0) + 1
+        log.warning("node %d sweep %d not processed: %s", captures[0].node_id,
+                    captures[0].sweep_id, exc)
+        return None
+
+
 def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = None,
                 max_sweeps: int = 0, duration_s: float = 0.0,
                 status: Callable[[dict], None] | None = None,
@@ -366,10 +389,20 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
 
     Each node's sweep is recorded (committed) before it is processed, so a crash never
     loses a sweep whose map was shown. ``max_sweeps`` counts sweeps per node (0 = none).
+    Faults are counted and survived: a sweep the node cannot deliver (a device error after
+    the node's own retries) is skipped, and a node that fails
+    :data:`MAX_CONSECUTIVE_SWEEP_ERRORS` sweeps in a row is dropped from the session (the
+    estimator then flags its maps); a sweep the DSP or estimator refuses stays recorded and
+    is counted. A recording failure (disk full) stops the session with its error.
     """
     t0 = time.monotonic()
     last_status = -math.inf
     counts = {n.node_id: 0 for n in nodes}
+    sweep_errors = dict.fromkeys(counts, 0)
+    consecutive = dict.fromkeys(counts, 0)
+    errors: dict[str, int] = {"processing_errors": 0}
+    dropped: list[int] = []
+    active = list(nodes)
     room_map = None
     steps = 0
     stopped_by = "limit"
@@ -377,17 +410,37 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
         if stop is not None and stop.stop:
             stopped_by = "interrupt"
             break
-        if max_sweeps and min(counts.values()) >= max_sweeps:
+        if not active:
+            raise SectormapError(f"every node failed {MAX_CONSECUTIVE_SWEEP_ERRORS} sweeps in "
+                                 f"a row (nodes {dropped}); session stopped")
+        if max_sweeps and min(counts[n.node_id] for n in active) >= max_sweeps:
             break
         if duration_s and time.monotonic() - t0 >= duration_s:
             stopped_by = "duration"
             break
-        for node in nodes:
+        for node in list(active):
             if stop is not None and stop.stop:
                 break
-            captures = list(node.sweep())
+            try:
+                captures = list(node.sweep())
+            except (DeviceError, ProtocolError) as exc:
+                sweep_errors[node.node_id] += 1
+                consecutive[node.node_id] += 1
+                log.warning("node %d sweep failed (%d in a row): %s", node.node_id,
+                            consecutive[node.node_id], exc)
+                if consecutive[node.node_id] >= MAX_CONSECUTIVE_SWEEP_ERRORS:
+                    log.error("node %d dropped from the session after %d failed sweeps",
+                              node.node_id, consecutive[node.node_id])
+                    active.remove(node)
+                    dropped.append(node.node_id)
+                continue
+            consecutive[node.node_id] = 0
             seq = recorder.write_sweep(captures) if recorder is not None else steps
-            result = pipeline.step(captures)
+            result = _safe_step(pipeline, captures, errors)
+            counts[node.node_id] += 1
+            steps += 1
+            if result is None:
+                continue
             if recorder is not None:
                 recorder.write_derived(result.node_id, result.sweep_id, seq, result.cir,
                                        result.sector_echoes, result.room_map)
@@ -395,17 +448,17 @@ def run_session(nodes: list[Any], pipeline: SessionPipeline, *, recorder: Any = 
                 publish(result)
             if result.room_map is not None:
                 room_map = result.room_map
-            counts[node.node_id] += 1
-            steps += 1
         now = time.monotonic()
         if status is not None and (now - last_status >= STATUS_INTERVAL_S):
             last_status = now
             status({"elapsed_s": now - t0, "sweeps": dict(counts),
-                    "faults": {n.node_id: _fault_count(n) for n in nodes},
+                    "faults": {n.node_id: _fault_count(n) + sweep_errors[n.node_id]
+                               for n in nodes},
                     "rate": steps / max(now - t0, 1e-9), "map": room_map,
                     "recorded_bytes": getattr(recorder, "bytes_written", None)})
     elapsed = time.monotonic() - t0
-    return {"elapsed_s": elapsed, "sweeps": counts,
+    return {"elapsed_s": elapsed, "sweeps": counts, "sweep_errors": sweep_errors,
+            "dropped_nodes": dropped, "processing_errors": errors["processing_errors"],
             "node_counters": {str(n.node_id): dict(getattr(n, "counters", {})) for n in nodes},
             "sweep_rate_per_s": steps / elapsed if elapsed > 0 else 0.0,
             "stopped_by": stopped_by, "map": room_map}
@@ -600,7 +653,8 @@ def _print_map(out: dict) -> None:
                  for n, c in s["node_counters"].items()) +
              f"; estimator rejected {s['estimator_counters'].get('rejected_sweeps', 0)} sweeps"
              f", {s['estimator_counters'].get('precursor_echoes_dropped', 0)} echoes before "
-             f"time zero not used"]
+             f"time zero not used; failed sweeps {s['sweep_errors']}, dropped nodes "
+             f"{s['dropped_nodes'] or 'none'}, sweeps not processed {s['processing_errors']}"]
     m = out["map"]
     if m is None:
         lines.append("no map")
@@ -695,6 +749,7 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
     first_ts = None
     compared = identical = 0
     mismatches: list[int] = []
+    errors: dict[str, int] = {"processing_errors": 0}
     room_map = None
     for i, sweep in enumerate(reader.sweeps()):
         if args.speed == "recorded":
@@ -703,7 +758,9 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
             wait = (ts - first_ts) - (time.monotonic() - t0)
             if wait > 0:
                 time.sleep(wait)
-        result = pipeline.step(list(sweep.captures))
+        result = _safe_step(pipeline, list(sweep.captures), errors)
+        if result is None:
+            continue
         if publisher is not None:
             publisher(result)
         room_map = result.room_map if result.room_map is not None else room_map
@@ -723,7 +780,9 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
     if not args.json:
         sys.stderr.write("\n")
     out = {"recording": str(reader.path), "sweeps": total, "compared": compared,
+           "recorded_entries": len(recorded),
            "identical": identical, "mismatched_session_seq": mismatches[:20],
+           "processing_errors": errors["processing_errors"],
            "elapsed_s": time.monotonic() - t0,
            "map": room_map.to_dict() if room_map is not None else None}
     if args.json:
@@ -733,7 +792,7 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
               f"{identical}/{compared} recorded entries reproduced bit for bit")
         if room_map is not None:
             print(f"final map: {_fmt_walls(room_map)}")  # noqa: T201
-    return 0 if identical == compared else 3
+    return 0 if identical == compared == len(recorded) else 3
 
 
 # --------------------------------------------------------------------------------------
