@@ -440,7 +440,12 @@ class StreamClient:
                                   f"(publisher down, or this client is not authorised)") \
                     from TimeoutError(timeout_s)
             pending.append(self.sub.recv_multipart())
-        self.dealer.send_multipart([REQ_SNAPSHOT, ",".join(self.topics).encode("ascii")])
+        try:
+            self.dealer.send_multipart([REQ_SNAPSHOT, ",".join(self.topics).encode("ascii")],
+                                       flags=zmq.NOBLOCK)
+        except zmq.Again as exc:
+            raise StreamError(f"no connection to snapshot server {self.snapshot_endpoint} "
+                              f"(server down, or this client is not authorised)") from exc
         items: list[s.Message] = []
         while True:
             left = deadline - time.monotonic()
@@ -624,8 +629,13 @@ class StreamClient:
         Raises :class:`StreamError` if the server refuses it or does not answer in time."""
         if self.dealer is None:
             raise StreamError("this client has no snapshot/request endpoint")
-        self.dealer.send_multipart([name.encode("ascii"),
-                                    json.dumps(payload or {}).encode("utf-8")])
+        try:
+            self.dealer.send_multipart([name.encode("ascii"),
+                                        json.dumps(payload or {}).encode("utf-8")],
+                                       flags=zmq.NOBLOCK)
+        except zmq.Again as exc:
+            raise StreamError(f"no reply to {name}: no connection to {self.snapshot_endpoint} "
+                              f"(server down, or this client is not authorised)") from exc
         deadline = time.monotonic() + timeout_s
         while True:
             left = deadline - time.monotonic()
