@@ -20,6 +20,7 @@ from collections.abc import Iterable
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
 from sectormap.dsp.types import EchoFlags, SectorEchoes
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError

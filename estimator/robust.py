@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import least_squares
+
 from sectormap.dsp.types import SectorEchoes
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
@@ -49,6 +50,7 @@ from .types import MapQuality, NodePose, RoomMap
 
 # --- tuning constants of the robust estimator (physical meaning in the comments) ---------
 RANGE_MODEL_SIGMA_M = 0.10  # unresolved wall+floor / wall+ceiling paths bias a wall echo
+RANGE_MODEL_SIGMA_PER_M = 0.03  # ... and more paths crowd a farther echo (σ grows with range)
 MIN_RANGE_SIGMA_M = 0.02  # below this a stated σ is not believed (pulse-shape mismatch)
 MIN_WALL_RANGE_M = 0.15  # a node's body keeps it at least this far from any wall
 VIEW_MIN_GAIN_DB = -13.0  # a sector "sees" an arrival within this of its boresight gain
@@ -59,10 +61,15 @@ MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
 CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
 CANDIDATES_PER_WALL = 4
 CORNER_WEIGHT = 0.5  # corner evidence relative to wall evidence in the joint choice
-FLUTTER_WEIGHT = 0.25
+FLUTTER_WEIGHT = 1.0
+# A strong echo beyond a hypothesised wall, in a sector facing it, that no predicted
+# multiple-bounce path explains, says the wall is farther: it costs this much per unit weight.
+UNEXPLAINED_WEIGHT = 1.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
+FURNITURE_MAX_DEPTH_M = 1.0  # furniture along a wall (shelves, cabinets) is this deep at most
+FURNITURE_MIN_GAP_SIGMA = 2.0  # two nodes' wall readings this many σ apart disagree
 INCONSISTENT_CHI2 = 9.0  # reduced χ² above this flags the map INCONSISTENT
 
 
@@ -93,7 +100,7 @@ def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, Node
             for e in se.echoes:
                 r = e.rtt_s * k.SPEED_OF_LIGHT_M_S / 2.0
                 sig = max(e.sigma_s * k.SPEED_OF_LIGHT_M_S / 2.0, MIN_RANGE_SIGMA_M)
-                rows.append((node_id, s, az, r, math.hypot(sig, RANGE_MODEL_SIGMA_M),
+                rows.append((node_id, s, az, r, math.hypot(sig, model_sigma_m(r)),
                              abs(e.amplitude)))
     if not rows:
         z = np.zeros(0)
@@ -105,6 +112,11 @@ def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, Node
                       amp, power_db, np.zeros(len(a), dtype=bool))
     _mark_vertical(table, index)
     return table
+
+
+def model_sigma_m(range_m: float) -> float:
+    """Model σ (m) of an echo's range from unresolved neighbouring paths at ``range_m``."""
+    return RANGE_MODEL_SIGMA_M + RANGE_MODEL_SIGMA_PER_M * range_m
 
 
 def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> None:
@@ -286,12 +298,41 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 for w in (wa, wb):
                     s += FLUTTER_WEIGHT * _support(
                         _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2), extent) * 0.5
+
+        for w in range(4):
+            if math.isnan(walls[w]):
+                continue
+            wa, wb = (0, 1) if w < 2 else (2, 3)
+            extent = walls[wb] - walls[wa] if not (math.isnan(walls[wa])
+                                                   or math.isnan(walls[wb])) else math.nan
+            for n in nodes:
+                p = by_id[n]
+                d = node_wall_distances_1(w, p, walls[w])
+                v = wall_views[(n, w)]
+                beyond = v.range_m > d + ASSOCIATION_GATE_SIGMA * v.sigma_m
+                if not np.any(beyond):
+                    continue
+                explained = [extent, d + extent, 2.0 * extent]
+                for wx, wy in CORNERS:
+                    if w in (wx, wy) and not (math.isnan(walls[wx]) or math.isnan(walls[wy])):
+                        explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
+                ex = np.array([e for e in explained if math.isfinite(e)])
+                r = v.range_m[beyond]
+                sg = v.sigma_m[beyond]
+                ok = (np.min(np.abs(r[:, None] - ex[None, :]), axis=1) <= ASSOCIATION_GATE_SIGMA * sg
+                      if ex.size else np.zeros(len(r), bool))
+                un = v.weight[beyond][~ok]
+                if un.size:
+                    s -= UNEXPLAINED_WEIGHT * float(np.max(un))
         return s
 
     options = [c if c else [float("nan")] for c in candidates]
     best = max(itertools.product(*options), key=joint_score)
     walls0 = np.array(best, dtype=float)
     walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
+    furniture = _furniture_rows(t, by_id, walls, wavelength_m)
+    if furniture:
+        walls, sigma, used, chi2 = _refine(t, by_id, walls, wavelength_m, limits, furniture)
     if chi2 > INCONSISTENT_CHI2:
         quality |= MapQuality.INCONSISTENT
         notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
@@ -343,10 +384,12 @@ def _features(walls: np.ndarray, p: NodePose) -> list[tuple[str, int, float, flo
 
 
 def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
-               wavelength_m: float) -> list[tuple[int, str, int, float, float, float]]:
+               wavelength_m: float, exclude: frozenset = frozenset()
+               ) -> list[tuple[int, str, int, float, int]]:
     """Each echo to at most one predicted feature: the nearest within the gate.
 
-    Returns rows (table index, kind, feature index, weight, node x, node y).
+    Returns rows (table index, kind, feature index, weight, node id); echoes in
+    ``exclude`` (table indices judged to be furniture) are not associated.
     """
     best: dict[int, tuple[float, tuple]] = {}
     for n, p in by_id.items():
@@ -354,7 +397,7 @@ def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
             v = _view(t, n, az, wavelength_m, bounces)
             for row, r, s, w in zip(v.rows, v.range_m, v.sigma_m, v.weight, strict=True):
                 z = abs(r - r_pred) / s
-                if z > ASSOCIATION_GATE_SIGMA or w <= 0:
+                if z > ASSOCIATION_GATE_SIGMA or w <= 0 or int(row) in exclude:
                     continue
                 # a wall echo counts for more than a corner echo of the same strength
                 wf = w * (1.0 if kind == "wall" else CORNER_WEIGHT)
@@ -370,8 +413,40 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
     return math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m)
 
 
+def _furniture_rows(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
+                    wavelength_m: float) -> frozenset:
+    """Wall echoes of a node that place its wall nearer than another node's do, by more
+    than their σ allow and less than :data:`FURNITURE_MAX_DEPTH_M`: furniture along the
+    wall reflects before the wall does, never behind it, so the nearer reading is the
+    furniture's front and is dropped."""
+    assoc = _associate(t, by_id, walls, wavelength_m)
+    out = set()
+    for w in range(4):
+        per_node = {}
+        for row, kind, idx, wt, n in assoc:
+            if kind != "wall" or idx != w:
+                continue
+            per_node.setdefault(n, []).append(row)
+        if len(per_node) < 2:
+            continue
+        outward = {}
+        for n, rows in per_node.items():
+            rows = np.array(rows)
+            coord = np.array([wall_from_distance(w, by_id[n], float(r)) for r in t.range_m[rows]])
+            wt = 1.0 / t.sigma_m[rows] ** 2
+            c = float(np.sum(wt * coord) / np.sum(wt))
+            outward[n] = (c if w in (1, 3) else -c, float(1.0 / math.sqrt(np.sum(wt))), rows)
+        far = max(outward.values(), key=lambda v: v[0])
+        for n, (o, sg, rows) in outward.items():
+            gap = far[0] - o
+            if FURNITURE_MIN_GAP_SIGMA * math.hypot(sg, far[1]) < gap < FURNITURE_MAX_DEPTH_M:
+                out.update(int(r) for r in rows)
+    return frozenset(out)
+
+
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
-            wavelength_m: float, limits: tuple[float, float, float, float]
+            wavelength_m: float, limits: tuple[float, float, float, float],
+            exclude: frozenset = frozenset()
             ) -> tuple[np.ndarray, np.ndarray, int, float]:
     """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ²."""
     walls = walls0.copy()
@@ -380,7 +455,7 @@ def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
     chi2 = 0.0
     used = 0
     for _ in range(REFINE_ITERATIONS):
-        assoc = _associate(t, by_id, walls, wavelength_m)
+        assoc = _associate(t, by_id, walls, wavelength_m, exclude)
         if not assoc:
             break
         rows = np.array([a[0] for a in assoc])

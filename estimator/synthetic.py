@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.firmware_iface import constants as k
 

@@ -1,0 +1,214 @@
+"""Incremental estimation: one sweep at a time from either node.
+
+:class:`LiveEstimator` keeps the last few sweeps of every node, merges each sector's echoes
+across them (echoes that persist over sweeps are averaged, their σ shrinks; echoes seen in
+fewer than half of the sweeps are dropped as noise), and re-solves the room after each
+sweep. It degrades gracefully: a node that has not reported for ``stale_after_s`` seconds
+or a sector missing from every held sweep is left out and the map is flagged
+(DEGRADED, SINGLE_NODE, WALL_UNOBSERVED) — never silently wrong. A sweep with invalid
+values is rejected and counted; the previous map stays current.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from collections.abc import Iterable
+
+import numpy as np
+
+from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.errors import EstimatorError
+
+from .geometry import validate_poses
+from .inputs import check_echo
+from .paper import estimate_paper
+from .robust import solve
+from .types import MapQuality, NodePose, RoomMap
+
+log = logging.getLogger(__name__)
+
+DEFAULT_HISTORY_SWEEPS = 8  # sweeps per node merged into one estimate
+DEFAULT_STALE_AFTER_S = 5.0  # a node silent this long is left out
+MERGE_TOL_M = 0.15  # echoes of one sector closer than this across sweeps are one echo
+MIN_PERSISTENCE = 0.5  # share of held sweeps an echo must appear in to be used
+
+
+def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
+    """Merge several sweeps of one node into one SectorEchoes per sector.
+
+    Echoes of a sector within :data:`MERGE_TOL_M` of each other across sweeps form one
+    echo: RTT the inverse-variance mean, σ the larger of the combined σ and the spread over
+    sweeps divided by √n, |amplitude| the mean; clusters seen in fewer than
+    :data:`MIN_PERSISTENCE` of the sweeps that observed the sector are dropped.
+    """
+    per_sector: dict[int, list[SectorEchoes]] = {}
+    for sweep in sweeps:
+        for se in sweep:
+            per_sector.setdefault(se.sector, []).append(se)
+    out = {}
+    for sector, ses in per_sector.items():
+        n_sweeps = len(ses)
+        tagged = sorted(((e, i) for i, se in enumerate(ses) for e in se.echoes),
+                        key=lambda p: p[0].rtt_s)
+        clusters: list[list[tuple[Echo, int]]] = []
+        tol_s = 2.0 * MERGE_TOL_M / k.SPEED_OF_LIGHT_M_S
+        for e, i in tagged:
+            if clusters and e.rtt_s - clusters[-1][-1][0].rtt_s <= tol_s:
+                clusters[-1].append((e, i))
+            else:
+                clusters.append([(e, i)])
+        merged = []
+        for c in clusters:
+            seen = len({i for _, i in c})
+            if seen < MIN_PERSISTENCE * n_sweeps:
+                continue
+            rtt = np.array([e.rtt_s for e, _ in c])
+            sig = np.array([max(e.sigma_s, 1e-12) for e, _ in c])
+            w = 1.0 / sig ** 2
+            mean = float(np.sum(w * rtt) / np.sum(w))
+            s = float(1.0 / math.sqrt(np.sum(w)))
+            if len(c) > 1:
+                s = max(s, float(np.std(rtt, ddof=1)) / math.sqrt(len(c)))
+            amp = float(np.mean([abs(e.amplitude) for e, _ in c]))
+            snr = float(10 * np.log10(np.mean([10 ** (e.snr_db / 10) for e, _ in c])))
+            flags = EchoFlags.NONE
+            for e, _ in c:
+                flags |= e.flags & ~EchoFlags.STRONGEST
+            merged.append(Echo(sector, mean, s, snr, complex(amp), flags))
+        if merged:
+            ib = int(np.argmax([abs(e.amplitude) for e in merged]))
+            merged[ib] = Echo(sector, merged[ib].rtt_s, merged[ib].sigma_s, merged[ib].snr_db,
+                              merged[ib].amplitude, merged[ib].flags | EchoFlags.STRONGEST)
+        zero = sum(1 for se in ses if se.flags & EchoFlags.ZERO_DELAY_MAX) * 2 > n_sweeps
+        flags = EchoFlags.ZERO_DELAY_MAX if zero else EchoFlags.NONE
+        last = ses[-1]
+        out[sector] = SectorEchoes(last.node_id, last.sweep_id, sector, tuple(merged),
+                                   float(np.mean([se.noise_floor_db for se in ses])), flags)
+    return out
+
+
+class LiveEstimator:
+    """The current room map, updated one sweep at a time.
+
+    ``poses``: the nodes' poses in node 1's frame (known, as in the paper); ``method``:
+    ``"robust"`` (default) or ``"paper"``; ``history_sweeps``: sweeps per node merged;
+    ``stale_after_s``: a node silent this long (by the ``now_s`` given to :meth:`update`,
+    default ``time.monotonic()``) no longer contributes.
+    """
+
+    def __init__(self, poses: Iterable[NodePose], method: str = "robust", *,
+                 history_sweeps: int = DEFAULT_HISTORY_SWEEPS,
+                 stale_after_s: float = DEFAULT_STALE_AFTER_S,
+                 carrier_hz: float = k.DEFAULT_CARRIER_HZ,
+                 bandwidth_hz: float = k.DEFAULT_BANDWIDTH_HZ) -> None:
+        if method not in ("robust", "paper"):
+            raise EstimatorError(f"method must be 'robust' or 'paper', got {method!r}")
+        if not (isinstance(history_sweeps, int) and history_sweeps >= 1):
+            raise EstimatorError(f"history_sweeps must be an integer >= 1, got "
+                                 f"{history_sweeps!r}")
+        if not (math.isfinite(stale_after_s) and stale_after_s > 0):
+            raise EstimatorError(f"stale_after_s must be positive, got {stale_after_s!r}")
+        self.poses = validate_poses(list(poses))
+        self.method = method
+        self.carrier_hz = carrier_hz
+        self.bandwidth_hz = bandwidth_hz
+        self.stale_after_s = float(stale_after_s)
+        self._history: dict[int, deque[list[SectorEchoes]]] = {
+            n: deque(maxlen=history_sweeps) for n in self.poses}
+        self._last_seen_s: dict[int, float] = {}
+        self.current: RoomMap | None = None
+        self.counters = {"sweeps": 0, "rejected_sweeps": 0, "estimates": 0,
+                         "failed_estimates": 0}
+
+    def update(self, sweep: Iterable[SectorEchoes], now_s: float | None = None) -> RoomMap | None:
+        """Add one sweep (SectorEchoes of one node, any subset of sectors) and re-estimate.
+
+        Returns the new current map (or the previous one, or ``None`` before any estimate,
+        when the sweep was rejected or no estimate is possible yet). Rejections and failed
+        estimates are counted in :attr:`counters` and logged, not raised.
+        """
+        now = time.monotonic() if now_s is None else float(now_s)
+        sweep = list(sweep)
+        try:
+            node_id = self._check_sweep(sweep)
+        except EstimatorError as exc:
+            self.counters["rejected_sweeps"] += 1
+            log.warning("sweep rejected: %s", exc)
+            return self.current
+        self.counters["sweeps"] += 1
+        self._history[node_id].append(sweep)
+        self._last_seen_s[node_id] = now
+        return self._estimate(now)
+
+    def _check_sweep(self, sweep: list[SectorEchoes]) -> int:
+        if not sweep:
+            raise EstimatorError("empty sweep")
+        ids = {se.node_id for se in sweep}
+        if len(ids) != 1:
+            raise EstimatorError(f"a sweep must come from one node, got nodes {sorted(ids)}")
+        node_id = ids.pop()
+        if node_id not in self.poses:
+            raise EstimatorError(f"sweep from node {node_id}, which has no pose "
+                                 f"(known: {sorted(self.poses)})")
+        sectors = [se.sector for se in sweep]
+        if len(set(sectors)) != len(sectors):
+            raise EstimatorError(f"node {node_id}: a sector appears twice in one sweep")
+        for se in sweep:
+            if not (isinstance(se.sector, int) and 0 <= se.sector < k.N_SECTORS):
+                raise EstimatorError(f"node {node_id}: sector {se.sector!r} not 0..7")
+            for e in se.echoes:
+                check_echo(e, node_id, se.sector)
+        return node_id
+
+    def _estimate(self, now: float) -> RoomMap | None:
+        index: dict[int, dict[int, SectorEchoes]] = {}
+        quality = MapQuality.NONE
+        notes: list[str] = []
+        for node_id, hist in self._history.items():
+            if not hist:
+                continue
+            if now - self._last_seen_s.get(node_id, -math.inf) > self.stale_after_s:
+                quality |= MapQuality.DEGRADED
+                notes.append(f"node {node_id}: stale (no sweep for "
+                             f"{now - self._last_seen_s[node_id]:.1f} s), left out")
+                continue
+            merged = merge_sweeps(list(hist))
+            missing = sorted(set(range(k.N_SECTORS)) - set(merged))
+            if missing:
+                quality |= MapQuality.DEGRADED
+                notes.append(f"node {node_id}: sectors {missing} missing")
+            index[node_id] = merged
+        if not index:
+            return self.current
+        absent = sorted(set(self.poses) - set(index))
+        if absent:
+            quality |= MapQuality.DEGRADED
+            notes.append(f"nodes {absent} not contributing")
+        if len(index) == 1:
+            quality |= MapQuality.SINGLE_NODE
+        by_id = {n: self.poses[n] for n in index}
+        try:
+            if self.method == "robust":
+                m = solve(index, by_id, quality, notes, self.carrier_hz)
+            else:
+                m = estimate_paper([se for s in index.values() for se in s.values()],
+                                   list(by_id.values()), bandwidth_hz=self.bandwidth_hz)
+                m = RoomMap(m.walls_m, m.sigma_m, m.poses, m.wall_distances_m, m.method,
+                            m.sweeps, m.quality | quality,
+                            {**m.extras, "notes": notes + m.extras.get("notes", [])})
+        except EstimatorError as exc:
+            self.counters["failed_estimates"] += 1
+            log.warning("estimate failed: %s", exc)
+            return self.current
+        sweeps = tuple(sorted({(se[0].node_id, se[0].sweep_id) for h in self._history.values()
+                               for se in h if se}))
+        m = RoomMap(m.walls_m, m.sigma_m, m.poses, m.wall_distances_m, m.method, sweeps,
+                    m.quality, {**m.extras, "sweeps_per_node": {
+                        n: len(self._history[n]) for n in index}})
+        self.counters["estimates"] += 1
+        self.current = m
+        return m
