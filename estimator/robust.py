@@ -327,8 +327,9 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         return s
 
     options = [c if c else [float("nan")] for c in candidates]
-    best = max(itertools.product(*options), key=joint_score)
-    walls0 = np.array(best, dtype=float)
+    scored = sorted(((joint_score(c), c) for c in itertools.product(*options)),
+                    key=lambda p: -p[0])
+    walls0 = np.array(scored[0][1], dtype=float)
     walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
     furniture = _furniture_rows(t, by_id, walls, wavelength_m)
     if furniture:
@@ -345,6 +346,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         method="robust", sweeps=sweeps, quality=quality,
         extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
                 "candidates_m": candidates,
+                "joint_top": [(round(sc, 3), [round(v, 3) for v in c]) for sc, c in scored[:3]],
                 "vertical_rejected": int(np.count_nonzero(t.vertical))})
 
 
@@ -423,7 +425,7 @@ def _furniture_rows(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
     out = set()
     for w in range(4):
         per_node = {}
-        for row, kind, idx, wt, n in assoc:
+        for row, kind, idx, _wt, n in assoc:
             if kind != "wall" or idx != w:
                 continue
             per_node.setdefault(n, []).append(row)
@@ -437,7 +439,7 @@ def _furniture_rows(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
             c = float(np.sum(wt * coord) / np.sum(wt))
             outward[n] = (c if w in (1, 3) else -c, float(1.0 / math.sqrt(np.sum(wt))), rows)
         far = max(outward.values(), key=lambda v: v[0])
-        for n, (o, sg, rows) in outward.items():
+        for o, sg, rows in outward.values():
             gap = far[0] - o
             if FURNITURE_MIN_GAP_SIGMA * math.hypot(sg, far[1]) < gap < FURNITURE_MAX_DEPTH_M:
                 out.update(int(r) for r in rows)
