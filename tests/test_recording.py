@@ -316,3 +316,17 @@ def test_info_command_prints_summary_and_json(rec_dir, capsys):
     assert info["sweeps"] == 4
     assert main(["info", str(rec_dir / "missing")]) == 1
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_damaged_recordings_give_one_line_errors_through_the_cli(rec_dir, capsys):
+    from sectormap.tools.cli import main
+    data = rec_dir / "node1-000.sigmf-data"
+    os.truncate(data, data.stat().st_size - 8)
+    for command in (["info", str(rec_dir)], ["replay", str(rec_dir)]):
+        assert main(command) == 1
+        err = capsys.readouterr().err
+        assert "truncated" in err and "Traceback" not in err
+    (rec_dir / "node2-000.sigmf-data").unlink()
+    os.truncate(data, data.stat().st_size + 8)  # back to its size (zeros, sizes only)
+    assert main(["info", str(rec_dir)]) == 1
+    assert "node2-000.sigmf-data is missing" in capsys.readouterr().err

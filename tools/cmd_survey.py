@@ -256,8 +256,8 @@ def measure_node_calibration(node: Any, spec: Any, *, sweeps: int = CALIBRATION_
     """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps."""
     from sectormap.dsp.calibration import measure_calibration
     data = [list(node.sweep()) for _ in range(sweeps)]
-    device = getattr(getattr(node, "transceiver", None), "serial", "") or f"node{node.node_id}"
-    return measure_calibration(data, spec, device=str(device), system_gain=system_gain)
+    device = _device_serial(node) or f"node{node.node_id}"
+    return measure_calibration(data, spec, device=device, system_gain=system_gain)
 
 
 def session_calibrations(config: sc.SessionConfig, setup: NodeSetup, spec: Any, *,
@@ -277,6 +277,8 @@ def session_calibrations(config: sc.SessionConfig, setup: NodeSetup, spec: Any, 
             config.calibration_path
         if path and not config.calibration_run:
             cal = load_calibration(path)
+            cal.check(sample_rate_hz=config.radio.sample_rate_hz, sequence=spec,
+                      device=_device_serial(node))
             ref[str(node.node_id)] = {"source": "file", "path": str(Path(path).resolve()),
                                       "sha256": _sha256(path), "calibration": cal.to_dict()}
         elif simulated or config.calibration_run:
@@ -291,6 +293,14 @@ def session_calibrations(config: sc.SessionConfig, setup: NodeSetup, spec: Any, 
                         "system delay stay in its CIRs", node.node_id)
         cals[node.node_id] = cal
     return cals, ref
+
+
+def _device_serial(node: Any) -> str | None:
+    """The transceiver serial of a driver-layer node (None when it has none)."""
+    try:
+        return str(node.transceiver.serial) or None
+    except AttributeError:
+        return None
 
 
 def _fault_count(node: Any) -> int:
@@ -488,7 +498,7 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
     overrides.update({
         "session.sweeps": args.sweeps, "session.duration_s": args.duration,
         "session.method": args.method, "recording.path": args.record,
-        "calibration.path": args.calibration, "sim.pair": args.pair, "sim.seed": args.seed,
+        "sim.pair": args.pair, "sim.seed": args.seed,
     })
     if args.sim:
         overrides["sim.scenario"] = args.sim
@@ -498,8 +508,25 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
         overrides["recording.durable"] = False
     if args.stream is not None:
         overrides["stream.enabled"] = args.stream
-    if args.node:
-        overrides["nodes"] = [_parse_node_arg(n) for n in args.node]
+    nodes = [_parse_node_arg(n) for n in args.node] if args.node else \
+        [dict(d) for d in base.to_dict()["nodes"]]
+    for item in args.calibration or []:
+        node_id, eq, path = item.partition("=")
+        if not eq:  # one file for every node without its own
+            overrides["calibration.path"] = item
+            continue
+        try:
+            nid = int(node_id)
+        except ValueError as exc:
+            raise ConfigError(f"--calibration must be FILE or NODE=FILE, got {item!r}",
+                              key="--calibration", value=item) from exc
+        entry = next((d for d in nodes if d.get("id") == nid), None)
+        if entry is None:
+            entry = {"id": nid}
+            nodes.append(entry)
+        entry["calibration"] = path
+    if args.node or any("calibration" in d for d in nodes):
+        overrides["nodes"] = nodes
     return sc.with_overrides(base, overrides)
 
 
@@ -914,7 +941,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-fsync", action="store_true",
                    help="do not fsync after every sweep (still safe against a killed "
                    "process, not against power loss)")
-    p.add_argument("--calibration", metavar="FILE", help="calibration file to apply")
+    p.add_argument("--calibration", action="append", metavar="[NODE=]FILE",
+                   help="calibration file of node NODE (repeat per node), or of every node "
+                   "without its own")
     p.add_argument("--accumulate", action="store_true",
                    help="on-device accumulation (ci32 captures)")
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
