@@ -38,10 +38,14 @@ log = logging.getLogger(__name__)
 
 DEFAULT_CAPTURE_RETRIES = 2  # extra attempts for one sector dwell within a sweep
 VERIFY_MODES = ("during", "before", "none")
+# the next sector's set command waits for the capture's air time plus one period (the
+# capture starts within one period of the trigger acknowledgement) plus this margin
+PIPELINE_MARGIN_S = 50e-6
 NOT_GOOD_FLAGS = BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED
 
 COUNTER_NAMES = ("sweeps", "captures", "retries", "bad_captures", "delivered_bad",
-                 "timeouts", "device_errors", "disconnects", "reconnects", "sector_mismatches")
+                 "timeouts", "device_errors", "disconnects", "reconnects", "sector_mismatches",
+                 "pipeline_fallbacks")
 
 
 @dataclass(frozen=True)
@@ -61,12 +65,17 @@ class Node:
     round trip overlaps the dwell; ``"before"`` reads back before triggering; ``"none"``
     trusts the acknowledgement and flags every capture ``SECTOR_UNVERIFIED`` (not good).
     A capture read back on another sector is flagged ``SECTOR_MISMATCH`` and redone.
+    ``pipeline`` (default, not with ``verify="before"``) sends the next sector's set
+    command as soon as the current capture's air time is over and collects its
+    acknowledgement before the next trigger, so the switch round trip overlaps the USB
+    transfer; any fault falls back to a plain acknowledged set.
     ``calibration`` is an opaque object for the DSP, carried along.
     """
 
     def __init__(self, node_id: int, transceiver: Transceiver, switch: SectorSwitch, *,
                  calibration: object | None = None, fmt: str = "ci16",
                  retries: int = DEFAULT_CAPTURE_RETRIES, verify: str = "during",
+                 pipeline: bool = True,
                  capture_timeout_s: float | None = None,
                  reconnect_timeout_s: float = DEFAULT_RECONNECT_TIMEOUT_S) -> None:
         if fmt not in ("ci16", "ci32"):
@@ -85,6 +94,7 @@ class Node:
         self.fmt = fmt
         self.retries = retries
         self.verify = verify
+        self.pipeline = pipeline
         self.capture_timeout_s = capture_timeout_s
         self.reconnect_timeout_s = reconnect_timeout_s
         self.counters: Counter[str] = Counter({name: 0 for name in COUNTER_NAMES})
@@ -152,12 +162,19 @@ class Node:
         self._sweep_id += 1
         started = time.time()
         t0 = time.perf_counter()
-        captures = tuple(self._capture_sector(sector, sweep_id) for sector in sectors)
+        order = list(sectors)
+        try:
+            captures = tuple(
+                self._capture_sector(sector, sweep_id,
+                                     order[i + 1] if i + 1 < len(order) else None)
+                for i, sector in enumerate(order))
+        finally:
+            self.switch.abandon_set()  # a sweep never leaves an acknowledgement unread
         self.last_timing = SweepTiming(started, time.perf_counter() - t0)
         self.counters["sweeps"] += 1
         return captures
 
-    def _capture_sector(self, sector: int, sweep_id: int) -> Capture:
+    def _capture_sector(self, sector: int, sweep_id: int, next_sector: int | None) -> Capture:
         radio = self._radio
         last_exc: Exception | None = None
         raw: RawCapture | None = None
@@ -166,7 +183,7 @@ class Node:
             if attempt:
                 self.counters["retries"] += 1
             try:
-                raw, flags = self._dwell(sector, radio)
+                raw, flags = self._dwell(sector, radio, next_sector)
             except DeviceDisconnectedError as exc:
                 if exc.device == self.switch.url:
                     raise
@@ -215,14 +232,37 @@ class Node:
                        periods=raw.periods, discard_periods=raw.discard_periods,
                        full_scale=raw.full_scale, samples=raw.samples, flags=flags)
 
-    def _dwell(self, sector: int, radio: RadioConfig) -> tuple[RawCapture, CaptureFlags]:
-        """Select, capture and verify one sector once; the flags include the verification."""
+    def _select(self, sector: int) -> None:
+        """Make ``sector`` the acknowledged switch position (collecting a pipelined set)."""
+        sw = self.switch
+        if sw.pending_set == sector:
+            try:
+                sw.end_set()
+                return
+            except (DeviceTimeoutError, ProtocolError, SwitchStateError):
+                self.counters["pipeline_fallbacks"] += 1
+        sw.set_sector(sector, verify=self.verify == "before")  # drops a set in flight
+
+    def _dwell(self, sector: int, radio: RadioConfig,
+               next_sector: int | None) -> tuple[RawCapture, CaptureFlags]:
+        """Select, capture and verify one sector once; the flags include the verification.
+
+        With ``pipeline`` the set command for ``next_sector`` is sent once this capture's
+        air time is over, so the serial round trip overlaps the USB transfer.
+        """
         trx, sw = self.transceiver, self.switch
-        sw.set_sector(sector, verify=self.verify == "before")
+        self._select(sector)
         trx.arm(sector, periods=radio.periods, discard=radio.discard_periods, fmt=self.fmt)
         trx.trigger()
+        air_end = time.perf_counter() + radio.dwell_s + radio.sequence_length / \
+            radio.sample_rate_hz + PIPELINE_MARGIN_S
         if self.verify == "during":
             sw.begin_readback()  # the reply travels while the capture runs
+        if self.pipeline and next_sector is not None and self.verify != "before":
+            wait_s = air_end - time.perf_counter()
+            if wait_s > 0:
+                time.sleep(wait_s)  # never switch before the capture's air time is over
+            sw.begin_set(next_sector)
         try:
             raw = trx.read_capture(timeout_s=self.capture_timeout_s)
         except Exception:

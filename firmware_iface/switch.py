@@ -57,6 +57,8 @@ class SectorSwitch:
         self.verify = verify
         self.counters: Counter[str] = Counter({name: 0 for name in COUNTER_NAMES})
         self._sector: int | None = None
+        self._pending_set: int | None = None
+        self._readback_expect: int | None = None
 
     @classmethod
     def open(cls, url: str, *, baudrate: int = p.SWITCH_BAUDRATE,
@@ -172,6 +174,7 @@ class SectorSwitch:
                               key="sector", value=sector)
         port = p.sector_to_port(sector)
         verify = self.verify if verify is None else verify
+        self.abandon_set()
         self._sector = None
 
         def attempt() -> None:
@@ -198,6 +201,7 @@ class SectorSwitch:
         Lets the host read the switch back while a capture runs instead of before it.
         """
         self.counters["commands"] += 1
+        self._readback_expect = self._sector
         try:
             self._port.write(p.SWITCH_QUERY.encode("ascii") + p.SWITCH_EOL)
         except (serial.SerialException, OSError) as exc:
@@ -227,9 +231,77 @@ class SectorSwitch:
             raise ProtocolError(f"switch {self.url}: state query answered {line!r}",
                                 device=self.url)
         port = int(reply)
-        if port != p.sector_to_port(self._sector if self._sector is not None else -2):
+        expected = self._readback_expect
+        if expected is not None and port != p.sector_to_port(expected):
             self.counters["mismatches"] += 1
         return p.port_to_sector(port)
+
+    # --- pipelined set: command now, acknowledgement later ----------------------------
+    @property
+    def pending_set(self) -> int | None:
+        """The sector of a set sent by :meth:`begin_set` whose acknowledgement is unread."""
+        return self._pending_set
+
+    def begin_set(self, sector: int) -> None:
+        """Send the set command for ``sector`` without waiting; see :meth:`end_set`.
+
+        Lets the host switch to the next sector while the last capture's frames are still
+        on the USB bus (the capture's air time must be over).
+        """
+        if not (isinstance(sector, int) and 0 <= sector < k.N_SECTORS):
+            raise ConfigError(f"sector must be 0..{k.N_SECTORS - 1}, got {sector!r}",
+                              key="sector", value=sector)
+        self.counters["commands"] += 1
+        self._sector = None
+        try:
+            self._port.write(p.SWITCH_SET.format(port=p.sector_to_port(sector)).encode("ascii")
+                             + p.SWITCH_EOL)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
+                                          device=self.url) from exc
+        self._pending_set = sector
+
+    def abandon_set(self) -> None:
+        """Collect and drop the acknowledgement of a set in flight, if any (never raises
+        for the switch's answer; the next set starts on a clean line)."""
+        if self._pending_set is None:
+            return
+        try:
+            self.end_set()
+        except (DeviceTimeoutError, ProtocolError, SwitchStateError):
+            pass
+
+    def end_set(self) -> int:
+        """Read the acknowledgement of :meth:`begin_set`; returns the sector now selected.
+
+        One attempt: :class:`DeviceTimeoutError` (no reply), :class:`ProtocolError`
+        (garbage) or :class:`SwitchStateError` (refused); the line is resynced after each.
+        """
+        sector, self._pending_set = self._pending_set, None
+        if sector is None:
+            raise SwitchStateError(f"switch {self.url}: no set in flight", device=self.url)
+        try:
+            line = self._port.read_until(b"\n", p.SWITCH_MAX_REPLY_BYTES)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
+                                          device=self.url) from exc
+        reply = line.decode("ascii", errors="replace").strip()
+        if not line:
+            self.counters["timeouts"] += 1
+            self._resync()
+            raise DeviceTimeoutError(f"switch {self.url}: no acknowledgement for sector "
+                                     f"{sector}", device=self.url)
+        if reply == p.SWITCH_NAK:
+            self.counters["naks"] += 1
+            raise SwitchStateError(f"switch {self.url}: port {p.sector_to_port(sector)} "
+                                   f"(sector {sector}) refused", device=self.url)
+        if not line.endswith(b"\n") or reply != p.SWITCH_ACK:
+            self.counters["garbage"] += 1
+            self._resync()
+            raise ProtocolError(f"switch {self.url}: set answered {line!r}", device=self.url)
+        self.counters["sets"] += 1
+        self._sector = sector
+        return sector
 
     def get_sector(self) -> int | None:
         """Read the selected sector back (``None`` when all ports are off)."""

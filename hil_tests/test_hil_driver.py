@@ -121,7 +121,8 @@ def test_injected_fault_ends_in_a_recovered_truthful_sweep(sim_node, kind, kwarg
     assert [c.sector for c in caps] == list(range(k.N_SECTORS))
     assert all(c.good for c in caps)
     faults_seen = sum(v for key, v in counters.items() if key in (
-        "node.retries", "switch.retries"))
+        "node.retries", "node.pipeline_fallbacks", "switch.retries", "switch.timeouts",
+        "switch.garbage", "switch.mismatches"))
     assert faults_seen >= 1  # the fault was counted, not hidden
     if fmt == "ci32":  # and every capture really is its tagged sector's channel
         sim = sim_node.firmware.synthesiser.simulator(sim_node.firmware.radio)

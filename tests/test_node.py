@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import signal
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -51,13 +52,13 @@ def sequence() -> np.ndarray:
     return 8000 * np.exp(-1j * np.pi * k * (k + 1) / N)
 
 
-def open_node(fmt="ci16", verify="during", baud=None, **node_kwargs):
+def open_node(fmt="ci16", verify="during", baud=None, radio=RADIO, **node_kwargs):
     sim = testbed.create_node(serial="N0001", name="n1", synthesiser=PatternSynthesiser(),
                               frame_max_samples=512, switch_baudrate=baud)
     node = Node.open(1, sim.radio_args, sim.switch_url, fmt=fmt, verify=verify,
                      capture_timeout_s=0.2, control_timeout_s=0.1, switch_timeout_s=0.05,
                      reconnect_timeout_s=2.0, **node_kwargs)
-    node.configure(RADIO, sequence())
+    node.configure(radio, sequence())
     return sim, node
 
 
@@ -225,3 +226,26 @@ def test_node_sweeps_through_a_real_pty_switch():
         caps = node.sweep()
         node.close()
     assert_sweep_truthful(caps, 0)
+
+
+@pytest.mark.parametrize("pipeline", [True, False])
+def test_switch_never_moves_during_a_captures_air_time(pipeline):
+    slow = replace(RADIO, sample_rate_hz=1e6, bandwidth_hz=1e6)  # 1.28 ms on air a dwell
+    sim, node = open_node(baud=115200, pipeline=pipeline, radio=slow)
+    node.sweep()
+    node.sweep()
+    windows = [(start, end) for start, end, _, _ in sim.firmware.capture_log]
+    switch_times = [t for t, _ in sim.switch.history]
+    assert len(windows) == 16 and len(switch_times) == 16
+    for t in switch_times:
+        assert not any(start < t < end for start, end in windows), \
+            "the antenna changed while a capture was on air"
+
+
+def test_pipelined_set_that_is_never_acknowledged_falls_back_to_a_plain_set():
+    sim, node = open_node()
+    sim.faults.add("switch_no_reply", command="set", after=2)  # the set of sector 2 (pipelined)
+    caps = node.sweep()
+    assert_sweep_truthful(caps, 0)
+    assert node.counters["pipeline_fallbacks"] == 1
+    assert node.switch.pending_set is None  # the sweep left no acknowledgement unread

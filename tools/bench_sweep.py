@@ -4,8 +4,10 @@ A simulated node (channel simulator, pyusb backend with air time and a ~350 MB/s
 bus, ``sp8tsim://`` switch with a 115200 Bd line model) is swept with the default radio
 (N = 1024, M = 64, one discarded period) in raw (``ci16``) and on-device accumulated
 (``ci32``) mode. Reported: sweeps per second and USB bytes per sweep of each mode, and as
-the in-run baseline the time the same sweep needs on the wire alone (air time + bus time
-+ serial line time) and the time the channel simulator alone needs to synthesise it.
+in-run baselines the best a driver without overlap could do (air time + bus time + serial
+line time of set and read-back, one after the other, with zero host and simulator cost)
+and the time the channel simulator alone needs to synthesise the sweep.
+``--both-nodes`` adds the per-node rate with both nodes of the pair sweeping at once.
 """
 
 from __future__ import annotations
@@ -152,8 +154,8 @@ def run(args: argparse.Namespace) -> dict:
         "usb_bytes_per_sweep_accumulated": acc_bytes,
         "usb_traffic_ratio": round(raw_bytes / acc_bytes, 1),
         "usb_mb_per_s_raw": round(raw_bytes * raw_rate / 1e6, 1),
-        "baseline_wire_only_sweeps_per_s_raw": round(1 / wire_raw_s, 1),
-        "baseline_wire_only_sweeps_per_s_accumulated": round(1 / wire_acc_s, 1),
+        "baseline_serial_no_overlap_sweeps_per_s_raw": round(1 / wire_raw_s, 1),
+        "baseline_serial_no_overlap_sweeps_per_s_accumulated": round(1 / wire_acc_s, 1),
         "baseline_synthesis_ms_per_sweep": round(synth_s * 1e3, 2),
         "serial_line_ms_per_sweep": round(line_s * 1e3, 2),
         "air_time_ms_per_sweep": round(air_s * 1e3, 2),

@@ -20,6 +20,7 @@ import select
 import threading
 import time
 import tty
+from collections import deque
 
 from .. import protocol as p
 from .faults import FaultPlan
@@ -29,6 +30,7 @@ log = logging.getLogger(__name__)
 SWITCH_MODEL_NAME = "RC-1SP8T-A18"  # model string the simulated unit reports
 GARBAGE_REPLY = b"\x8f?\xfe#~"  # what a disturbed line looks like to the host
 PTY_POLL_S = 0.05  # how often the pty thread looks at its stop flag
+HISTORY_LENGTH = 4096  # switch events kept for inspection (monotonic time, port)
 
 
 class SwitchModel:
@@ -50,6 +52,7 @@ class SwitchModel:
         self._port = initial_port
         self.commands = 0
         self.switches = 0
+        self.history: deque[tuple[float, int]] = deque(maxlen=HISTORY_LENGTH)  # (t, port)
 
     @property
     def port(self) -> int:
@@ -106,6 +109,7 @@ class SwitchModel:
                 port = int(wrong) if wrong is not None else port % p.SWITCH_PORTS + 1
             self._port = port
             self.switches += 1
+            self.history.append((time.monotonic(), port))
             return p.SWITCH_ACK
         if upper == p.SWITCH_QUERY:
             return str(self._port)

@@ -24,6 +24,7 @@ import errno as errno_mod
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
@@ -53,6 +54,7 @@ USB3_BULK_RATE_BYTES_S = 350e6  # sustained SuperSpeed bulk payload rate
 BUS_SLEEP_QUANTUM_S = 300e-6  # bus time owed below this is carried, not slept (timer slack)
 SWITCH_OFF_NOISE_CODES = 4.0  # rms ADC codes seen with all switch ports off
 PATTERN_SECTOR_STEP = 1000  # Q code step between sectors in the test pattern
+CAPTURE_LOG_LENGTH = 4096  # captures kept for inspection
 
 
 STATE_IDLE, STATE_ARMED, STATE_CAPTURING = 0, 1, 2
@@ -165,6 +167,9 @@ class SimTransceiverFirmware:
         self.generation = 0
         self.address = 1
         self.claimed_by: object | None = None
+        # (trigger time, end of air time, RF sector, periods) of recent captures, monotonic s
+        self.capture_log: deque[tuple[float, float, int | None, int]] = deque(
+            maxlen=CAPTURE_LOG_LENGTH)
         self.power_on()
 
     # --- power and plug -----------------------------------------------------------------
@@ -356,6 +361,9 @@ class SimTransceiverFirmware:
             rf_sector=self.switch.selected_sector() if self.switch else None,
             overflow=overflow)
         self.counters["captures"] += 1
+        n_periods = a["discard_periods"] + a["periods"]
+        air_s = n_periods * len(self.tx_period) / self.radio.sample_rate_hz
+        self.capture_log.append((now, now + air_s, self._capture.rf_sector, n_periods))
         if overflow:
             self.counters["overflows"] += 1
         # the radio captures in the background while the host goes on (air time)
