@@ -25,6 +25,7 @@ from .errors import (
     CommandFailedError,
     ConfigError,
     DeviceDisconnectedError,
+    DeviceError,
     DeviceTimeoutError,
     ProtocolError,
     SwitchStateError,
@@ -169,7 +170,10 @@ class Node:
                                      order[i + 1] if i + 1 < len(order) else None)
                 for i, sector in enumerate(order))
         finally:
-            self.switch.abandon_set()  # a sweep never leaves an acknowledgement unread
+            try:
+                self.switch.abandon_set()  # a sweep never leaves an acknowledgement unread
+            except DeviceError as exc:  # the sweep's own outcome matters more
+                log.debug("node %d: collecting the last set failed: %s", self.node_id, exc)
         self.last_timing = SweepTiming(started, time.perf_counter() - t0)
         self.counters["sweeps"] += 1
         return captures
