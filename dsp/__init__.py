@@ -31,13 +31,13 @@ from .correlate import (
 )
 from .detect import (
     DetectorConfig,
-    LeakageModel,
     detect_echoes,
     os_cfar_alpha,
     os_cfar_threshold,
     paper_rule,
 )
 from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from .leakage import LeakageModel, leak_fit_weight
 from .pipeline import CalibratedSweep, calibrated_cirs, process_sweep
 from .sequences import SEQUENCE_KINDS, SequenceSpec, golay_pair, mls, zadoff_chu
 from .types import CIR, Echo, EchoFlags, SectorEchoes
@@ -48,7 +48,7 @@ __all__ = [
     "SEQUENCE_KINDS", "SectorEchoes", "SequenceSpec", "TAPERS", "average_periods",
     "calibrated_cirs", "check_capture", "cir_from_periods", "cir_per_period",
     "combine_complementary", "correlate_captures", "crb_delay_samples", "detect_echoes",
-    "golay_pair", "load_calibration", "make_correlator", "measure_calibration", "mls",
+    "golay_pair", "leak_fit_weight", "load_calibration", "make_correlator", "measure_calibration", "mls",
     "newton_fit", "noise_power_from_tail", "os_cfar_alpha", "os_cfar_threshold", "paper_rule",
     "phase_ramp", "process_sweep", "rms_bandwidth", "spectral_taper", "zadoff_chu",
 ]

@@ -59,8 +59,9 @@ from sectormap.firmware_iface.errors import (
 )
 
 from .correlate import Correlator, make_correlator, stack_averages
-from .detect import DetectorConfig, LeakageModel, detect_echoes, leak_fit_weight
-from .fit import TWO_PI, phase_ramp
+from .detect import DetectorConfig, detect_echoes
+from .fit import phase_ramp
+from .leakage import LeakageModel
 from .sequences import SequenceSpec
 from .types import CIR
 
@@ -141,28 +142,35 @@ class Calibration:
                 return t
         return None
 
-    def leakage_basis(self, sectors: tuple[int, ...]) -> _LeakBasis:
-        """Precomputed fit bases of the leakage of ``sectors`` (cached per sector tuple)."""
-        key = ("basis", sectors)
-        b = self._cache.get(key)
-        if b is None:
-            b = _LeakBasis.build(self, sectors)
-            self._cache[key] = b
-        return b
+    def leakage_model(self, sectors: tuple[int, ...]) -> LeakageModel:
+        """The leakage templates of ``sectors`` as a fit model (bases cached per tuple;
+        a fresh copy every call)."""
+        key = ("leak", sectors)
+        m = self._cache.get(key)
+        if m is None:
+            m = _leak_template_model(self, sectors)
+            self._cache[key] = m
+        return m.copy()
 
     def apply(self, spectrum: np.ndarray, sectors: tuple[int, ...]
               ) -> tuple[np.ndarray, LeakageModel | None, np.ndarray]:
-        """Subtract the re-fitted leakage from CIR spectra ``[S, N]`` (complex128, modified
-        in place and returned) of ``sectors``.
+        """Subtract the re-fitted leakage from CIR spectra ``[S, N]`` (complex64 or
+        complex128, modified in place and returned) of ``sectors``.
 
-        Returns (spectra, the fitted :class:`LeakageModel` for the detector's joint fit or
-        None without templates, bool ``[S]`` sectors whose leakage gain left
-        :data:`LEAKAGE_GAIN_RATIO_LIMITS` of the template's).
+        Returns (spectra, the fitted :class:`LeakageModel` — what was subtracted — for the
+        detector's joint fit, or None without templates; bool ``[S]``: sectors whose
+        leakage gain left :data:`LEAKAGE_GAIN_RATIO_LIMITS` of the template's).
         """
         if not self.leakage:
             return spectrum, None, np.zeros(len(sectors), bool)
-        basis = self.leakage_basis(tuple(sectors))
-        return basis.fit_subtract(spectrum)
+        model = self.leakage_model(tuple(sectors))
+        amp0 = model.c1.copy()
+        model.c1[:] = 0.0
+        model.fit_subtract(spectrum, np.arange(len(sectors)))
+        ratio = np.abs(model.c1) / np.abs(amp0)
+        lo, hi = LEAKAGE_GAIN_RATIO_LIMITS
+        misfit = ~((ratio >= lo) & (ratio <= hi))
+        return spectrum, model, misfit
 
     # --- file ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -263,100 +271,27 @@ def load_calibration(path: str | Path) -> Calibration:
 load = load_calibration
 
 
-@dataclass(frozen=True)
-class _LeakBasis:
-    """Linearised fit of ``a·Q·e^{−j2πf(τ₀+δ)}`` for rows of one sector tuple:
-    bases ``b1 = Q·e^{−j2πfτ₀}``, ``b2 = −j2πf·b1`` ([S, N]), their 2×2 Gram inverses, and
-    the shapes/τ₀/a₀ for the detector."""
-
-    shape: np.ndarray  # [S, N] unit-peak template spectra centred at τ₀
-    tau0: np.ndarray  # [S] samples
-    amp0: np.ndarray  # [S] complex
-    active: np.ndarray  # [S] bool
-    b1c: np.ndarray  # conj(b1) [S, N]
-    b2c: np.ndarray  # conj(b2) [S, N]
-    b1: np.ndarray
-    b2: np.ndarray
-    gram_inv: np.ndarray  # [S, 2, 2]
-    _single: list = field(default_factory=list, repr=False, compare=False)
-
-    @classmethod
-    def build(cls, cal: Calibration, sectors: tuple[int, ...]) -> _LeakBasis:
-        corr = cal.correlator()
-        n, fs = corr.n, cal.sample_rate_hz
-        s_rows = len(sectors)
-        shape = np.zeros((s_rows, n), np.complex128)
-        tau0 = np.zeros(s_rows)
-        amp0 = np.zeros(s_rows, np.complex128)
-        active = np.zeros(s_rows, bool)
-        for i, s in enumerate(sectors):
-            t = cal.template(s)
-            if t is None:
-                raise CalibrationError(f"calibration has no leakage template for sector {s} "
-                                       f"(it covers sectors {[x.sector for x in cal.leakage]})")
-            d = np.array(t.delays_s) * fs
-            g = np.array(t.gains, np.complex128)
-            ref = int(np.argmax(np.abs(g)))
-            rel = (g / g[ref])[:, None] * np.conj(phase_ramp(d - d[ref], n))
-            shape[i] = corr.pulse * rel.sum(axis=0)
-            tau0[i], amp0[i], active[i] = d[ref], g[ref], True
-        f = np.fft.fftfreq(n)
-        wgt = leak_fit_weight(n)  # weighted LS: echoes ≥ 2 taps away barely pull the fit
-        b1 = shape * np.conj(phase_ramp(tau0, n))
-        b2 = b1 * (-1j * TWO_PI * f)
-        g11 = np.sum(wgt * np.abs(b1) ** 2, axis=-1)
-        g22 = np.sum(wgt * np.abs(b2) ** 2, axis=-1)
-        g12 = np.sum(wgt * np.conj(b1) * b2, axis=-1)
-        gram = np.empty((s_rows, 2, 2), np.complex128)
-        gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 0], gram[:, 1, 1] = g11, g12, np.conj(g12), g22
-        return cls(shape, tau0, amp0, active, wgt * np.conj(b1), wgt * np.conj(b2), b1, b2,
-                   np.linalg.inv(gram))
-
-    def single(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """(b1c, b2c, b1, b2) as complex64 for the single-precision path (cached)."""
-        c = self._single
-        if not c:
-            c.extend(x.astype(np.complex64) for x in (self.b1c, self.b2c, self.b1, self.b2))
-        return tuple(c)  # type: ignore[return-value]
-
-    def fit_subtract(self, spectrum: np.ndarray
-                     ) -> tuple[np.ndarray, LeakageModel, np.ndarray]:
-        if spectrum.dtype == np.complex64:
-            b1c, b2c, b1, b2 = self.single()
-        else:
-            b1c, b2c, b1, b2 = self.b1c, self.b2c, self.b1, self.b2
-        rhs = np.stack([np.einsum("ij,ij->i", b1c, spectrum),
-                        np.einsum("ij,ij->i", b2c, spectrum)], axis=-1).astype(np.complex128)
-        coef = np.einsum("sij,sj->si", self.gram_inv, rhs)
-        a, b = coef[:, 0], coef[:, 1]
-        spectrum -= a.astype(spectrum.dtype)[:, None] * b1
-        spectrum -= b.astype(spectrum.dtype)[:, None] * b2
-        safe = np.where(a == 0, 1.0, a)
-        delta = np.where(a == 0, 0.0, (b / safe).real)
-        # the linear model is the exact one to first order: put the exact pulse at τ₀+δ
-        # in the detector's model and let it correct the O(δ²) remainder
-        ratio = np.abs(a) / np.abs(self.amp0)
-        lo, hi = LEAKAGE_GAIN_RATIO_LIMITS
-        misfit = ~((ratio >= lo) & (ratio <= hi))
-        model = LeakageModel(self.shape, self.tau0 + delta, a.copy(), self.active.copy())
-        # store what was actually subtracted so the joint fit can add it back exactly
-        model = _LinearLeak(model.shape, model.tau, model.amp, model.active, self.b1, self.b2,
-                            a.copy(), b.copy())
-        return spectrum, model, misfit
-
-
-@dataclass(frozen=True)
-class _LinearLeak(LeakageModel):
-    """A leakage model whose subtraction was the linearised one (``a·b1 + b·b2``)."""
-
-    b1: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-    b2: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-    lin_a: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-    lin_b: np.ndarray = field(default=None, repr=False)  # type: ignore[assignment]
-
-    def subtracted(self) -> np.ndarray:
-        """The spectra ``[S, N]`` that :meth:`Calibration.apply` subtracted."""
-        return self.lin_a[:, None] * self.b1 + self.lin_b[:, None] * self.b2
+def _leak_template_model(cal: Calibration, sectors: tuple[int, ...]) -> LeakageModel:
+    """The calibration's leakage of ``sectors`` as a :class:`LeakageModel` anchored at the
+    template delays, coefficients = the calibrated amplitudes."""
+    corr = cal.correlator()
+    n, fs = corr.n, cal.sample_rate_hz
+    s_rows = len(sectors)
+    shape = np.zeros((s_rows, n), np.complex128)
+    tau0 = np.zeros(s_rows)
+    amp0 = np.zeros(s_rows, np.complex128)
+    for i, s in enumerate(sectors):
+        t = cal.template(s)
+        if t is None:
+            raise CalibrationError(f"calibration has no leakage template for sector {s} "
+                                   f"(it covers sectors {[x.sector for x in cal.leakage]})")
+        d = np.array(t.delays_s) * fs
+        g = np.array(t.gains, np.complex128)
+        ref = int(np.argmax(np.abs(g)))
+        rel = (g / g[ref])[:, None] * np.conj(phase_ramp(d - d[ref], n))
+        shape[i] = corr.pulse * rel.sum(axis=0)
+        tau0[i], amp0[i] = d[ref], g[ref]
+    return LeakageModel.build(shape, tau0, np.ones(s_rows, bool), c1=amp0)
 
 
 def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceSpec, *,

@@ -36,6 +36,7 @@ from sectormap.firmware_iface.errors import ConfigError, EstimatorError
 
 from .correlate import noise_power_from_tail
 from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from .leakage import LeakageModel
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
 FFT_WORKERS = 1
@@ -66,11 +67,10 @@ class DetectorConfig:
     pick_within_db: float = 25.0
     min_separation_taps: float = 2.5
     max_delay_s: float | None = None
-    negative_taps: int = 4
-    newton_iterations: int = 2
-    leak_iterations: int = 2
+    negative_taps: int = 1
+    newton_iterations: int = 1
     leak_alternations: int = 2
-    leak_coupling_taps: float = 8.0
+    leak_coupling_taps: float = 3.0
     leak_guard_taps: float = 1.5
     refine_passes: int = 1
 
@@ -106,18 +106,6 @@ class DetectorConfig:
     @property
     def os_alpha(self) -> float:
         return os_cfar_alpha(self.os_cells, self.os_rank, self.pfa)
-
-
-@dataclass(frozen=True)
-class LeakageModel:
-    """Leakage component of each row for the joint fit: ``shape`` complex ``[S, N]``
-    (unit-peak template spectra, centred at delay 0), ``tau`` ``[S]`` samples and ``amp``
-    ``[S]`` complex of the current fit. ``active`` ``[S]`` bool."""
-
-    shape: np.ndarray
-    tau: np.ndarray
-    amp: np.ndarray
-    active: np.ndarray
 
 
 @lru_cache(maxsize=64)
@@ -218,18 +206,11 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     comps = _Components(n)
     leak = None
     if leakage is not None:
-        leak = LeakageModel(np.asarray(leakage.shape, np.complex128),
-                            np.array(leakage.tau, np.float64), np.array(leakage.amp, complex),
-                            np.array(leakage.active, bool))
+        leak = leakage.copy()
         rows = np.flatnonzero(leak.active)
-        subtracted = getattr(leakage, "subtracted", None)
-        if subtracted is not None and rows.size:
-            # the calibration subtracted its linearised model: swap it for the exact pulse
-            exact = leak.amp[rows, None] * leak.shape[rows] * np.conj(
-                phase_ramp(leak.tau[rows], n))
-            resid[rows] += subtracted()[rows] - exact
         if rows.size:  # fit the leakage first, on the residual plus itself
-            _fit_leak(resid, leak, rows, cfg.leak_iterations)
+            leak.fit_subtract(resid, rows)
+            leak.reanchor(resid, rows)
             # the floor of the CIR handed in still holds the sidelobes of its leakage residue
             sigma2 = noise_power_from_tail(sfft.ifft(resid, axis=-1, workers=FFT_WORKERS))
             thr_global = cfg.global_alpha * sigma2
@@ -264,9 +245,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 
     for _ in range(cfg.refine_passes):
         if leak is not None:
-            rows = np.flatnonzero(leak.active)
-            if rows.size:
-                _fit_leak(resid, leak, rows, 1)
+            leak.fit_subtract(resid, np.flatnonzero(leak.active))
         if comps.size == 0:
             continue
         # Jacobi pass: every component re-fitted on the residual plus itself
@@ -278,8 +257,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comps.tau, comps.amp, comps.ramp, comps.contrib = tau, amp, ramp, contrib
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
-        if rows.size:
-            _fit_leak(resid, leak, rows, 1)
+        leak.fit_subtract(resid, rows)
+        leak.reanchor(resid, rows)
 
     comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
     comp_amp: list[list[complex]] = [[] for _ in range(s_rows)]
@@ -332,30 +311,12 @@ def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray) -> np.ndarr
 
 def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
     """``resid[rows[i]] -= values[i]`` for every i; ``rows`` sorted (may repeat)."""
+    if rows.size <= 1 or bool(np.all(rows[1:] != rows[:-1])):
+        resid[rows] -= values
+        return
     starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
     sums = np.add.reduceat(values, starts, axis=0)
     resid[rows[starts]] -= sums
-
-
-def leak_fit_weight(n: int) -> np.ndarray:
-    """Spectral weight of every leakage fit, float64 ``[n]``: a Hann window. Weighted least
-    squares stays unbiased for the exact model, and the weighted pulse's sidelobes fall as
-    1/d³ instead of 1/d, so echoes two or more taps away barely pull the leakage fit."""
-    from .correlate import spectral_taper
-    return spectral_taper(n, "hann")
-
-
-def _fit_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray, n_iter: int) -> None:
-    n = resid.shape[-1]
-    shape = leak.shape[rows]
-    old = leak.amp[rows, None] * shape * np.conj(phase_ramp(leak.tau[rows], n))
-    x = resid[rows] + old
-    wq = np.conj(shape) * leak_fit_weight(n)
-    energy = np.sum((wq * shape).real, axis=-1)
-    tau, amp, ramp = newton_fit(x, wq, energy, leak.tau[rows], max(1, n_iter))
-    resid[rows] = x - amp[:, None] * shape * np.conj(ramp)
-    leak.tau[rows] = tau
-    leak.amp[rows] = amp
 
 
 def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,
@@ -373,7 +334,7 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     d = np.abs(tau - leak.tau[rows]) % n
     near = np.flatnonzero(np.minimum(d, n - d) < cfg.leak_coupling_taps)
     for _ in range(cfg.leak_alternations):
-        _fit_leak(resid, leak, lrows, 1)
+        leak.fit_subtract(resid, lrows)
         if near.size == 0:
             break
         r = rows[near]
@@ -382,10 +343,10 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
                                    cfg.newton_iterations, ramp0=ramp[near], single=True)
         c2 = _contrib(a2, ramp2, pulse64)
         _scatter_sub(resid, r, c2 - contrib[near])
-        tau, amp, ramp, contrib = tau.copy(), amp.copy(), ramp.copy(), contrib.copy()
+        # the arrays are this iteration's own (fresh from newton_fit): update in place
         tau[near], amp[near], ramp[near], contrib[near] = t2, a2, ramp2, c2
     if near.size:
-        _fit_leak(resid, leak, lrows, 1)
+        leak.fit_subtract(resid, lrows)
     return tau, amp, ramp, contrib
 
 

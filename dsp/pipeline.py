@@ -27,8 +27,8 @@ from .correlate import (
     noise_power_from_tail,
     stack_averages,
 )
-from .detect import DetectorConfig, LeakageModel, detect_echoes
-from .fit import phase_ramp
+from .detect import DetectorConfig, detect_echoes
+from .leakage import LeakageModel
 from .sequences import SequenceSpec
 from .types import CIR, EchoFlags, SectorEchoes
 
@@ -98,12 +98,8 @@ def process_sweep(captures: list[Capture], sequence: SequenceSpec,
                                        leakage=cs.leakage, spectrum=cs.spectrum)
     cir = cs.cir
     if cs.leakage is not None and leak_final is not None:
-        n = cir.taps.shape[-1]
-        rows = np.flatnonzero(leak_final.active)
-        corrected = cs.spectrum.copy()
-        corrected[rows] += cs.leakage.subtracted()[rows] - (
-            leak_final.amp[rows, None] * leak_final.shape[rows]
-            * np.conj(phase_ramp(leak_final.tau[rows], n)))
+        corrected = cs.spectrum.astype(np.complex128)
+        corrected += cs.leakage.spectra() - leak_final.spectra()
         taps = sfft.ifft(corrected, axis=-1, workers=FFT_WORKERS)
         taps64 = np.ascontiguousarray(taps, dtype=np.complex64)
         cir = dataclasses.replace(cir, taps=taps64,

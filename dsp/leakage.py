@@ -1,0 +1,153 @@
+"""The full-duplex leakage component of each sector, linearised about an anchor delay.
+
+Model spectrum of row s: ``c1·b1 + c2·b2`` with ``b1 = Q·e^{−j2πfτ_a}`` (Q the unit-peak
+template shape, τ_a the anchor delay in samples) and ``b2 = −j2πf·b1``: to first order a
+pulse of amplitude ``c1`` at delay ``τ_a + Re(c2/c1)``. Each fit is one weighted linear
+least-squares solve with precomputed bases (no exponentials): exact to O(δ²) in the delay
+change δ, and the model re-anchors itself when δ exceeds :data:`REANCHOR_SAMPLES`.
+
+The weight is a Hann window over the band: weighted least squares stays unbiased for the
+exact model, and the weighted pulse's sidelobes fall as 1/d³ instead of 1/d, so echoes
+two or more taps away barely pull the fit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .fit import TWO_PI, freq_weights, phase_ramp
+
+REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(δ²) error)
+
+
+def leak_fit_weight(n: int) -> np.ndarray:
+    """Spectral weight of every leakage fit, float64 ``[n]`` (Hann, mean 1)."""
+    from .correlate import spectral_taper
+    return spectral_taper(n, "hann")
+
+
+@dataclass
+class LeakageModel:
+    """Leakage of ``S`` rows (see module doc). ``shape`` complex ``[S, N]``; ``anchor``,
+    ``active`` ``[S]``; ``c1``, ``c2`` complex ``[S]`` the current coefficients. Mutable:
+    :meth:`fit` updates the coefficients of the rows it is given."""
+
+    shape: np.ndarray
+    anchor: np.ndarray
+    active: np.ndarray
+    c1: np.ndarray
+    c2: np.ndarray
+    b1: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    b2: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    b1w: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    b2w: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    gram_inv: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    _single: list = field(default_factory=list, repr=False)
+
+    @classmethod
+    def build(cls, shape: np.ndarray, anchor: np.ndarray, active: np.ndarray,
+              c1: np.ndarray | None = None) -> LeakageModel:
+        """Bases for templates ``shape`` ``[S, N]`` anchored at ``anchor`` ``[S]``."""
+        s_rows = shape.shape[0]
+        m = cls(np.asarray(shape, np.complex128), np.array(anchor, np.float64),
+                np.array(active, bool),
+                np.zeros(s_rows, complex) if c1 is None else np.array(c1, complex),
+                np.zeros(s_rows, complex))
+        m._bases(np.arange(s_rows))
+        return m
+
+    def _bases(self, rows: np.ndarray) -> None:
+        n = self.shape.shape[-1]
+        if self.b1 is None:
+            s_rows = self.shape.shape[0]
+            self.b1 = np.zeros((s_rows, n), np.complex128)
+            self.b2 = np.zeros((s_rows, n), np.complex128)
+            self.b1w = np.zeros((s_rows, n), np.complex128)
+            self.b2w = np.zeros((s_rows, n), np.complex128)
+            self.gram_inv = np.zeros((s_rows, 2, 2), np.complex128)
+        f = freq_weights(n)[0]
+        wgt = leak_fit_weight(n)
+        b1 = self.shape[rows] * np.conj(phase_ramp(self.anchor[rows], n))
+        b2 = b1 * (-1j * TWO_PI * f)
+        b1w, b2w = wgt * np.conj(b1), wgt * np.conj(b2)
+        gram = np.empty((rows.size, 2, 2), np.complex128)
+        gram[:, 0, 0] = np.einsum("ij,ij->i", b1w, b1)
+        gram[:, 0, 1] = np.einsum("ij,ij->i", b1w, b2)
+        gram[:, 1, 0] = np.einsum("ij,ij->i", b2w, b1)
+        gram[:, 1, 1] = np.einsum("ij,ij->i", b2w, b2)
+        self.b1[rows], self.b2[rows], self.b1w[rows], self.b2w[rows] = b1, b2, b1w, b2w
+        self.gram_inv[rows] = np.linalg.inv(gram)
+        self._single.clear()
+
+    def copy(self) -> LeakageModel:
+        """An independent copy (bases shared read-only, coefficients copied)."""
+        return LeakageModel(self.shape, self.anchor.copy(), self.active.copy(), self.c1.copy(),
+                            self.c2.copy(), self.b1, self.b2, self.b1w, self.b2w,
+                            self.gram_inv, list(self._single))
+
+    @property
+    def tau(self) -> np.ndarray:
+        """Fitted delays ``[S]`` in samples (anchor + first-order shift)."""
+        safe = np.where(self.c1 == 0, 1.0, self.c1)
+        return self.anchor + np.where(self.c1 == 0, 0.0, (self.c2 / safe).real)
+
+    @property
+    def amp(self) -> np.ndarray:
+        """Fitted complex amplitudes ``[S]`` (calibrated tap units)."""
+        return self.c1
+
+    def spectra(self, rows: np.ndarray | None = None) -> np.ndarray:
+        """Model spectra ``[len(rows), N]`` complex128 (all rows if None)."""
+        r = np.arange(self.c1.size) if rows is None else rows
+        return self.c1[r, None] * self.b1[r] + self.c2[r, None] * self.b2[r]
+
+    def fit_subtract(self, resid: np.ndarray, rows: np.ndarray) -> None:
+        """Re-fit the leakage of ``rows`` on ``resid[rows]`` + its current model and leave
+        ``resid[rows]`` = data − new model (in place; complex64 or complex128)."""
+        if rows.size == 0:
+            return
+        full = rows.size == resid.shape[0] and bool(np.all(rows == np.arange(rows.size)))
+        sel = slice(None) if full else rows
+        if resid.dtype == np.complex64:
+            b1, b2, b1w, b2w = self._single_bases()
+        else:
+            b1, b2, b1w, b2w = self.b1, self.b2, self.b1w, self.b2w
+        b1, b2, b1w, b2w = b1[sel], b2[sel], b1w[sel], b2w[sel]
+        x = resid[sel]  # a view when every row is fitted: updated in place
+        # weighted LS on x + old model: c_new = c_old + G⁻¹·Bᴴ·W·x
+        rhs = np.stack([np.einsum("ij,ij->i", b1w, x), np.einsum("ij,ij->i", b2w, x)],
+                       axis=-1).astype(np.complex128)
+        delta = np.einsum("sij,sj->si", self.gram_inv[rows], rhs)
+        d1 = delta[:, 0].astype(x.dtype)
+        d2 = delta[:, 1].astype(x.dtype)
+        coef = np.stack([self.c1[rows], self.c2[rows]], axis=-1) + delta
+        x -= d1[:, None] * b1
+        x -= d2[:, None] * b2
+        if not full:
+            resid[rows] = x
+        self.c1[rows], self.c2[rows] = coef[:, 0], coef[:, 1]
+
+    def reanchor(self, resid: np.ndarray, rows: np.ndarray) -> None:
+        """Re-linearise rows whose delay moved more than :data:`REANCHOR_SAMPLES` from the
+        anchor: add the model back, rebuild the bases at the new delay, re-fit."""
+        shift = self.tau[rows] - self.anchor[rows]
+        far = rows[np.abs(shift) > REANCHOR_SAMPLES]
+        if far.size == 0:
+            return
+        resid[far] += self.spectra(far).astype(resid.dtype)
+        self.anchor = self.anchor.copy()
+        self.anchor[far] = self.tau[far]
+        self.b1, self.b2, self.b1w, self.b2w, self.gram_inv = (
+            self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy(),
+            self.gram_inv.copy())
+        self._bases(far)
+        self.c1[far], self.c2[far] = 0.0, 0.0
+        self.fit_subtract(resid, far)
+
+    def _single_bases(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        if not self._single:
+            self._single.extend(a.astype(np.complex64)
+                                for a in (self.b1, self.b2, self.b1w, self.b2w))
+        return tuple(self._single)  # type: ignore[return-value]
