@@ -10,6 +10,7 @@ Every socket binds to 127.0.0.1 unless an endpoint says otherwise. The schema is
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import signal
 import sys
@@ -154,15 +155,19 @@ def _open_client(args: argparse.Namespace):
     return client
 
 
-def _stop_flag():
-    """A callable that turns true on SIGTERM or SIGINT."""
+@contextlib.contextmanager
+def _stop_on_signals():
+    """Yield a callable that turns true on SIGTERM or SIGINT; restore the handlers after."""
     state = {"stop": False}
 
     def handler(signum, frame):
         state["stop"] = True
-    signal.signal(signal.SIGTERM, handler)
-    signal.signal(signal.SIGINT, handler)
-    return lambda: state["stop"]
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield lambda: state["stop"]
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
 
 
 def _ready(**fields) -> None:
@@ -217,7 +222,11 @@ def _event_line(ev) -> str:
 
 
 def cmd_listen(args: argparse.Namespace) -> int:
-    stop = _stop_flag()
+    with _stop_on_signals() as stop:
+        return _listen(args, stop)
+
+
+def _listen(args: argparse.Namespace, stop) -> int:
     client = _open_client(args)
     t_end = time.monotonic() + args.duration if args.duration is not None else None
     n = 0
@@ -253,11 +262,11 @@ def cmd_view(args: argparse.Namespace) -> int:
                               key="save", value=str(args.save))
         import matplotlib
         matplotlib.use("Agg")
-    stop = _stop_flag()
     client = _open_client(args)
     try:
-        return stream_view.run_view(client, save=args.save, duration_s=args.duration,
-                                    frame_interval_s=args.frame_interval, stop=stop)
+        with _stop_on_signals() as stop:
+            return stream_view.run_view(client, save=args.save, duration_s=args.duration,
+                                        frame_interval_s=args.frame_interval, stop=stop)
     finally:
         client.close()
 
@@ -279,8 +288,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     snapshot = args.snapshot or snap_default
     source = make_sweep_source(args.source, args.node, seed=args.seed,
                                sweep_rate_hz=args.sweep_rate_hz or DEFAULT_SWEEP_RATE_HZ)
-    stop = _stop_flag()
-    with StreamServer(args.pub or pub_default,
+    with _stop_on_signals() as stop, StreamServer(args.pub or pub_default,
                       None if snapshot.lower() == "none" else snapshot, sndhwm=args.hwm,
                       heartbeat_interval_s=args.heartbeat_s,
                       curve=_server_curve(args)) as server:
@@ -307,9 +315,8 @@ def cmd_fusion(args: argparse.Namespace) -> int:
                               "--agent-curve-server-key", key="curve", value=None)
         agent_curve = CurveClientKeys(args.agent_curve_secret, args.agent_curve_server_key)
     estimator = make_estimator(args.estimator)
-    stop = _stop_flag()
     snapshot = args.snapshot or s.DEFAULT_MAP_SNAPSHOT_ENDPOINT
-    with StreamServer(args.pub or s.DEFAULT_MAP_ENDPOINT,
+    with _stop_on_signals() as stop, StreamServer(args.pub or s.DEFAULT_MAP_ENDPOINT,
                       None if snapshot.lower() == "none" else snapshot, sndhwm=args.hwm,
                       heartbeat_interval_s=args.heartbeat_s,
                       curve=_server_curve(args)) as server:

@@ -1,0 +1,155 @@
+"""Malformed messages over real sockets never crash a subscriber: they are counted and
+dropped, and the valid messages around them still arrive in order."""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import queue
+import random
+import time
+
+import pytest
+import zmq
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from sectormap.tools import stream as s
+from sectormap.tools.stream_net import StreamClient
+
+CTX = mp.get_context("spawn")
+START_TIMEOUT_S = 20.0
+PUB_ID = "feedfacefeedfacefeedfacefeedface"
+
+
+def _valid(seq: int) -> list[bytes]:
+    return s.encode(s.TOPIC_MAP, publisher=PUB_ID, seq=seq, t_mono_s=1.0, t_wall_s=2.0,
+                    body={"walls_m": [-1.0, 4.0, -2.0, 3.0], "n": seq})
+
+
+def _corrupt(frames: list[bytes], rng: random.Random) -> list[bytes]:
+    """A message derived from a valid one that no decoder may accept."""
+    head = json.loads(frames[1])
+    kind = rng.randrange(10)
+    if kind == 0:
+        return [rng.randbytes(rng.randrange(1, 40)) for _ in range(rng.randrange(1, 5))]
+    if kind == 1:
+        return [frames[0], frames[1][:rng.randrange(1, len(frames[1]) - 1)]]
+    if kind == 2:
+        return [frames[0] + rng.randbytes(3), frames[1]]
+    if kind == 3:
+        return [*frames, rng.randbytes(8)]
+    if kind == 4:
+        head["major"] = 2
+    elif kind == 5:
+        return [frames[0], frames[1].replace(b"-1.0", b"NaN", 1)]
+    elif kind == 6:
+        head["frames"] = [{"name": "x", "dtype": "<f8", "shape": [10**12]}]
+        return [frames[0], json.dumps(head).encode(), b"\0" * 8]
+    elif kind == 7:
+        return [frames[0]]
+    elif kind == 8:
+        return [frames[0], json.dumps([head]).encode()]
+    else:
+        head["seq"] = -rng.randrange(1, 100)
+    return [frames[0], json.dumps(head).encode()]
+
+
+def hostile_publisher_main(n_valid: int, bad_per_valid: int, seed: int, out: mp.Queue) -> None:
+    """A raw XPUB that interleaves ``bad_per_valid`` corrupt messages after each valid one."""
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.XPUB)
+    pub.linger = 1000
+    pub.bind("tcp://127.0.0.1:*")
+    out.put(pub.getsockopt_string(zmq.LAST_ENDPOINT))
+    if not pub.poll(int(START_TIMEOUT_S * 1000)):  # wait for the subscription
+        return
+    pub.recv()
+    time.sleep(0.05)
+    rng = random.Random(seed)
+    passing_filter = 0  # corrupt messages a SUB to "map" lets through
+    for seq in range(1, n_valid + 1):
+        frames = _valid(seq)
+        pub.send_multipart(frames)
+        for _ in range(bad_per_valid):
+            bad = _corrupt(frames, rng)
+            passing_filter += bad[0].startswith(b"map")
+            pub.send_multipart(bad)
+    out.put(passing_filter)
+    time.sleep(0.5)
+    ctx.destroy(linger=1000)
+
+
+def test_corrupt_messages_between_processes_are_counted_and_valid_ones_all_arrive():
+    n_valid, bad = 100, 3
+    out = CTX.Queue()
+    proc = CTX.Process(target=hostile_publisher_main, args=(n_valid, bad, 7, out), daemon=True)
+    proc.start()
+    try:
+        endpoint = out.get(timeout=START_TIMEOUT_S)
+        with StreamClient(endpoint, None, topics=(s.TOPIC_MAP,)) as c:
+            seqs = []
+            deadline = time.monotonic() + 10.0
+            while len(seqs) < n_valid and time.monotonic() < deadline:
+                ev = c.recv(0.5)
+                if ev is not None and ev.kind == "update":
+                    seqs.append(ev.message.seq)
+                    assert ev.message.body["n"] == ev.message.seq
+            expected_bad = out.get(timeout=5.0)
+            assert expected_bad > 0.8 * n_valid * bad
+            deadline = time.monotonic() + 2.0
+            while c.counters["malformed"] < expected_bad and time.monotonic() < deadline:
+                c.recv(0.1)
+            assert seqs == list(range(1, n_valid + 1))
+            assert c.counters["malformed"] == expected_bad
+            assert c.counters["gaps"] == 0
+    except queue.Empty:
+        raise AssertionError("hostile publisher did not start") from None
+    finally:
+        proc.join(5.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5.0)
+
+
+@pytest.fixture(scope="module")
+def socket_pair():
+    ctx = zmq.Context()
+    pub = ctx.socket(zmq.PUB)
+    pub.linger = 0
+    pub.bind("tcp://127.0.0.1:*")
+    client = StreamClient(pub.getsockopt_string(zmq.LAST_ENDPOINT), None)
+    deadline = time.monotonic() + 5.0
+    seq = 0
+    while client.counters["received"] == 0:  # wait until the subscription is live
+        assert time.monotonic() < deadline, "subscription never became live"
+        seq += 1
+        pub.send_multipart(_valid(seq))
+        client.recv(0.05)
+    yield pub, client
+    client.close()
+    ctx.destroy(linger=0)
+
+
+@settings(max_examples=200, deadline=None,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(topic=st.sampled_from(s.TOPICS), suffix=st.binary(max_size=3),
+       header=st.one_of(st.binary(max_size=200),
+                        st.dictionaries(st.sampled_from(
+                            ["schema", "major", "minor", "topic", "publisher", "seq", "key",
+                             "t_mono_s", "t_wall_s", "frames", "body"]),
+                            st.none() | st.integers() | st.text(max_size=40)
+                            | st.lists(st.integers(), max_size=3), max_size=11).map(
+                            lambda d: json.dumps(d).encode())),
+       extra=st.lists(st.binary(max_size=32), max_size=3))
+def test_fuzzed_frames_over_a_socket_never_crash_the_subscriber(socket_pair, topic, suffix,
+                                                                header, extra):
+    pub, client = socket_pair
+    before = client.counters["malformed"] + client.counters["received"]
+    pub.send_multipart([topic.encode() + suffix, header, *extra])
+    deadline = time.monotonic() + 2.0
+    while client.counters["malformed"] + client.counters["received"] == before:
+        assert time.monotonic() < deadline, "message never arrived"
+        client.recv(0.02)
+    client.events()
+    assert client.counters["malformed"] + client.counters["received"] == before + 1
