@@ -563,6 +563,25 @@ def _is_sim(config: sc.SessionConfig) -> bool:
     return all(n.radio.startswith("sim") or not n.radio for n in config.nodes)
 
 
+def _close_all(status: Any, recorder: Any, publisher: Any, setup: NodeSetup, *,
+               failing: bool) -> None:
+    """Finalise the recording and close stream and nodes. While an error is propagating,
+    a second error from finalising is logged instead of hiding the first."""
+    if status is not None:
+        sys.stderr.write("\n")
+    try:
+        if recorder is not None:
+            recorder.close()
+    except RecordingError as exc:
+        if not failing:
+            raise
+        log.error("finalising the recording failed as well: %s", exc)
+    finally:
+        if publisher is not None:
+            publisher.close()
+        setup.close()
+
+
 class MapPublisher:
     """Publishes each step's echoes, map and poses on the map stream (``--stream``)."""
 
@@ -640,16 +659,10 @@ def cmd_survey(args: argparse.Namespace) -> int:
                                   max_sweeps=max_sweeps, duration_s=config.duration_s,
                                   status=status, stop=stop, publish=publisher)
         summary["estimator_counters"] = pipeline.estimator.counters
-    finally:
-        if status is not None:
-            sys.stderr.write("\n")
-        try:
-            if recorder is not None:
-                recorder.close()
-        finally:
-            if publisher is not None:
-                publisher.close()
-            setup.close()
+    except BaseException:
+        _close_all(status, recorder, publisher, setup, failing=True)
+        raise
+    _close_all(status, recorder, publisher, setup, failing=False)
     room_map = summary.pop("map")
     out: dict[str, Any] = {"summary": summary, "map": room_map.to_dict() if room_map else None,
                            "recording": str(recorder.path) if recorder else None}

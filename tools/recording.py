@@ -657,7 +657,14 @@ class RecordingReader:
                 f"{g.get('sectormap:software_version', '?')}) cannot be read by this software, "
                 f"which reads schema {RECORDING_SCHEMA_VERSION.split('.')[0]}.x")
         _check_fields(g, _REQUIRED_GLOBAL, f"{meta_path}: global")
-        self._sigmf_validate(meta, meta_path)
+        captures = meta.get("captures")
+        if not isinstance(captures, list):
+            raise RecordingError(f"{meta_path}: 'captures' must be a list")
+        # the SigMF schema check of every entry costs ~50 µs each; entries are uniform, so
+        # the schema checks the global object and the first entries, and the loops below
+        # check every entry's fields
+        self._sigmf_validate({"global": g, "captures": captures[:2],
+                              "annotations": (meta.get("annotations") or [])[:2]}, meta_path)
         datatype = g["core:datatype"]
         if datatype not in _DATATYPE_TO_DTYPE:
             raise RecordingError(f"{meta_path}: core:datatype {datatype!r} is not one this "
@@ -672,6 +679,9 @@ class RecordingReader:
         if not isinstance(annotations, list):
             raise RecordingError(f"{meta_path}: 'annotations' must be a list")
         sample_size = 2 * _DATATYPE_TO_DTYPE[datatype].itemsize
+        if len(captures) != len(annotations):
+            raise RecordingError(f"{meta_path}: {len(captures)} capture segments but "
+                                 f"{len(annotations)} annotations (one each per dwell)")
         expected_start = 0
         for i, a in enumerate(annotations):
             where = f"{meta_path}: annotations[{i}]"
@@ -681,6 +691,13 @@ class RecordingReader:
             if a["core:sample_start"] != expected_start:
                 raise RecordingError(f"{where}: core:sample_start is {a['core:sample_start']}, "
                                      f"expected {expected_start} (dwells must be contiguous)")
+            c = captures[i]
+            if not isinstance(c, dict) or c.get("core:sample_start") != a["core:sample_start"] \
+                    or isinstance(c.get("core:global_index"), bool) \
+                    or not isinstance(c.get("core:global_index"), int):
+                raise RecordingError(f"{meta_path}: captures[{i}] must have core:sample_start "
+                                     f"{a['core:sample_start']} and an integer "
+                                     f"core:global_index, got {c!r}"[:300])
             if a["sectormap:node_id"] != g["sectormap:node_id"]:
                 raise RecordingError(f"{where}: sectormap:node_id {a['sectormap:node_id']} "
                                      f"differs from the recording's {g['sectormap:node_id']}")
