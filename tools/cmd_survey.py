@@ -781,7 +781,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipeline,
                  publisher: MapPublisher | None) -> int:
-    from .cli import print_json
+    from .cli import print_json, software_version
     from .recording_derived import entry_digest, load_derived
     recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived")}
     total = sum(s.sweeps for s in reader.segments)
@@ -790,6 +790,7 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
     compared = identical = 0
     mismatches: list[int] = []
     errors: dict[str, int] = {"processing_errors": 0}
+    differing: dict[str, int] = {}
     room_map = None
     for i, sweep in enumerate(reader.sweeps()):
         if args.speed == "recorded":
@@ -812,6 +813,13 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
                 identical += 1
             else:
                 mismatches.append(sweep.session_seq)
+                for part, a, b in (("cir", (live.cir, None, None), (result.cir, None, None)),
+                                   ("echoes", (None, live.sector_echoes, None),
+                                    (None, result.sector_echoes, None)),
+                                   ("map", (None, None, live.room_map),
+                                    (None, None, result.room_map))):
+                    if entry_digest(*a) != entry_digest(*b):
+                        differing[part] = differing.get(part, 0) + 1
         if not args.json and (i + 1) % max(1, total // 20) == 0:
             el = time.monotonic() - t0
             eta = el / (i + 1) * (total - i - 1)
@@ -823,13 +831,17 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
            "recorded_entries": len(recorded),
            "identical": identical, "mismatched_session_seq": mismatches[:20],
            "processing_errors": errors["processing_errors"],
+           "mismatched_parts": differing,
+           "recorded_with": reader.global_info.get("sectormap:software_version"),
+           "replayed_with": software_version(),
            "elapsed_s": time.monotonic() - t0,
            "map": room_map.to_dict() if room_map is not None else None}
     if args.json:
         print_json(out)
     else:
         print(f"replayed {total} sweeps of {reader.path} in {out['elapsed_s']:.1f} s; "  # noqa: T201
-              f"{identical}/{compared} recorded entries reproduced bit for bit")
+              f"{identical}/{compared} recorded entries reproduced bit for bit" +
+              (f" (differing: {differing})" if differing else ""))
         if room_map is not None:
             print(f"final map: {_fmt_walls(room_map)}")  # noqa: T201
     return 0 if identical == compared == len(recorded) else 3
