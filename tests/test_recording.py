@@ -28,19 +28,20 @@ POSES = {1: NodePose(1, 0.0, 0.0, 0.0), 2: NodePose(2, 1.2, -0.4, 90.0)}
 T0 = 1_765_000_000.0  # a fixed epoch time (s) for capture timestamps
 
 
-def make_sweep(node: int, sweep: int, fmt: str = "ci16", seed: int = 0) -> list[Capture]:
+def make_sweep(node: int, sweep: int, fmt: str = "ci16", seed: int = 0, *, n: int = N,
+               m: int = M, d: int = D) -> list[Capture]:
     rng = np.random.default_rng([seed, node, sweep])
     caps = []
     for s in range(8):
         if fmt == "ci16":
-            samples = rng.integers(-2000, 2000, ((D + M) * N, 2)).astype(np.int16)
+            samples = rng.integers(-2000, 2000, ((d + m) * n, 2)).astype(np.int16)
         else:
-            samples = rng.integers(-2**20, 2**20, (N, 2)).astype(np.int32)
+            samples = rng.integers(-2**20, 2**20, (n, 2)).astype(np.int32)
         caps.append(Capture(
             node_id=node, sector=s, sweep_id=sweep, capture_id=sweep * 8 + s,
-            sample_offset=123_456 + (sweep * 8 + s) * (D + M) * N,
+            sample_offset=123_456 + (sweep * 8 + s) * (d + m) * n,
             timestamp_s=T0 + sweep * 0.01 + s * 0.001 + node * 1e-4, sample_rate_hz=100e6,
-            format=fmt, period_length=N, periods=M, discard_periods=D, full_scale=32767.0,
+            format=fmt, period_length=n, periods=m, discard_periods=d, full_scale=32767.0,
             samples=samples,
             flags=(CaptureFlags.CLIPPED if s == 5 else CaptureFlags.NONE)
             | (CaptureFlags.ACCUMULATED if fmt == "ci32" else CaptureFlags.NONE)))
@@ -192,7 +193,7 @@ DISK_FULL_CHILD = textwrap.dedent("""
     n = 0
     try:
         while True:
-            rec.write_sweep(make_sweep(1, n))
+            rec.write_sweep(make_sweep(1, n, **{sweep_kw}))
             n += 1
     except RecordingError as exc:
         print(n, "|", exc)
@@ -208,7 +209,7 @@ def test_full_disk_gives_recording_error_and_keeps_committed_sweeps(tmp_path):
     # refuses them with ENOSPC: the recorder sees a real failed write().
     limit = 5 * 8 * 320 * 4 + 1000  # room for five sweeps and a bit of the sixth
     code = DISK_FULL_CHILD.format(tests=str(Path(__file__).parent), path=str(tmp_path / "rec"),
-                                  limit=limit)
+                                  limit=limit, sweep_kw={})
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout
     n_ok, message = out.split("|", 1)
@@ -221,6 +222,21 @@ def test_full_disk_gives_recording_error_and_keeps_committed_sweeps(tmp_path):
         warnings.simplefilter("error")
         meta = sigmf.fromfile(str(tmp_path / "rec" / "node1-000.sigmf-meta"))
     assert len(meta.get_annotations()) == 40
+
+
+def test_metadata_that_cannot_be_written_rolls_the_sweep_back(tmp_path):
+    # tiny dwells (128 bytes a sweep) with a limit the growing metadata reaches first
+    code = DISK_FULL_CHILD.format(tests=str(Path(__file__).parent), path=str(tmp_path / "rec"),
+                                  limit=20_000, sweep_kw={"n": 4, "m": 1, "d": 0})
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, check=True).stdout
+    n_ok, message = out.split("|", 1)
+    assert int(n_ok) >= 1
+    assert "node1-000.sigmf-meta" in message
+    reader = RecordingReader(tmp_path / "rec")
+    assert [s.sweep_id for s in reader.sweeps()] == list(range(int(n_ok)))
+    assert reader.segments[0].uncommitted_bytes == 0  # data cut back to the last commit
+    assert not list((tmp_path / "rec").glob(".*.tmp"))  # no temporary file left behind
 
 
 # --- damaged and foreign recordings ---------------------------------------------------
