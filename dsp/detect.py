@@ -72,6 +72,8 @@ class DetectorConfig:
     leak_alternations: int = 2
     leak_coupling_taps: float = 3.0
     leak_guard_taps: float = 1.5
+    refine_radius_taps: float = 2.0
+    local_passes: int = 3
     refine_passes: int = 1
 
     def __post_init__(self) -> None:
@@ -240,21 +242,28 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             tau, amp, ramp, contrib = _alternate_with_leak(
                 resid, leak, rows, tau, amp, ramp, contrib, pulse_conj, pulse_energy,
                 pulse64, cfg)
-        comps.add(rows, tau, amp, ramp, contrib)
+        new = comps.add(rows, tau, amp, ramp, contrib)
         counts += np.bincount(rows, minlength=s_rows)
+        # echoes closer than ~2/B to an earlier one pull each other: Gauss–Seidel between
+        # the new ones and their neighbours before the next pick can turn the misfit into
+        # a ghost echo
+        old = _neighbours(comps, new, cfg.refine_radius_taps, n)
+        for _ in range(cfg.local_passes if old.size else 0):
+            _refit(resid, comps, old, pulse, pulse_conj, pulse_energy, pulse64, cfg)
+            _refit(resid, comps, new, pulse, pulse_conj, pulse_energy, pulse64, cfg)
 
     for _ in range(cfg.refine_passes):
         if leak is not None:
             leak.fit_subtract(resid, np.flatnonzero(leak.active))
         if comps.size == 0:
             continue
-        # Jacobi pass: every component re-fitted on the residual plus itself
-        x = resid[comps.rows] + comps.contrib
-        tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, comps.tau,
-                                    cfg.newton_iterations, ramp0=comps.ramp, single=True)
-        contrib = _contrib(amp, ramp, pulse64)
-        _scatter_sub(resid, comps.rows, contrib - comps.contrib)
-        comps.tau, comps.amp, comps.ramp, comps.contrib = tau, amp, ramp, contrib
+        # Jacobi pass over the components with no close neighbour, Gauss–Seidel (strongest
+        # first) over those that have one: Jacobi can oscillate on strongly coupled pairs
+        coupled = _neighbours(comps, np.arange(comps.size), cfg.refine_radius_taps, n)
+        free = np.setdiff1d(np.arange(comps.size), coupled)
+        _refit(resid, comps, free, pulse, pulse_conj, pulse_energy, pulse64, cfg)
+        for j in coupled[np.argsort(-np.abs(comps.amp[coupled]), kind="stable")]:
+            _refit(resid, comps, np.array([j]), pulse, pulse_conj, pulse_energy, pulse64, cfg)
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
         leak.fit_subtract(resid, rows)
@@ -291,7 +300,9 @@ class _Components:
         return int(self.rows.size)
 
     def add(self, rows: np.ndarray, tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
-            contrib: np.ndarray) -> None:
+            contrib: np.ndarray) -> np.ndarray:
+        """Insert components; returns their indices in the sorted arrays."""
+        old_size = self.size
         all_rows = np.concatenate([self.rows, rows])
         order = np.argsort(all_rows, kind="stable")
         self.rows = all_rows[order]
@@ -299,6 +310,38 @@ class _Components:
         self.amp = np.concatenate([self.amp, amp])[order]
         self.ramp = np.concatenate([self.ramp, ramp])[order]
         self.contrib = np.concatenate([self.contrib, contrib])[order]
+        return np.flatnonzero(order >= old_size)
+
+
+def _neighbours(comps: _Components, idx: np.ndarray, radius: float, n: int) -> np.ndarray:
+    """Indices of components, other than ``idx``, within ``radius`` samples of one of
+    ``idx`` in the same row; when ``idx`` is every component, the coupled ones."""
+    if idx.size == 0 or comps.size < 2:
+        return np.zeros(0, int)
+    same = comps.rows[idx][:, None] == comps.rows[None, :]
+    d = np.abs(comps.tau[idx][:, None] - comps.tau[None, :]) % n
+    close = same & (np.minimum(d, n - d) < radius)
+    close[np.arange(idx.size), idx] = False
+    hit = np.flatnonzero(close.any(axis=0))
+    if idx.size == comps.size:
+        return hit
+    return np.setdiff1d(hit, idx)
+
+
+def _refit(resid: np.ndarray, comps: _Components, idx: np.ndarray, pulse: np.ndarray,
+           pulse_conj: np.ndarray, pulse_energy: float, pulse64: np.ndarray,
+           cfg: DetectorConfig) -> None:
+    """Re-fit components ``idx`` (Jacobi among them) on the residual plus themselves."""
+    if idx.size == 0:
+        return
+    rows = comps.rows[idx]
+    x = resid[rows] + comps.contrib[idx]
+    tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, comps.tau[idx],
+                                cfg.newton_iterations, ramp0=comps.ramp[idx], single=True)
+    contrib = _contrib(amp, ramp, pulse64)
+    _scatter_sub(resid, rows, contrib - comps.contrib[idx])
+    comps.tau[idx], comps.amp[idx], comps.ramp[idx], comps.contrib[idx] = (tau, amp, ramp,
+                                                                            contrib)
 
 
 def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray) -> np.ndarray:
