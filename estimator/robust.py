@@ -25,6 +25,7 @@ Stages (docs/estimator.md explains each):
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Iterable
@@ -59,7 +60,7 @@ VERTICAL_MIN_SECTOR_FRACTION = 0.6  # ... and appear in at least this share of i
 VERTICAL_STANDOUT_DB = 6.0  # a wall at the floor's range stands out this much in its sector
 MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
 CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
-CANDIDATES_PER_WALL = 4
+CANDIDATES_PER_WALL = 6
 CORNER_WEIGHT = 0.5  # corner evidence relative to wall evidence in the joint choice
 FLUTTER_WEIGHT = 1.0
 # A strong echo beyond a hypothesised wall, in a sector facing it, that no predicted
@@ -280,31 +281,54 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             corner_views[key] = _view(t, n, az, wavelength_m, 2)
         return corner_views[key]
 
-    def joint_score(walls: tuple[float, ...]) -> float:
-        s = sum(wall_score(w, walls[w]) for w in range(4) if not math.isnan(walls[w]))
-        for _ci, (wx, wy) in enumerate(CORNERS):
-            if math.isnan(walls[wx]) or math.isnan(walls[wy]):
-                continue
-            for n in nodes:
-                p = by_id[n]
-                dx, dy = walls[wx] - p.x_m, walls[wy] - p.y_m
-                az = math.degrees(math.atan2(dy, dx)) % 360.0
-                s += CORNER_WEIGHT * _support(corner_view(n, az), math.hypot(dx, dy))
-        for _axis, (wa, wb) in enumerate(((0, 1), (2, 3))):
-            if math.isnan(walls[wa]) or math.isnan(walls[wb]):
-                continue
-            extent = walls[wb] - walls[wa]
-            for n in nodes:
-                for w in (wa, wb):
-                    s += FLUTTER_WEIGHT * _support(
-                        _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2), extent) * 0.5
+    flutter_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2)
+                     for n in nodes for w in range(4)}
 
+    @functools.lru_cache(maxsize=None)
+    def wall_term(w: int, coord: float) -> float:
+        """Wall support: every node's best agreeing echo, reflectivity-weighted."""
+        return sum(_support(wall_views[(n, w)], node_wall_distances_1(w, by_id[n], coord))
+                   for n in nodes)
+
+    @functools.lru_cache(maxsize=None)
+    def corner_term(wx: int, cx: float, wy: int, cy: float) -> float:
+        s = 0.0
+        for n in nodes:
+            p = by_id[n]
+            dx, dy = cx - p.x_m, cy - p.y_m
+            az = math.degrees(math.atan2(dy, dx)) % 360.0
+            s += CORNER_WEIGHT * _support(corner_view(n, az), math.hypot(dx, dy))
+        return s
+
+    @functools.lru_cache(maxsize=None)
+    def axis_term(wa: int, ca: float, wb: int, cb: float) -> float:
+        """Flutter support of the room's extent along one axis."""
+        extent = cb - ca
+        s = 0.0
+        for n in nodes:
+            for w in (wa, wb):
+                s += FLUTTER_WEIGHT * 0.5 * _support(flutter_views[(n, w)], extent)
+        return s
+
+    def joint_score(walls: tuple[float, ...]) -> float:
+        s = sum(wall_term(w, walls[w]) for w in range(4) if not math.isnan(walls[w]))
+        for wx, wy in CORNERS:
+            if not (math.isnan(walls[wx]) or math.isnan(walls[wy])):
+                s += corner_term(wx, walls[wx], wy, walls[wy])
+        for wa, wb in ((0, 1), (2, 3)):
+            if not (math.isnan(walls[wa]) or math.isnan(walls[wb])):
+                s += axis_term(wa, walls[wa], wb, walls[wb])
+        return s - unexplained_cost(walls)
+
+    def unexplained_cost(walls: tuple[float, ...]) -> float:
+        """Strong echoes beyond a hypothesised wall, in the sectors facing it, that no
+        predicted flutter (extent, d + extent, 2 extent) or corner echo explains."""
+        cost = 0.0
         for w in range(4):
             if math.isnan(walls[w]):
                 continue
             wa, wb = (0, 1) if w < 2 else (2, 3)
-            extent = walls[wb] - walls[wa] if not (math.isnan(walls[wa])
-                                                   or math.isnan(walls[wb])) else math.nan
+            extent = walls[wb] - walls[wa]
             for n in nodes:
                 p = by_id[n]
                 d = node_wall_distances_1(w, p, walls[w])
@@ -318,13 +342,11 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                         explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
                 ex = np.array([e for e in explained if math.isfinite(e)])
                 r = v.range_m[beyond]
-                sg = v.sigma_m[beyond]
-                ok = (np.min(np.abs(r[:, None] - ex[None, :]), axis=1) <= ASSOCIATION_GATE_SIGMA * sg
-                      if ex.size else np.zeros(len(r), bool))
-                un = v.weight[beyond][~ok]
+                near = np.min(np.abs(r[:, None] - ex[None, :]), axis=1)
+                un = v.weight[beyond][near > ASSOCIATION_GATE_SIGMA * v.sigma_m[beyond]]
                 if un.size:
-                    s -= UNEXPLAINED_WEIGHT * float(np.max(un))
-        return s
+                    cost += UNEXPLAINED_WEIGHT * float(np.max(un))
+        return cost
 
     options = [c if c else [float("nan")] for c in candidates]
     scored = sorted(((joint_score(c), c) for c in itertools.product(*options)),
