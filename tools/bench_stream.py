@@ -34,15 +34,23 @@ log = logging.getLogger(__name__)
 EPHEMERAL = "tcp://127.0.0.1:*"
 START_TIMEOUT_S = 20.0  # interpreter start and imports of three processes on a busy machine
 MAP_RATE_TARGET_HZ = 10.0
+# A simulated sweep costs ~15 ms synthesis + ~10-25 ms DSP of CPU; two agents at 10 Hz
+# leave the second core's headroom to the fusion, so latency is not queueing.
+DEFAULT_SIM_SWEEP_RATE_HZ = 10.0
+DEFAULT_SYNTHETIC_SWEEP_RATE_HZ = 20.0
 LATENCY_P99_TARGET_MS = 50.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=10.0, metavar="S",
                    help="measurement time in seconds (default 10)")
-    p.add_argument("--sweep-rate-hz", type=float, default=20.0,
-                   help="sweeps per second of each agent (default 20)")
-    p.add_argument("--source", default="synthetic", help="agents' sweep source")
+    p.add_argument("--sweep-rate-hz", type=float, default=None,
+                   help="at most this many sweeps per second per agent (default: "
+                        f"{DEFAULT_SIM_SWEEP_RATE_HZ:g} with --source sim, "
+                        f"{DEFAULT_SYNTHETIC_SWEEP_RATE_HZ:g} with synthetic)")
+    p.add_argument("--source", default="sim", choices=("sim", "synthetic"),
+                   help="agents' sweep source: sim (simulated node through driver layer "
+                        "and DSP, default) or synthetic (geometric echoes, no DSP)")
     p.add_argument("--estimator", default="auto", help="fusion estimator")
     p.add_argument("--warmup", type=float, default=1.0, metavar="S",
                    help="seconds ignored after the first map (default 1)")
@@ -88,6 +96,9 @@ def _stop(procs: list[subprocess.Popen]) -> dict[str, int | None]:
 
 
 def run(args: argparse.Namespace) -> dict:
+    if args.sweep_rate_hz is None:
+        args.sweep_rate_hz = (DEFAULT_SIM_SWEEP_RATE_HZ if args.source == "sim"
+                              else DEFAULT_SYNTHETIC_SWEEP_RATE_HZ)
     procs: list[subprocess.Popen] = []
     try:
         agents = []
@@ -121,6 +132,7 @@ def run(args: argparse.Namespace) -> dict:
 
 def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
     latencies_ms: list[float] = []
+    stages: dict[str, list[float]] = {"agent": [], "fusion": [], "delivery": []}
     first_map_deadline = time.monotonic() + START_TIMEOUT_S
     t_start = t_end = None
     n_maps = 0
@@ -140,9 +152,14 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
             missing_before = client.counters["missing_map"]
             continue
         n_maps += 1
-        src = ev.message.body.get("source_wall_s")
+        body = ev.message.body
+        src, pub = body.get("source_wall_s"), body.get("source_published_wall_s")
         if isinstance(src, float):
             latencies_ms.append((decoded_wall_s - src) * 1e3)
+        if isinstance(src, float) and isinstance(pub, float):
+            stages["agent"].append((pub - src) * 1e3)
+            stages["fusion"].append((ev.message.t_wall_s - pub) * 1e3)
+            stages["delivery"].append((decoded_wall_s - ev.message.t_wall_s) * 1e3)
     elapsed_s = args.duration
     lat = np.array(latencies_ms) if latencies_ms else np.array([np.nan])
     rate = n_maps / elapsed_s
@@ -157,4 +174,8 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
         "sweep_rate_hz_per_agent": args.sweep_rate_hz,
         "map_updates_missing": client.counters["missing_map"] - missing_before,
         "meets_targets": bool(rate >= MAP_RATE_TARGET_HZ and p99 < LATENCY_P99_TARGET_MS),
+        # where the latency goes (p50, ms): sweep end -> echoes published by the agent (its
+        # DSP), -> map published by fusion (transport + estimator), -> decoded here
+        **{f"{name}_ms_p50": round(float(np.median(v)), 3) if v else None
+           for name, v in stages.items()},
     }

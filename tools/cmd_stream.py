@@ -61,10 +61,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "CIRS? request, CIRs. Prints one JSON line with its "
                                    "endpoints when ready.")
     p.add_argument("--node", type=int, required=True, help="node id (1 or 2)")
-    p.add_argument("--source", default="synthetic",
-                   help="sweep source (synthetic: geometric echoes of the built-in room)")
+    p.add_argument("--source", default="synthetic", choices=("synthetic", "sim"),
+                   help="synthetic: geometric echoes of the built-in room; sim: the simulated "
+                        "node through driver layer and DSP")
     p.add_argument("--sweep-rate-hz", type=float, default=None,
-                   help="sweeps per second (synthetic source pacing)")
+                   help="at most this many sweeps per second (synthetic default 20; sim "
+                        "default: back to back)")
+    p.add_argument("--scenario", default="paper-room", help="sim: scenario name or file")
+    p.add_argument("--pair", type=int, default=0, help="sim: node-pair placement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--max-sweeps", type=int, default=None)
     _server_args(p, default=None)
@@ -78,7 +82,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="an agent's endpoints (repeat per agent; default: nodes 1 and 2 on "
                         "their default ports)")
     p.add_argument("--estimator", default="auto",
-                   help="auto (live if installed, else paper), live, paper or robust")
+                   help="auto (live if installed, else paper), live (live estimator, paper "
+                        "method), live-robust (~8 Hz at most), paper or robust (latest sweep "
+                        "of each node)")
     p.add_argument("--no-forward-echoes", action="store_true",
                    help="do not republish the agents' echoes on the map stream")
     p.add_argument("--agent-curve-secret", type=Path, default=None,
@@ -283,11 +289,12 @@ def cmd_keys(args: argparse.Namespace) -> int:
 # --- agent and fusion ------------------------------------------------------------------------
 def cmd_agent(args: argparse.Namespace) -> int:
     from .stream_net import StreamServer
-    from .stream_nodes import DEFAULT_SWEEP_RATE_HZ, NodeAgent, make_sweep_source
+    from .stream_nodes import NodeAgent, make_sweep_source
     pub_default, snap_default = s.agent_endpoints(args.node)
     snapshot = args.snapshot or snap_default
     source = make_sweep_source(args.source, args.node, seed=args.seed,
-                               sweep_rate_hz=args.sweep_rate_hz or DEFAULT_SWEEP_RATE_HZ)
+                               sweep_rate_hz=args.sweep_rate_hz, scenario=args.scenario,
+                               pair=args.pair)
     with _stop_on_signals() as stop, StreamServer(args.pub or pub_default,
                       None if snapshot.lower() == "none" else snapshot, sndhwm=args.hwm,
                       heartbeat_interval_s=args.heartbeat_s,

@@ -301,12 +301,15 @@ def pose_from_json(d: object, what: str = "pose") -> NodePose:
 
 
 def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
-                  truth: dict | None = None) -> dict:
+                  truth: dict | None = None, source_published_wall_s: float | None = None
+                  ) -> dict:
     """Body of a ``map`` message.
 
     ``source_wall_s``: wall-clock time (s since epoch) of the last sample of the newest
-    sweep the map used, so a subscriber can measure end-to-end latency. ``truth``: ground
-    truth when the source is simulated, ``{"walls_m": [4], "poses": [pose…]}``.
+    sweep the map used, so a subscriber can measure end-to-end latency;
+    ``source_published_wall_s``: when that sweep's echoes were published by its agent.
+    ``truth``: ground truth when the source is simulated,
+    ``{"walls_m": [4], "poses": [pose…]}``.
     """
     body = room.to_dict()
     # an unobserved wall is NaN in a RoomMap and null on the wire (JSON has no NaN)
@@ -321,6 +324,8 @@ def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
     body["extras"] = _jsonable(room.extras)
     if source_wall_s is not None:
         body["source_wall_s"] = float(source_wall_s)
+    if source_published_wall_s is not None:
+        body["source_published_wall_s"] = float(source_published_wall_s)
     if truth is not None:
         body["truth"] = truth
     return body

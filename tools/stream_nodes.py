@@ -19,7 +19,7 @@ layers are installed (:func:`make_sweep_source`).
 from __future__ import annotations
 
 import collections
-import importlib
+import dataclasses
 import logging
 import math
 import time
@@ -47,6 +47,7 @@ SYNTHETIC_RANGE_SIGMA_M = 0.05  # per-echo range error of the synthetic detector
 SYNTHETIC_CEILING_M = 3.0
 DEFAULT_SWEEP_RATE_HZ = 20.0  # agent pacing; one sweep's air time is ~5.3 ms at defaults
 MAX_CIR_REQUEST_SWEEPS = 1000
+SIM_CALIBRATION_SWEEPS = 4  # sweeps averaged into the calibration a simulated agent measures
 REQ_CIRS = "CIRS?"
 
 
@@ -149,16 +150,92 @@ class SyntheticSweepSource:
                    flags=tuple(0 for _ in sectors))
 
 
-def make_sweep_source(kind: str, node_id: int, *, sweep_rate_hz: float =
-                      DEFAULT_SWEEP_RATE_HZ, seed: int = 0) -> SweepSource:
-    """A sweep source by name: ``"synthetic"`` (geometric echoes of the built-in room).
-
-    Raises :class:`ConfigError` for unknown kinds or kinds whose layers are not installed.
+class SimNodeSweepSource:
+    """One simulated node through the whole stack: the driver layer's ``Node.sweep()`` on
+    the simulated transceiver (pyusb) and switch (pyserial), then the DSP's
+    ``process_sweep`` with a calibration measured at start, as ``sectormap survey --sim``
+    does. ``scenario``/``pair``/``seed`` choose the simulated room and placement; the true
+    walls and poses travel as ``truth``. Sweeps run back to back (or at most
+    ``sweep_rate_hz``); ``sweep_end_wall_s`` is the last capture's timestamp.
     """
+
+    def __init__(self, node_id: int, *, scenario: str = "paper-room", pair: int = 0,
+                 seed: int = 0, sweep_rate_hz: float | None = None,
+                 radio: RadioConfig | None = None, accumulate: bool = False) -> None:
+        from sectormap.dsp.calibration import measure_calibration
+        from sectormap.dsp.pipeline import process_sweep
+        from sectormap.dsp.sequences import SequenceSpec
+        from sectormap.firmware_iface.node import Node
+        from sectormap.firmware_iface.sim.channel import pair_simulators
+        from sectormap.firmware_iface.sim.scene import load_scene
+
+        if node_id not in (1, 2):
+            raise ConfigError(f"a simulated pair has nodes 1 and 2, got {node_id}",
+                              key="node_id", value=node_id)
+        radio = radio or RadioConfig()
+        spec = SequenceSpec.from_dict({"kind": "zc", "length": radio.sequence_length,
+                                       "root": k.DEFAULT_ZC_ROOT})
+        sim = pair_simulators(load_scene(scenario), radio, pair=pair, seed=seed)[node_id - 1]
+        truth = sim.truth
+        self.poses = tuple(NodePose(int(p[0]), float(p[1]), float(p[2]), float(p[3]))
+                           for p in truth.poses)
+        self.pose = next(p for p in self.poses if p.node_id == node_id)
+        self.truth = s.truth_body(tuple(float(w) for w in truth.walls_node1_m),
+                                  list(self.poses))
+        serial = f"SIM{pair:03d}{node_id}"  # docs/protocol.md: simulated device args
+        self.node = Node.open(node_id, f"sim:scenario={scenario},pair={pair},node={node_id},"
+                              f"seed={seed},serial={serial}", f"sp8tsim://{serial}",
+                              fmt="ci32" if accumulate else "ci16")
+        try:
+            self.node.configure(radio, spec.generate())
+            calibration = measure_calibration(
+                [list(self.node.sweep()) for _ in range(SIM_CALIBRATION_SWEEPS)], spec,
+                device=serial, system_gain=complex(sim.adc_scale) / k.ADC_FULL_SCALE_CODE)
+        except BaseException:
+            self.node.close()
+            raise
+        self._process = lambda captures: process_sweep(captures, spec, calibration)
+        self.node_id = node_id
+        self.period_s = 1.0 / sweep_rate_hz if sweep_rate_hz else 0.0
+        self._next = time.monotonic()
+
+    def __call__(self, want_cir: bool = False) -> SweepResult:
+        if self.period_s:
+            now = time.monotonic()
+            if self._next > now:
+                time.sleep(self._next - now)
+            self._next = max(self._next + self.period_s, time.monotonic() - self.period_s)
+        captures = list(self.node.sweep())
+        cir, echoes = self._process(captures)
+        # pre-cursor echoes (negative RTT) are detector artefacts, not paths in the room
+        kept = tuple(dataclasses.replace(se, echoes=tuple(e for e in se.echoes
+                                                           if e.rtt_s >= 0.0))
+                     for se in echoes)
+        return SweepResult(node_id=self.node_id, sweep_id=captures[0].sweep_id,
+                           sweep_end_wall_s=float(captures[-1].timestamp_s), sectors=kept,
+                           cir=cir if want_cir else None, pose=self.pose, truth=self.truth)
+
+    def close(self) -> None:
+        self.node.close()
+
+
+SOURCES = ("synthetic", "sim")
+
+
+def make_sweep_source(kind: str, node_id: int, *, sweep_rate_hz: float | None = None,
+                      seed: int = 0, scenario: str = "paper-room",
+                      pair: int = 0) -> SweepSource:
+    """A sweep source by name: ``"synthetic"`` (geometric echoes of the built-in room, paced
+    at ``sweep_rate_hz``, default 20) or ``"sim"`` (the simulated node through driver layer
+    and DSP, :class:`SimNodeSweepSource`). Raises :class:`ConfigError` for other kinds."""
     if kind == "synthetic":
-        return SyntheticSweepSource(node_id, sweep_rate_hz=sweep_rate_hz, seed=seed)
-    raise ConfigError(f"unknown sweep source {kind!r} (available: synthetic)", key="source",
-                      value=kind)
+        return SyntheticSweepSource(node_id, sweep_rate_hz=sweep_rate_hz or
+                                    DEFAULT_SWEEP_RATE_HZ, seed=seed)
+    if kind == "sim":
+        return SimNodeSweepSource(node_id, scenario=scenario, pair=pair, seed=seed,
+                                  sweep_rate_hz=sweep_rate_hz)
+    raise ConfigError(f"unknown sweep source {kind!r} (available: {', '.join(SOURCES)})",
+                      key="source", value=kind)
 
 
 # --- estimators ------------------------------------------------------------------------------
@@ -196,23 +273,54 @@ class LatestSweepEstimator:
         return self._fn(echoes, [self._poses[n] for n in sorted(ready)])
 
 
+class LiveEstimatorAdapter:
+    """:class:`sectormap.estimator.live.LiveEstimator` (sweep history per node, merged echoes)
+    behind the fusion's ``update(node_id, sector_echoes, pose)``. It is built once every
+    one of ``n_nodes`` nodes has reported a pose, and rebuilt if a pose changes."""
+
+    def __init__(self, method: str = "paper", n_nodes: int = 2) -> None:
+        from sectormap.estimator.live import LiveEstimator
+        self._cls = LiveEstimator
+        self.method = method
+        self.n_nodes = n_nodes
+        self._poses: dict[int, NodePose] = {}
+        self.inner = None
+
+    def update(self, node_id: int, sector_echoes: list[SectorEchoes],
+               pose: NodePose | None) -> RoomMap | None:
+        if pose is not None and self._poses.get(node_id) != pose:
+            self._poses[node_id] = pose
+            self.inner = None
+        if self.inner is None:
+            if len(self._poses) < self.n_nodes:
+                return None
+            self.inner = self._cls(list(self._poses.values()), self.method)
+        return self.inner.update(sector_echoes, now_s=time.monotonic())
+
+
+ESTIMATORS = ("auto", "live", "live-robust", "paper", "robust")
+
+
 def make_estimator(name: str = "auto") -> LiveEstimator:
-    """The fusion's estimator: ``"live"`` (:mod:`sectormap.estimator.live`), ``"paper"``,
-    ``"robust"``, or ``"auto"`` (live when installed, else paper)."""
-    if name in ("auto", "live"):
+    """The fusion's estimator by name.
+
+    ``"live"``: :mod:`sectormap.estimator.live` with the paper method over a few sweeps of
+    history (~8 ms an update); ``"live-robust"``: the same with the robust joint estimator
+    (~120 ms an update: below 10 Hz); ``"paper"`` / ``"robust"``: that method on the latest
+    sweep of each node; ``"auto"``: ``"live"`` when installed, else ``"paper"``.
+    """
+    if name in ("auto", "live", "live-robust"):
         try:
-            live = importlib.import_module("sectormap.estimator.live")
+            return LiveEstimatorAdapter("robust" if name == "live-robust" else "paper")
         except ModuleNotFoundError as exc:
-            if name == "live" or exc.name != "sectormap.estimator.live":
+            if name != "auto" or exc.name != "sectormap.estimator.live":
                 raise ConfigError("the live estimator (sectormap.estimator.live) is not "
                                   "installed", key="estimator", value=name) from exc
             return LatestSweepEstimator("paper")
-        factory = getattr(live, "LiveEstimator", None)
-        if factory is None:
-            raise ConfigError("sectormap.estimator.live has no LiveEstimator",
-                              key="estimator", value=name)
-        return factory()
-    return LatestSweepEstimator(name)
+    if name in ("paper", "robust"):
+        return LatestSweepEstimator(name)
+    raise ConfigError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})",
+                      key="estimator", value=name)
 
 
 # --- agent -----------------------------------------------------------------------------------
@@ -269,10 +377,15 @@ class NodeAgent:
             stop: Callable[[], bool] = lambda: False) -> None:
         """Sweep until ``stop()`` is true, ``duration_s`` passed or ``max_sweeps`` done."""
         t_end = time.monotonic() + duration_s if duration_s is not None else math.inf
-        while not stop() and time.monotonic() < t_end:
-            if max_sweeps is not None and self.counters["sweeps"] >= max_sweeps:
-                break
-            self.step()
+        try:
+            while not stop() and time.monotonic() < t_end:
+                if max_sweeps is not None and self.counters["sweeps"] >= max_sweeps:
+                    break
+                self.step()
+        finally:
+            close = getattr(self.source, "close", None)
+            if close is not None:
+                close()
 
 
 # --- fusion ----------------------------------------------------------------------------------
@@ -296,6 +409,7 @@ class Fusion:
         self._truth_walls: list[float] | None = None
         self._truth_poses: dict[int, dict] = {}
         self._published_poses: tuple[NodePose, ...] | None = None
+        self._published_wall_s: dict[int, float] = {}
 
     def step(self, timeout_s: float = 0.1) -> int:
         """Wait up to ``timeout_s`` for input, process all of it; return maps published."""
@@ -307,31 +421,41 @@ class Fusion:
             poller.register(sock, zmq.POLLIN)
         ready = dict(poller.poll(int(timeout_s * 1000)))
         self.server.handle_ready(ready)
-        maps = 0
+        latest: dict[int, s.EchoFrame] = {}
         for c in self.clients:
             if c.sub in ready:
                 c.drain()
             for ev in c.events():
-                maps += self._on_event(ev)
+                frame = self._on_event(ev)
+                if frame is not None:
+                    if frame.node_id in latest:
+                        # a slow estimator must not build a backlog: newest sweep wins
+                        self.counters["input_coalesced"] += 1
+                    latest[frame.node_id] = frame
+        maps = sum(self._estimate(f) for f in latest.values())
         self.server.poll(0.0)
         return maps
 
-    def _on_event(self, ev) -> int:
+    def _on_event(self, ev) -> s.EchoFrame | None:
         if ev.kind in ("gap", "restart", "heartbeat_missing", "malformed"):
             self.counters[f"input_{ev.kind}"] += 1
             log.info("fusion input %s: %s", ev.kind, ev.detail)
-            return 0
+            return None
         if ev.kind not in ("update", "snapshot") or ev.message.topic != s.TOPIC_ECHOES:
-            return 0
+            return None
         msg = ev.message
         try:
             frame = s.echo_frame_from_message(msg)
         except StreamError as exc:
             self.counters["input_malformed"] += 1
             log.info("fusion dropped an echo frame: %s", exc)
-            return 0
+            return None
         if self.forward_echoes:
             self.server.publish(s.TOPIC_ECHOES, msg.body, dict(msg.arrays), key=msg.key)
+        self._published_wall_s[frame.node_id] = msg.t_wall_s
+        return frame
+
+    def _estimate(self, frame: s.EchoFrame) -> int:
         if frame.truth is not None:
             self._absorb_truth(frame.truth)
         pose = frame.pose or self.poses.get(frame.node_id)
@@ -351,7 +475,8 @@ class Fusion:
             truth = {"walls_m": self._truth_walls,
                      "poses": [self._truth_poses[n] for n in sorted(self._truth_poses)]}
         self.server.publish(s.TOPIC_MAP, s.room_map_body(
-            room, source_wall_s=frame.sweep_end_wall_s, truth=truth))
+            room, source_wall_s=frame.sweep_end_wall_s, truth=truth,
+            source_published_wall_s=self._published_wall_s.get(frame.node_id)))
         self.counters["maps"] += 1
         if room.poses != self._published_poses:
             self.server.publish(s.TOPIC_POSES, s.poses_body(room.poses))
