@@ -14,7 +14,8 @@ from sectormap.estimator.types import MapQuality
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim import testbed
 from sectormap.tools import session_config as sc
-from sectormap.tools.cmd_survey import (
+from sectormap.tools.recording import RecordingReader, SessionRecorder
+from sectormap.tools.survey_session import (
     MAX_CONSECUTIVE_SWEEP_ERRORS,
     LiveEstimatorAdapter,
     SessionPipeline,
@@ -24,7 +25,6 @@ from sectormap.tools.cmd_survey import (
     sequence_spec,
     session_calibrations,
 )
-from sectormap.tools.recording import RecordingReader, SessionRecorder
 
 TEST_TIMEOUT_S = 90
 

@@ -32,7 +32,7 @@ CHILD = textwrap.dedent("""
     import hashlib
     from sectormap.firmware_iface.radio import RadioConfig
     from sectormap.tools import session_config as sc
-    from sectormap.tools.cmd_survey import open_sim_nodes, sequence_spec
+    from sectormap.tools.survey_session import open_sim_nodes, sequence_spec
     from sectormap.tools.recording import SessionRecorder
     cfg = sc.SessionConfig(radio=RadioConfig(**{radio_kw!r}))
     spec = sequence_spec(cfg.sequence, cfg.radio)

@@ -13,7 +13,14 @@ from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface.errors import RecordingError
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.tools import session_config as sc
-from sectormap.tools.cmd_survey import (
+from sectormap.tools.recording import RecordingReader, SessionRecorder
+from sectormap.tools.recording_derived import (
+    DerivedWriter,
+    derived_summary,
+    entry_digest,
+    load_derived,
+)
+from sectormap.tools.survey_session import (
     LiveEstimatorAdapter,
     SessionPipeline,
     make_processor,
@@ -22,13 +29,6 @@ from sectormap.tools.cmd_survey import (
     run_session,
     sequence_spec,
     session_calibrations,
-)
-from sectormap.tools.recording import RecordingReader, SessionRecorder
-from sectormap.tools.recording_derived import (
-    DerivedWriter,
-    derived_summary,
-    entry_digest,
-    load_derived,
 )
 
 WALLS = (-2.0, 4.5, -1.5, 5.0)
