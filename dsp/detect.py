@@ -74,6 +74,7 @@ class DetectorConfig:
     leak_guard_taps: float = 1.5
     refine_radius_taps: float = 2.0
     local_passes: int = 3
+    pick_passes: int = 3
     refine_passes: int = 1
 
     def __post_init__(self) -> None:
@@ -236,6 +237,15 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                                     cfg.newton_iterations, single=True)
         contrib = _contrib(amp, ramp, pulse64)
         _scatter_sub(resid, rows, contrib)
+        for _ in range(cfg.pick_passes - 1):
+            # re-fit every pick with the others of its row subtracted (Jacobi): their
+            # mutual sidelobe pull would otherwise leave misfit residue for ghost picks
+            x = resid[rows] + contrib
+            tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, tau,
+                                        cfg.newton_iterations, ramp0=ramp, single=True)
+            new_contrib = _contrib(amp, ramp, pulse64)
+            _scatter_sub(resid, rows, new_contrib - contrib)
+            contrib = new_contrib
         if leak is not None:
             # leakage and the new echoes near it pull each other's fits; alternate until the
             # residue near 0 is gone, before CLEAN can mistake it for echoes
