@@ -10,10 +10,10 @@ The **fusion** process subscribes to every agent, feeds each echo frame to a liv
 the map (topic ``map``), the node poses (``poses``) and the echoes it used (``echoes``) on
 its own stream, which is what ``sectormap listen`` and ``sectormap view`` read.
 
-Both run in their own processes (``sectormap agent``, ``sectormap fusion``) or together in
-one (:class:`LocalPipeline`). Sources: :class:`SyntheticSweepSource` (geometric echoes of
-a known room, ground truth attached) or the simulated/real node with the DSP when those
-layers are installed (:func:`make_sweep_source`).
+Both run in their own processes (``sectormap agent``, ``sectormap fusion``); ``sectormap
+survey`` publishes the same stream from one process. Sources (:func:`make_sweep_source`):
+:class:`SyntheticSweepSource` (geometric echoes of a known room, ground truth attached)
+and :class:`SimNodeSweepSource` (the simulated node through driver layer and DSP).
 """
 
 from __future__ import annotations
@@ -517,38 +517,3 @@ def connect_agents(endpoints: list[tuple[str, str | None]], *,
             c.close()
         raise
     return clients
-
-
-class LocalPipeline:
-    """Agents and fusion in one process (``sectormap survey``'s live mode): every sweep of
-    every source goes straight to the estimator and the map is published on ``server``."""
-
-    def __init__(self, sources: list[SweepSource], server: StreamServer,
-                 estimator: LiveEstimator) -> None:
-        self.sources = sources
-        self.server = server
-        self.estimator = estimator
-        self.maps = 0
-
-    def step(self) -> list[RoomMap]:
-        """One sweep of each source; return the maps published."""
-        out = []
-        for src in self.sources:
-            r = src(False)
-            frame = s.EchoFrame(node_id=r.node_id, sweep_id=r.sweep_id,
-                                sweep_end_wall_s=r.sweep_end_wall_s, sectors=r.sectors,
-                                pose=r.pose, truth=r.truth)
-            body, arrays = s.echoes_message_parts(frame)
-            self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(r.node_id))
-            room = self.estimator.update(r.node_id, list(r.sectors), r.pose)
-            if room is not None:
-                truth = None
-                if r.truth is not None:
-                    truth = r.truth
-                self.server.publish(s.TOPIC_MAP, s.room_map_body(
-                    room, source_wall_s=r.sweep_end_wall_s, truth=truth))
-                self.server.publish(s.TOPIC_POSES, s.poses_body(room.poses))
-                self.maps += 1
-                out.append(room)
-        self.server.poll(0.0)
-        return out

@@ -1,0 +1,151 @@
+"""Node agent and fusion in one process over real 127.0.0.1 sockets: the agent's sources,
+CIR requests, and a fusion that never builds a backlog behind a slow estimator."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+from sectormap.firmware_iface.errors import ConfigError
+from sectormap.tools import stream as s
+from sectormap.tools.stream_net import StreamClient, StreamServer
+from sectormap.tools.stream_nodes import (
+    SYNTHETIC_POSES,
+    SYNTHETIC_WALLS_M,
+    Fusion,
+    LatestSweepEstimator,
+    NodeAgent,
+    SyntheticSweepSource,
+    connect_agents,
+    make_estimator,
+    make_sweep_source,
+)
+
+EPHEMERAL = "tcp://127.0.0.1:*"
+C_M_S = 299_792_458.0
+
+
+class SlowEstimator:
+    """Counts the sweeps it is given and takes ``delay_s`` over each."""
+
+    def __init__(self, delay_s: float) -> None:
+        self.delay_s = delay_s
+        self.inner = LatestSweepEstimator("paper")
+        self.calls: list[tuple[int, int]] = []
+
+    def update(self, node_id, sector_echoes, pose):
+        self.calls.append((node_id, sector_echoes[0].sweep_id))
+        time.sleep(self.delay_s)
+        return self.inner.update(node_id, sector_echoes, pose)
+
+
+def _wait(pred, timeout_s: float, step) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        assert time.monotonic() < deadline, "condition not reached in time"
+        step()
+
+
+def test_fusion_skips_to_the_newest_sweep_of_each_node_instead_of_queueing():
+    agents = [StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1) for _ in (1, 2)]
+    fusion_srv = StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1)
+    sources = {n: SyntheticSweepSource(n, sweep_rate_hz=1000.0) for n in (1, 2)}
+    clients = []
+    try:
+        for a in agents:
+            a.poll(0.0)
+        clients = [StreamClient(a.pub_endpoint, None, topics=(s.TOPIC_ECHOES,))
+                   for a in agents]
+        # live once each agent's welcome heartbeat arrived
+        _wait(lambda: all(c.sub.poll(0) for c in clients), 5.0,
+              lambda: [a.poll(0.01) for a in agents])
+        est = SlowEstimator(0.02)
+        fusion = Fusion(clients, fusion_srv, est)
+        for node in (1, 2):  # five sweeps of each node arrive while fusion is busy
+            agent = NodeAgent(node, sources[node], agents[node - 1])
+            for _ in range(5):
+                agent.step()
+        time.sleep(0.2)  # let all ten frames reach the fusion's sockets
+        maps = 0
+        deadline = time.monotonic() + 5.0
+        while len({n for n, _ in est.calls}) < 2 and time.monotonic() < deadline:
+            maps += fusion.step(0.1)
+        assert sorted(est.calls) == [(1, 4), (2, 4)], est.calls
+        assert fusion.counters["input_coalesced"] == 8
+        assert maps == 1  # node 1 alone is not a map; node 1 + node 2 is
+    finally:
+        for c in clients:
+            c.close()
+        for srv in (*agents, fusion_srv):
+            srv.close()
+
+
+def test_agent_publishes_cirs_only_for_requested_sweeps_in_process():
+    with StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1) as srv:
+        agent = NodeAgent(1, SyntheticSweepSource(1, sweep_rate_hz=200.0), srv)
+        with StreamClient(srv.pub_endpoint, srv.snapshot_endpoint,
+                          topics=(s.TOPIC_CIRS, s.TOPIC_ECHOES)) as c:
+            _wait(lambda: c.sub.poll(0), 5.0, lambda: agent.step())
+            # the request is answered from the agent's loop; run it while we wait
+            import threading
+            result: dict = {}
+            t = threading.Thread(target=lambda: result.update(c.request("CIRS?",
+                                                                        {"sweeps": 2})))
+            t.start()
+            deadline = time.monotonic() + 5.0
+            while t.is_alive() and time.monotonic() < deadline:
+                srv.poll(0.01)
+            t.join(1.0)
+            assert result == {"node_id": 1, "sweeps": 2, "pending": 2}
+            for _ in range(6):
+                agent.step()
+            cirs = []
+            while (ev := c.recv(0.3)) is not None:
+                if ev.kind == "update" and ev.topic == s.TOPIC_CIRS:
+                    cirs.append(s.cir_from_message(ev.message))
+    assert len(cirs) == 2
+    assert agent.cir_sweeps_pending == 0
+    # node 1 faces the right wall (x = 5.0 m) with sector 0: its echo at 2 x 5.0 m / c
+    cir = cirs[0]
+    peak_delay_s = cir.delay_s[abs(cir.taps[0][cir.delay_s > 20e-9]).argmax()
+                               + (cir.delay_s <= 20e-9).sum()]
+    assert abs(peak_delay_s * C_M_S / 2 - SYNTHETIC_WALLS_M[1]) < 0.75  # half a 1.5 m bin
+
+
+def test_synthetic_source_reports_truth_and_pose():
+    src = SyntheticSweepSource(2, sweep_rate_hz=1000.0)
+    r = src(False)
+    assert r.pose == SYNTHETIC_POSES[1] and r.cir is None
+    assert r.truth["walls_m"] == list(SYNTHETIC_WALLS_M)
+    assert [se.sector for se in r.sectors] == list(range(8))
+    assert src(False).sweep_id == r.sweep_id + 1
+
+
+def test_unknown_source_and_estimator_names_are_refused_by_name():
+    with pytest.raises(ConfigError, match="'radar'"):
+        make_sweep_source("radar", 1)
+    with pytest.raises(ConfigError, match="'magic'"):
+        make_estimator("magic")
+
+
+def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
+    src = make_sweep_source("sim", 1)
+    try:
+        with StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1) as srv:
+            agent = NodeAgent(1, src, srv)
+            with connect_agents([(srv.pub_endpoint, None)])[0] as c:
+                _wait(lambda: c.sub.poll(0), 10.0, lambda: agent.step())
+                agent.step()
+                frames = []
+                while (ev := c.recv(0.5)) is not None:
+                    if ev.kind == "update":
+                        frames.append(s.echo_frame_from_message(ev.message))
+    finally:
+        src.close()
+    f = frames[-1]
+    assert f.node_id == 1 and len(f.sectors) == 8
+    assert f.pose is not None and f.truth is not None and len(f.truth["walls_m"]) == 4
+    assert f.sweep_end_wall_s <= time.time()
+    assert all(e.rtt_s >= 0.0 for se in f.sectors for e in se.echoes)
+    assert sum(len(se.echoes) for se in f.sectors) > 0
