@@ -22,7 +22,7 @@ from . import stream as s
 
 log = logging.getLogger(__name__)
 
-SNR_COLOUR_RANGE_DB = (0.0, 40.0)  # colour scale of the sector rays
+SNR_COLOUR_RANGE_DB = (0.0, 40.0)  # colour scale of the sector rays when none are shown
 VIEW_MARGIN_M = 1.0
 
 
@@ -104,7 +104,7 @@ def draw_state(fig, state: dict) -> dict:
     snrs = [e.snr_db for _, _, e in rays]
     lo, hi = SNR_COLOUR_RANGE_DB
     if snrs:  # colour scale on 10 dB steps around what is shown
-        lo = min(lo, 10.0 * math.floor(min(snrs) / 10.0))
+        lo = 10.0 * math.floor(min(snrs) / 10.0)
         hi = max(lo + 10.0, 10.0 * math.ceil(max(snrs) / 10.0))
     norm = colors.Normalize(lo, hi)
     cmap = cm.viridis
