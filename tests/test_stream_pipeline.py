@@ -137,6 +137,20 @@ def test_view_save_writes_a_png_showing_the_room(pipeline, tmp_path, caplog):
     assert "no map arrived" not in caplog.text
 
 
+def test_view_save_gif_holds_one_frame_per_interval(pipeline, tmp_path):
+    from PIL import Image
+
+    from sectormap.tools.cli import main
+    _, fusion = pipeline
+    gif = tmp_path / "map.gif"
+    assert main(["view", "--endpoint", fusion["pub"], "--snapshot", fusion["snapshot"],
+                 "--save", str(gif), "--duration", "1.0", "--frame-interval", "0.25"]) == 0
+    with Image.open(gif) as im:
+        assert im.format == "GIF"
+        # 1.0 s at 0.25 s a frame: 4 or 5 frames plus the final one
+        assert 4 <= im.n_frames <= 6
+
+
 def test_view_refuses_an_unknown_image_type(tmp_path, capsys):
     from sectormap.tools.cli import main
     assert main(["view", "--save", str(tmp_path / "map.jpg")]) == 1

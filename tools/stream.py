@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
 from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, RoomMap
 from sectormap.firmware_iface.errors import StreamError

@@ -203,7 +203,8 @@ class StreamServer:
         Never blocks: a subscriber whose queue is full misses the message (it sees the gap);
         a send the socket refuses outright is counted in ``counters["send_dropped"]``.
         """
-        seq = self.last_seq[topic] + 1 if topic in self.last_seq else 0
+        s._check_topic(topic)
+        seq = self.last_seq[topic] + 1
         frames = s.encode(topic, publisher=self.publisher_id, seq=seq,
                           t_mono_s=time.monotonic(), t_wall_s=time.time(), body=body,
                           arrays=arrays, key=key)

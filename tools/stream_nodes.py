@@ -504,14 +504,21 @@ class Fusion:
 def connect_agents(endpoints: list[tuple[str, str | None]], *,
                    curve: CurveClientKeys | None = None,
                    sync_timeout_s: float = s.DEFAULT_SNAPSHOT_TIMEOUT_S) -> list[StreamClient]:
-    """One echoes client per agent ``(pub, snapshot)`` endpoint, synchronised."""
+    """One echoes client per agent ``(pub, snapshot)`` endpoint, synchronised where the
+    agent answers within ``sync_timeout_s`` (an agent that does not is used once it
+    publishes)."""
     clients = []
     try:
         for pub, snap in endpoints:
             c = StreamClient(pub, snap, topics=(s.TOPIC_ECHOES,), curve=curve)
             clients.append(c)
         for c in clients:
-            c.sync(sync_timeout_s)
+            try:
+                c.sync(sync_timeout_s)
+            except StreamError as exc:
+                # an agent not up yet is not fatal: its updates are used once it publishes
+                log.warning("agent %s: no snapshot (%s); continuing without", c.pub_endpoint,
+                            exc)
     except BaseException:
         for c in clients:
             c.close()
