@@ -67,7 +67,7 @@ class DetectorConfig:
     pick_within_db: float = 25.0
     min_separation_taps: float = 2.5
     max_delay_s: float | None = None
-    negative_taps: int = 1
+    negative_taps: int = 0
     newton_iterations: int = 1
     leak_alternations: int = 2
     leak_coupling_taps: float = 3.0
@@ -222,6 +222,11 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     counts = np.zeros(s_rows, int)
     for it in range(cfg.max_echoes):
         pw = _power_2x(resid, half_ramp)
+        if it:
+            # the floor of the residual tail drops as misfit leakage residue and the
+            # sidelobes of strong echoes are taken out: follow it
+            sigma2 = _tail_floor(pw)
+            thr_global = cfg.global_alpha * sigma2
         guard = None
         if it == 0 and leak is not None:
             # the leakage fit is still pulled by the echoes: its residue is not an echo yet
@@ -264,7 +269,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 
     for _ in range(cfg.refine_passes):
         if leak is not None:
-            leak.fit_subtract(resid, np.flatnonzero(leak.active))
+            leak.fit_subtract(resid, np.flatnonzero(leak.active), weighted=False)
         if comps.size == 0:
             continue
         # Jacobi pass over the components with no close neighbour, Gauss–Seidel (strongest
@@ -276,7 +281,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             _refit(resid, comps, np.array([j]), pulse, pulse_conj, pulse_energy, pulse64, cfg)
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
-        leak.fit_subtract(resid, rows)
+        leak.fit_subtract(resid, rows, weighted=False)
         leak.reanchor(resid, rows)
 
     comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
@@ -286,6 +291,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_tau[r].append(t)
         comp_amp[r].append(a)
 
+    sigma2 = _tail_floor(_power_2x(resid, half_ramp))
     out = []
     for s in range(s_rows):
         out.append(_sector_echoes(cir, s, comp_tau[s], comp_amp[s], sigma2[s], e_p, beta, n,
@@ -387,7 +393,7 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     d = np.abs(tau - leak.tau[rows]) % n
     near = np.flatnonzero(np.minimum(d, n - d) < cfg.leak_coupling_taps)
     for _ in range(cfg.leak_alternations):
-        leak.fit_subtract(resid, lrows)
+        leak.fit_subtract(resid, lrows, weighted=False)
         if near.size == 0:
             break
         r = rows[near]
@@ -399,8 +405,18 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
         # the arrays are this iteration's own (fresh from newton_fit): update in place
         tau[near], amp[near], ramp[near], contrib[near] = t2, a2, ramp2, c2
     if near.size:
-        leak.fit_subtract(resid, lrows)
+        leak.fit_subtract(resid, lrows, weighted=False)
     return tau, amp, ramp, contrib
+
+
+def _tail_floor(pw: np.ndarray) -> np.ndarray:
+    """Noise power per tap ``[S]`` from the integer-tap cells of a half-sample power grid
+    ``[S, 2N]`` (same tail and median estimator as ``noise_power_from_tail``)."""
+    from .correlate import TAIL_START_FRACTION, TAIL_STOP_FRACTION
+    n = pw.shape[-1] // 2
+    lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
+    tail = pw[:, 2 * lo:2 * hi:2].astype(np.float64)
+    return np.median(tail, axis=-1) / math.log(2.0)
 
 
 def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
@@ -421,18 +437,19 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
           counts: np.ndarray, cfg: DetectorConfig, guard: np.ndarray | None = None
           ) -> list[list[float]]:
     """Candidates of one CLEAN iteration on the half-sample grid ``pw`` ``[S, 2N]``: per
-    row, starting delays in samples, strongest first. ``guard`` ``[S]``: skip cells within
-    ``leak_guard_taps`` of this delay (NaN: none)."""
+    row, starting delays in samples, strongest first. ``guard`` ``[S]``: within
+    ``leak_guard_taps`` of this delay (NaN: none) take no peak but the row's strongest."""
     n2 = pw.shape[-1]
     left = np.roll(pw, 1, axis=-1)
     right = np.roll(pw, -1, axis=-1)
     ok = (pw >= left) & (pw > right) & search[None, :] & (pw > thr_global[:, None]) \
         & alive[:, None]
+    guarded = None
     if guard is not None:
         cell_tau = np.arange(n2) * 0.5
         d = np.abs(cell_tau[None, :] - np.nan_to_num(guard, nan=-1e9)[:, None]) % (n2 / 2)
         d = np.minimum(d, n2 / 2 - d)
-        ok &= ~((d < cfg.leak_guard_taps) & ~np.isnan(guard)[:, None])
+        guarded = (d < cfg.leak_guard_taps) & ~np.isnan(guard)[:, None]
     within = 10.0 ** (-cfg.pick_within_db / 10.0)
     sep2 = 2.0 * cfg.min_separation_taps
     sel_rows: list[int] = []
@@ -454,6 +471,8 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
         for kk, pk in zip(cells, powers, strict=True):
             if pk < floor or len(chosen) >= room:
                 break
+            if guarded is not None and chosen and guarded[s, kk]:
+                continue  # near the leakage only the row's strongest peak, this iteration
             ok_pick = True
             envelope = 0.0
             for c, pc in zip(chosen, chosen_p, strict=True):

@@ -20,6 +20,9 @@ import numpy as np
 from .fit import TWO_PI, freq_weights, phase_ramp
 
 REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(δ²) error)
+MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibration (50 ps at
+#                           100 Msps, 7.5 mm of coupling path): beyond it a near echo is
+#                           being absorbed, not the leakage followed
 
 
 def leak_fit_weight(n: int) -> np.ndarray:
@@ -44,6 +47,10 @@ class LeakageModel:
     b1w: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     b2w: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     gram_inv: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    gram_inv_flat: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    gram: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    gram_flat: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    tau0: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     _single: list = field(default_factory=list, repr=False)
 
     @classmethod
@@ -55,6 +62,7 @@ class LeakageModel:
                 np.array(active, bool),
                 np.zeros(s_rows, complex) if c1 is None else np.array(c1, complex),
                 np.zeros(s_rows, complex))
+        m.tau0 = m.anchor.copy()
         m._bases(np.arange(s_rows))
         return m
 
@@ -67,6 +75,9 @@ class LeakageModel:
             self.b1w = np.zeros((s_rows, n), np.complex128)
             self.b2w = np.zeros((s_rows, n), np.complex128)
             self.gram_inv = np.zeros((s_rows, 2, 2), np.complex128)
+            self.gram_inv_flat = np.zeros((s_rows, 2, 2), np.complex128)
+            self.gram = np.zeros((s_rows, 2, 2), np.complex128)
+            self.gram_flat = np.zeros((s_rows, 2, 2), np.complex128)
         f = freq_weights(n)[0]
         wgt = leak_fit_weight(n)
         b1 = self.shape[rows] * np.conj(phase_ramp(self.anchor[rows], n))
@@ -79,13 +90,22 @@ class LeakageModel:
         gram[:, 1, 1] = np.einsum("ij,ij->i", b2w, b2)
         self.b1[rows], self.b2[rows], self.b1w[rows], self.b2w[rows] = b1, b2, b1w, b2w
         self.gram_inv[rows] = np.linalg.inv(gram)
+        self.gram[rows] = gram
+        flat = np.empty((rows.size, 2, 2), np.complex128)
+        flat[:, 0, 0] = np.einsum("ij,ij->i", np.conj(b1), b1)
+        flat[:, 0, 1] = np.einsum("ij,ij->i", np.conj(b1), b2)
+        flat[:, 1, 0] = np.einsum("ij,ij->i", np.conj(b2), b1)
+        flat[:, 1, 1] = np.einsum("ij,ij->i", np.conj(b2), b2)
+        self.gram_inv_flat[rows] = np.linalg.inv(flat)
+        self.gram_flat[rows] = flat
         self._single.clear()
 
     def copy(self) -> LeakageModel:
         """An independent copy (bases shared read-only, coefficients copied)."""
         return LeakageModel(self.shape, self.anchor.copy(), self.active.copy(), self.c1.copy(),
                             self.c2.copy(), self.b1, self.b2, self.b1w, self.b2w,
-                            self.gram_inv, list(self._single))
+                            self.gram_inv, self.gram_inv_flat, self.gram, self.gram_flat,
+                            self.tau0, list(self._single))
 
     @property
     def tau(self) -> np.ndarray:
@@ -103,9 +123,14 @@ class LeakageModel:
         r = np.arange(self.c1.size) if rows is None else rows
         return self.c1[r, None] * self.b1[r] + self.c2[r, None] * self.b2[r]
 
-    def fit_subtract(self, resid: np.ndarray, rows: np.ndarray) -> None:
+    def fit_subtract(self, resid: np.ndarray, rows: np.ndarray, *, weighted: bool = True
+                     ) -> None:
         """Re-fit the leakage of ``rows`` on ``resid[rows]`` + its current model and leave
-        ``resid[rows]`` = data − new model (in place; complex64 or complex128)."""
+        ``resid[rows]`` = data − new model (in place; complex64 or complex128).
+
+        ``weighted``: Hann-weighted LS (robust while nearby echoes are not yet modelled);
+        ``False``: plain LS, the objective the echo fits minimise too, so alternating
+        between them converges to the joint fit."""
         if rows.size == 0:
             return
         full = rows.size == resid.shape[0] and bool(np.all(rows == np.arange(rows.size)))
@@ -115,19 +140,33 @@ class LeakageModel:
         else:
             b1, b2, b1w, b2w = self.b1, self.b2, self.b1w, self.b2w
         b1, b2, b1w, b2w = b1[sel], b2[sel], b1w[sel], b2w[sel]
+        if not weighted:
+            b1w, b2w = np.conj(b1), np.conj(b2)
+        gram_inv = (self.gram_inv if weighted else self.gram_inv_flat)[rows]
+        gram = (self.gram if weighted else self.gram_flat)[rows]
         x = resid[sel]  # a view when every row is fitted: updated in place
-        # weighted LS on x + old model: c_new = c_old + G⁻¹·Bᴴ·W·x
-        rhs = np.stack([np.einsum("ij,ij->i", b1w, x), np.einsum("ij,ij->i", b2w, x)],
-                       axis=-1).astype(np.complex128)
-        delta = np.einsum("sij,sj->si", self.gram_inv[rows], rhs)
-        d1 = delta[:, 0].astype(x.dtype)
-        d2 = delta[:, 1].astype(x.dtype)
-        coef = np.stack([self.c1[rows], self.c2[rows]], axis=-1) + delta
-        x -= d1[:, None] * b1
-        x -= d2[:, None] * b2
+        old = np.stack([self.c1[rows], self.c2[rows]], axis=-1)
+        # (weighted) LS on data = x + old model: r = Bᴴ·W·data = Bᴴ·W·x + G·c_old
+        r = np.stack([np.einsum("ij,ij->i", b1w, x), np.einsum("ij,ij->i", b2w, x)],
+                     axis=-1).astype(np.complex128) + np.einsum("sij,sj->si", gram, old)
+        c = np.einsum("sij,sj->si", gram_inv, r)
+        # keep the physical model — gain, phase and a *real* delay shift δ = Re(c2/c1):
+        # the free imaginary part would let the leakage absorb part of an echo 1–2 taps away
+        safe = np.where(c[:, 0] == 0, 1.0, c[:, 0])
+        dl = np.where(c[:, 0] == 0, 0.0, (c[:, 1] / safe).real)
+        # the coupling path drifts by picoseconds: a larger shift means the fit is pulling
+        # in a near echo, so the total shift from the calibrated delay is bounded
+        base = (self.anchor[rows] - self.tau0[rows])
+        dl = np.clip(dl, -MAX_DRIFT_SAMPLES - base, MAX_DRIFT_SAMPLES - base)
+        num = r[:, 0] + dl * r[:, 1]
+        den = (gram[:, 0, 0] + dl * (gram[:, 0, 1] + gram[:, 1, 0]) + dl ** 2 * gram[:, 1, 1])
+        c1 = num / den.real
+        c2 = c1 * dl
+        x -= (c1 - old[:, 0]).astype(x.dtype)[:, None] * b1
+        x -= (c2 - old[:, 1]).astype(x.dtype)[:, None] * b2
         if not full:
             resid[rows] = x
-        self.c1[rows], self.c2[rows] = coef[:, 0], coef[:, 1]
+        self.c1[rows], self.c2[rows] = c1, c2
 
     def reanchor(self, resid: np.ndarray, rows: np.ndarray) -> None:
         """Re-linearise rows whose delay moved more than :data:`REANCHOR_SAMPLES` from the
@@ -139,9 +178,9 @@ class LeakageModel:
         resid[far] += self.spectra(far).astype(resid.dtype)
         self.anchor = self.anchor.copy()
         self.anchor[far] = self.tau[far]
-        self.b1, self.b2, self.b1w, self.b2w, self.gram_inv = (
+        self.b1, self.b2, self.b1w, self.b2w, self.gram_inv, self.gram_inv_flat = (
             self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy(),
-            self.gram_inv.copy())
+            self.gram_inv.copy(), self.gram_inv_flat.copy())
         self._bases(far)
         self.c1[far], self.c2[far] = 0.0, 0.0
         self.fit_subtract(resid, far)

@@ -82,7 +82,8 @@ def test_reported_sigma_matches_the_crb_and_snr_is_the_post_correlation_snr():
     cir = make_cir([pulse_taps(37.25, 1.0) + noise(rng, sigma2)], sigma2)
     (se,), _ = detect_echoes(cir, FLAT)
     echo = max(se.echoes, key=lambda e: e.snr_db)
-    assert echo.snr_db == pytest.approx(30.0, abs=0.5)
+    # floor: median of 384 tail taps (~0.3 dB); |a|² at 30 dB: ~0.3 dB
+    assert echo.snr_db == pytest.approx(30.0, abs=1.0)
     crb_s = 1.0 / (2 * np.pi * BETA * math.sqrt(2 * 10 ** (echo.snr_db / 10))) / FS
     assert echo.sigma_s == pytest.approx(crb_s, rel=1e-6)
     assert abs(echo.amplitude) == pytest.approx(1.0, abs=0.1)
