@@ -89,7 +89,8 @@ def test_on_device_accumulation_gives_the_same_echoes(setup):
     for a, b in zip(raw_echoes, acc_echoes, strict=True):
         ea = max(a.echoes, key=lambda e: e.snr_db)
         eb = max(b.echoes, key=lambda e: e.snr_db)
-        assert abs(ea.rtt_s - eb.rtt_s) < 0.05 * ea.sigma_s
+        # within 5 % of σ, or 0.5 mm where σ is below the fit's convergence (~1e-4 sample)
+        assert abs(ea.rtt_s - eb.rtt_s) < max(0.05 * ea.sigma_s, 2 * 0.5e-3 / C)
         assert ea.snr_db == pytest.approx(eb.snr_db, abs=0.05)
 
 
