@@ -38,7 +38,7 @@ def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
     try:
         for i, phase in enumerate(plan["phases"]):
             if phase.get("wait_go"):
-                while not go.is_set() and not stop.is_set():
+                while go.value < phase["wait_go"] and not stop.is_set():
                     srv.poll(0.01)
             if phase.get("wait_subscriber"):
                 while srv.counters["subscriptions"] == 0 and not stop.is_set():
@@ -68,7 +68,7 @@ def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
 class Publisher:
     def __init__(self, plan: dict) -> None:
         self.out = CTX.Queue()
-        self.go = CTX.Event()
+        self.go = CTX.Value("i", 0)  # a phase with wait_go=k starts once go >= k
         self.stop = CTX.Event()
         self.proc = CTX.Process(target=publisher_main, args=(plan, self.out, self.go,
                                                              self.stop), daemon=True)
@@ -131,43 +131,52 @@ def test_late_joiner_gets_snapshot_then_every_later_update_without_gap_or_duplic
         assert c.counters["malformed"] == 0
 
 
+def _consume(c, topic: str, last: int, delay_s: float, timeout_s: float):
+    """Receive until ``topic`` is accounted up to ``last``; sleep ``delay_s`` per update.
+    Returns (received seqs, reported missing seqs)."""
+    received, missing = [], []
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        ev = c.recv(0.5)
+        if ev is None:
+            if c.last_seq.get(topic, 0) >= last:
+                break
+            continue
+        if ev.kind == "update" and ev.topic == topic:
+            received.append(ev.message.seq)
+            if delay_s:
+                time.sleep(delay_s)
+        elif ev.kind == "gap" and ev.detail["topic"] == topic:
+            missing += range(ev.detail["first"], ev.detail["last"] + 1)
+    return received, missing
+
+
 def test_slow_subscriber_does_not_slow_publisher_and_every_gap_is_exact(publisher):
     from sectormap.tools import stream as s
     from sectormap.tools.stream_net import StreamClient
 
     n = 10_000
     pub = publisher({"hb_s": 0.1, "sndhwm": 50, "phases": [
-        {"n": n, "payload_bytes": 4096},  # baseline: nobody subscribed to maps yet
-        {"n": n, "payload_bytes": 4096, "wait_go": True}]})
-    baseline = pub.get(30.0)
+        {"n": n, "payload_bytes": 4096, "wait_go": 1},  # read as fast as we can
+        {"n": n, "payload_bytes": 4096, "wait_go": 2}]})  # read at 1 ms an update
     with StreamClient(pub.info["pub"], pub.info["snapshot"], topics=(s.TOPIC_MAP,),
                       rcvhwm=50, rcvbuf_bytes=16384) as c:
         c.sync(5.0)
-        assert c.last_seq[s.TOPIC_MAP] == n
-        pub.go.set()
-        received, gaps = [], []
-        deadline = time.monotonic() + 40.0
-        while time.monotonic() < deadline:
-            ev = c.recv(0.5)
-            if ev is None:
-                if c.last_seq.get(s.TOPIC_MAP, 0) >= 2 * n:
-                    break
-                continue
-            if ev.kind == "update" and ev.topic == s.TOPIC_MAP:
-                received.append(ev.message.seq)
-                time.sleep(0.001)  # the deliberately slow consumer
-            elif ev.kind == "gap" and ev.detail["topic"] == s.TOPIC_MAP:
-                gaps.append((ev.detail["first"], ev.detail["last"]))
-        loaded = pub.get(30.0)
-    missing = [q for a, b in gaps for q in range(a, b + 1)]
-    assert received == sorted(set(received)), "duplicates or reordering"
-    assert len(missing) > 0, "the subscriber never fell behind: the test shows nothing"
-    assert sorted(received + missing) == list(range(n + 1, 2 * n + 1)), \
-        "received and reported-missing do not partition the updates exactly"
-    assert c.counters["missing_map"] == len(missing)
-    # a publisher waiting for the 1 ms/update consumer would need >= 10 s (n x 1 ms)
-    assert loaded["elapsed_s"] < max(2.0 * baseline["elapsed_s"], baseline["elapsed_s"] + 1.0), \
-        (baseline, loaded)
+        pub.go.value = 1
+        fast_rx, fast_missing = _consume(c, s.TOPIC_MAP, n, 0.0, 30.0)
+        fast = pub.get(30.0)
+        pub.go.value = 2
+        slow_rx, slow_missing = _consume(c, s.TOPIC_MAP, 2 * n, 0.001, 40.0)
+        slow = pub.get(30.0)
+    for rx, missing, first in ((fast_rx, fast_missing, 1), (slow_rx, slow_missing, n + 1)):
+        assert rx == sorted(set(rx)), "duplicates or reordering"
+        assert sorted(rx + missing) == list(range(first, first + n)), \
+            "received and reported-missing do not partition the updates exactly"
+    assert len(slow_missing) > n / 2, "the slow subscriber never fell behind: nothing shown"
+    assert c.counters["missing_map"] == len(fast_missing) + len(slow_missing)
+    # Same sockets, same messages; only the reader's speed differs. A publisher paced by a
+    # 1 ms/update reader would need >= n x 1 ms = 10 s.
+    assert slow["elapsed_s"] < 1.5 * fast["elapsed_s"] + 0.25, (fast, slow)
 
 
 def test_publisher_restart_and_missing_heartbeats_are_reported(publisher):
