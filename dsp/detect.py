@@ -73,7 +73,7 @@ class DetectorConfig:
     leak_coupling_taps: float = 3.0
     leak_guard_taps: float = 1.5
     refine_radius_taps: float = 2.0
-    local_passes: int = 3
+    local_passes: int = 2
     pick_passes: int = 3
     refine_passes: int = 1
 
@@ -242,15 +242,17 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                                     cfg.newton_iterations, single=True)
         contrib = _contrib(amp, ramp, pulse64)
         _scatter_sub(resid, rows, contrib)
-        for _ in range(cfg.pick_passes - 1):
-            # re-fit every pick with the others of its row subtracted (Jacobi): their
+        multi = np.flatnonzero(np.bincount(rows, minlength=s_rows)[rows] > 1)
+        for _ in range(cfg.pick_passes - 1 if multi.size else 0):
+            # re-fit the picks that share a row with the others subtracted (Jacobi): their
             # mutual sidelobe pull would otherwise leave misfit residue for ghost picks
-            x = resid[rows] + contrib
-            tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, tau,
-                                        cfg.newton_iterations, ramp0=ramp, single=True)
-            new_contrib = _contrib(amp, ramp, pulse64)
-            _scatter_sub(resid, rows, new_contrib - contrib)
-            contrib = new_contrib
+            r = rows[multi]
+            x = resid[r] + contrib[multi]
+            t2, a2, ramp2 = newton_fit(x, pulse_conj, pulse_energy, tau[multi],
+                                       cfg.newton_iterations, ramp0=ramp[multi], single=True)
+            c2 = _contrib(a2, ramp2, pulse64)
+            _scatter_sub(resid, r, c2 - contrib[multi])
+            tau[multi], amp[multi], ramp[multi], contrib[multi] = t2, a2, ramp2, c2
         if leak is not None:
             # leakage and the new echoes near it pull each other's fits; alternate until the
             # residue near 0 is gone, before CLEAN can mistake it for echoes
@@ -277,8 +279,14 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         coupled = _neighbours(comps, np.arange(comps.size), cfg.refine_radius_taps, n)
         free = np.setdiff1d(np.arange(comps.size), coupled)
         _refit(resid, comps, free, pulse, pulse_conj, pulse_energy, pulse64, cfg)
-        for j in coupled[np.argsort(-np.abs(comps.amp[coupled]), kind="stable")]:
-            _refit(resid, comps, np.array([j]), pulse, pulse_conj, pulse_energy, pulse64, cfg)
+        # one component per row per step (rows do not interact), strongest first
+        order = coupled[np.lexsort((-np.abs(comps.amp[coupled]), comps.rows[coupled]))]
+        rank = np.zeros(order.size, int)
+        for i in range(1, order.size):
+            rank[i] = rank[i - 1] + 1 if comps.rows[order[i]] == comps.rows[order[i - 1]] else 0
+        for r in range(int(rank.max()) + 1 if order.size else 0):
+            _refit(resid, comps, np.sort(order[rank == r]), pulse, pulse_conj, pulse_energy,
+                   pulse64, cfg)
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
         leak.fit_subtract(resid, rows, weighted=False)
@@ -392,6 +400,9 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
         return tau, amp, ramp, contrib
     d = np.abs(tau - leak.tau[rows]) % n
     near = np.flatnonzero(np.minimum(d, n - d) < cfg.leak_coupling_taps)
+    if near.size == 0:
+        return tau, amp, ramp, contrib
+    lrows = np.intersect1d(lrows, rows[near])
     for _ in range(cfg.leak_alternations):
         leak.fit_subtract(resid, lrows, weighted=False)
         if near.size == 0:

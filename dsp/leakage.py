@@ -52,6 +52,7 @@ class LeakageModel:
     gram_flat: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     tau0: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     _single: list = field(default_factory=list, repr=False)
+    _conj: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(cls, shape: np.ndarray, anchor: np.ndarray, active: np.ndarray,
@@ -98,6 +99,7 @@ class LeakageModel:
         flat[:, 1, 1] = np.einsum("ij,ij->i", np.conj(b2), b2)
         self.gram_inv_flat[rows] = np.linalg.inv(flat)
         self.gram_flat[rows] = flat
+        self._conj.clear()
         self._single.clear()
 
     def copy(self) -> LeakageModel:
@@ -105,7 +107,7 @@ class LeakageModel:
         return LeakageModel(self.shape, self.anchor.copy(), self.active.copy(), self.c1.copy(),
                             self.c2.copy(), self.b1, self.b2, self.b1w, self.b2w,
                             self.gram_inv, self.gram_inv_flat, self.gram, self.gram_flat,
-                            self.tau0, list(self._single))
+                            self.tau0, list(self._single), self._conj)
 
     @property
     def tau(self) -> np.ndarray:
@@ -141,7 +143,8 @@ class LeakageModel:
             b1, b2, b1w, b2w = self.b1, self.b2, self.b1w, self.b2w
         b1, b2, b1w, b2w = b1[sel], b2[sel], b1w[sel], b2w[sel]
         if not weighted:
-            b1w, b2w = np.conj(b1), np.conj(b2)
+            b1w, b2w = self._conj_bases(resid.dtype == np.complex64)
+            b1w, b2w = b1w[sel], b2w[sel]
         gram_inv = (self.gram_inv if weighted else self.gram_inv_flat)[rows]
         gram = (self.gram if weighted else self.gram_flat)[rows]
         x = resid[sel]  # a view when every row is fitted: updated in place
@@ -181,9 +184,19 @@ class LeakageModel:
         self.b1, self.b2, self.b1w, self.b2w, self.gram_inv, self.gram_inv_flat = (
             self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy(),
             self.gram_inv.copy(), self.gram_inv_flat.copy())
+        self._conj = {}
         self._bases(far)
         self.c1[far], self.c2[far] = 0.0, 0.0
         self.fit_subtract(resid, far)
+
+    def _conj_bases(self, single: bool) -> tuple[np.ndarray, np.ndarray]:
+        key = "conj64" if single else "conj128"
+        c = self._conj.get(key)
+        if c is None:
+            dt = np.complex64 if single else np.complex128
+            c = (np.conj(self.b1).astype(dt), np.conj(self.b2).astype(dt))
+            self._conj[key] = c
+        return c
 
     def _single_bases(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         if not self._single:

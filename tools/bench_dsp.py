@@ -82,6 +82,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="timed sweeps for the scipy.signal.correlate baseline")
     parser.add_argument("--cpu", type=int, default=None,
                         help="CPU to pin to (default: the last one allowed)")
+    parser.add_argument("--max-echoes", type=int, default=None,
+                        help="echoes per sector at most (default: the detector's default)")
     parser.add_argument("--no-clip-check", action="store_true",
                         help="trust the capture flags instead of scanning for clipped codes")
 
@@ -89,7 +91,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict:
     from scipy import signal
 
-    from sectormap.dsp import SequenceSpec, calibrated_cirs, detect_echoes, measure_calibration
+    from sectormap.dsp import (
+        DetectorConfig,
+        SequenceSpec,
+        calibrated_cirs,
+        detect_echoes,
+        measure_calibration,
+    )
     from sectormap.firmware_iface.sim.channel import ChannelSimulator
     from sectormap.firmware_iface.sim.scene import load_scene
 
@@ -124,12 +132,15 @@ def run(args: argparse.Namespace) -> dict:
 
     sweeps_cal = [calibrated_cirs(caps, spec, cal, check_clipping=check) for caps in sweeps]
     pulse = sweeps_cal[0].correlator.pulse
+    detector = (DetectorConfig() if args.max_echoes is None
+                else DetectorConfig(max_echoes=args.max_echoes))
     echo_times = []
     n_echoes = []
     for i in range(max(10, args.repeats // 4)):
         cs = sweeps_cal[i % len(sweeps_cal)]
         t0 = time.perf_counter()
-        found, _ = detect_echoes(cs.cir, pulse, leakage=cs.leakage, spectrum=cs.spectrum)
+        found, _ = detect_echoes(cs.cir, pulse, config=detector, leakage=cs.leakage,
+                                 spectrum=cs.spectrum)
         echo_times.append(time.perf_counter() - t0)
         n_echoes.append(sum(len(se.echoes) for se in found))
 
@@ -161,7 +172,7 @@ def run(args: argparse.Namespace) -> dict:
         "echoes_per_sweep": float(np.mean(n_echoes)),
         "cir_ms_per_sweep": round(dsp_s * 1e3, 3),
         "samples_per_sweep": samples_per_sweep,
-        "clip_check": check,
+        "clip_check": check, "max_echoes_per_sector": detector.max_echoes,
         "scenario": args.scenario, "pair": args.pair, "node": args.node,
         "repeats": args.repeats, "cpu": cpu, "load_avg_1min": round(os.getloadavg()[0], 2),
         "python": platform.python_version(), "numpy": np.__version__,
