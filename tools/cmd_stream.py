@@ -15,11 +15,16 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sectormap.firmware_iface.errors import ConfigError, StreamError
 
 from . import stream as s
+
+if TYPE_CHECKING:
+    from .stream_net import StreamEvent
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -181,7 +186,7 @@ def _ready(**fields) -> None:
 
 
 # --- listen ----------------------------------------------------------------------------------
-def event_record(ev, now_wall_s: float | None = None) -> dict:
+def event_record(ev: StreamEvent, now_wall_s: float | None = None) -> dict:
     """The JSON-lines record ``sectormap listen --json`` prints for one event."""
     if ev.message is None:
         return {"event": ev.kind, **ev.detail}
@@ -201,7 +206,7 @@ def event_record(ev, now_wall_s: float | None = None) -> dict:
     return rec
 
 
-def _event_line(ev) -> str:
+def _event_line(ev: StreamEvent) -> str:
     if ev.message is None:
         return f"{ev.kind}: " + ", ".join(f"{k}={v}" for k, v in ev.detail.items())
     m = ev.message
@@ -232,7 +237,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
         return _listen(args, stop)
 
 
-def _listen(args: argparse.Namespace, stop) -> int:
+def _listen(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
     client = _open_client(args)
     t_end = time.monotonic() + args.duration if args.duration is not None else None
     n = 0

@@ -36,7 +36,7 @@ from sectormap.firmware_iface.errors import ConfigError, SectormapError, StreamE
 from sectormap.firmware_iface.radio import RadioConfig
 
 from . import stream as s
-from .stream_net import CurveClientKeys, StreamClient, StreamServer
+from .stream_net import CurveClientKeys, StreamClient, StreamEvent, StreamServer
 
 log = logging.getLogger(__name__)
 
@@ -436,7 +436,7 @@ class Fusion:
         self.server.poll(0.0)
         return maps
 
-    def _on_event(self, ev) -> s.EchoFrame | None:
+    def _on_event(self, ev: StreamEvent) -> s.EchoFrame | None:
         if ev.kind in ("gap", "restart", "heartbeat_missing", "malformed"):
             self.counters[f"input_{ev.kind}"] += 1
             log.info("fusion input %s: %s", ev.kind, ev.detail)

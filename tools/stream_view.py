@@ -13,12 +13,18 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from sectormap.estimator.types import RoomMap
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import StreamError
 
 from . import stream as s
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from .stream_net import StreamClient
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +43,7 @@ def map_errors(room: RoomMap, truth_walls_m: tuple[float, ...]) -> dict:
             "length_error_pct": 100.0 * (room.length_m - true_l) / true_l}
 
 
-def draw_state(fig, state: dict) -> dict:
+def draw_state(fig: Figure, state: dict) -> dict:
     """Draw a client's ``state`` (``{(topic, key): Message}``) on figure ``fig`` (cleared
     first); return what was drawn: ``{"map_seq", "errors", "rays"}``."""
     from matplotlib import cm, colors
@@ -144,7 +150,7 @@ def draw_state(fig, state: dict) -> dict:
     return out
 
 
-def run_view(client, *, save: Path | None, duration_s: float, frame_interval_s: float,
+def run_view(client: StreamClient, *, save: Path | None, duration_s: float, frame_interval_s: float,
              stop: Callable[[], bool]) -> int:
     """Draw ``client``'s stream: live in a window, or into ``save`` (.png: the state after
     ``duration_s``; .gif: one frame every ``frame_interval_s``)."""
