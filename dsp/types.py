@@ -27,10 +27,13 @@ class EchoFlags(enum.IntFlag):
 class CIR:
     """Channel impulse responses of one sweep of one node.
 
-    ``taps``: complex64, shape ``[len(sectors), n_delay]``, calibrated (leakage removed,
-    system delay taken out) and normalised so that ``|taps|**2`` is the path power gain
-    relative to the TX power (dimensionless, 1.0 = 0 dB). ``delay_s``: float64, shape
-    ``[n_delay]``, the round-trip delay of each tap in seconds.
+    ``taps``: complex64, shape ``[len(sectors), n_delay]``. With a calibration: leakage
+    removed, system delay taken out and normalised by the calibrated system gain so that
+    ``|taps|**2`` is the path power gain relative to the TX power (dimensionless, 1.0 =
+    0 dB). Without one: in ADC full scale per unit sequence amplitude, system delay still
+    in (see ``docs/dsp.md``). ``delay_s``: float64, shape ``[n_delay]``, the round-trip
+    delay of each tap in seconds (circular: taps near ``n_delay`` are small negative
+    delays).
     """
 
     node_id: int
