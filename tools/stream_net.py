@@ -381,11 +381,12 @@ class StreamClient:
                  topics: Iterable[str] = s.TOPICS, rcvhwm: int = s.DEFAULT_RCVHWM,
                  curve: CurveClientKeys | None = None,
                  rcvbuf_bytes: int | None = None) -> None:
-        self.topics = tuple(topics)
-        for t in self.topics:
+        topics = tuple(topics)
+        for t in topics:
             s._check_topic(t)
-        if s.TOPIC_HEARTBEAT not in self.topics:
-            self.topics += (s.TOPIC_HEARTBEAT,)  # needed for liveness and tail gaps
+        # heartbeat is always subscribed, and last: its arrival then proves every earlier
+        # subscription live (one ordered pipe), which sync() relies on
+        self.topics = tuple(t for t in topics if t != s.TOPIC_HEARTBEAT) + (s.TOPIC_HEARTBEAT,)
         self.pub_endpoint = pub_endpoint
         self.snapshot_endpoint = snapshot_endpoint
         self.publisher: str | None = None
@@ -425,8 +426,8 @@ class StreamClient:
 
     # -- snapshot --
     def sync(self, timeout_s: float = s.DEFAULT_SNAPSHOT_TIMEOUT_S) -> list[s.Message]:
-        """Clone-pattern start: wait until the subscription is live (first message, normally
-        the publisher's welcome heartbeat), request a snapshot, and queue its messages as
+        """Clone-pattern start: wait until the subscription is live (a heartbeat arrived,
+        normally the one the publisher sends on a new subscription), request a snapshot, and queue its messages as
         ``"snapshot"`` events; later updates are applied only if newer. Returns the snapshot
         messages. Raises :class:`StreamError` (a ``TimeoutError`` cause) on timeout."""
         if self.dealer is None:
@@ -434,13 +435,15 @@ class StreamClient:
             return []
         deadline = time.monotonic() + timeout_s
         pending: list[list[bytes]] = []
-        while not pending:
+        live = False
+        while not live:
             left = deadline - time.monotonic()
             if left <= 0 or not self.sub.poll(int(left * 1000)):
-                raise StreamError(f"no message from {self.pub_endpoint} within {timeout_s} s "
+                raise StreamError(f"no heartbeat from {self.pub_endpoint} within {timeout_s} s "
                                   f"(publisher down, or this client is not authorised)") \
                     from TimeoutError(timeout_s)
             pending.append(self.sub.recv_multipart())
+            live = pending[-1][0] == s.TOPIC_HEARTBEAT.encode()
         try:
             self.dealer.send_multipart([REQ_SNAPSHOT, ",".join(self.topics).encode("ascii")],
                                        flags=zmq.NOBLOCK)
