@@ -51,6 +51,8 @@ METHODS = ("paper", "robust")
 RTT_BINNINGS = ("none", "floor")
 CHAINS = ("cir", "full")
 EXTRA_SCENARIOS = ("random-rooms", "empty-room")
+DETECTORS = ("builtin", "dsp")
+DSP_MAX_ECHOES = 16
 DEFAULT_N_TAPS = 96  # 144 m of one-way range: every room path and its pulse tail
 # The paper's reference points (Figs. 5 and 6).
 PAPER_REL_DIM = {"p50": 0.07, "p85": 0.15}
@@ -158,14 +160,52 @@ def noise_power_per_tap(sim, radio: RadioConfig) -> float:
     return sim.noise_power_mw / tx_mw / (radio.sequence_length * radio.periods)
 
 
+def _dsp_echoes(cirs: np.ndarray, noise: float, node_id: int, sweep_id: int,
+                sectors: tuple[int, ...], radio: RadioConfig) -> list[SectorEchoes]:
+    """The DSP package's detector (``sectormap.dsp.detect_echoes``) on fast-chain CIRs."""
+    from sectormap.dsp import DetectorConfig, SequenceSpec, detect_echoes, make_correlator
+    from sectormap.dsp.types import CIR
+    fs = radio.sample_rate_hz
+    n = radio.sequence_length
+    seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
+    pulse = _pulse(seq, fs)
+    cir = CIR(node_id=node_id, sweep_id=sweep_id, sectors=sectors, sample_rate_hz=fs,
+              taps=cirs.astype(np.complex64), delay_s=np.arange(n) / fs,
+              noise_power=np.full(len(sectors), noise), flags=tuple(0 for _ in sectors))
+    cfg = DetectorConfig(max_echoes=DSP_MAX_ECHOES, max_delay_s=DEFAULT_N_TAPS / fs)
+    echoes, _ = detect_echoes(cir, pulse, config=cfg)
+    del make_correlator
+    return echoes
+
+
+_PULSES: dict = {}
+
+
+def _pulse(seq, fs: float) -> np.ndarray:
+    from sectormap.dsp import make_correlator
+    key = (seq, fs)
+    if key not in _PULSES:
+        _PULSES[key] = make_correlator(seq, fs).pulse
+    return _PULSES[key]
+
+
 def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
                     rng: np.random.Generator, n_taps: int = DEFAULT_N_TAPS,
-                    sweep_id: int = 0, sectors: tuple[int, ...] = tuple(range(k.N_SECTORS))
-                    ) -> list[SectorEchoes]:
-    """The fast chain for one node: per-sector CIR + noise → echoes (see module doc)."""
+                    sweep_id: int = 0, sectors: tuple[int, ...] = tuple(range(k.N_SECTORS)),
+                    detector: str = "builtin") -> list[SectorEchoes]:
+    """The fast chain for one node: per-sector CIR + noise → echoes (see module doc).
+
+    ``detector``: ``"builtin"`` (:mod:`.cir_echoes`) or ``"dsp"`` (the DSP package's
+    detector) for the band-limited robust case."""
     noise = noise_power_per_tap(sim, radio)
     fs = radio.sample_rate_hz
     out = []
+    if detector == "dsp" and method != "paper" and rtt_binning != "floor":
+        n = radio.sequence_length
+        rows = np.stack([sim.ideal_cir(s, n) for s in sectors])
+        rows = rows + (rng.standard_normal(rows.shape) + 1j * rng.standard_normal(rows.shape)) \
+            * math.sqrt(noise / 2)
+        return _dsp_echoes(rows, noise, sim.node_id, sweep_id, sectors, radio)
     if rtt_binning == "floor":
         taps = np.floor(np.array([p.delay_s for p in sim.paths]) * fs).astype(int)
         keep = taps < n_taps

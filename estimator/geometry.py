@@ -171,7 +171,8 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
         p1 = by_id[1]
         if abs(p1.x_m) > 1e-6 or abs(p1.y_m) > 1e-6:
             raise EstimatorError(
-                f"node 1 defines the frame and must be at (0, 0), got ({p1.x_m}, {p1.y_m})")
+                f"node 1 defines the frame and must be at its origin (0, 0), got "
+                f"({p1.x_m}, {p1.y_m})")
     ids = sorted(by_id)
     for i, a in enumerate(ids):
         for b in ids[i + 1:]:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Iterable
 
@@ -15,6 +16,10 @@ from .types import MapQuality, NodePose
 # An RTT above this is outside any room this system maps (one-way range 1536 m, the
 # unambiguous range of the default sounding): such a value is an input error.
 MAX_PLAUSIBLE_RTT_S = k.DEFAULT_SEQUENCE_LENGTH / k.DEFAULT_SAMPLE_RATE_HZ
+# A fitted RTT slightly below zero (within one tap at the default rate) is the residue
+# of the TX->RX leakage around 0 delay, not an over-the-air echo: it is ignored (and
+# counted). Anything more negative is an input error.
+LEAKAGE_RESIDUE_RTT_S = 1.0 / k.DEFAULT_SAMPLE_RATE_HZ
 
 
 def check_echo(echo: Echo, node_id: int, sector: int) -> None:
@@ -22,7 +27,7 @@ def check_echo(echo: Echo, node_id: int, sector: int) -> None:
     rtt = echo.rtt_s
     if not (isinstance(rtt, int | float) and math.isfinite(rtt)):
         raise EstimatorError(f"node {node_id} sector {sector}: RTT is not finite ({rtt!r})")
-    if rtt < 0.0:
+    if rtt < -LEAKAGE_RESIDUE_RTT_S:
         raise EstimatorError(f"node {node_id} sector {sector}: negative RTT {rtt!r} s")
     if rtt > MAX_PLAUSIBLE_RTT_S:
         raise EstimatorError(f"node {node_id} sector {sector}: RTT {rtt!r} s beyond the "
@@ -48,6 +53,7 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
     """
     by_pose = validate_poses(list(poses))
     index: dict[int, dict[int, SectorEchoes]] = {}
+    residue = 0
     for se in sector_echoes:
         if not isinstance(se, SectorEchoes):
             raise EstimatorError(f"expected SectorEchoes, got {type(se).__name__}")
@@ -63,6 +69,9 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
                                  "estimate")
         for e in se.echoes:
             check_echo(e, se.node_id, se.sector)
+        if any(e.rtt_s < 0.0 for e in se.echoes):
+            residue += sum(1 for e in se.echoes if e.rtt_s < 0.0)
+            se = dataclasses.replace(se, echoes=tuple(e for e in se.echoes if e.rtt_s >= 0.0))
         node[se.sector] = se
     if not index:
         raise EstimatorError("no echoes given: at least one node's sweep is needed")
@@ -79,6 +88,8 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
         notes.append(f"nodes {absent} sent no echoes")
     if len(index) == 1:
         quality |= MapQuality.SINGLE_NODE
+    if residue:
+        notes.append(f"{residue} leakage-residue echoes (RTT < 0) ignored")
     return index, {n: by_pose[n] for n in index}, quality, notes
 
 

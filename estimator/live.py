@@ -33,7 +33,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_HISTORY_SWEEPS = 8  # sweeps per node merged into one estimate
 DEFAULT_STALE_AFTER_S = 5.0  # a node silent this long is left out
-MERGE_TOL_M = 0.15  # echoes of one sector closer than this across sweeps are one echo
+MERGE_TOL_M = 0.10  # echoes of one sector within this of a cluster's mean join it
+MERGE_TOL_SIGMA = 2.5  # ... or within this many of the echo's own σ, if larger
 MIN_PERSISTENCE = 0.5  # share of held sweeps an echo must appear in to be used
 
 
@@ -57,10 +58,19 @@ def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
         clusters: list[list[tuple[Echo, int]]] = []
         tol_s = 2.0 * MERGE_TOL_M / k.SPEED_OF_LIGHT_M_S
         for e, i in tagged:
-            if clusters and e.rtt_s - clusters[-1][-1][0].rtt_s <= tol_s:
-                clusters[-1].append((e, i))
-            else:
+            # join the nearest open cluster within tolerance of its mean that has no echo
+            # of this sweep yet (one echo per sweep per cluster)
+            best = None
+            tol_e = max(tol_s, MERGE_TOL_SIGMA * e.sigma_s)
+            for c in clusters[-3:]:
+                mean = sum(x.rtt_s for x, _ in c) / len(c)
+                if abs(e.rtt_s - mean) <= tol_e and all(j != i for _, j in c) and (
+                        best is None or abs(e.rtt_s - mean) < best[0]):
+                    best = (abs(e.rtt_s - mean), c)
+            if best is None:
                 clusters.append([(e, i)])
+            else:
+                best[1].append((e, i))
         merged = []
         for c in clusters:
             seen = len({i for _, i in c})

@@ -60,7 +60,8 @@ VERTICAL_MIN_SECTOR_FRACTION = 0.6  # ... and appear in at least this share of i
 VERTICAL_STANDOUT_DB = 6.0  # a wall at the floor's range stands out this much in its sector
 MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
 CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
-CANDIDATES_PER_WALL = 6
+CANDIDATES_PER_WALL = 8
+AXIS_PAIRS_KEPT = 5  # best (near, far) wall pairs per axis carried into the joint choice
 CORNER_WEIGHT = 0.5  # corner evidence relative to wall evidence in the joint choice
 FLUTTER_WEIGHT = 1.0
 # A strong echo beyond a hypothesised wall, in a sector facing it, that no predicted
@@ -284,13 +285,13 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     flutter_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2)
                      for n in nodes for w in range(4)}
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def wall_term(w: int, coord: float) -> float:
         """Wall support: every node's best agreeing echo, reflectivity-weighted."""
         return sum(_support(wall_views[(n, w)], node_wall_distances_1(w, by_id[n], coord))
                    for n in nodes)
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def corner_term(wx: int, cx: float, wy: int, cy: float) -> float:
         s = 0.0
         for n in nodes:
@@ -300,7 +301,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             s += CORNER_WEIGHT * _support(corner_view(n, az), math.hypot(dx, dy))
         return s
 
-    @functools.lru_cache(maxsize=None)
+    @functools.cache
     def axis_term(wa: int, ca: float, wb: int, cb: float) -> float:
         """Flutter support of the room's extent along one axis."""
         extent = cb - ca
@@ -328,7 +329,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             if math.isnan(walls[w]):
                 continue
             wa, wb = (0, 1) if w < 2 else (2, 3)
-            extent = walls[wb] - walls[wa]
+            extent = walls[wb] - walls[wa]  # NaN when the opposite wall is unknown
             for n in nodes:
                 p = by_id[n]
                 d = node_wall_distances_1(w, p, walls[w])
@@ -342,15 +343,30 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                         explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
                 ex = np.array([e for e in explained if math.isfinite(e)])
                 r = v.range_m[beyond]
-                near = np.min(np.abs(r[:, None] - ex[None, :]), axis=1)
+                near = (np.min(np.abs(r[:, None] - ex[None, :]), axis=1) if ex.size
+                        else np.full(len(r), np.inf))
                 un = v.weight[beyond][near > ASSOCIATION_GATE_SIGMA * v.sigma_m[beyond]]
                 if un.size:
                     cost += UNEXPLAINED_WEIGHT * float(np.max(un))
         return cost
 
     options = [c if c else [float("nan")] for c in candidates]
-    scored = sorted(((joint_score(c), c) for c in itertools.product(*options)),
-                    key=lambda p: -p[0])
+    # per axis: the best few (near, far) wall pairs by wall + flutter support and the
+    # unexplained-beyond cost without corners; then the full score over their products
+    axis_options = []
+    for wa, wb in ((0, 1), (2, 3)):
+        pairs = []
+        for ca, cb in itertools.product(options[wa], options[wb]):
+            walls = [math.nan] * 4
+            walls[wa], walls[wb] = ca, cb
+            sc = sum(wall_term(w, c) for w, c in ((wa, ca), (wb, cb)) if not math.isnan(c))
+            if not (math.isnan(ca) or math.isnan(cb)):
+                sc += axis_term(wa, ca, wb, cb)
+            pairs.append((sc - unexplained_cost(tuple(walls)), (ca, cb)))
+        pairs.sort(key=lambda p: -p[0])
+        axis_options.append([p[1] for p in pairs[:AXIS_PAIRS_KEPT]])
+    combos = [(x[0], x[1], y[0], y[1]) for x in axis_options[0] for y in axis_options[1]]
+    scored = sorted(((joint_score(c), c) for c in combos), key=lambda p: -p[0])
     walls0 = np.array(scored[0][1], dtype=float)
     walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
     furniture = _furniture_rows(t, by_id, walls, wavelength_m)

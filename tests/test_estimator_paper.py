@@ -133,7 +133,7 @@ def test_paper_method_refuses_headings_off_the_walls():
 
 def test_paper_method_rejects_negative_and_nan_rtt():
     poses = [NodePose(1, 0.0, 0.0)]
-    for bad in (-1e-9, math.nan):
+    for bad in (-40e-9, math.nan):
         sweep = [_se(1, s, 20e-9) for s in range(7)] + [_se(1, 7, bad)]
         with pytest.raises(EstimatorError, match="RTT"):
             estimate_paper(sweep, poses)

@@ -1,0 +1,109 @@
+"""The live estimator: improves with sweeps, survives bad sweeps, flags dropouts."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.live import LiveEstimator, merge_sweeps
+from sectormap.estimator.synthetic import synthetic_sweep
+from sectormap.estimator.types import MapQuality, NodePose
+from sectormap.firmware_iface.errors import EstimatorError
+
+WALLS = (-1.5, 3.5, -5.0, 1.0)
+POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 1.5, -2.5)]
+
+
+def _sweep(node: int, sweep_id: int, rng, sigma_m=0.08, sectors=tuple(range(8))):
+    return synthetic_sweep(WALLS, POSES[node - 1], sweep_id=sweep_id, rng=rng,
+                           range_sigma_m=sigma_m, sectors=sectors)
+
+
+def _rms_error(m) -> float:
+    return float(np.sqrt(np.mean((np.array(m.walls_m) - np.array(WALLS)) ** 2)))
+
+
+def test_merge_averages_persistent_echoes_and_drops_one_off_spurs():
+    rng = np.random.default_rng(3)
+    sweeps = [_sweep(1, i, rng, sigma_m=0.05) for i in range(6)]
+    spur = SectorEchoes(1, 6, 0, (Echo(0, 40e-9, 1e-10, 20.0, 1e-4 + 0j),), -140.0)
+    sweeps.append([spur] + [se for se in _sweep(1, 6, rng, 0.05) if se.sector != 0])
+    merged = merge_sweeps(sweeps)
+    ranges = [e.range_m for e in merged[0].echoes]
+    assert all(abs(r - 6.0) > 0.2 for r in ranges)  # 40 ns (6.0 m) seen once: dropped
+    wall = min(merged[0].echoes, key=lambda e: abs(e.range_m - 3.5))
+    assert abs(wall.range_m - 3.5) < 0.06  # 7 sweeps of 5 cm noise: about 2 cm
+
+
+def test_estimate_improves_as_sweeps_accumulate():
+    errors_first, errors_last = [], []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        live = LiveEstimator(POSES, history_sweeps=16)
+        m = None
+        for i in range(16):
+            m = live.update(_sweep(1 + i % 2, i // 2, rng, sigma_m=0.15), now_s=float(i))
+            if i == 1:
+                errors_first.append(_rms_error(m))
+        errors_last.append(_rms_error(m))
+    assert np.mean(errors_last) < 0.6 * np.mean(errors_first)
+    assert np.mean(errors_last) < 0.1
+
+
+def test_node_dropout_is_flagged_not_wrong():
+    rng = np.random.default_rng(1)
+    live = LiveEstimator(POSES, stale_after_s=2.0)
+    for i in range(4):
+        live.update(_sweep(1, i, rng), now_s=float(i))
+        live.update(_sweep(2, i, rng), now_s=float(i))
+    assert live.current.quality == MapQuality.NONE
+    # node 2 goes silent; node 1 keeps sweeping
+    for i in range(4, 10):
+        m = live.update(_sweep(1, i, rng), now_s=float(i))
+    assert MapQuality.SINGLE_NODE in m.quality and MapQuality.DEGRADED in m.quality
+    assert _rms_error(m) < 0.15
+
+
+def test_sector_dropout_is_flagged():
+    rng = np.random.default_rng(2)
+    live = LiveEstimator(POSES)
+    m = None
+    for i in range(3):
+        live.update(_sweep(1, i, rng, sectors=(1, 2, 3, 4, 5, 6, 7)), now_s=float(i))
+        m = live.update(_sweep(2, i, rng), now_s=float(i))
+    assert MapQuality.DEGRADED in m.quality
+    assert any("sectors [0] missing" in n for n in m.extras["notes"])
+
+
+def test_bad_sweep_is_counted_and_the_previous_map_kept():
+    rng = np.random.default_rng(4)
+    live = LiveEstimator(POSES)
+    live.update(_sweep(1, 0, rng), now_s=0.0)
+    before = live.update(_sweep(2, 0, rng), now_s=0.0)
+    bad = [SectorEchoes(2, 1, 0, (Echo(0, math.nan, 1e-10, 20.0, 1e-4 + 0j,
+                                       EchoFlags.NONE),), -140.0)]
+    after = live.update(bad, now_s=1.0)
+    assert after is before
+    assert live.counters["rejected_sweeps"] == 1
+    unknown = [SectorEchoes(7, 0, 0, (), -140.0)]
+    assert live.update(unknown, now_s=1.0) is before
+    assert live.counters["rejected_sweeps"] == 2
+
+
+def test_bad_configuration_is_refused():
+    with pytest.raises(EstimatorError):
+        LiveEstimator(POSES, method="magic")
+    with pytest.raises(EstimatorError):
+        LiveEstimator(POSES, history_sweeps=0)
+
+
+def test_paper_method_runs_live():
+    rng = np.random.default_rng(5)
+    live = LiveEstimator(POSES, method="paper")
+    live.update(_sweep(1, 0, rng, sigma_m=0.0), now_s=0.0)
+    m = live.update(_sweep(2, 0, rng, sigma_m=0.0), now_s=0.0)
+    assert m.method == "paper"
+    assert all(abs(e - t) < 1.5 for e, t in zip(m.walls_m, WALLS, strict=True))

@@ -1,0 +1,159 @@
+"""The robust joint estimator on geometric echo lists: accuracy in metres, rejection of
+floor/ceiling and furniture echoes, degraded inputs flagged, bad inputs refused."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.geometry import (
+    corner_sector,
+    expected_features,
+    node_wall_distances,
+    orthogonal_sector,
+    room_to_node1_frame,
+    sector_gain_db,
+)
+from sectormap.estimator.robust import estimate_robust
+from sectormap.estimator.synthetic import Scatterer, synthetic_sweep
+from sectormap.estimator.types import MapQuality, NodePose
+from sectormap.firmware_iface.errors import EstimatorError
+
+WALLS = (-1.2, 3.9, -6.5, 0.8)  # a 5.1 m x 7.3 m room in node 1's frame
+POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5)]
+
+
+def _sweeps(walls=WALLS, poses=POSES, **kw):
+    rng = np.random.default_rng(kw.pop("seed", 1))
+    out = []
+    for p in poses:
+        out += synthetic_sweep(walls, p, rng=rng, **kw)
+    return out
+
+
+def test_geometry_corner_range_is_horizontal_distance_to_corner():
+    feats = expected_features((-1.0, 3.0, -2.0, 4.0), NodePose(1, 0.0, 0.0))
+    corner = next(f for f in feats if f.kind == "corner" and f.index == 0)  # (+x, +y)
+    assert corner.range_m == pytest.approx(5.0)  # sqrt(3² + 4²), not 3/cos 45°
+    assert corner.azimuth_deg == pytest.approx(math.degrees(math.atan2(4, 3)))
+
+
+def test_geometry_sectors_and_distances_follow_the_heading():
+    p = NodePose(2, 1.0, 1.0, heading_deg=90.0)
+    assert orthogonal_sector(p, 1) == 6  # +x wall is at -90° from this node's sector 0
+    assert corner_sector(p, 0) == 7
+    assert node_wall_distances((-1.0, 3.0, -2.0, 4.0), p) == (2.0, 2.0, 3.0, 3.0)
+    assert float(sector_gain_db(0.0)) == 0.0
+    assert float(sector_gain_db(22.5)) == pytest.approx(-3.0)  # half-power at ±HPBW/2
+
+
+def test_room_frame_to_node1_frame():
+    assert room_to_node1_frame(5.0, 7.0, 1.0, 2.0) == (-1.0, 4.0, -2.0, 5.0)
+
+
+def test_exact_echoes_give_walls_within_2_cm():
+    m = estimate_robust(_sweeps(), POSES)
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.02
+    assert m.quality == MapQuality.NONE
+    assert m.width_m == pytest.approx(5.1, abs=0.04)
+
+
+def test_noisy_echoes_with_floor_ceiling_and_furniture_within_15_cm():
+    furniture = (Scatterer(1.0, -1.5, 0.6), Scatterer(-0.5, -4.0, 0.5), Scatterer(3.0, -5.5, 0.4))
+    m = estimate_robust(_sweeps(node_height_m=1.5, ceiling_height_m=2.4,
+                                scatterers=furniture, range_sigma_m=0.05), POSES)
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.15
+    assert m.extras["vertical_rejected"] > 0  # floor/ceiling echoes were recognised
+
+
+def test_floor_and_ceiling_echoes_stronger_than_walls_are_not_taken_for_walls():
+    m = estimate_robust(_sweeps(node_height_m=1.5, ceiling_height_m=2.6,
+                                vertical_reflectivity=3.0), POSES)
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.1
+
+
+def test_node_distances_and_sigma_are_reported_per_node():
+    m = estimate_robust(_sweeps(range_sigma_m=0.03), POSES)
+    truth = node_wall_distances(WALLS, POSES[1])
+    for est, true in zip(m.wall_distances_m[2], truth, strict=True):
+        assert abs(est - true) < 0.1
+    assert all(0.0 < s < 0.5 for s in m.sigma_m)
+
+
+def test_single_node_is_flagged_and_still_close():
+    m = estimate_robust(_sweeps(poses=[POSES[0]]), [POSES[0]])
+    assert MapQuality.SINGLE_NODE in m.quality
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.05
+
+
+def test_missing_sectors_are_flagged_degraded():
+    sweeps = [se for se in _sweeps() if not (se.node_id == 1 and se.sector in (0, 1))]
+    m = estimate_robust(sweeps, POSES)
+    assert MapQuality.DEGRADED in m.quality
+    assert abs(m.walls_m[1] - WALLS[1]) < 0.1  # node 2 still sees the right wall
+
+
+def test_wall_nothing_sees_is_nan_and_flagged():
+    # one node with only the sectors facing -x: no wall or corner echo places the right wall
+    sweeps = [se for se in _sweeps(poses=[POSES[0]]) if se.sector in (3, 4, 5)]
+    m = estimate_robust(sweeps, [POSES[0]])
+    assert MapQuality.WALL_UNOBSERVED in m.quality
+    assert math.isnan(m.walls_m[1])
+    assert abs(m.walls_m[0] - WALLS[0]) < 0.05
+
+
+@pytest.mark.parametrize("rtt", [math.nan, -50e-9, math.inf])
+def test_bad_rtt_is_refused_naming_the_value(rtt):
+    sweeps = _sweeps()
+    bad = SectorEchoes(1, 0, 3, (Echo(3, rtt, 1e-10, 30.0, 1e-4 + 0j, EchoFlags.NONE),),
+                       -140.0)
+    sweeps = [se for se in sweeps if not (se.node_id == 1 and se.sector == 3)] + [bad]
+    with pytest.raises(EstimatorError, match="RTT"):
+        estimate_robust(sweeps, POSES)
+
+
+@pytest.mark.parametrize("poses, match", [
+    ([NodePose(1, 0.0, 0.0), NodePose(2, 0.0, 0.01)], "impossible"),
+    ([NodePose(1, 0.5, 0.0), NodePose(2, 2.0, 0.0)], "origin"),
+    ([NodePose(1, 0.0, 0.0), NodePose(2, math.nan, 0.0)], "finite"),
+])
+def test_impossible_poses_are_refused(poses, match):
+    with pytest.raises(EstimatorError, match=match):
+        estimate_robust(_sweeps(), poses)
+
+
+def test_echoes_from_a_node_without_pose_are_refused():
+    with pytest.raises(EstimatorError, match="no pose"):
+        estimate_robust(_sweeps(), [POSES[0]])
+
+
+def test_no_echo_at_all_is_an_error():
+    empty = [SectorEchoes(1, 0, s, (), -140.0) for s in range(8)]
+    with pytest.raises(EstimatorError):
+        estimate_robust(empty, [POSES[0]])
+
+
+def test_rotated_second_node_is_handled():
+    poses = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5, heading_deg=90.0)]
+    m = estimate_robust(_sweeps(poses=poses), poses)
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.05
+
+
+def test_leakage_residue_just_below_zero_delay_is_ignored_and_noted():
+    sweeps = _sweeps()
+    se = next(s for s in sweeps if s.node_id == 1 and s.sector == 3)
+    residue = Echo(3, -2e-9, 1e-10, 30.0, 1e-3 + 0j, EchoFlags.NONE)
+    sweeps = [s for s in sweeps if s is not se] + [
+        SectorEchoes(1, 0, 3, (residue,) + se.echoes, se.noise_floor_db, se.flags)]
+    m = estimate_robust(sweeps, POSES)
+    assert any("leakage-residue" in n for n in m.extras["notes"])
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.02
