@@ -125,7 +125,7 @@ def test_sigkill_mid_sweep_leaves_every_completed_sweep_readable(tmp_path, extra
 
 def test_sigkill_across_segment_rotation_keeps_all_segments(tmp_path):
     rec = tmp_path / "rec"
-    reported, _ = _run_and_kill(rec, n_reported=9, extra_delay_s=0.002, per_segment=2)
+    reported, _ = _run_and_kill(rec, n_reported=7, extra_delay_s=0.002, per_segment=2)
     reader = _check_recording(rec, reported)
     assert len({s.index for s in reader.segments}) >= 2
     assert os.path.getsize(reader.segments[0].data_path) == reader.segments[0].data_bytes

@@ -349,3 +349,14 @@ def test_damaged_recordings_give_one_line_errors_through_the_cli(rec_dir, capsys
     os.truncate(data, data.stat().st_size + 8)  # back to its size (zeros, sizes only)
     assert main(["info", str(rec_dir)]) == 1
     assert "node2-000.sigmf-data is missing" in capsys.readouterr().err
+
+
+def test_new_recording_path_is_checked_before_a_session_starts(tmp_path):
+    from sectormap.tools.recording import check_new_recording_path
+    (tmp_path / "taken").mkdir()
+    with pytest.raises(RecordingError, match="taken-2"):  # suggests a free name
+        check_new_recording_path(tmp_path / "taken")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(RecordingError, match="is not a directory"):
+        check_new_recording_path(tmp_path / "file" / "deeper" / "rec")
+    assert check_new_recording_path(tmp_path / "new" / "rec") == tmp_path / "new" / "rec"

@@ -32,6 +32,7 @@ from .survey_session import (
     measure_node_calibration,
     open_real_nodes,
     open_sim_nodes,
+    processing_code_sha256,
     replay_pipeline,
     run_session,
     safe_step,
@@ -143,6 +144,9 @@ def cmd_survey(args: argparse.Namespace) -> int:
         return 0
     config = _config_from_args(args)
     spec = sequence_spec(config.sequence, config.radio)
+    if config.recording_path:
+        from .recording import check_new_recording_path
+        check_new_recording_path(config.recording_path)
     simulated = bool(args.sim) or _is_sim(config)
     if simulated:
         setup = open_sim_nodes(config, spec)
@@ -170,7 +174,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 session_config={**config.to_dict(), "truth": setup.truth or None},
                 durable=config.recording_durable,
                 sweeps_per_segment=config.recording_sweeps_per_segment,
-                derived_flush_entries=config.recording_derived_flush_sweeps)
+                derived_flush_entries=config.recording_derived_flush_sweeps,
+                extra_global={"sectormap:processing_code_sha256": processing_code_sha256()})
         with StopFlag() as stop:
             summary = run_session(setup.nodes, pipeline, recorder=recorder,
                                   max_sweeps=max_sweeps, duration_s=config.duration_s,
@@ -258,6 +263,8 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
                  publisher: MapPublisher | None) -> int:
     from .cli import print_json, software_version
     from .recording_derived import entry_digest, load_derived
+
+    code_digest = processing_code_sha256()
     recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived")}
     total = sum(s.sweeps for s in reader.segments)
     t0 = time.monotonic()
@@ -309,6 +316,8 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
            "mismatched_parts": differing,
            "recorded_with": reader.global_info.get("sectormap:software_version"),
            "replayed_with": software_version(),
+           "processing_code_changed": reader.global_info.get(
+               "sectormap:processing_code_sha256") not in (None, code_digest),
            "elapsed_s": time.monotonic() - t0,
            "map": room_map.to_dict() if room_map is not None else None}
     if args.json:
@@ -317,6 +326,9 @@ def _replay_loop(args: argparse.Namespace, reader: Any, pipeline: SessionPipelin
         print(f"replayed {total} sweeps of {reader.path} in {out['elapsed_s']:.1f} s; "  # noqa: T201
               f"{identical}/{compared} recorded entries reproduced bit for bit" +
               (f" (differing: {differing})" if differing else ""))
+        if out["processing_code_changed"]:
+            print("note: the DSP/estimator code differs from the code that made the "  # noqa: T201
+                  "recording (sectormap:processing_code_sha256), so results may differ")
         if room_map is not None:
             print(f"final map: {format_walls(room_map)}")  # noqa: T201
     return 0 if identical == compared == len(recorded) else 3

@@ -123,6 +123,24 @@ def create_recording_dir(path: str | os.PathLike) -> Path:
     return p
 
 
+def check_new_recording_path(path: str | os.PathLike) -> Path:
+    """Raise :class:`RecordingError` now if ``path`` exists or its parent is not a
+    directory, before a session spends time opening devices (the recorder repeats the
+    check atomically when it creates the directory)."""
+    p = Path(path)
+    if p.exists():
+        raise RecordingError(
+            f"recording {p} already exists; refusing to overwrite it (choose another --record "
+            f"path, or use {next_free_path(p)})")
+    parent = p.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise RecordingError(f"cannot create recording directory {p}: {parent} is not a "
+                             f"directory")
+    return p
+
+
 def next_free_path(path: str | os.PathLike) -> Path:
     """``path`` if free, else the first free ``path-2``, ``path-3``, … (a suggestion only)."""
     p = Path(path)
@@ -186,6 +204,7 @@ class SessionRecorder:
     * ``session_config``: the effective session configuration (JSON-ready dict).
     * ``durable``: ``fsync`` data, metadata and directory at every commit (power-loss
       safety). Without it a commit still survives SIGKILL of this process, not an OS crash.
+    * ``extra_global``: more ``sectormap:`` fields for the global metadata (JSON-ready).
 
     Use as a context manager or call :meth:`close`; :meth:`write_sweep` commits one node's
     sweep. Any I/O failure raises :class:`RecordingError` naming the file; the committed
@@ -197,10 +216,15 @@ class SessionRecorder:
                  calibration: Mapping | None = None, session_config: Mapping | None = None,
                  description: str = "", durable: bool = True,
                  sweeps_per_segment: int = DEFAULT_SWEEPS_PER_SEGMENT,
-                 derived_flush_entries: int | None = None) -> None:
+                 derived_flush_entries: int | None = None,
+                 extra_global: Mapping[str, object] | None = None) -> None:
         from .cli import software_version
         from .recording_derived import DEFAULT_FLUSH_ENTRIES, DerivedWriter
 
+        for key in extra_global or {}:
+            if not key.startswith("sectormap:"):
+                raise RecordingError(f"extra global field {key!r} must be in the sectormap: "
+                                     f"namespace")
         if not (isinstance(sweeps_per_segment, int) and sweeps_per_segment >= 1):
             raise RecordingError(f"sweeps_per_segment must be an integer >= 1, got "
                                  f"{sweeps_per_segment!r}")
@@ -237,6 +261,7 @@ class SessionRecorder:
             "sectormap:session_config": _jsonable(dict(session_config or {}), "session_config"),
             "sectormap:n_sectors": k.N_SECTORS,
             "sectormap:sector_spacing_deg": k.SECTOR_SPACING_DEG,
+            **{key: _jsonable(v, key) for key, v in (extra_global or {}).items()},
         }
         self.derived = DerivedWriter(
             self.path / "derived",

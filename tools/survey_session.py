@@ -292,6 +292,21 @@ def session_calibrations(config: sc.SessionConfig, setup: NodeSetup, spec: Any, 
     return cals, ref
 
 
+def processing_code_sha256() -> str:
+    """SHA-256 over the source of the code that turns captures into maps (the DSP and
+    estimator packages and this module): replay reproduces a recording bit for bit only
+    when this matches the digest recorded with it."""
+    import importlib
+    h = hashlib.sha256()
+    for name in ("sectormap.dsp", "sectormap.estimator"):
+        for root in importlib.import_module(name).__path__:
+            for f in sorted(Path(root).rglob("*.py")):
+                h.update(f"{name}/{f.relative_to(root).as_posix()}\0".encode())
+                h.update(f.read_bytes())
+    h.update(b"survey_session\0" + Path(__file__).read_bytes())
+    return h.hexdigest()
+
+
 def _device_serial(node: Any) -> str | None:
     """The transceiver serial of a driver-layer node (None when it has none)."""
     try:
