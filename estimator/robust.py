@@ -67,6 +67,8 @@ FLUTTER_WEIGHT = 1.0
 # A strong echo beyond a hypothesised wall, in a sector facing it, that no predicted
 # multiple-bounce path explains, says the wall is farther: it costs this much per unit weight.
 UNEXPLAINED_WEIGHT = 1.0
+# A strong echo in front of a hypothesised wall is furniture or the wall itself: a mild cost.
+UNEXPLAINED_BEFORE_WEIGHT = 1.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -334,6 +336,9 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 p = by_id[n]
                 d = node_wall_distances_1(w, p, walls[w])
                 v = wall_views[(n, w)]
+                before = v.range_m < d - ASSOCIATION_GATE_SIGMA * v.sigma_m
+                if UNEXPLAINED_BEFORE_WEIGHT and np.any(before):
+                    cost += UNEXPLAINED_BEFORE_WEIGHT * float(np.max(v.weight[before]))
                 beyond = v.range_m > d + ASSOCIATION_GATE_SIGMA * v.sigma_m
                 if not np.any(beyond):
                     continue
