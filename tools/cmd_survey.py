@@ -207,7 +207,8 @@ def _print_map(out: dict) -> None:
                  for n, c in s["node_counters"].items()) +
              f"; estimator rejected {s['estimator_counters'].get('rejected_sweeps', 0)} sweeps"
              f", {s['estimator_counters'].get('precursor_echoes_dropped', 0)} echoes before "
-             f"time zero not used; failed sweeps {s['sweep_errors']}, dropped nodes "
+             f"time zero not used; failed sweeps " +
+             " ".join(f"n{n}:{v}" for n, v in s["sweep_errors"].items()) + ", dropped nodes "
              f"{s['dropped_nodes'] or 'none'}, sweeps not processed {s['processing_errors']}"]
     m = out["map"]
     if m is None:
@@ -232,7 +233,8 @@ def _print_map(out: dict) -> None:
             lines.append("  room-size error: width " +
                          (f"{rw * 100:+.2f} %" if rw is not None else "n/a") + ", length " +
                          (f"{rl * 100:+.2f} %" if rl is not None else "n/a") +
-                         f"; max wall error {err['max_abs_wall_error_m']}")
+                         (f"; max wall error {err['max_abs_wall_error_m']:.3f} m"
+                          if err["max_abs_wall_error_m"] is not None else ""))
     if out.get("recording"):
         lines.append(f"recording: {out['recording']}")
     print("\n".join(lines))  # noqa: T201 - command output
