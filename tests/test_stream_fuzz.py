@@ -153,3 +153,39 @@ def test_fuzzed_frames_over_a_socket_never_crash_the_subscriber(socket_pair, top
         client.recv(0.02)
     client.events()
     assert client.counters["malformed"] + client.counters["received"] == before + 1
+
+
+def test_a_publisher_inventing_keys_cannot_grow_a_clients_state_without_bound():
+    from sectormap.tools.stream_net import MAX_STATE_ENTRIES
+    ctx = zmq.Context()
+    try:
+        pub = ctx.socket(zmq.PUB)
+        pub.linger = 0
+        pub.sndhwm = 10_000  # nothing dropped: every message must be accounted
+        pub.bind("tcp://127.0.0.1:*")
+        with StreamClient(pub.getsockopt_string(zmq.LAST_ENDPOINT), None,
+                          topics=(s.TOPIC_ECHOES,), rcvhwm=10_000) as c:
+            def send(seq: int) -> None:
+                pub.send_multipart(s.encode(s.TOPIC_ECHOES, publisher=PUB_ID, seq=seq,
+                                            t_mono_s=0.0, t_wall_s=0.0, key=f"k{seq}"))
+            deadline = time.monotonic() + 5.0
+            seq = 0
+            while c.counters["received"] == 0:  # until the subscription is live
+                assert time.monotonic() < deadline
+                seq += 1
+                send(seq)
+                c.recv(0.05)
+            lost_before_live = seq - c.counters["received"]
+            n_keys = MAX_STATE_ENTRIES + 200
+            while seq < n_keys:
+                seq += 1
+                send(seq)
+            while c.counters["received"] < seq - lost_before_live:
+                assert time.monotonic() < deadline
+                c.recv(0.05)
+            c.events()
+            received = c.counters["received"]
+            assert len(c.state) == MAX_STATE_ENTRIES
+            assert c.counters["state_full"] == received - MAX_STATE_ENTRIES
+    finally:
+        ctx.destroy(linger=0)

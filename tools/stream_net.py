@@ -43,6 +43,7 @@ REP_SNAPSHOT_END = b"END"
 REP_OK = b"OK"
 REP_ERROR = b"ERROR"
 MAX_REQUEST_BYTES = 64 * 1024
+MAX_STATE_ENTRIES = 1024  # (topic, key) pairs a client keeps; keys come from the network
 
 
 def new_publisher_id() -> str:
@@ -500,7 +501,7 @@ class StreamClient:
             if m.publisher != self.publisher:
                 self.counters["malformed"] += 1
                 continue
-            self.state[(m.topic, m.key)] = m
+            self._store(m)
             self._events.append(StreamEvent("snapshot", m))
         self._synced = True
 
@@ -557,8 +558,15 @@ class StreamClient:
             return
         if not self._sequence(msg.topic, msg.seq):
             return
-        self.state[(msg.topic, msg.key)] = msg
+        self._store(msg)
         self._events.append(StreamEvent("update", msg))
+
+    def _store(self, msg: s.Message) -> None:
+        k = (msg.topic, msg.key)
+        if k in self.state or len(self.state) < MAX_STATE_ENTRIES:
+            self.state[k] = msg
+        else:
+            self.counters["state_full"] += 1
 
     def _sequence(self, topic: str, seq: int) -> bool:
         """Account ``seq`` of ``topic``; False when it is not newer than the last one."""
