@@ -24,6 +24,7 @@ from sectormap.tools.survey_session import (
     run_session,
     sequence_spec,
     session_calibrations,
+    sim_serial,
 )
 
 TEST_TIMEOUT_S = 90
@@ -45,7 +46,9 @@ def session(time_bound):
     cfg = sc.SessionConfig(radio=RadioConfig(periods=8), sim_pair=1)
     spec = sequence_spec(cfg.sequence, cfg.radio)
     setup = open_sim_nodes(cfg, spec)
-    plans = {n.node_id: testbed.get_node(f"SIM001{n.node_id}").faults for n in setup.nodes}
+    plans = {n.node_id: testbed.get_node(sim_serial(cfg.sim_scenario, cfg.sim_pair, n.node_id,
+                                                    cfg.sim_seed)).faults
+             for n in setup.nodes}
     try:
         cals, _ = session_calibrations(cfg, setup, spec, simulated=True)
         pipeline = SessionPipeline(make_processor(spec, cals),

@@ -64,13 +64,15 @@ def test_main_job_command_prints_the_map_with_its_error_against_truth():
     assert "room-size error" in text
 
 
-def test_main_job_json_reports_walls_truth_and_error():
-    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "1", "--json", "--no-stream"]
-                         + FAST,
+def test_survey_for_a_duration_reports_walls_truth_and_error_as_json():
+    out = subprocess.run(CLI + ["survey", "--sim", "--duration", "0.5", "--json",
+                                "--no-stream"] + FAST,
                          capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout)
-    assert result["summary"]["sweeps"] == {"1": 1, "2": 1}
+    assert result["summary"]["stopped_by"] == "duration"
+    assert result["summary"]["elapsed_s"] >= 0.5
+    assert min(result["summary"]["sweeps"].values()) >= 1
     assert len(result["truth"]["walls_m"]) == 4
     errors = result["error"]["wall_error_m"]
     assert set(errors) == {"x_left", "x_right", "y_bottom", "y_top"}

@@ -175,10 +175,17 @@ class NodeSetup:
             n.close()
 
 
+def sim_serial(scenario: str, pair: int, node: int, seed: int) -> str:
+    """Serial of the simulated transceiver of one (scenario, pair, node, seed): distinct
+    for every combination, because the simulated bus reuses a device by its serial."""
+    tag = hashlib.sha256(scenario.encode()).hexdigest()[:6]
+    return f"SIM{pair:03d}{node}-{seed}-{tag}"
+
+
 def sim_radio_args(scenario: str, pair: int, node: int, seed: int) -> str:
     """The driver-layer args string of a simulated transceiver (docs/protocol.md §4)."""
     return (f"sim:scenario={scenario},pair={pair},node={node},seed={seed},"
-            f"serial=SIM{pair:03d}{node}")
+            f"serial={sim_serial(scenario, pair, node, seed)}")
 
 
 def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> NodeSetup:
@@ -200,8 +207,10 @@ def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> NodeSetup:
         for sim in sims:
             args = sim_radio_args(config.sim_scenario, config.sim_pair, sim.node_id,
                                   config.sim_seed)
-            node = Node.open(sim.node_id, args, f"sp8tsim://SIM{config.sim_pair:03d}"
-                             f"{sim.node_id}", fmt="ci32" if config.accumulate else "ci16")
+            serial = sim_serial(config.sim_scenario, config.sim_pair, sim.node_id,
+                                config.sim_seed)
+            node = Node.open(sim.node_id, args, f"sp8tsim://{serial}",
+                             fmt="ci32" if config.accumulate else "ci16")
             nodes.append(node)
             node.configure(config.radio, spec.generate())
     except BaseException:
