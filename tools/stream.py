@@ -312,17 +312,22 @@ def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
     ``truth``: ground truth when the source is simulated,
     ``{"walls_m": [4], "poses": [pose…]}``.
     """
-    body = room.to_dict()
+    # the fields of RoomMap.to_dict(), built directly (asdict deep-copies: ~1 ms a map);
     # an unobserved wall is NaN in a RoomMap and null on the wire (JSON has no NaN)
-    body["walls_m"] = [_null_if_nan(v) for v in room.walls_m]
-    body["sigma_m"] = [_null_if_nan(v) for v in room.sigma_m]
-    body["wall_distances_m"] = {str(n): [_null_if_nan(v) for v in d]
-                                for n, d in room.wall_distances_m.items()}
-    body["width_m"] = _null_if_nan(room.width_m)
-    body["length_m"] = _null_if_nan(room.length_m)
-    body["poses"] = [pose_to_json(p) for p in room.poses]
-    body["sweeps"] = [[int(n), int(s)] for n, s in room.sweeps]
-    body["extras"] = _jsonable(room.extras)
+    body = {
+        "walls_m": [_null_if_nan(v) for v in room.walls_m],
+        "sigma_m": [_null_if_nan(v) for v in room.sigma_m],
+        "width_m": _null_if_nan(room.width_m),
+        "length_m": _null_if_nan(room.length_m),
+        "poses": [pose_to_json(p) for p in room.poses],
+        "wall_distances_m": {str(n): [_null_if_nan(v) for v in d]
+                             for n, d in room.wall_distances_m.items()},
+        "method": str(room.method),
+        "sweeps": [[int(n), int(s)] for n, s in room.sweeps],
+        "quality": int(room.quality),
+        "quality_flags": [f.name for f in MapQuality if f and f in room.quality],
+        "extras": _jsonable(room.extras),
+    }
     if source_wall_s is not None:
         body["source_wall_s"] = float(source_wall_s)
     if source_published_wall_s is not None:
