@@ -59,6 +59,7 @@ VERTICAL_RANGE_TOL_M = 0.25  # floor/ceiling echoes of one node agree to this ac
 VERTICAL_MIN_SECTOR_FRACTION = 0.6  # ... and appear in at least this share of its sectors
 VERTICAL_STANDOUT_DB = 6.0  # a wall at the floor's range stands out this much in its sector
 MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
+WEIGHT_EXPONENT = 0.75  # echo weight = reflectivity ** this (compresses strong reflectors)
 CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
 CANDIDATES_PER_WALL = 8
 AXIS_PAIRS_KEPT = 5  # best (near, far) wall pairs per axis carried into the joint choice
@@ -177,7 +178,7 @@ def _view(t: EchoTable, node_id: int, az_deg: float, wavelength_m: float,
         z = np.zeros(0)
         return _View(z, z, z, sel)
     g_lin = 10.0 ** (sector_gain_db(az_deg - t.sector_az_deg[sel]) / 10.0)
-    w = _reflectivity(t, sel, az_deg, wavelength_m, bounces) * np.sqrt(g_lin)
+    w = _reflectivity(t, sel, az_deg, wavelength_m, bounces) ** WEIGHT_EXPONENT * np.sqrt(g_lin)
     return _View(t.range_m[sel], t.sigma_m[sel], w, sel)
 
 
