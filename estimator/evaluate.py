@@ -163,7 +163,7 @@ def noise_power_per_tap(sim, radio: RadioConfig) -> float:
 def _dsp_echoes(cirs: np.ndarray, noise: float, node_id: int, sweep_id: int,
                 sectors: tuple[int, ...], radio: RadioConfig) -> list[SectorEchoes]:
     """The DSP package's detector (``sectormap.dsp.detect_echoes``) on fast-chain CIRs."""
-    from sectormap.dsp import DetectorConfig, SequenceSpec, detect_echoes, make_correlator
+    from sectormap.dsp import DetectorConfig, SequenceSpec, detect_echoes
     from sectormap.dsp.types import CIR
     fs = radio.sample_rate_hz
     n = radio.sequence_length
@@ -174,7 +174,6 @@ def _dsp_echoes(cirs: np.ndarray, noise: float, node_id: int, sweep_id: int,
               noise_power=np.full(len(sectors), noise), flags=tuple(0 for _ in sectors))
     cfg = DetectorConfig(max_echoes=DSP_MAX_ECHOES, max_delay_s=DEFAULT_N_TAPS / fs)
     echoes, _ = detect_echoes(cir, pulse, config=cfg)
-    del make_correlator
     return echoes
 
 
@@ -192,11 +191,12 @@ def _pulse(seq, fs: float) -> np.ndarray:
 def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
                     rng: np.random.Generator, n_taps: int = DEFAULT_N_TAPS,
                     sweep_id: int = 0, sectors: tuple[int, ...] = tuple(range(k.N_SECTORS)),
-                    detector: str = "builtin") -> list[SectorEchoes]:
+                    detector: str = "dsp") -> list[SectorEchoes]:
     """The fast chain for one node: per-sector CIR + noise → echoes (see module doc).
 
-    ``detector``: ``"builtin"`` (:mod:`.cir_echoes`) or ``"dsp"`` (the DSP package's
-    detector) for the band-limited robust case."""
+    ``detector``: ``"dsp"`` (the DSP package's ``detect_echoes``, default) or
+    ``"builtin"`` (:func:`.cir_echoes.clean_echoes`) for the band-limited robust case; the
+    paper method always reads the strongest tap and floor-binned CIRs are read tap by tap."""
     noise = noise_power_per_tap(sim, radio)
     fs = radio.sample_rate_hz
     out = []
@@ -257,7 +257,7 @@ def estimate(method: str, echoes: list[SectorEchoes], poses: list[NodePose],
 
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = "cir",
-                  radio: RadioConfig | None = None) -> PairResult:
+                  radio: RadioConfig | None = None, detector: str = "dsp") -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth."""
     from sectormap.firmware_iface.sim.channel import pair_simulators
     radio = radio or RadioConfig()
@@ -271,7 +271,7 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
         if chain == "full":
             echoes += node_echoes_full(sim, method, radio)
         else:
-            echoes += node_echoes_cir(sim, method, rtt_binning, radio, rng)
+            echoes += node_echoes_cir(sim, method, rtt_binning, radio, rng, detector=detector)
     tw = truth.walls_node1_m
     true_dims = (tw[1] - tw[0], tw[3] - tw[2])
     try:
@@ -300,7 +300,7 @@ def percentiles(values: list[float], qs: dict[str, float]) -> dict[str, float]:
 
 
 def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning: str,
-              seed: int, chain: str) -> dict:
+              seed: int, chain: str, detector: str = "dsp") -> dict:
     """The statistics object printed by ``sectormap evaluate --json``."""
     rel_h = [r.rel_dim_error[0] for r in results]
     rel_v = [r.rel_dim_error[1] for r in results]
@@ -317,7 +317,7 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
     qwall = {"p50": 50, "p70": 70, "p75": 75, "p95": 95, "max": 100}
     return {
         "method": method, "scenario": scenario, "pairs": len(results),
-        "rtt_binning": rtt_binning, "seed": seed, "chain": chain,
+        "rtt_binning": rtt_binning, "seed": seed, "chain": chain, "detector": detector,
         "rel_dim_error": percentiles(rel, qrel),
         "rel_dim_error_horizontal": percentiles(rel_h, qrel),
         "rel_dim_error_vertical": percentiles(rel_v, qrel),
@@ -333,7 +333,7 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
 
 def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
                    seed: int = 0, paths_file: str | None = None, chain: str = "cir",
-                   radio: RadioConfig | None = None,
+                   radio: RadioConfig | None = None, detector: str = "dsp",
                    progress: Callable[[int, int, float], None] | None = None
                    ) -> tuple[dict, list[PairResult]]:
     """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results)."""
@@ -346,6 +346,9 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     if chain not in CHAINS:
         raise ConfigError(f"chain must be one of {CHAINS}, got {chain!r}", key="chain",
                           value=chain)
+    if detector not in DETECTORS:
+        raise ConfigError(f"detector must be one of {DETECTORS}, got {detector!r}",
+                          key="detector", value=detector)
     if not (isinstance(pairs, int) and pairs >= 1):
         raise ConfigError(f"pairs must be an integer >= 1, got {pairs!r}", key="pairs",
                           value=pairs)
@@ -359,7 +362,7 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         try:
             results.append(evaluate_pair(scenario, i, method, rtt_binning=rtt_binning,
                                          seed=seed, paths_file=paths_file, chain=chain,
-                                         radio=radio))
+                                         radio=radio, detector=detector))
         except ConfigError:
             raise
         except SectormapError as exc:
@@ -368,7 +371,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                                       (math.inf, math.inf), [math.inf] * 8, -1, str(exc)))
         if progress:
             progress(i + 1, pairs, time.monotonic() - t0)
-    summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain)
+    summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
+                        detector if method == "robust" and rtt_binning == "none" else "builtin")
     summary["elapsed_s"] = time.monotonic() - t0
     return summary, results
 

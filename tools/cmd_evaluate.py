@@ -13,6 +13,7 @@ from pathlib import Path
 def register(sub: argparse._SubParsersAction) -> None:
     from sectormap.estimator.evaluate import (
         CHAINS,
+        DETECTORS,
         EXTRA_SCENARIOS,
         METHODS,
         RTT_BINNINGS,
@@ -35,6 +36,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--chain", choices=CHAINS, default="cir",
                    help="'cir': simulator CIR + post-correlation noise (fast, default); "
                         "'full': simulated ADC dwells through the DSP")
+    p.add_argument("--detector", choices=DETECTORS, default="dsp",
+                   help="echo detector for the robust method on the 'cir' chain: the DSP "
+                        "package's (default) or the estimator's built-in CLEAN")
     p.add_argument("--seed", type=int, default=0, help="noise / random-room seed (default 0)")
     p.add_argument("--paths", metavar="FILE", default=None,
                    help="evaluate on an external paths file (sectormap.paths/1)")
@@ -56,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
     radio = RadioConfig() if args.periods is None else RadioConfig(periods=args.periods)
     summary, results = run_evaluation(
         args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
-        paths_file=args.paths, chain=args.chain, radio=radio,
+        paths_file=args.paths, chain=args.chain, radio=radio, detector=args.detector,
         progress=None if args.quiet else stderr_progress)
     if args.per_pair:
         with open(args.per_pair, "w") as fh:
@@ -88,7 +92,8 @@ def _jsonable(obj: object) -> object:
 def _print_table(s: dict) -> None:
     rel, wall = s["rel_dim_error"], s["wall_error_m"]
     print(f"method {s['method']}  scenario {s['scenario']}  pairs {s['pairs']}  "  # noqa: T201
-          f"rtt_binning {s['rtt_binning']}  chain {s['chain']}  seed {s['seed']}")
+          f"rtt_binning {s['rtt_binning']}  chain {s['chain']}  detector {s['detector']}  "
+          f"seed {s['seed']}")
     print(f"relative room-dimension error: p50 {100 * rel['p50']:.1f} %  "  # noqa: T201
           f"p85 {100 * rel['p85']:.1f} %   (paper: 7 %, 15 %)")
     print(f"node-to-wall error: p70 {wall['p70']:.2f} m  p75 {wall['p75']:.2f} m  "  # noqa: T201
