@@ -186,12 +186,15 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     if pulse.shape != (n,):
         raise ConfigError(f"pulse must have shape ({n},), got {pulse.shape}", key="pulse",
                           value=pulse.shape)
-    resid = (np.array(spectrum, dtype=np.complex128) if spectrum is not None
-             else sfft.fft(taps.astype(np.complex128), axis=-1, workers=FFT_WORKERS))
+    # the residual in single precision: rounding stays ~30 dB under the thermal floor even
+    # beside a leakage 110 dB above it (the leakage projections are done in double)
+    resid = (np.array(spectrum, dtype=np.complex64) if spectrum is not None
+             else sfft.fft(taps, axis=-1, workers=FFT_WORKERS).astype(np.complex64))
     fs = cir.sample_rate_hz
     sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
-    pulse_conj = np.conj(pulse)
-    pulse64 = pulse.astype(np.complex64)
+    flat = bool(np.all(pulse == 1.0))
+    pulse_conj = None if flat else np.conj(pulse)  # None: newton_fit skips the multiply
+    pulse64 = None if flat else pulse.astype(np.complex64)
     pulse_energy = float(np.sum(np.abs(pulse) ** 2))
     e_p = pulse_energy / n  # Σ_k |p[k]|² (Parseval, numpy's ifft normalisation)
     beta = rms_bandwidth(pulse)
@@ -368,11 +371,13 @@ def _refit(resid: np.ndarray, comps: _Components, idx: np.ndarray, pulse: np.nda
                                                                             contrib)
 
 
-def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray) -> np.ndarray:
-    """Spectra ``a·P·e^{−j2πfτ}`` ``[R, N]`` complex64 of fitted components."""
+def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray | None) -> np.ndarray:
+    """Spectra ``a·P·e^{−j2πfτ}`` ``[R, N]`` complex64 of fitted components (P = 1 if
+    ``pulse64`` is None)."""
     out = np.conj(ramp)
     out *= amp.astype(np.complex64)[:, None]
-    out *= pulse64
+    if pulse64 is not None:
+        out *= pulse64
     return out
 
 

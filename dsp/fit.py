@@ -80,14 +80,14 @@ def freq_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
 CHUNK_ROWS = 16  # rows per block: keeps the [rows, N] temporaries in cache
 
 
-def newton_fit(x: np.ndarray, q_conj: np.ndarray, q_energy: np.ndarray | float,
+def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | float,
                tau0: np.ndarray, n_iter: int = 3, *, ramp0: np.ndarray | None = None,
                single: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Refine the delays of one component per row by Newton steps on the matched-filter
     power ``J(τ) = |Σ_f x(f)·conj(Q(f))·e^{j2πfτ}|²`` (the ML statistic in white noise).
 
     ``x``: complex ``[R, N]`` spectra holding the component (plus anything else);
-    ``q_conj``: ``conj(Q)``, ``[N]`` or ``[R, N]``; ``q_energy``: ``Σ_f |Q|²``, scalar or
+    ``q_conj``: ``conj(Q)``, ``[N]`` or ``[R, N]`` (None: Q = 1 in every bin); ``q_energy``: ``Σ_f |Q|²``, scalar or
     ``[R]``; ``tau0``: float ``[R]`` starting delays in samples (within ~0.3 sample);
     ``ramp0``: ``phase_ramp(tau0)`` if the caller has it; ``single``: work in complex64
     (relative precision ~1e-7: for echoes, not for a leakage 100 dB above the noise).
@@ -100,15 +100,17 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray, q_energy: np.ndarray | float,
     amp_all = np.empty(rows, np.complex128)
     ctype = np.complex64 if single else np.complex128
     ramp_all = np.empty((rows, n), ctype)
-    qc = np.asarray(q_conj)
+    qc = None if q_conj is None else np.asarray(q_conj)
     qe = np.broadcast_to(np.asarray(q_energy, dtype=np.float64), (rows,))
     d1, d2 = _deriv_weights(n, single)
-    if single:
+    if single and qc is not None:
         qc = qc.astype(np.complex64)
     for lo in range(0, rows, CHUNK_ROWS):
         hi = min(rows, lo + CHUNK_ROWS)
-        q = qc[lo:hi] if qc.ndim == 2 else qc
-        w = x[lo:hi].astype(ctype, copy=False) * q
+        if qc is None:  # flat pulse (untapered ZC): conj(Q) = 1
+            w = x[lo:hi].astype(ctype, copy=False)
+        else:
+            w = x[lo:hi].astype(ctype, copy=False) * (qc[lo:hi] if qc.ndim == 2 else qc)
         tau = tau_all[lo:hi]
         ramp = ramp0[lo:hi].astype(ctype, copy=False) if ramp0 is not None else \
             phase_ramp(tau, n, ctype)

@@ -137,21 +137,24 @@ class LeakageModel:
             return
         full = rows.size == resid.shape[0] and bool(np.all(rows == np.arange(rows.size)))
         sel = slice(None) if full else rows
-        if resid.dtype == np.complex64:
-            b1, b2, b1w, b2w = self._single_bases()
+        # the projections in double precision (the leakage stands ~110 dB above the noise),
+        # the updates in the residual's own precision
+        b1, b2 = (self._single_bases()[:2] if resid.dtype == np.complex64
+                  else (self.b1, self.b2))
+        b1, b2 = b1[sel], b2[sel]
+        if weighted:
+            b1w, b2w = self.b1w[sel], self.b2w[sel]
         else:
-            b1, b2, b1w, b2w = self.b1, self.b2, self.b1w, self.b2w
-        b1, b2, b1w, b2w = b1[sel], b2[sel], b1w[sel], b2w[sel]
-        if not weighted:
-            b1w, b2w = self._conj_bases(resid.dtype == np.complex64)
+            b1w, b2w = self._conj_bases(False)
             b1w, b2w = b1w[sel], b2w[sel]
         gram_inv = (self.gram_inv if weighted else self.gram_inv_flat)[rows]
         gram = (self.gram if weighted else self.gram_flat)[rows]
         x = resid[sel]  # a view when every row is fitted: updated in place
         old = np.stack([self.c1[rows], self.c2[rows]], axis=-1)
         # (weighted) LS on data = x + old model: r = Bᴴ·W·data = Bᴴ·W·x + G·c_old
-        r = np.stack([np.einsum("ij,ij->i", b1w, x), np.einsum("ij,ij->i", b2w, x)],
-                     axis=-1).astype(np.complex128) + np.einsum("sij,sj->si", gram, old)
+        xd = x.astype(np.complex128, copy=False)
+        r = np.stack([np.einsum("ij,ij->i", b1w, xd), np.einsum("ij,ij->i", b2w, xd)],
+                     axis=-1) + np.einsum("sij,sj->si", gram, old)
         c = np.einsum("sij,sj->si", gram_inv, r)
         # keep the physical model — gain, phase and a *real* delay shift δ = Re(c2/c1):
         # the free imaginary part would let the leakage absorb part of an echo 1–2 taps away
