@@ -53,6 +53,18 @@ def _wait_for(proc: subprocess.Popen, cond, what: str) -> None:
         time.sleep(0.05)
 
 
+def _replay(rec: Path) -> dict:
+    """``sectormap replay --json`` of ``rec``; asserts every recorded entry reproduced."""
+    out = subprocess.run(CLI + ["replay", str(rec), "--json"], capture_output=True, text=True,
+                         timeout=SESSION_TIMEOUT_S)
+    result = json.loads(out.stdout)
+    result.pop("map")
+    if result["processing_code_changed"] and result["identical"] != result["compared"]:
+        pytest.skip("the DSP/estimator source changed between the live run and the replay")
+    assert out.returncode == 0, (result, out.stderr[-2000:])
+    return result
+
+
 def test_main_job_command_prints_the_map_with_its_error_against_truth():
     out = subprocess.run(CLI + ["survey", "--sim", "paper-room", "--quiet"],
                          capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
@@ -104,13 +116,7 @@ def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_
     assert sum(len(v) for v in ids.values()) == committed
     live = load_derived(rec / "derived")
     assert len(live) >= 6
-    out = subprocess.run(CLI + ["replay", str(rec), "--json"], capture_output=True, text=True,
-                         timeout=SESSION_TIMEOUT_S)
-    result = json.loads(out.stdout)
-    result.pop("map")
-    if result["processing_code_changed"] and result["identical"] != result["compared"]:
-        pytest.skip("the DSP/estimator source changed between the live run and the replay")
-    assert out.returncode == 0, (result, out.stderr[-2000:])
+    result = _replay(rec)
     assert result["sweeps"] == committed
     assert result["compared"] == len(live)
     assert result["identical"] == result["compared"]
@@ -153,3 +159,31 @@ def test_survey_refuses_to_overwrite_an_existing_recording(tmp_path):
     assert out.returncode == 1
     assert "already exists" in out.stderr and str(rec) in out.stderr
     assert [p.name for p in rec.iterdir()] == ["keep.txt"]
+
+
+def _explicit_node_session(tmp_path, radio: str, switch: str, extra: list[str]) -> None:
+    rec = tmp_path / "rec"
+    out = subprocess.run(CLI + ["survey", "--node", f"1 radio={radio},switch={switch},"
+                                "pose=0,0,0", "--sweeps", "3", "--record", str(rec),
+                                "--no-stream", "--json"] + extra,
+                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert RecordingReader(rec).complete
+    result = _replay(rec)
+    assert result["identical"] == result["compared"] == 3
+
+
+def test_explicitly_addressed_node_runs_the_real_node_path(tmp_path):
+    # the path real radios take (args string + switch URL, pose given, calibration measured
+    # because calibration.run is set), here addressed to a simulated device by its args
+    _explicit_node_session(tmp_path, "sim:scenario=paper-room,pair=3,node=1,serial=EXPL01",
+                           "sp8tsim://EXPL01", FAST + ["--set", "calibration.run=true"])
+    ref = RecordingReader(tmp_path / "rec").global_info["sectormap:calibration"]
+    assert ref["1"]["source"] == "measured at session start"
+    assert ref["1"]["calibration"]["device"] == "EXPL01"
+
+
+@pytest.mark.hardware
+def test_real_node_session_records_and_replays_bit_for_bit(tmp_path, hardware):
+    radio, switch = hardware
+    _explicit_node_session(tmp_path, radio, switch, [])

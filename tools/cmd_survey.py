@@ -131,7 +131,10 @@ def _parse_node_arg(text: str) -> dict:
 
 
 def _is_sim(config: sc.SessionConfig) -> bool:
-    return all(n.radio.startswith("sim") or not n.radio for n in config.nodes)
+    """A session on the built-in simulated pair: no node names a switch (a node with a
+    switch URL is opened as given, whatever its transceiver args)."""
+    return all((not n.radio or n.radio.startswith("sim")) and not n.switch
+               for n in config.nodes)
 
 
 def cmd_survey(args: argparse.Namespace) -> int:
