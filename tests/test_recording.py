@@ -360,3 +360,12 @@ def test_new_recording_path_is_checked_before_a_session_starts(tmp_path):
     with pytest.raises(RecordingError, match="is not a directory"):
         check_new_recording_path(tmp_path / "file" / "deeper" / "rec")
     assert check_new_recording_path(tmp_path / "new" / "rec") == tmp_path / "new" / "rec"
+
+
+def test_one_segment_opens_by_its_metadata_or_data_file(rec_dir):
+    for name in ("node2-000.sigmf-meta", "node2-000.sigmf-data"):
+        reader = RecordingReader(rec_dir / name)
+        assert reader.node_ids == (2,)
+        assert [s.sweep_id for s in reader.sweeps()] == [0, 1]
+    with pytest.raises(RecordingError, match="does not exist"):
+        RecordingReader(rec_dir / "node3-000.sigmf-meta")
