@@ -296,7 +296,15 @@ def percentiles(values: list[float], qs: dict[str, float]) -> dict[str, float]:
     a = np.asarray(values, dtype=float)
     if a.size == 0:
         return {name: math.nan for name in qs}
-    return {name: float(np.percentile(a, q, method="linear")) for name, q in qs.items()}
+    big = np.where(np.isfinite(a), a, _FAILED)  # interpolating to inf would give NaN
+    out = {}
+    for name, q in qs.items():
+        v = float(np.percentile(big, q, method="linear"))
+        out[name] = math.inf if v >= _FAILED / 2 else v
+    return out
+
+
+_FAILED = 1e300  # stands for a failed (infinite) error while percentiles are interpolated
 
 
 def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning: str,
