@@ -85,6 +85,9 @@ def test_round_trip_returns_every_capture_bit_identical_in_recorded_order(tmp_pa
 def test_sigmf_reader_sees_one_segment_and_annotation_per_dwell(tmp_path):
     written = record(tmp_path / "rec")
     meta = sigmf.fromfile(str(tmp_path / "rec" / "node2-000.sigmf-meta"), autoscale=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # e.g. undeclared extensions
+        meta.validate()  # the full SigMF schema, every capture and annotation
     node2 = [c for sweep in written for c in sweep if c.node_id == 2]
     assert meta.get_global_field("core:datatype") == "ci16_le"
     assert meta.get_global_field("core:sample_rate") == 100e6
