@@ -149,3 +149,33 @@ def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
     assert f.sweep_end_wall_s <= time.time()
     assert all(e.rtt_s >= 0.0 for se in f.sectors for e in se.echoes)
     assert sum(len(se.echoes) for se in f.sectors) > 0
+
+
+def test_agent_survives_failing_sweeps_and_reports_them_in_its_heartbeat():
+    from sectormap.firmware_iface.errors import DeviceTimeoutError
+
+    good = SyntheticSweepSource(1, sweep_rate_hz=1000.0)
+    calls = {"n": 0}
+
+    def flaky(want_cir: bool):
+        calls["n"] += 1
+        if calls["n"] % 3 == 0:
+            raise DeviceTimeoutError("bulk read timed out", device="SIM0001")
+        return good(want_cir)
+
+    with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
+        agent = NodeAgent(1, flaky, srv)
+        with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
+            _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
+            for _ in range(9):
+                agent.step()
+            srv.heartbeat()
+            updates = 0
+            while (ev := c.recv(0.3)) is not None:
+                updates += ev.kind == "update"
+            hb = c.last_heartbeat
+    assert agent.counters["sweep_errors"] == 3 and agent.counters["sweeps"] == 6
+    assert updates == 6
+    assert hb is not None
+    assert hb.body["counters"]["agent"] == {"sweeps": 6, "sweep_errors": 3}
+    assert hb.body["counters"]["stream"]["sent_echoes"] == 6

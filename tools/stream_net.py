@@ -155,6 +155,8 @@ class StreamServer:
         self.snapshot_topics = frozenset(snapshot_topics)
         self.last_seq: dict[str, int] = {t: 0 for t in s.TOPICS}
         self.counters: collections.Counter[str] = collections.Counter()
+        # further counters the heartbeat reports, by group (the agent's, the fusion's)
+        self.counter_groups: dict[str, collections.Counter[str]] = {}
         self._latest: dict[tuple[str, str], list[bytes]] = {}
         self._next_heartbeat = 0.0
         self._ctx = zmq.Context()
@@ -229,7 +231,9 @@ class StreamServer:
         self._next_heartbeat = time.monotonic() + self.heartbeat_interval_s
         last = dict(self.last_seq)
         last[s.TOPIC_HEARTBEAT] += 1  # the heartbeat's own number
-        body = s.heartbeat_body(last, self.heartbeat_interval_s, dict(self.counters))
+        counters = {"stream": dict(self.counters),
+                    **{name: dict(c) for name, c in self.counter_groups.items()}}
+        body = s.heartbeat_body(last, self.heartbeat_interval_s, counters)
         return self.publish(s.TOPIC_HEARTBEAT, body)
 
     # -- serving --
@@ -395,6 +399,7 @@ class StreamClient:
         self.state: dict[tuple[str, str], s.Message] = {}
         self.counters: collections.Counter[str] = collections.Counter()
         self.heartbeat_interval_s = s.DEFAULT_HEARTBEAT_INTERVAL_S
+        self.last_heartbeat: s.Message | None = None  # its body has the publisher's counters
         self._last_heartbeat = time.monotonic()
         self._heartbeat_missing = False
         self._events: collections.deque[StreamEvent] = collections.deque()
@@ -597,6 +602,7 @@ class StreamClient:
         # heartbeats are not data: a lost one is not a gap (silence is reported instead)
         self.last_seq[s.TOPIC_HEARTBEAT] = max(msg.seq, self.last_seq.get(s.TOPIC_HEARTBEAT, 0))
         self.counters["heartbeats"] += 1
+        self.last_heartbeat = msg
         self.heartbeat_interval_s = interval
         self._last_heartbeat = time.monotonic()
         if self._heartbeat_missing:

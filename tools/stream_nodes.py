@@ -47,6 +47,7 @@ SYNTHETIC_RANGE_SIGMA_M = 0.05  # per-echo range error of the synthetic detector
 SYNTHETIC_CEILING_M = 3.0
 DEFAULT_SWEEP_RATE_HZ = 20.0  # agent pacing; one sweep's air time is ~5.3 ms at defaults
 MAX_CIR_REQUEST_SWEEPS = 1000
+FAULT_BACKOFF_S = 0.1  # an agent whose sweep failed waits this long before the next
 SIM_CALIBRATION_SWEEPS = 4  # sweeps averaged into the calibration a simulated agent measures
 REQ_CIRS = "CIRS?"
 
@@ -338,6 +339,7 @@ class NodeAgent:
         self.server.request_handler = self._on_request
         self.cir_sweeps_pending = 0
         self.counters: collections.Counter[str] = collections.Counter()
+        server.counter_groups["agent"] = self.counters
 
     def _on_request(self, name: str, payload: dict) -> dict:
         if name != REQ_CIRS:
@@ -357,8 +359,11 @@ class NodeAgent:
             result = self.source(want_cir)
         except SectormapError as exc:
             self.counters["sweep_errors"] += 1
-            log.warning("node %d sweep failed: %s", self.node_id, exc)
-            self.server.poll(0.0)
+            n = self.counters["sweep_errors"]
+            # counted (and in every heartbeat); logged at 1, 10, 100, … not at every sweep
+            level = logging.WARNING if math.log10(n).is_integer() else logging.DEBUG
+            log.log(level, "node %d sweep failed (%d so far): %s", self.node_id, n, exc)
+            self.server.poll(FAULT_BACKOFF_S)
             return None
         frame = s.EchoFrame(node_id=result.node_id, sweep_id=result.sweep_id,
                             sweep_end_wall_s=result.sweep_end_wall_s, sectors=result.sectors,
@@ -406,6 +411,7 @@ class Fusion:
         self.poses = {p.node_id: p for p in poses}
         self.forward_echoes = forward_echoes
         self.counters: collections.Counter[str] = collections.Counter()
+        server.counter_groups["fusion"] = self.counters
         self._truth_walls: list[float] | None = None
         self._truth_poses: dict[int, dict] = {}
         self._published_poses: tuple[NodePose, ...] | None = None
