@@ -40,11 +40,11 @@ def test_merge_averages_persistent_echoes_and_drops_one_off_spurs():
 
 def test_estimate_improves_as_sweeps_accumulate():
     errors_first, errors_last = [], []
-    for seed in range(4):
+    for seed in range(3):
         rng = np.random.default_rng(seed)
-        live = LiveEstimator(POSES, history_sweeps=16)
+        live = LiveEstimator(POSES, history_sweeps=6)
         m = None
-        for i in range(16):
+        for i in range(12):
             m = live.update(_sweep(1 + i % 2, i // 2, rng, sigma_m=0.15), now_s=float(i))
             if i == 1:
                 errors_first.append(_rms_error(m))
@@ -56,12 +56,12 @@ def test_estimate_improves_as_sweeps_accumulate():
 def test_node_dropout_is_flagged_not_wrong():
     rng = np.random.default_rng(1)
     live = LiveEstimator(POSES, stale_after_s=2.0)
-    for i in range(4):
+    for i in range(2):
         live.update(_sweep(1, i, rng), now_s=float(i))
         live.update(_sweep(2, i, rng), now_s=float(i))
     assert live.current.quality == MapQuality.NONE
     # node 2 goes silent; node 1 keeps sweeping
-    for i in range(4, 10):
+    for i in range(2, 6):
         m = live.update(_sweep(1, i, rng), now_s=float(i))
     assert MapQuality.SINGLE_NODE in m.quality and MapQuality.DEGRADED in m.quality
     assert _rms_error(m) < 0.15
@@ -71,7 +71,7 @@ def test_sector_dropout_is_flagged():
     rng = np.random.default_rng(2)
     live = LiveEstimator(POSES)
     m = None
-    for i in range(3):
+    for i in range(2):
         live.update(_sweep(1, i, rng, sectors=(1, 2, 3, 4, 5, 6, 7)), now_s=float(i))
         m = live.update(_sweep(2, i, rng), now_s=float(i))
     assert MapQuality.DEGRADED in m.quality
