@@ -24,6 +24,7 @@ Detection of one sweep (all sectors at once, rows of ``[S, N]`` arrays):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -192,6 +193,15 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
              else sfft.fft(taps, axis=-1, workers=FFT_WORKERS).astype(np.complex64))
     fs = cir.sample_rate_hz
     sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
+    # the separations and radii of the config are for a flat spectrum (main lobe ±1 tap);
+    # a tapered pulse's wider main lobe stretches them
+    width = _mainlobe_taps(pulse)
+    if width > 1.0:
+        cfg = dataclasses.replace(
+            cfg, min_separation_taps=cfg.min_separation_taps * width,
+            refine_radius_taps=cfg.refine_radius_taps * width,
+            leak_coupling_taps=cfg.leak_coupling_taps * width,
+            leak_guard_taps=cfg.leak_guard_taps * width)
     flat = bool(np.all(pulse == 1.0))
     pulse_conj = None if flat else np.conj(pulse)  # None: newton_fit skips the multiply
     pulse64 = None if flat else pulse.astype(np.complex64)
@@ -423,6 +433,20 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     if near.size:
         leak.fit_subtract(resid, lrows, weighted=False)
     return tau, amp, ramp, contrib
+
+
+def _mainlobe_taps(pulse: np.ndarray) -> float:
+    """Half-width of the pulse's main lobe in taps (first minimum of |p| on a 1/8-tap grid;
+    1.0 for a flat spectrum, 2.0 for Hann)."""
+    n = pulse.size
+    up = 8
+    spec = np.zeros(n * up, complex)
+    half = n // 2
+    spec[:half] = pulse[:half]
+    spec[-(n - half):] = pulse[half:]
+    p = np.abs(np.fft.ifft(spec))[: 8 * up]
+    k = int(np.argmax(np.diff(p) > 0)) if np.any(np.diff(p) > 0) else p.size
+    return max(1.0, k / up)
 
 
 def _tail_floor(pw: np.ndarray) -> np.ndarray:

@@ -171,3 +171,16 @@ def test_corrupted_sweep_gives_typed_error_or_flagged_result(setup, which, kind)
     if kind == "saturate":
         assert echoes[which].flags & (EchoFlags.CLIPPED | EchoFlags.BAD_CAPTURE)
     assert np.all(np.isfinite(cir.taps))
+
+
+def test_mls_sounding_ranges_the_wall_too():
+    mls = SequenceSpec("mls", 1023)
+    radio = dataclasses.replace(RADIO, sequence_length=mls.length)
+    sim = ChannelSimulator(two_wall_scene(), radio=radio, seed=11)
+    tx = mls.generate()
+    dwell = (radio.discard_periods + radio.periods) * radio.sequence_length
+    cal = measure_calibration([simulated_sweep(free_space_twin(sim), tx, radio, i, i * 8 * dwell)
+                               for i in range(2)], mls, system_gain=sim.adc_scale / 32767.0)
+    _, echoes = process_sweep(simulated_sweep(sim, tx, radio, 4, 10**8), mls, cal)
+    best = max(echoes[0].echoes, key=lambda e: e.snr_db)
+    assert best.range_m == pytest.approx(2.2, abs=0.01)
