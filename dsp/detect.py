@@ -396,9 +396,9 @@ def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> Non
     if rows.size <= 1 or bool(np.all(rows[1:] != rows[:-1])):
         resid[rows] -= values
         return
-    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]])
-    sums = np.add.reduceat(values, starts, axis=0)
-    resid[rows[starts]] -= sums
+    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]]).tolist() + [rows.size]
+    for a, b in zip(starts[:-1], starts[1:], strict=True):  # one block per row (≤ sectors)
+        resid[rows[a]] -= values[a:b].sum(axis=0)
 
 
 def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,

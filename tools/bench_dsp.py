@@ -27,9 +27,8 @@ from typing import Any
 import numpy as np
 
 from sectormap.firmware_iface.capture import Capture, CaptureFlags
+from sectormap.firmware_iface.constants import ADC_FULL_SCALE_CODE, DEFAULT_SAMPLE_RATE_HZ
 from sectormap.firmware_iface.radio import RadioConfig
-
-REALTIME_RATE_SPS = 100e6  # the sounding rate the DSP must keep up with
 
 
 def simulated_sweep(sim: Any, tx_period: np.ndarray, radio: RadioConfig, sweep_id: int,
@@ -48,7 +47,8 @@ def simulated_sweep(sim: Any, tx_period: np.ndarray, radio: RadioConfig, sweep_i
             capture_id=sweep_id * len(sectors) + i, sample_offset=start,
             timestamp_s=start / radio.sample_rate_hz, sample_rate_hz=radio.sample_rate_hz,
             format="ci16", period_length=n, periods=radio.periods,
-            discard_periods=radio.discard_periods, full_scale=32767.0, samples=res.iq,
+            discard_periods=radio.discard_periods, full_scale=float(ADC_FULL_SCALE_CODE),
+            samples=res.iq,
             flags=CaptureFlags.CLIPPED if res.clipped else CaptureFlags.NONE))
     return caps
 
@@ -114,7 +114,7 @@ def run(args: argparse.Namespace) -> dict:
     per = (radio.discard_periods + radio.periods) * radio.sequence_length
     cal = measure_calibration([simulated_sweep(twin, tx, radio, i, i * 8 * per)
                                for i in range(2)], spec, device=f"sim:node={args.node}",
-                              system_gain=sim.adc_scale / 32767.0)
+                              system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE)
     t_start = 10 * int(radio.sample_rate_hz)  # 10 s after the calibration: leakage drifted
     sweeps = [simulated_sweep(sim, tx, radio, 100 + i, t_start + i * 8 * per)
               for i in range(args.sweeps)]
@@ -166,7 +166,7 @@ def run(args: argparse.Namespace) -> dict:
         "dsp_msps_best": round(samples_per_sweep / min(cir_times) / 1e6, 1),
         "baseline_msps": round(baseline_msps, 2),
         "ratio": round(dsp_msps / baseline_msps, 1),
-        "realtime_factor": round(dsp_msps * 1e6 / REALTIME_RATE_SPS, 2),
+        "realtime_factor": round(dsp_msps * 1e6 / DEFAULT_SAMPLE_RATE_HZ, 2),
         "echo_ms_per_sweep": round(float(np.median(echo_times)) * 1e3, 3),
         "echo_ms_per_sweep_best": round(min(echo_times) * 1e3, 3),
         "echoes_per_sweep": float(np.mean(n_echoes)),
