@@ -127,7 +127,7 @@ def test_view_save_writes_a_png_showing_the_room(pipeline, tmp_path, caplog):
     _, fusion = pipeline
     png = tmp_path / "map.png"
     assert main(["view", "--endpoint", fusion["pub"], "--snapshot", fusion["snapshot"],
-                 "--save", str(png), "--duration", "1"]) == 0
+                 "--save", str(png), "--duration", "0.5"]) == 0
     img = mpimg.imread(png)
     assert img.shape[0] > 400 and img.shape[1] > 400
     rgb = img[..., :3]
@@ -149,6 +149,51 @@ def test_view_save_gif_holds_one_frame_per_interval(pipeline, tmp_path):
         assert im.format == "GIF"
         # 1.0 s at 0.25 s a frame: 4 or 5 frames plus the final one
         assert 4 <= im.n_frames <= 6
+
+
+def test_a_plain_zmq_client_following_docs_stream_md_gets_snapshot_and_updates(pipeline):
+    """The documented protocol, spoken with bare pyzmq and json: no sectormap code."""
+    import zmq
+    _, fusion = pipeline
+    ctx = zmq.Context()
+    try:
+        sub = ctx.socket(zmq.SUB)
+        sub.connect(fusion["pub"])
+        for topic in (b"map", b"heartbeat"):
+            sub.setsockopt(zmq.SUBSCRIBE, topic)
+        kept = []
+        deadline = time.monotonic() + 10.0
+        while not kept or kept[-1][0] != b"heartbeat":  # step 2: wait for a heartbeat
+            assert time.monotonic() < deadline and sub.poll(1000)
+            kept.append(sub.recv_multipart())
+        dealer = ctx.socket(zmq.DEALER)
+        dealer.connect(fusion["snapshot"])
+        dealer.send_multipart([b"SNAPSHOT?", b"map"])
+        snap = []
+        while True:
+            assert dealer.poll(5000), "no snapshot reply"
+            reply = dealer.recv_multipart()
+            if reply[0] == b"END":
+                end = json.loads(reply[1])
+                break
+            assert reply[0] == b"SNAP"
+            snap.append(reply[1:])
+        assert [f[0] for f in snap] == [b"map"]
+        head = json.loads(snap[0][1])
+        assert head["schema"] == "sectormap.stream" and head["major"] == 1
+        assert head["publisher"] == end["publisher"] == fusion["publisher"]
+        assert head["seq"] == end["last_seq"]["map"]
+        later = []
+        while len(later) < 3:  # step 5: only newer maps apply
+            assert time.monotonic() < deadline and sub.poll(1000)
+            topic, raw, *frames = sub.recv_multipart()
+            h = json.loads(raw)
+            if topic == b"map" and h["seq"] > end["last_seq"]["map"]:
+                later.append(h["seq"])
+                assert len(h["body"]["walls_m"]) == 4 and frames == []
+        assert later == [end["last_seq"]["map"] + i for i in (1, 2, 3)]  # no gap after it
+    finally:
+        ctx.destroy(linger=0)
 
 
 def test_view_refuses_an_unknown_image_type(tmp_path, capsys):
