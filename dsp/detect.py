@@ -41,6 +41,8 @@ from .leakage import LeakageModel
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
 FFT_WORKERS = 1
+FLAT_RMS_BANDWIDTH = 1.0 / math.sqrt(12.0)  # cycles per sample, the full band
+CONVERGED_FRACTION = 0.1  # passes stop once every update changes less than 0.1 σ² a tap
 SIDELOBE_MARGIN = 4.0  # a same-iteration pick must exceed 4× (6 dB) the sidelobe envelope
 
 
@@ -255,8 +257,11 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                                     cfg.newton_iterations, single=True)
         contrib = _contrib(amp, ramp, pulse64)
         _scatter_sub(resid, rows, contrib)
+        conv = CONVERGED_FRACTION * sigma2
         multi = np.flatnonzero(np.bincount(rows, minlength=s_rows)[rows] > 1)
-        for _ in range(cfg.pick_passes - 1 if multi.size else 0):
+        for _ in range(cfg.pick_passes - 1):
+            if multi.size == 0:
+                break
             # re-fit the picks that share a row with the others subtracted (Jacobi): their
             # mutual sidelobe pull would otherwise leave misfit residue for ghost picks
             r = rows[multi]
@@ -265,13 +270,15 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                                        cfg.newton_iterations, ramp0=ramp[multi], single=True)
             c2 = _contrib(a2, ramp2, pulse64)
             _scatter_sub(resid, r, c2 - contrib[multi])
+            moved = _moved(amp[multi], a2, tau[multi], t2, conv[r])
             tau[multi], amp[multi], ramp[multi], contrib[multi] = t2, a2, ramp2, c2
+            multi = multi[moved]
         if leak is not None:
             # leakage and the new echoes near it pull each other's fits; alternate until the
             # residue near 0 is gone, before CLEAN can mistake it for echoes
             tau, amp, ramp, contrib = _alternate_with_leak(
                 resid, leak, rows, tau, amp, ramp, contrib, pulse_conj, pulse_energy,
-                pulse64, cfg)
+                pulse64, cfg, conv)
         new = comps.add(rows, tau, amp, ramp, contrib)
         counts += np.bincount(rows, minlength=s_rows)
         # echoes closer than ~2/B to an earlier one pull each other: Gauss–Seidel between
@@ -279,8 +286,12 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         # a ghost echo
         old = _neighbours(comps, new, cfg.refine_radius_taps, n)
         for _ in range(cfg.local_passes if old.size else 0):
-            _refit(resid, comps, old, pulse, pulse_conj, pulse_energy, pulse64, cfg)
-            _refit(resid, comps, new, pulse, pulse_conj, pulse_energy, pulse64, cfg)
+            m_old = _refit(resid, comps, old, pulse, pulse_conj, pulse_energy, pulse64, cfg,
+                           conv)
+            m_new = _refit(resid, comps, new, pulse, pulse_conj, pulse_energy, pulse64, cfg,
+                           conv)
+            if not (m_old.any() or m_new.any()):
+                break
 
     for _ in range(cfg.refine_passes):
         if leak is not None:
@@ -291,7 +302,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         # first) over those that have one: Jacobi can oscillate on strongly coupled pairs
         coupled = _neighbours(comps, np.arange(comps.size), cfg.refine_radius_taps, n)
         free = np.setdiff1d(np.arange(comps.size), coupled)
-        _refit(resid, comps, free, pulse, pulse_conj, pulse_energy, pulse64, cfg)
+        conv = CONVERGED_FRACTION * sigma2
+        _refit(resid, comps, free, pulse, pulse_conj, pulse_energy, pulse64, cfg, conv)
         # one component per row per step (rows do not interact), strongest first
         order = coupled[np.lexsort((-np.abs(comps.amp[coupled]), comps.rows[coupled]))]
         rank = np.zeros(order.size, int)
@@ -299,7 +311,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             rank[i] = rank[i - 1] + 1 if comps.rows[order[i]] == comps.rows[order[i - 1]] else 0
         for r in range(int(rank.max()) + 1 if order.size else 0):
             _refit(resid, comps, np.sort(order[rank == r]), pulse, pulse_conj, pulse_energy,
-                   pulse64, cfg)
+                   pulse64, cfg, conv)
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
         leak.fit_subtract(resid, rows, weighted=False)
@@ -367,18 +379,31 @@ def _neighbours(comps: _Components, idx: np.ndarray, radius: float, n: int) -> n
 
 def _refit(resid: np.ndarray, comps: _Components, idx: np.ndarray, pulse: np.ndarray,
            pulse_conj: np.ndarray, pulse_energy: float, pulse64: np.ndarray,
-           cfg: DetectorConfig) -> None:
-    """Re-fit components ``idx`` (Jacobi among them) on the residual plus themselves."""
+           cfg: DetectorConfig, conv: np.ndarray) -> np.ndarray:
+    """Re-fit components ``idx`` (Jacobi among them) on the residual plus themselves;
+    returns which of them moved by more than ``conv[row]`` (see :func:`_moved`)."""
     if idx.size == 0:
-        return
+        return np.zeros(0, bool)
     rows = comps.rows[idx]
     x = resid[rows] + comps.contrib[idx]
     tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, comps.tau[idx],
                                 cfg.newton_iterations, ramp0=comps.ramp[idx], single=True)
     contrib = _contrib(amp, ramp, pulse64)
     _scatter_sub(resid, rows, contrib - comps.contrib[idx])
+    moved = _moved(comps.amp[idx], amp, comps.tau[idx], tau, conv[rows])
     comps.tau[idx], comps.amp[idx], comps.ramp[idx], comps.contrib[idx] = (tau, amp, ramp,
                                                                             contrib)
+    return moved
+
+
+def _moved(a_old: np.ndarray, a_new: np.ndarray, t_old: np.ndarray, t_new: np.ndarray,
+           conv: np.ndarray) -> np.ndarray:
+    """Did a re-fit change the component's pulse by more than ``conv`` (power per tap)?
+    The change is ``|Δa|² + |a|²·(2πβ·Δτ)²`` with β of the flat spectrum (an upper bound
+    for tapered ones): once it is a fraction of the noise, further passes gain nothing."""
+    dt = (t_new - t_old) * (2.0 * math.pi * FLAT_RMS_BANDWIDTH)
+    change = np.abs(a_new - a_old) ** 2 + np.abs(a_new) ** 2 * dt * dt
+    return change > conv
 
 
 def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray | None) -> np.ndarray:
@@ -404,7 +429,7 @@ def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> Non
 def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,
                          tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
                          contrib: np.ndarray, pulse_conj: np.ndarray, pulse_energy: float,
-                         pulse64: np.ndarray, cfg: DetectorConfig
+                         pulse64: np.ndarray, cfg: DetectorConfig, conv: np.ndarray
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Gauss–Seidel between the leakage and the components just fitted within
     ``leak_coupling_taps`` of it (``rows``/``tau``… of this CLEAN iteration, sorted by
@@ -428,8 +453,11 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
                                    cfg.newton_iterations, ramp0=ramp[near], single=True)
         c2 = _contrib(a2, ramp2, pulse64)
         _scatter_sub(resid, r, c2 - contrib[near])
+        moved = _moved(amp[near], a2, tau[near], t2, conv[r])
         # the arrays are this iteration's own (fresh from newton_fit): update in place
         tau[near], amp[near], ramp[near], contrib[near] = t2, a2, ramp2, c2
+        if not moved.any():
+            break
     if near.size:
         leak.fit_subtract(resid, lrows, weighted=False)
     return tau, amp, ramp, contrib
