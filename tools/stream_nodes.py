@@ -73,7 +73,10 @@ class SweepResult:
 SweepSource = Callable[[bool], SweepResult]
 
 
-class LiveEstimator(Protocol):
+class MapEstimator(Protocol):
+    """What the fusion needs of an estimator: one sweep of one node in, the map out (or
+    ``None`` while it cannot estimate yet)."""
+
     def update(self, node_id: int, sector_echoes: list[SectorEchoes],
                pose: NodePose | None) -> RoomMap | None: ...
 
@@ -302,7 +305,7 @@ class LiveEstimatorAdapter:
 ESTIMATORS = ("auto", "live", "live-robust", "paper", "robust")
 
 
-def make_estimator(name: str = "auto") -> LiveEstimator:
+def make_estimator(name: str = "auto") -> MapEstimator:
     """The fusion's estimator by name.
 
     ``"live"``: :mod:`sectormap.estimator.live` with the paper method over a few sweeps of
@@ -403,7 +406,7 @@ class Fusion:
     """
 
     def __init__(self, clients: list[StreamClient], server: StreamServer,
-                 estimator: LiveEstimator, *, poses: Iterable[NodePose] = (),
+                 estimator: MapEstimator, *, poses: Iterable[NodePose] = (),
                  forward_echoes: bool = True) -> None:
         self.clients = clients
         self.server = server
