@@ -18,7 +18,8 @@ from .types import MapQuality, NodePose
 MAX_PLAUSIBLE_RTT_S = k.DEFAULT_SEQUENCE_LENGTH / k.DEFAULT_SAMPLE_RATE_HZ
 # A fitted RTT slightly below zero (within one tap at the default rate) is the residue
 # of the TX->RX leakage around 0 delay, not an over-the-air echo: it is ignored (and
-# counted). Anything more negative is an input error.
+# counted). A more negative RTT is no echo either, but says the DSP (or its calibration)
+# misplaced something: it is dropped and the estimate flagged DEGRADED, naming the value.
 LEAKAGE_RESIDUE_RTT_S = 1.0 / k.DEFAULT_SAMPLE_RATE_HZ
 
 
@@ -27,8 +28,6 @@ def check_echo(echo: Echo, node_id: int, sector: int) -> None:
     rtt = echo.rtt_s
     if not (isinstance(rtt, int | float) and math.isfinite(rtt)):
         raise EstimatorError(f"node {node_id} sector {sector}: RTT is not finite ({rtt!r})")
-    if rtt < -LEAKAGE_RESIDUE_RTT_S:
-        raise EstimatorError(f"node {node_id} sector {sector}: negative RTT {rtt!r} s")
     if rtt > MAX_PLAUSIBLE_RTT_S:
         raise EstimatorError(f"node {node_id} sector {sector}: RTT {rtt!r} s beyond the "
                              f"unambiguous range ({MAX_PLAUSIBLE_RTT_S} s)")
@@ -48,12 +47,15 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
 
     Returns the index, the poses by node id, the quality flags the inputs already imply
     (missing sectors or nodes → DEGRADED / SINGLE_NODE) and human-readable notes.
-    Raises :class:`EstimatorError` for bad values (NaN or negative RTT, unknown sector,
+    RTTs below zero are dropped (see :data:`LEAKAGE_RESIDUE_RTT_S`; beyond one tap the
+    estimate is flagged DEGRADED). Raises :class:`EstimatorError` for bad values (NaN or
+    infinite RTT, unknown sector,
     duplicate sector, echoes of a node without a pose, impossible poses, no echoes at all).
     """
     by_pose = validate_poses(list(poses))
     index: dict[int, dict[int, SectorEchoes]] = {}
     residue = 0
+    negative: list[str] = []
     for se in sector_echoes:
         if not isinstance(se, SectorEchoes):
             raise EstimatorError(f"expected SectorEchoes, got {type(se).__name__}")
@@ -70,7 +72,11 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
         for e in se.echoes:
             check_echo(e, se.node_id, se.sector)
         if any(e.rtt_s < 0.0 for e in se.echoes):
-            residue += sum(1 for e in se.echoes if e.rtt_s < 0.0)
+            residue += sum(1 for e in se.echoes if -LEAKAGE_RESIDUE_RTT_S <= e.rtt_s < 0.0)
+            for e in se.echoes:
+                if e.rtt_s < -LEAKAGE_RESIDUE_RTT_S:
+                    negative.append(f"node {se.node_id} sector {se.sector}: negative RTT "
+                                    f"{e.rtt_s!r} s dropped")
             se = dataclasses.replace(se, echoes=tuple(e for e in se.echoes if e.rtt_s >= 0.0))
         node[se.sector] = se
     if not index:
@@ -90,6 +96,9 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
         quality |= MapQuality.SINGLE_NODE
     if residue:
         notes.append(f"{residue} leakage-residue echoes (RTT < 0) ignored")
+    if negative:
+        quality |= MapQuality.DEGRADED
+        notes += negative
     return index, {n: by_pose[n] for n in index}, quality, notes
 
 

@@ -11,6 +11,7 @@ values is rejected and counted; the previous map stays current.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -24,7 +25,7 @@ from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
 
 from .geometry import validate_poses
-from .inputs import check_echo
+from .inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
 from .paper import estimate_paper
 from .robust import solve
 from .types import MapQuality, NodePose, RoomMap
@@ -101,6 +102,22 @@ def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
     return out
 
 
+def _drop_negative(sweep: list[SectorEchoes]) -> tuple[list[SectorEchoes], list[str]]:
+    """Echoes with RTT < 0 removed (leakage residue; beyond one tap: noted as suspect)."""
+    out, notes = [], []
+    for se in sweep:
+        if any(e.rtt_s < 0.0 for e in se.echoes):
+            for e in se.echoes:
+                if e.rtt_s < 0.0:
+                    kind = ("beyond the leakage residue" if e.rtt_s < -LEAKAGE_RESIDUE_RTT_S
+                            else "leakage residue")
+                    notes.append(f"node {se.node_id} sector {se.sector}: RTT {e.rtt_s!r} s "
+                                 f"dropped ({kind})")
+            se = dataclasses.replace(se, echoes=tuple(e for e in se.echoes if e.rtt_s >= 0.0))
+        out.append(se)
+    return out, notes
+
+
 class LiveEstimator:
     """The current room map, updated one sweep at a time.
 
@@ -132,7 +149,8 @@ class LiveEstimator:
         self._last_seen_s: dict[int, float] = {}
         self.current: RoomMap | None = None
         self.counters = {"sweeps": 0, "rejected_sweeps": 0, "estimates": 0,
-                         "failed_estimates": 0}
+                         "failed_estimates": 0, "negative_rtt_dropped": 0}
+        self._negative_notes: list[str] = []
 
     def update(self, sweep: Iterable[SectorEchoes], now_s: float | None = None) -> RoomMap | None:
         """Add one sweep (SectorEchoes of one node, any subset of sectors) and re-estimate.
@@ -150,6 +168,9 @@ class LiveEstimator:
             log.warning("sweep rejected: %s", exc)
             return self.current
         self.counters["sweeps"] += 1
+        sweep, dropped = _drop_negative(sweep)
+        self._negative_notes = dropped
+        self.counters["negative_rtt_dropped"] += len(dropped)
         self._history[node_id].append(sweep)
         self._last_seen_s[node_id] = now
         return self._estimate(now)
@@ -178,6 +199,10 @@ class LiveEstimator:
         index: dict[int, dict[int, SectorEchoes]] = {}
         quality = MapQuality.NONE
         notes: list[str] = []
+        beyond_residue = [n for n in self._negative_notes if "beyond" in n]
+        if beyond_residue:
+            quality |= MapQuality.DEGRADED
+            notes += beyond_residue
         for node_id, hist in self._history.items():
             if not hist:
                 continue

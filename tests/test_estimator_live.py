@@ -88,8 +88,12 @@ def test_bad_sweep_is_counted_and_the_previous_map_kept():
     after = live.update(bad, now_s=1.0)
     assert after is before
     assert live.counters["rejected_sweeps"] == 1
+    negative = [SectorEchoes(2, 2, 0, (Echo(0, -30e-9, 1e-10, 20.0, 1e-4 + 0j),), -140.0)]
+    m = live.update(negative, now_s=1.5)
+    assert live.counters["negative_rtt_dropped"] == 1
+    assert MapQuality.DEGRADED in m.quality
     unknown = [SectorEchoes(7, 0, 0, (), -140.0)]
-    assert live.update(unknown, now_s=1.0) is before
+    assert live.update(unknown, now_s=1.0) is m
     assert live.counters["rejected_sweeps"] == 2
 
 

@@ -131,12 +131,15 @@ def test_paper_method_refuses_headings_off_the_walls():
         estimate_paper(sweep, poses)
 
 
-def test_paper_method_rejects_negative_and_nan_rtt():
+def test_paper_method_rejects_nan_rtt_and_flags_negative_rtt():
     poses = [NodePose(1, 0.0, 0.0)]
-    for bad in (-40e-9, math.nan):
-        sweep = [_se(1, s, 20e-9) for s in range(7)] + [_se(1, 7, bad)]
-        with pytest.raises(EstimatorError, match="RTT"):
-            estimate_paper(sweep, poses)
+    sweep = [_se(1, s, 20e-9) for s in range(7)] + [_se(1, 7, math.nan)]
+    with pytest.raises(EstimatorError, match="RTT"):
+        estimate_paper(sweep, poses)
+    sweep = [_se(1, s, 20e-9) for s in range(7)] + [_se(1, 7, -40e-9)]
+    m = estimate_paper(sweep, poses)
+    assert MapQuality.DEGRADED in m.quality
+    assert any("negative RTT" in n for n in m.extras["notes"])
 
 
 def test_paper_method_flags_missing_sectors_and_unobserved_walls():

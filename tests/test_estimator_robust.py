@@ -109,14 +109,27 @@ def test_wall_nothing_sees_is_nan_and_flagged():
     assert abs(m.walls_m[0] - WALLS[0]) < 0.05
 
 
-@pytest.mark.parametrize("rtt", [math.nan, -50e-9, math.inf])
-def test_bad_rtt_is_refused_naming_the_value(rtt):
+@pytest.mark.parametrize("rtt", [math.nan, math.inf])
+def test_non_finite_rtt_is_refused_naming_the_value(rtt):
     sweeps = _sweeps()
     bad = SectorEchoes(1, 0, 3, (Echo(3, rtt, 1e-10, 30.0, 1e-4 + 0j, EchoFlags.NONE),),
                        -140.0)
     sweeps = [se for se in sweeps if not (se.node_id == 1 and se.sector == 3)] + [bad]
     with pytest.raises(EstimatorError, match="RTT"):
         estimate_robust(sweeps, POSES)
+
+
+def test_clearly_negative_rtt_is_dropped_and_the_map_flagged_degraded():
+    sweeps = _sweeps()
+    se = next(s for s in sweeps if s.node_id == 1 and s.sector == 3)
+    bad = Echo(3, -50e-9, 1e-10, 30.0, 1e-3 + 0j, EchoFlags.NONE)
+    sweeps = [s for s in sweeps if s is not se] + [
+        SectorEchoes(1, 0, 3, (bad,) + se.echoes, se.noise_floor_db, se.flags)]
+    m = estimate_robust(sweeps, POSES)
+    assert MapQuality.DEGRADED in m.quality
+    assert any("-5e-08" in n for n in m.extras["notes"])
+    for est, true in zip(m.walls_m, WALLS, strict=True):
+        assert abs(est - true) < 0.02
 
 
 @pytest.mark.parametrize("poses, match", [
