@@ -141,3 +141,15 @@ def test_node_flag_parses_radio_switch_and_pose_with_commas():
         _parse_node_arg("1 radio=usb:,pose=a,b")
     with pytest.raises(ConfigError, match="node id"):
         _parse_node_arg("one radio=usb:")
+
+
+def test_node_flag_accepts_the_id_and_spec_as_one_or_two_words():
+    from sectormap.tools.cli import build_parser
+    from sectormap.tools.cmd_survey import _config_from_args
+    args = build_parser().parse_args([
+        "survey", "--node", "1", "radio=usb:serial=A1,switch=/dev/ttyUSB0,pose=0,0,0",
+        "--node", "2 radio=usb:serial=B2,switch=/dev/ttyUSB1,pose=1.5,-3,90"])
+    nodes = _config_from_args(args).nodes
+    assert [(n.id, n.radio, n.switch, n.pose) for n in nodes] == [
+        (1, "usb:serial=A1", "/dev/ttyUSB0", (0.0, 0.0, 0.0)),
+        (2, "usb:serial=B2", "/dev/ttyUSB1", (1.5, -3.0, 90.0))]

@@ -79,7 +79,7 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
         overrides["recording.durable"] = False
     if args.stream is not None:
         overrides["stream.enabled"] = args.stream
-    nodes = [_parse_node_arg(n) for n in args.node] if args.node else \
+    nodes = [_parse_node_arg(" ".join(n)) for n in args.node] if args.node else \
         [dict(d) for d in base.to_dict()["nodes"]]
     for item in args.calibration or []:
         node_id, eq, path = item.partition("=")
@@ -448,8 +448,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use the simulated radio on SCENARIO (default paper-room)")
     p.add_argument("--pair", type=int, help="node-pair placement of the scenario")
     p.add_argument("--seed", type=int, help="simulator noise seed")
-    p.add_argument("--node", action="append", metavar="'ID radio=..,switch=..,pose=x,y,h'",
-                   help="a real node (repeat for node 2)")
+    p.add_argument("--node", action="append", nargs="+", metavar="ID radio=..,switch=..,pose=x,y,h",
+                   help="a real node, e.g. --node 1 radio=usb:serial=A1,switch=/dev/ttyUSB0,"
+                   "pose=0,0,0 (repeat for node 2)")
     p.add_argument("--sweeps", type=int, help=f"sweeps per node (--sim default "
                    f"{SIM_DEFAULT_SWEEPS}; 0 = until Ctrl-C)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
