@@ -209,7 +209,7 @@ def _print_map(out: dict) -> None:
                  f"{n}: {c.get('retries', 0)} retries, {c.get('delivered_bad', 0)} bad captures"
                  for n, c in s["node_counters"].items()) +
              f"; estimator rejected {s['estimator_counters'].get('rejected_sweeps', 0)} sweeps"
-             f", {s['estimator_counters'].get('precursor_echoes_dropped', 0)} echoes before "
+             f", {s['estimator_counters'].get('negative_rtt_dropped', 0)} echoes before "
              f"time zero not used; failed sweeps " +
              " ".join(f"n{n}:{v}" for n, v in s["sweep_errors"].items()) + ", dropped nodes "
              f"{s['dropped_nodes'] or 'none'}, sweeps not processed {s['processing_errors']}"]

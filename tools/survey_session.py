@@ -102,14 +102,8 @@ class SessionPipeline:
 # parts: estimator, processor, nodes, calibration
 # --------------------------------------------------------------------------------------
 class LiveEstimatorAdapter:
-    """:class:`sectormap.estimator.live.LiveEstimator` behind the :class:`Estimator` interface.
-
-    Echoes the detector places before time zero (negative RTT: pre-cursors of the leakage
-    or of a near echo, not paths in the room) are not handed to the estimator, which
-    refuses a whole sweep that holds one; they are counted in
-    ``counters["precursor_echoes_dropped"]``. The derived data keeps the detector's
-    complete output.
-    """
+    """:class:`sectormap.estimator.live.LiveEstimator` behind the :class:`Estimator` interface
+    (its own rules apply: e.g. echoes before time zero are dropped and counted there)."""
 
     def __init__(self, method: str, radio: RadioConfig, poses: dict[int, Any]) -> None:
         from sectormap.estimator.live import LiveEstimator
@@ -118,22 +112,13 @@ class LiveEstimatorAdapter:
                               f"{method!r}", key="method", value=method)
         self.inner = LiveEstimator(list(poses.values()), method, carrier_hz=radio.carrier_hz,
                                    bandwidth_hz=radio.bandwidth_hz)
-        self.precursors_dropped = 0
 
     @property
     def counters(self) -> dict:
-        return {**self.inner.counters, "precursor_echoes_dropped": self.precursors_dropped}
+        return dict(self.inner.counters)
 
     def update(self, node_id: int, sector_echoes: list[Any], pose: Any, now_s: float) -> Any:
-        import dataclasses
-        kept = []
-        for se in sector_echoes:
-            echoes = tuple(e for e in se.echoes if e.rtt_s >= 0.0)
-            if len(echoes) != len(se.echoes):
-                self.precursors_dropped += len(se.echoes) - len(echoes)
-                se = dataclasses.replace(se, echoes=echoes)
-            kept.append(se)
-        return self.inner.update(kept, now_s=now_s)
+        return self.inner.update(sector_echoes, now_s=now_s)
 
 
 def make_processor(spec: Any, calibrations: dict[int, Any]) -> Processor:
