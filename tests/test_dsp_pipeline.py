@@ -184,3 +184,29 @@ def test_mls_sounding_ranges_the_wall_too():
     _, echoes = process_sweep(simulated_sweep(sim, tx, radio, 4, 10**8), mls, cal)
     best = max(echoes[0].echoes, key=lambda e: e.snr_db)
     assert best.range_m == pytest.approx(2.2, abs=0.01)
+
+
+def test_golay_pair_sweeps_combine_into_a_clean_cir_for_detection():
+    from sectormap.dsp import (
+        combine_complementary,
+        correlate_captures,
+        detect_echoes,
+        make_correlator,
+    )
+    a = SequenceSpec("golay", N, member="a")
+    b = a.complement()
+    sim = ChannelSimulator(two_wall_scene(), radio=RADIO, seed=11)
+    cirs = []
+    for i, spec in enumerate((a, b)):
+        corr = make_correlator(spec, RADIO.sample_rate_hz, system_delay_s=sim.system_delay_s,
+                               system_gain=sim.adc_scale / 32767.0)
+        caps = simulated_sweep(sim, spec.generate(), RADIO, i, i * 8 * DWELL)
+        cirs.append(correlate_captures(caps, corr))
+    both = combine_complementary(*cirs)
+    alone, _ = detect_echoes(cirs[0], np.ones(N, complex))
+    found, _ = detect_echoes(both, np.ones(N, complex))  # |A|²+|B|² = 2N: a flat pulse
+    far = [e for e in found[0].echoes if e.range_m > 20.0]
+    assert far == []  # member a alone has periodic sidelobes that look like far echoes
+    assert any(e.range_m > 20.0 for se in alone for e in se.echoes)
+    wall = [e for e in found[0].echoes if abs(e.range_m - 2.2) < 0.05]
+    assert len(wall) == 1 and abs(wall[0].range_m - 2.2) < 0.01
