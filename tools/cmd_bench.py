@@ -15,6 +15,7 @@ BENCH_TARGETS = {
     "dsp": "captures -> calibrated CIRs -> echoes, against scipy.signal.correlate",
     "sweep": "sweeps per second of a node against the simulated devices",
     "stream": "map rate and latency through node agents, fusion and a subscriber",
+    "record": "sweeps per second the SigMF recorder commits, with and without fsync",
 }
 
 
