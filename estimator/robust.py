@@ -73,8 +73,6 @@ UNEXPLAINED_BEFORE_WEIGHT = 1.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
-FURNITURE_MAX_DEPTH_M = 1.0  # furniture along a wall (shelves, cabinets) is this deep at most
-FURNITURE_MIN_GAP_SIGMA = 2.0  # two nodes' wall readings this many σ apart disagree
 INCONSISTENT_CHI2 = 9.0  # reduced χ² above this flags the map INCONSISTENT
 
 
@@ -375,9 +373,6 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     scored = sorted(((joint_score(c), c) for c in combos), key=lambda p: -p[0])
     walls0 = np.array(scored[0][1], dtype=float)
     walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
-    furniture = _furniture_rows(t, by_id, walls, wavelength_m)
-    if furniture:
-        walls, sigma, used, chi2 = _refine(t, by_id, walls, wavelength_m, limits, furniture)
     if chi2 > INCONSISTENT_CHI2:
         quality |= MapQuality.INCONSISTENT
         notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
@@ -430,12 +425,10 @@ def _features(walls: np.ndarray, p: NodePose) -> list[tuple[str, int, float, flo
 
 
 def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
-               wavelength_m: float, exclude: frozenset = frozenset()
-               ) -> list[tuple[int, str, int, float, int]]:
+               wavelength_m: float) -> list[tuple[int, str, int, float, int]]:
     """Each echo to at most one predicted feature: the nearest within the gate.
 
-    Returns rows (table index, kind, feature index, weight, node id); echoes in
-    ``exclude`` (table indices judged to be furniture) are not associated.
+    Returns rows (table index, kind, feature index, weight, node id).
     """
     best: dict[int, tuple[float, tuple]] = {}
     for n, p in by_id.items():
@@ -443,7 +436,7 @@ def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
             v = _view(t, n, az, wavelength_m, bounces)
             for row, r, s, w in zip(v.rows, v.range_m, v.sigma_m, v.weight, strict=True):
                 z = abs(r - r_pred) / s
-                if z > ASSOCIATION_GATE_SIGMA or w <= 0 or int(row) in exclude:
+                if z > ASSOCIATION_GATE_SIGMA or w <= 0:
                     continue
                 # a wall echo counts for more than a corner echo of the same strength
                 wf = w * (1.0 if kind == "wall" else CORNER_WEIGHT)
@@ -459,40 +452,8 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
     return math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m)
 
 
-def _furniture_rows(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
-                    wavelength_m: float) -> frozenset:
-    """Wall echoes of a node that place its wall nearer than another node's do, by more
-    than their σ allow and less than :data:`FURNITURE_MAX_DEPTH_M`: furniture along the
-    wall reflects before the wall does, never behind it, so the nearer reading is the
-    furniture's front and is dropped."""
-    assoc = _associate(t, by_id, walls, wavelength_m)
-    out = set()
-    for w in range(4):
-        per_node = {}
-        for row, kind, idx, _wt, n in assoc:
-            if kind != "wall" or idx != w:
-                continue
-            per_node.setdefault(n, []).append(row)
-        if len(per_node) < 2:
-            continue
-        outward = {}
-        for n, rows in per_node.items():
-            rows = np.array(rows)
-            coord = np.array([wall_from_distance(w, by_id[n], float(r)) for r in t.range_m[rows]])
-            wt = 1.0 / t.sigma_m[rows] ** 2
-            c = float(np.sum(wt * coord) / np.sum(wt))
-            outward[n] = (c if w in (1, 3) else -c, float(1.0 / math.sqrt(np.sum(wt))), rows)
-        far = max(outward.values(), key=lambda v: v[0])
-        for o, sg, rows in outward.values():
-            gap = far[0] - o
-            if FURNITURE_MIN_GAP_SIGMA * math.hypot(sg, far[1]) < gap < FURNITURE_MAX_DEPTH_M:
-                out.update(int(r) for r in rows)
-    return frozenset(out)
-
-
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
-            wavelength_m: float, limits: tuple[float, float, float, float],
-            exclude: frozenset = frozenset()
+            wavelength_m: float, limits: tuple[float, float, float, float]
             ) -> tuple[np.ndarray, np.ndarray, int, float]:
     """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ²."""
     walls = walls0.copy()
@@ -501,7 +462,7 @@ def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
     chi2 = 0.0
     used = 0
     for _ in range(REFINE_ITERATIONS):
-        assoc = _associate(t, by_id, walls, wavelength_m, exclude)
+        assoc = _associate(t, by_id, walls, wavelength_m)
         if not assoc:
             break
         rows = np.array([a[0] for a in assoc])
