@@ -228,18 +228,60 @@ def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
     return out
 
 
+def _dwell_captures(sim, radio: RadioConfig, tx_period: np.ndarray, sweep_id: int,
+                    start_sample: int) -> list:
+    """One simulated sweep of ``sim``: 8 ci16 captures of (discard + M) periods each."""
+    from sectormap.firmware_iface.capture import Capture
+    n = radio.sequence_length
+    per = radio.discard_periods + radio.periods
+    caps = []
+    for s in range(k.N_SECTORS):
+        res = sim.dwell(tx_period, s, per, start_sample=start_sample)
+        caps.append(Capture(
+            node_id=sim.node_id, sector=s, sweep_id=sweep_id, capture_id=s,
+            sample_offset=start_sample, timestamp_s=0.0, sample_rate_hz=radio.sample_rate_hz,
+            format="ci16", period_length=n, periods=radio.periods,
+            discard_periods=radio.discard_periods, full_scale=float(k.ADC_FULL_SCALE_CODE),
+            samples=res.iq, flags=res.flags))
+        start_sample += per * n
+    return caps
+
+
 def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
                      ) -> list[SectorEchoes]:
-    """The full chain for one node: simulated dwells → DSP (needs ``dsp.process_sweep``)."""
-    try:
-        from sectormap import dsp
-        process_sweep = dsp.process_sweep
-    except (ImportError, AttributeError) as exc:
-        raise ConfigError("chain 'full' needs sectormap.dsp.process_sweep, which this build "
-                          "does not provide; use chain 'cir'", key="chain",
-                          value="full") from exc
-    raise ConfigError("chain 'full' is not wired to this DSP version yet", key="chain",
-                      value=process_sweep.__name__)
+    """The full chain for one node: simulated ADC dwells (leakage, system delay, switch
+    transient, thermal noise, int16) → ``dsp.process_sweep`` with a calibration measured
+    on the same radio with the room's paths removed (a loopback / anechoic calibration,
+    system delay and gain given) → echoes; the paper method reads the DSP's strongest-peak
+    rule (``dsp.paper_rule``)."""
+    import copy
+
+    from sectormap.dsp import SequenceSpec, measure_calibration, paper_rule, process_sweep
+    n = radio.sequence_length
+    seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
+    x = seq.generate()
+    cal_sim = copy.copy(sim)
+    cal_sim.h_paths = np.zeros_like(sim.h_paths)  # the same radio without the room
+    cal_caps = _dwell_captures(cal_sim, radio, x, sweep_id=0, start_sample=0)
+    cal = measure_calibration([cal_caps], seq, system_delay_s=sim.system_delay_s,
+                              system_gain=sim.adc_scale / k.ADC_FULL_SCALE_CODE)
+    start = (k.N_SECTORS * (radio.discard_periods + radio.periods) * n) * (sweep_id + 1)
+    caps = _dwell_captures(sim, radio, x, sweep_id=sweep_id, start_sample=start)
+    cir, echoes = process_sweep(caps, seq, cal)
+    if method != "paper":
+        return echoes
+    out = []
+    for row, (se, (rtt, _)) in enumerate(zip(echoes, paper_rule(
+            cir, bandwidth_hz=radio.bandwidth_hz), strict=True)):
+        tap = int(round(rtt * radio.sample_rate_hz))
+        one = cir_echoes.strongest_tap_echo(
+            cir.taps[row, :DEFAULT_N_TAPS], float(cir.noise_power[row]), node_id=sim.node_id,
+            sweep_id=sweep_id, sector=se.sector, sample_rate_hz=radio.sample_rate_hz)
+        if tap != round(one.echoes[0].rtt_s * radio.sample_rate_hz):
+            log.debug("paper rule tap %d differs from the strongest of the first %d taps",
+                      tap, DEFAULT_N_TAPS)
+        out.append(one)
+    return out
 
 
 def estimate(method: str, echoes: list[SectorEchoes], poses: list[NodePose],
@@ -354,6 +396,10 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     if chain not in CHAINS:
         raise ConfigError(f"chain must be one of {CHAINS}, got {chain!r}", key="chain",
                           value=chain)
+    if chain == "full" and rtt_binning != "none":
+        raise ConfigError("rtt_binning 'floor' bins path delays into taps, which only the "
+                          "'cir' chain can do (the full chain's receiver is band-limited)",
+                          key="rtt_binning", value=rtt_binning)
     if detector not in DETECTORS:
         raise ConfigError(f"detector must be one of {DETECTORS}, got {detector!r}",
                           key="detector", value=detector)
