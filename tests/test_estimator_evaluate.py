@@ -112,3 +112,14 @@ def test_evaluate_command_help_works(capsys):
         main(["evaluate", "--help"])
     assert exc.value.code == 0
     assert "--rtt-binning" in capsys.readouterr().out
+
+
+def test_full_chain_through_simulated_adc_and_dsp_places_walls_within_half_a_metre():
+    r = evaluate_pair("paper-room", 0, "robust", chain="full")
+    assert not r.error
+    assert max(r.wall_errors_m) < 0.5
+
+
+def test_floor_binning_needs_the_cir_chain():
+    with pytest.raises(ConfigError, match="floor"):
+        run_evaluation("paper-room", 1, "paper", rtt_binning="floor", chain="full")
