@@ -1,0 +1,44 @@
+"""Room and node-position estimation from the echoes of two sectorized nodes.
+
+Typical use (one sweep of each node, node 2's pose known relative to node 1)::
+
+    from sectormap.estimator import NodePose, estimate
+    room = estimate(echoes_node1 + echoes_node2,
+                    [NodePose(1, 0.0, 0.0), NodePose(2, 1.8, -2.5)])
+    room.walls_m, room.sigma_m, room.wall_distances_m[2], room.quality
+
+``method="robust"`` (default) is the joint robust estimator, ``method="paper"`` the
+paper's equations (1)–(5) with its two constraints; :class:`LiveEstimator` updates the map
+one sweep at a time. See ``docs/estimator.md``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+from sectormap.dsp.types import SectorEchoes
+from sectormap.firmware_iface import constants as _k
+from sectormap.firmware_iface.errors import EstimatorError
+
+from .live import LiveEstimator
+from .paper import estimate_paper
+from .robust import estimate_robust
+from .types import WALL_NAMES, MapQuality, NodePose, RoomMap
+
+METHODS = ("robust", "paper")
+
+
+def estimate(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose],
+             method: str = "robust", *, carrier_hz: float = _k.DEFAULT_CARRIER_HZ,
+             bandwidth_hz: float = _k.DEFAULT_BANDWIDTH_HZ) -> RoomMap:
+    """The room from one sweep of each node (SectorEchoes of sectors 0..7 per node) and the
+    nodes' poses in node 1's frame, by ``method`` ("robust" or "paper")."""
+    if method == "robust":
+        return estimate_robust(sector_echoes, poses, carrier_hz=carrier_hz)
+    if method == "paper":
+        return estimate_paper(sector_echoes, poses, bandwidth_hz=bandwidth_hz)
+    raise EstimatorError(f"method must be one of {METHODS}, got {method!r}")
+
+
+__all__ = ["METHODS", "WALL_NAMES", "LiveEstimator", "MapQuality", "NodePose", "RoomMap",
+           "estimate", "estimate_paper", "estimate_robust"]
