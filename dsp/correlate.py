@@ -240,6 +240,36 @@ def noise_power_from_tail(taps: np.ndarray) -> np.ndarray:
 
 
 EXACT_FLOAT32_PERIODS = 512  # int16 sums of up to 512 periods fit float32's 24-bit mantissa
+INT16_MAX = 32767  # bound for exact int16 partial sums of ci16 periods (pre-widening halving)
+
+
+def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray) -> tuple[int, int]:
+    """Exact sum of the ``periods`` rows of int16 ``kept`` ``[periods·N, 2]`` into the int32
+    or int64 row ``out`` ``[2N]``; returns (largest code, smallest code).
+
+    One scan gives the extreme codes (the clip check needs them anyway); while the codes are
+    small enough that the sum of two never leaves int16 (``2·max|code| ≤ 32767``), the two
+    halves of the period block are added in int16 (contiguous SIMD adds, no widening), which
+    halves the rows that the widening reduction has to cast. Integer arithmetic throughout:
+    the result is bit-for-bit the plain int32 sum.
+    """
+    k = kept.reshape(periods, -1)
+    hi = int(k.max())
+    lo = int(k.min())
+    bound = max(hi, -lo)
+    rows = periods
+    src = k
+    if rows >= 2 and rows % 2 == 0 and 2 * bound <= INT16_MAX:
+        half = rows // 2
+        src = np.add(k[:half], k[half:])
+        rows, bound = half, 2 * bound
+        while rows >= 2 and rows % 2 == 0 and 2 * bound <= INT16_MAX:
+            half = rows // 2
+            np.add(src[:half], src[half:rows], out=src[:half])
+            rows, bound = half, 2 * bound
+        src = src[:rows]
+    np.add.reduce(src, axis=0, dtype=out.dtype, out=out)
+    return hi, lo
 
 
 def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = True,
@@ -248,7 +278,7 @@ def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = Tr
 
     Returns (``dtype`` ``[len(captures), N]`` in full-scale units, bool ``[len]`` clipped,
     CaptureFlags per capture as ints with CLIPPED added where found). The period sums are
-    exact integers; ``complex64`` is exact for ci16 sums of up to
+    exact integers (:func:`sum_periods_ci16`); ``complex64`` is exact for ci16 sums of up to
     :data:`EXACT_FLOAT32_PERIODS` periods, otherwise complex128 is used.
     """
     s_rows = len(captures)
@@ -262,11 +292,9 @@ def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = Tr
         samples = cap.samples
         clip = bool(int(cap.flags) & _CLIPPED)
         if cap.format == "ci16":
-            kept = samples[cap.discard_periods * n:]
+            hi, lo = sum_periods_ci16(samples[cap.discard_periods * n:], cap.periods, acc[i])
             if check_clipping and not clip:
-                clip = bool(kept.max() >= cap.full_scale or kept.min() <= -cap.full_scale)
-            np.add.reduce(kept.reshape(cap.periods, 2 * n), axis=0, dtype=acc.dtype,
-                          out=acc[i])
+                clip = hi >= cap.full_scale or lo <= -cap.full_scale
         else:
             acc[i] = samples.reshape(2 * n)
         scale[i] = 1.0 / (cap.periods * cap.full_scale)
@@ -358,8 +386,7 @@ def _check_same_sweep(captures: list[Capture], correlator: Correlator) -> None:
 
 
 def _check_not_zero(y: np.ndarray, captures: list[Capture]) -> None:
-    power = np.einsum("ij,ij->i", y.real, y.real) + np.einsum("ij,ij->i", y.imag, y.imag)
-    zero = np.flatnonzero(power == 0.0)
+    zero = np.flatnonzero(~y.any(axis=-1))
     if zero.size:
         c = captures[int(zero[0])]
         raise CaptureFormatError(f"capture {c.capture_id} (sector {c.sector}) is all zero: no "

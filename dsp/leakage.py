@@ -103,11 +103,12 @@ class LeakageModel:
         self._single.clear()
 
     def copy(self) -> LeakageModel:
-        """An independent copy (bases shared read-only, coefficients copied)."""
+        """An independent copy (bases and their cached conversions shared read-only,
+        coefficients copied; :meth:`reanchor` gives a copy its own bases first)."""
         return LeakageModel(self.shape, self.anchor.copy(), self.active.copy(), self.c1.copy(),
                             self.c2.copy(), self.b1, self.b2, self.b1w, self.b2w,
                             self.gram_inv, self.gram_inv_flat, self.gram, self.gram_flat,
-                            self.tau0, list(self._single), self._conj)
+                            self.tau0, self._single, self._conj)
 
     @property
     def tau(self) -> np.ndarray:
@@ -150,26 +151,31 @@ class LeakageModel:
         gram_inv = (self.gram_inv if weighted else self.gram_inv_flat)[rows]
         gram = (self.gram if weighted else self.gram_flat)[rows]
         x = resid[sel]  # a view when every row is fitted: updated in place
-        old = np.stack([self.c1[rows], self.c2[rows]], axis=-1)
+        o1, o2 = self.c1[rows], self.c2[rows]
+        g00, g01, g10, g11 = gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 0], gram[:, 1, 1]
         # (weighted) LS on data = x + old model: r = Bᴴ·W·data = Bᴴ·W·x + G·c_old
         xd = x.astype(np.complex128, copy=False)
-        r = np.stack([np.einsum("ij,ij->i", b1w, xd), np.einsum("ij,ij->i", b2w, xd)],
-                     axis=-1) + np.einsum("sij,sj->si", gram, old)
-        c = np.einsum("sij,sj->si", gram_inv, r)
+        r0 = np.einsum("ij,ij->i", b1w, xd) + (g00 * o1 + g01 * o2)
+        r1 = np.einsum("ij,ij->i", b2w, xd) + (g10 * o1 + g11 * o2)
+        c0 = gram_inv[:, 0, 0] * r0 + gram_inv[:, 0, 1] * r1
+        c1_ = gram_inv[:, 1, 0] * r0 + gram_inv[:, 1, 1] * r1
         # keep the physical model — gain, phase and a *real* delay shift δ = Re(c2/c1):
         # the free imaginary part would let the leakage absorb part of an echo 1–2 taps away
-        safe = np.where(c[:, 0] == 0, 1.0, c[:, 0])
-        dl = np.where(c[:, 0] == 0, 0.0, (c[:, 1] / safe).real)
+        nz = c0 != 0
+        dl = np.where(nz, (c1_ / np.where(nz, c0, 1.0)).real, 0.0)
         # the coupling path drifts by picoseconds: a larger shift means the fit is pulling
         # in a near echo, so the total shift from the calibrated delay is bounded
-        base = (self.anchor[rows] - self.tau0[rows])
-        dl = np.clip(dl, -MAX_DRIFT_SAMPLES - base, MAX_DRIFT_SAMPLES - base)
-        num = r[:, 0] + dl * r[:, 1]
-        den = (gram[:, 0, 0] + dl * (gram[:, 0, 1] + gram[:, 1, 0]) + dl ** 2 * gram[:, 1, 1])
+        base = self.anchor[rows] - self.tau0[rows]
+        np.clip(dl, -MAX_DRIFT_SAMPLES - base, MAX_DRIFT_SAMPLES - base, out=dl)
+        num = r0 + dl * r1
+        den = g00 + dl * (g01 + g10) + dl * dl * g11
         c1 = num / den.real
         c2 = c1 * dl
-        x -= (c1 - old[:, 0]).astype(x.dtype)[:, None] * b1
-        x -= (c2 - old[:, 1]).astype(x.dtype)[:, None] * b2
+        d = np.empty((rows.size, 2), x.dtype)
+        d[:, 0] = c1 - o1
+        d[:, 1] = c2 - o2
+        x -= d[:, 0, None] * b1
+        x -= d[:, 1, None] * b2
         if not full:
             resid[rows] = x
         self.c1[rows], self.c2[rows] = c1, c2
@@ -184,10 +190,15 @@ class LeakageModel:
         resid[far] += self.spectra(far).astype(resid.dtype)
         self.anchor = self.anchor.copy()
         self.anchor[far] = self.tau[far]
-        self.b1, self.b2, self.b1w, self.b2w, self.gram_inv, self.gram_inv_flat = (
+        # own copies of every basis array before rebuilding rows: the originals are shared
+        # with the calibration's cached model (and so with every later sweep)
+        (self.b1, self.b2, self.b1w, self.b2w, self.gram_inv, self.gram_inv_flat, self.gram,
+         self.gram_flat) = (
             self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy(),
-            self.gram_inv.copy(), self.gram_inv_flat.copy())
+            self.gram_inv.copy(), self.gram_inv_flat.copy(), self.gram.copy(),
+            self.gram_flat.copy())
         self._conj = {}
+        self._single = []
         self._bases(far)
         self.c1[far], self.c2[far] = 0.0, 0.0
         self.fit_subtract(resid, far)
