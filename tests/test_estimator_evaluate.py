@@ -123,3 +123,18 @@ def test_full_chain_through_simulated_adc_and_dsp_places_walls_within_half_a_met
 def test_floor_binning_needs_the_cir_chain():
     with pytest.raises(ConfigError, match="floor"):
         run_evaluation("paper-room", 1, "paper", rtt_binning="floor", chain="full")
+
+
+def test_external_paths_file_is_evaluated_like_the_built_in_scene(tmp_path):
+    from sectormap.firmware_iface.sim.paths import export_paths
+    scene = load_scene("paper-room")
+    out = tmp_path / "paths.json"
+    export_paths(scene, [0, 1], 3.5e9, out)
+    summary, results = run_evaluation("paper-room", 2, "robust", paths_file=str(out))
+    assert summary["pairs"] == 2 and summary["scenario"] == str(out)
+    builtin = [evaluate_pair("paper-room", i, "robust") for i in (0, 1)]
+    for ext, own in zip(results, builtin, strict=True):
+        # the same paths and placements; the paths file's room is the nominal rectangle
+        # (paper-room's right wall is turned 0.6°): truth within 5 cm, estimates too
+        assert ext.truth_walls_m == pytest.approx(own.truth_walls_m, abs=0.05)
+        assert max(abs(a - b) for a, b in zip(ext.walls_m, own.walls_m, strict=True)) < 0.05
