@@ -153,11 +153,12 @@ def _server_curve(args: argparse.Namespace):
     return CurveServerKeys(args.curve_secret, args.curve_authorized)
 
 
-def _open_client(args: argparse.Namespace):
+def _open_client(args: argparse.Namespace, heartbeat_events: bool = False):
     from .stream_net import StreamClient
     topics = [t for t in args.topics.split(",") if t]
     snapshot = None if args.snapshot.lower() == "none" else args.snapshot
-    client = StreamClient(args.endpoint, snapshot, topics=topics, curve=_client_curve(args))
+    client = StreamClient(args.endpoint, snapshot, topics=topics, curve=_client_curve(args),
+                          heartbeat_events=s.TOPIC_HEARTBEAT in topics and heartbeat_events)
     try:
         client.sync(args.timeout)
     except BaseException:
@@ -224,6 +225,13 @@ def _event_line(ev: StreamEvent) -> str:
         if m.topic == s.TOPIC_POSES:
             return head + " " + " ".join(f"node{p.node_id}=({p.x_m:.2f},{p.y_m:.2f})"
                                          for p in s.poses_from_message(m))
+        if m.topic == s.TOPIC_HEARTBEAT:
+            last, _ = s.heartbeat_fields(m)
+            groups = m.body.get("counters", {})
+            extra = "; ".join(f"{g}: " + " ".join(f"{k}={v}" for k, v in sorted(c.items()))
+                              for g, c in groups.items() if g != "stream" and isinstance(c, dict))
+            return (f"{head} last " + " ".join(f"{t}={n}" for t, n in last.items())
+                    + (f"; {extra}" if extra else ""))
         if m.topic == s.TOPIC_CIRS:
             c = s.cir_from_message(m)
             return f"{head} node {c.node_id} sweep {c.sweep_id} taps {list(c.taps.shape)}"
@@ -238,7 +246,7 @@ def cmd_listen(args: argparse.Namespace) -> int:
 
 
 def _listen(args: argparse.Namespace, stop: Callable[[], bool]) -> int:
-    client = _open_client(args)
+    client = _open_client(args, heartbeat_events=True)
     t_end = time.monotonic() + args.duration if args.duration is not None else None
     n = 0
     try:

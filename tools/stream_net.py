@@ -356,7 +356,7 @@ class StreamEvent:
     """Something a client saw.
 
     ``kind``: ``"snapshot"`` (a message from the snapshot), ``"update"`` (a new message in
-    sequence), ``"gap"`` (``detail``: topic, first, last, count of missing sequence
+    sequence), ``"heartbeat"`` (only when asked for), ``"gap"`` (``detail``: topic, first, last, count of missing sequence
     numbers), ``"restart"`` (new publisher id; ``detail``: old, new), ``"heartbeat_missing"``
     (``detail``: silent_s), ``"heartbeat_resumed"``, ``"malformed"`` (``detail``: error).
     """
@@ -377,7 +377,10 @@ class StreamClient:
 
     ``pub_endpoint``: the publisher's endpoint; ``snapshot_endpoint``: its ROUTER (``None``
     to skip snapshots). ``topics``: topics to subscribe to. ``rcvhwm``: messages queued in
-    this process before ZeroMQ drops. Call :meth:`sync` once (snapshot), then :meth:`recv`.
+    this process before ZeroMQ drops. ``heartbeat_events``: also report every heartbeat as
+    a ``"heartbeat"`` event (they are always used for liveness and loss accounting, and the
+    last one is in :attr:`last_heartbeat`). Call :meth:`sync` once (snapshot), then
+    :meth:`recv`.
     ``state`` holds the latest message of every (topic, key) seen.
     """
 
@@ -385,7 +388,7 @@ class StreamClient:
                  snapshot_endpoint: str | None = s.DEFAULT_MAP_SNAPSHOT_ENDPOINT, *,
                  topics: Iterable[str] = s.TOPICS, rcvhwm: int = s.DEFAULT_RCVHWM,
                  curve: CurveClientKeys | None = None,
-                 rcvbuf_bytes: int | None = None) -> None:
+                 rcvbuf_bytes: int | None = None, heartbeat_events: bool = False) -> None:
         topics = tuple(topics)
         for t in topics:
             s._check_topic(t)
@@ -405,6 +408,7 @@ class StreamClient:
         self._events: collections.deque[StreamEvent] = collections.deque()
         self._synced = snapshot_endpoint is None
         self._curve = curve
+        self._heartbeat_events = heartbeat_events
         self._ctx = zmq.Context()
         try:
             self.sub = self._ctx.socket(zmq.SUB)
@@ -603,6 +607,8 @@ class StreamClient:
         self.last_seq[s.TOPIC_HEARTBEAT] = max(msg.seq, self.last_seq.get(s.TOPIC_HEARTBEAT, 0))
         self.counters["heartbeats"] += 1
         self.last_heartbeat = msg
+        if self._heartbeat_events:
+            self._events.append(StreamEvent("heartbeat", msg))
         self.heartbeat_interval_s = interval
         self._last_heartbeat = time.monotonic()
         if self._heartbeat_missing:
