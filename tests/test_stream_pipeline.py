@@ -200,3 +200,18 @@ def test_view_refuses_an_unknown_image_type(tmp_path, capsys):
     from sectormap.tools.cli import main
     assert main(["view", "--save", str(tmp_path / "map.jpg")]) == 1
     assert "map.jpg" in capsys.readouterr().err
+
+
+def test_listen_lines_name_what_each_event_carries():
+    from sectormap.tools.cmd_stream import _event_line, event_record
+    from sectormap.tools.stream_net import StreamEvent
+    pub = "ab" * 16
+    hb = s.decode(s.encode(s.TOPIC_HEARTBEAT, publisher=pub, seq=7, t_mono_s=1.0, t_wall_s=2.0,
+                           body=s.heartbeat_body({"map": 41, "heartbeat": 7}, 1.0,
+                                                 {"stream": {}, "fusion": {"maps": 41}})))
+    line = _event_line(StreamEvent("heartbeat", hb))
+    assert "#7" in line and "map=41" in line and "fusion: maps=41" in line
+    gap = StreamEvent("gap", detail={"topic": "map", "first": 3, "last": 5, "count": 3})
+    assert _event_line(gap) == "gap: topic=map, first=3, last=5, count=3"
+    assert event_record(gap) == {"event": "gap", "topic": "map", "first": 3, "last": 5,
+                                 "count": 3}
