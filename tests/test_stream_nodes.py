@@ -179,3 +179,32 @@ def test_agent_survives_failing_sweeps_and_reports_them_in_its_heartbeat():
     assert hb is not None
     assert hb.body["counters"]["agent"] == {"sweeps": 6, "sweep_errors": 3}
     assert hb.body["counters"]["stream"]["sent_echoes"] == 6
+
+
+def test_agent_drops_non_finite_echoes_and_sends_an_unknown_noise_floor_as_null():
+    import math
+
+    from sectormap.dsp.types import Echo, SectorEchoes
+    from sectormap.tools.stream_nodes import SweepResult
+
+    def source(want_cir: bool) -> SweepResult:
+        good = Echo(0, 33.4e-9, 1e-10, 25.0, 1e-3 + 0j)
+        bad = Echo(0, 40.0e-9, 1e-10, math.inf, 1e-3 + 0j)
+        se = SectorEchoes(1, 0, 0, (good, bad), noise_floor_db=-math.inf)
+        return SweepResult(1, 0, time.time(), (se,), pose=SYNTHETIC_POSES[0])
+
+    with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
+        agent = NodeAgent(1, source, srv)
+        with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
+            _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
+            agent.step()
+            ev = None
+            deadline = time.monotonic() + 5.0
+            while ev is None or ev.kind != "update":
+                assert time.monotonic() < deadline
+                ev = c.recv(0.2)
+    frame = s.echo_frame_from_message(ev.message)
+    assert ev.message.body["sectors"][0]["noise_floor_db"] is None
+    assert math.isnan(frame.sectors[0].noise_floor_db)
+    assert [e.rtt_s for e in frame.sectors[0].echoes] == [33.4e-9]
+    assert agent.counters["nonfinite_echoes_dropped"] == 1 and agent.counters["sweeps"] == 1

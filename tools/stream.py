@@ -262,7 +262,12 @@ def _floats(v: object, n: int | None, what: str, nullable: bool = False) -> tupl
 
 
 def _null_if_nan(v: float) -> float | None:
+    """A finite float, or ``None`` (JSON null) for NaN and ±inf: "not known"."""
     return float(v) if math.isfinite(v) else None
+
+
+def _finite_or_nan(v: object, what: str) -> float:
+    return math.nan if v is None else _finite(v, what)
 
 
 def _int(v: object, what: str, lo: int = 0) -> int:
@@ -431,7 +436,8 @@ class EchoFrame:
 
 
 def echoes_message_parts(frame: EchoFrame) -> tuple[dict, dict[str, np.ndarray]]:
-    """``(body, arrays)`` of an ``echoes`` message.
+    """``(body, arrays)`` of an ``echoes`` message (a non-finite noise floor travels as
+    ``null``; every echo value must be finite).
 
     Arrays, one entry per echo over all sectors (``E`` echoes): ``sector`` <i2 [E],
     ``rtt_s`` <f8 [E], ``sigma_s`` <f8 [E], ``snr_db`` <f8 [E], ``amplitude`` <c8 [E],
@@ -451,7 +457,7 @@ def echoes_message_parts(frame: EchoFrame) -> tuple[dict, dict[str, np.ndarray]]
         "sweep_end_wall_s": float(frame.sweep_end_wall_s),
         "pose": pose_to_json(frame.pose) if frame.pose is not None else None,
         "sectors": [{"sector": int(se.sector), "n_echoes": len(se.echoes),
-                     "noise_floor_db": float(se.noise_floor_db), "flags": int(se.flags)}
+                     "noise_floor_db": _null_if_nan(se.noise_floor_db), "flags": int(se.flags)}
                     for se in frame.sectors],
     }
     if frame.truth is not None:
@@ -508,7 +514,7 @@ def echo_frame_from_message(msg: Message) -> EchoFrame:
         row += n
         out.append(SectorEchoes(
             node_id=node_id, sweep_id=sweep_id, sector=sector, echoes=tuple(echoes),
-            noise_floor_db=_finite(_get(s, "noise_floor_db", w), f"{w}.noise_floor_db"),
+            noise_floor_db=_finite_or_nan(_get(s, "noise_floor_db", w), f"{w}.noise_floor_db"),
             flags=EchoFlags(_int(s.get("flags", 0), f"{w}.flags") & _ALL_ECHO_FLAGS)))
     if row != total:
         raise StreamError(f"{what}: {total} echoes sent, sectors list {row}")

@@ -355,6 +355,16 @@ class NodeAgent:
         self.cir_sweeps_pending += n
         return {"node_id": self.node_id, "sweeps": n, "pending": self.cir_sweeps_pending}
 
+    def _finite_echoes(self, se: SectorEchoes) -> SectorEchoes:
+        """``se`` without echoes that have a non-finite value (not measurements), counted."""
+        keep = tuple(e for e in se.echoes
+                     if all(math.isfinite(v) for v in (e.rtt_s, e.sigma_s, e.snr_db,
+                                                       e.amplitude.real, e.amplitude.imag)))
+        if len(keep) == len(se.echoes):
+            return se
+        self.counters["nonfinite_echoes_dropped"] += len(se.echoes) - len(keep)
+        return dataclasses.replace(se, echoes=keep)
+
     def step(self) -> SweepResult | None:
         """Run one sweep and publish it. Faults of the source are counted and survived."""
         want_cir = self.cir_sweeps_pending > 0
@@ -368,16 +378,22 @@ class NodeAgent:
             log.log(level, "node %d sweep failed (%d so far): %s", self.node_id, n, exc)
             self.server.poll(FAULT_BACKOFF_S)
             return None
+        sectors = tuple(self._finite_echoes(se) for se in result.sectors)
         frame = s.EchoFrame(node_id=result.node_id, sweep_id=result.sweep_id,
-                            sweep_end_wall_s=result.sweep_end_wall_s, sectors=result.sectors,
+                            sweep_end_wall_s=result.sweep_end_wall_s, sectors=sectors,
                             pose=result.pose, truth=result.truth)
-        body, arrays = s.echoes_message_parts(frame)
-        self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(self.node_id))
-        self.counters["sweeps"] += 1
-        if want_cir and result.cir is not None:
-            cbody, carrays = s.cir_message_parts(result.cir)
-            self.server.publish(s.TOPIC_CIRS, cbody, carrays, key=s.node_key(self.node_id))
-            self.cir_sweeps_pending -= 1
+        try:
+            body, arrays = s.echoes_message_parts(frame)
+            self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(self.node_id))
+            self.counters["sweeps"] += 1
+            if want_cir and result.cir is not None:
+                cbody, carrays = s.cir_message_parts(result.cir)
+                self.server.publish(s.TOPIC_CIRS, cbody, carrays, key=s.node_key(self.node_id))
+                self.cir_sweeps_pending -= 1
+        except StreamError as exc:
+            self.counters["unpublishable_sweeps"] += 1
+            log.warning("node %d sweep %d not published: %s", self.node_id, result.sweep_id,
+                        exc)
         self.server.poll(0.0)
         return result
 
