@@ -290,6 +290,11 @@ class LiveEstimatorAdapter:
         self._poses: dict[int, NodePose] = {}
         self.inner = None
 
+    @property
+    def counters(self) -> dict:
+        """The live estimator's counters (sweeps, rejected sweeps, estimates, failures)."""
+        return dict(self.inner.counters) if self.inner is not None else {}
+
     def update(self, node_id: int, sector_echoes: list[SectorEchoes],
                pose: NodePose | None) -> RoomMap | None:
         if pose is not None and self._poses.get(node_id) != pose:
@@ -493,6 +498,9 @@ class Fusion:
             log.info("estimator refused sweep %d of node %d: %s", frame.sweep_id,
                      frame.node_id, exc)
             return 0
+        est_counters = getattr(self.estimator, "counters", None)
+        if isinstance(est_counters, dict):
+            self.server.counter_groups["estimator"] = collections.Counter(est_counters)
         if room is None:
             return 0
         truth = None
