@@ -419,10 +419,13 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                                          radio=radio, detector=detector))
         except ConfigError:
             raise
-        except SectormapError as exc:
-            log.warning("pair %d failed: %s", i, exc)
+        except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            # a pair the chain cannot process is counted as a failure (infinite errors),
+            # and the evaluation goes on
+            log.warning("pair %d failed: %s: %s", i, type(exc).__name__, exc)
             results.append(PairResult(i, (math.nan,) * 4, (math.nan,) * 4, (math.nan,) * 4,
-                                      (math.inf, math.inf), [math.inf] * 8, -1, str(exc)))
+                                      (math.inf, math.inf), [math.inf] * 8, -1,
+                                      f"{type(exc).__name__}: {exc}"))
         if progress:
             progress(i + 1, pairs, time.monotonic() - t0)
     summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
