@@ -136,24 +136,43 @@ def test_floor_echo_is_attenuated_but_present_in_every_sector():
 
 
 def test_fractional_delay_synthesis_is_the_exact_band_limited_response():
-    # one path at a fractional delay: compare the simulator's ideal CIR with the direct sum
-    # h[m] = a / N * sum_n exp(j 2 pi f_n (m / fs - tau)) over the in-band bins
-    scene = lone_wall_scene(2.345)
+    # every path at its fractional delay: the simulator's ideal CIR must equal the direct sum
+    # h[m] = sum_p a_p / N * sum_n exp(j 2 pi f_n (m / fs - tau_p)) over the in-band bins
     radio = RadioConfig(sequence_length=256, sample_rate_hz=122.88e6, bandwidth_hz=100e6)
-    sim = ChannelSimulator(scene, radio, pair=0, node=1, noise=False, max_order=1)
-    path_index = next(i for i, p in enumerate(sim.paths) if p.label == "left")
-    a = sim.path_gains[4, path_index]
-    tau = sim.paths[path_index].delay_s
+    sim = ChannelSimulator(lone_wall_scene(2.345), radio, pair=0, node=1, noise=False,
+                           max_order=1)
     n, fs = 256, 122.88e6
     f = np.fft.fftfreq(n, 1 / fs)
     f = f[np.abs(f) <= 50e6]
     m = np.arange(40)
-    direct = a / n * np.exp(2j * np.pi * f[None, :] * (m[:, None] / fs - tau)).sum(axis=1)
-    others = sim.ideal_cir(4, 40) - direct
-    lone = ChannelSimulator(scene, radio, pair=0, node=1, noise=False, max_order=1)
-    assert np.max(np.abs(lone.ideal_cir(4, 40) - others - direct)) < 1e-12
-    # and the rest (far walls, floor at 15 m) is at least 20 dB below the wall near it
-    assert np.max(np.abs(others[:25])) < 0.1 * np.max(np.abs(direct))
+    direct = np.zeros(40, complex)
+    for a, path in zip(sim.path_gains[4], sim.paths, strict=True):
+        direct += a / n * np.exp(2j * np.pi * f[None, :] * (m[:, None] / fs - path.delay_s)
+                                 ).sum(axis=1)
+    got = sim.ideal_cir(4, 40)
+    assert np.max(np.abs(got - direct)) < 1e-9 * np.max(np.abs(direct))
+    # the wall at 2.345 m falls between taps (15.64 samples): the peak sits on the nearest tap
+    assert int(np.argmax(np.abs(got))) == round(2 * 2.345 / C * fs)
+
+
+def test_noise_power_matches_ktbf_when_sampling_faster_than_the_bandwidth():
+    radio = RadioConfig(sample_rate_hz=122.88e6, bandwidth_hz=100e6, noise_figure_db=7.0)
+    sim = ChannelSimulator(lone_wall_scene(), radio, pair=0, node=1, seed=4)
+    n, periods = radio.sequence_length, 33
+    dwell = sim.dwell(zadoff_chu(n), 0, periods, start_sample=0)
+    iq = dwell.iq.astype(np.float64)
+    z = (iq[:, 0] + 1j * iq[:, 1]).reshape(periods, n)[1:]
+    residual = z - z.mean(axis=0)
+    measured = np.mean(np.abs(residual) ** 2) * (periods - 1) / (periods - 2)
+    codes_per_sqrt_mw = math.sqrt(10 ** (radio.rx_gain_db / 10)) * 32767
+    expected = K_B * 290.0 * 10 ** 0.7 * 100e6 * 1e3 * codes_per_sqrt_mw**2
+    assert abs(10 * math.log10(measured / expected)) < 0.5
+    # and nothing outside +-B/2: the out-of-band bins hold only quantisation noise
+    spectrum = np.mean(np.abs(np.fft.fft(residual, axis=1)) ** 2, axis=0)
+    freq = np.fft.fftfreq(n, 1 / 122.88e6)
+    in_band = spectrum[np.abs(freq) < 45e6].mean()
+    out_band = spectrum[np.abs(freq) > 55e6].mean()
+    assert 10 * math.log10(in_band / out_band) > 15.0
 
 
 def test_dwell_is_deterministic_for_a_seed_and_differs_across_seeds():

@@ -81,12 +81,33 @@ def test_paper_pair_has_one_node_near_the_upper_left_corner_and_one_near_the_cen
     ({"room__doors": [{"wall": "north", "offset_m": 0, "width_m": 1, "height_m": 2,
                        "material": "wood"}]}, "room.doors[0].wall"),
     ({"schema": "sectormap.scene/9"}, "schema"),
+    ({"room__wall_rotation_deg": 5}, "room.wall_rotation_deg"),
+    ({"room__doors": ["x"]}, "room.doors[0]"),
+    ({"antenna": 3}, "antenna"),
+    ({"pairs": [1]}, "pairs"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": 5, "corner_fraction": 2}}}, "pairs.generator.corner_fraction"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": 5, "min_separation_m": "far"}}},
+     "pairs.generator.min_separation_m"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": 5, "min_separation_m": 3.0, "max_separation_m": 2.0}}},
+     "pairs.generator.max_separation_m"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": -2}}}, "pairs.generator.count"),
 ])
 def test_invalid_scene_names_the_field_and_value(changes, key):
     with pytest.raises(SceneError) as info:
         scene_from_dict(with_changes(**changes), "test-scene")
     assert info.value.key == key
     assert key.split(".")[-1].split("[")[0] in str(info.value)
+
+
+def test_paths_traced_at_another_carrier_are_refused(tmp_path):
+    out = tmp_path / "paths.json"
+    export_paths(load_scene("concrete-room"), [0], 28e9, out, max_order=1)
+    with pytest.raises(SceneError, match="carrier_hz = 2.8e"):
+        ChannelSimulator(load_scene(out), pair=0, node=1)
 
 
 def test_unknown_scenario_and_malformed_file_are_clear_errors(tmp_path):
@@ -98,8 +119,9 @@ def test_unknown_scenario_and_malformed_file_are_clear_errors(tmp_path):
         load_scene(bad)
 
 
-def test_exported_paths_drive_the_simulator_to_the_same_channel(tmp_path):
-    scene = load_scene("paper-room")
+@pytest.mark.parametrize("scenario", ["concrete-room", "paper-room"])
+def test_exported_paths_drive_the_simulator_to_the_same_channel(tmp_path, scenario):
+    scene = load_scene(scenario)
     out = tmp_path / "paths.json"
     export_paths(scene, [0, 5], 3.5e9, out)
     external = load_scene(out)
@@ -109,8 +131,13 @@ def test_exported_paths_drive_the_simulator_to_the_same_channel(tmp_path):
             a = ChannelSimulator(scene, pair=pair, node=node, noise=False)
             b = ChannelSimulator(external, pair=ext_pair, node=node, noise=False)
             assert np.max(np.abs(a.ideal_cir(3, 200) - b.ideal_cir(3, 200))) < 1e-12
+            # the paths file's ground truth is the nominal rectangle: exact for a square
+            # room; paper-room's right wall is 0.6 deg off square, which moves it by at most
+            # length/2 * tan(0.6 deg) = 3.8 cm at the node
+            tolerance = 1e-9 if not scene.room.wall_rotation_deg else (
+                scene.room.length_m / 2 * math.tan(math.radians(0.6)) + 1e-9)
             assert a.truth.wall_distances_m == pytest.approx(b.truth.wall_distances_m,
-                                                             abs=0.05)
+                                                             abs=tolerance)
 
 
 @pytest.mark.parametrize(("mutate", "key"), [
@@ -152,6 +179,14 @@ def test_sim_command_reports_truth_as_json_and_draws_figure_2(tmp_path):
     img = mpimg.imread(png)
     assert img.shape[0] > 500 and img.shape[1] > 700
     assert img[..., :3].std() > 0.05  # drawn, not blank
+
+
+def test_sim_command_reports_an_unwritable_plot_path_without_a_traceback(tmp_path):
+    target = tmp_path / "missing-dir" / "fig.png"
+    res = subprocess.run([sys.executable, "-m", "sectormap.tools.cli", "sim", "--plot",
+                          str(target)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1
+    assert str(target) in res.stderr and "Traceback" not in res.stderr
 
 
 def test_sim_command_rejects_a_bad_scenario_with_a_clear_message():

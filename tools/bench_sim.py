@@ -15,7 +15,8 @@ import time
 
 import numpy as np
 
-from sectormap.firmware_iface.constants import N_SECTORS
+from sectormap.dsp.sequences import zadoff_chu
+from sectormap.firmware_iface.constants import ADC_FULL_SCALE_CODE, N_SECTORS
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.scene import load_scene
@@ -23,8 +24,21 @@ from sectormap.firmware_iface.sim.scene import load_scene
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-room")
-    p.add_argument("--repeats", type=int, default=30, help="sweeps to time (median reported)")
-    p.add_argument("--periods", type=int, default=None, help="M (default: the radio default)")
+    p.add_argument("--repeats", type=positive_int, default=30,
+                   help="sweeps to time (median reported)")
+    p.add_argument("--periods", type=positive_int, default=None,
+                   help="M (default: the radio default)")
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
 
 
 def pin_to_one_core() -> int | None:
@@ -35,11 +49,6 @@ def pin_to_one_core() -> int | None:
         return cpu
     except (AttributeError, OSError):
         return None
-
-
-def _zadoff_chu(n: int) -> np.ndarray:
-    k = np.arange(n)
-    return np.exp(-1j * np.pi * k * (k + n % 2) / n)
 
 
 def _baseline_sweep(sim: ChannelSimulator, x: np.ndarray, n_periods: int, start: int) -> list:
@@ -56,7 +65,7 @@ def _baseline_sweep(sim: ChannelSimulator, x: np.ndarray, n_periods: int, start:
         noise[:, 0] += y.real.astype(np.float32)
         noise[:, 1] += y.imag.astype(np.float32)
         np.rint(noise, out=noise)
-        np.clip(noise, -32768, 32767, out=noise)
+        np.clip(noise, -ADC_FULL_SCALE_CODE - 1, ADC_FULL_SCALE_CODE, out=noise)
         out.append(noise.astype(np.int16))
         start += y.size
     return out
@@ -66,7 +75,7 @@ def run(args: argparse.Namespace) -> dict:
     cpu = pin_to_one_core()
     radio = RadioConfig() if args.periods is None else RadioConfig(periods=args.periods)
     sim = ChannelSimulator(load_scene(args.scenario), radio, pair=0, node=1)
-    x = _zadoff_chu(radio.sequence_length)
+    x = zadoff_chu(radio.sequence_length)
     n_periods = radio.discard_periods + radio.periods
     dwell = radio.dwell_samples
 

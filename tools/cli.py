@@ -90,6 +90,11 @@ def main(argv: list[str] | None = None) -> int:
         # output piped into a command that stopped reading (e.g. `| head`): not an error
         sys.stderr.close()
         return 0
+    except OSError as exc:
+        log.debug("command failed", exc_info=True)
+        where = f" {exc.filename}" if exc.filename else ""
+        sys.stderr.write(f"sectormap {args.command}: error:{where}: {exc.strerror or exc}\n")
+        return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"sectormap {args.command}: interrupted\n")
         return 130

@@ -20,6 +20,7 @@ from sectormap.firmware_iface.constants import (
     SECTOR_SPACING_DEG,
     SPEED_OF_LIGHT_M_S,
 )
+from sectormap.firmware_iface.errors import ConfigError
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES, load_scene
@@ -45,19 +46,30 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def expected_ranges_m(truth) -> dict[int, list[tuple[str, float]]]:
-    """Per sector, the (label, range in m) of the wall or corner it faces (heading 0)."""
+    """Per sector, the (label, range in m) of the wall or corner its boresight faces,
+    for the node's heading (room frame: right wall at 0°, top 90°, left 180°, bottom 270°)."""
     left, right, bottom, top = truth.wall_distances_m
-    walls = {0: ("right", right), 2: ("top", top), 4: ("left", left), 6: ("bottom", bottom)}
-    corners = {1: ("top-right", math.hypot(right, top)), 3: ("top-left", math.hypot(left, top)),
-               5: ("bottom-left", math.hypot(left, bottom)),
-               7: ("bottom-right", math.hypot(right, bottom))}
-    out = {k: [walls[k]] for k in walls}
-    out.update({k: [corners[k]] for k in corners})
+    targets = [("right", right), ("top-right", math.hypot(right, top)), ("top", top),
+               ("top-left", math.hypot(left, top)), ("left", left),
+               ("bottom-left", math.hypot(left, bottom)), ("bottom", bottom),
+               ("bottom-right", math.hypot(right, bottom))]
+    out = {}
+    for k in range(N_SECTORS):
+        azimuth = truth.placement.heading_deg + k * SECTOR_SPACING_DEG
+        out[k] = [targets[round(azimuth / SECTOR_SPACING_DEG) % N_SECTORS]]
     return out
+
+
+def _db(amplitude: complex) -> float | None:
+    """20 log10 |amplitude|, or None for a zero amplitude."""
+    magnitude = abs(amplitude)
+    return 20 * math.log10(magnitude) if magnitude > 0 else None
 
 
 def run(args: argparse.Namespace) -> int:
     from .cli import print_json
+    if args.pair < 0:
+        raise ConfigError(f"--pair must be >= 0, got {args.pair}", key="pair", value=args.pair)
     scene = load_scene(args.scenario)
     radio = RadioConfig()
     sim = ChannelSimulator(scene, radio, pair=args.pair, node=args.node)
@@ -77,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
             "wall_distances_m": truth.wall_distances_m, "room_size_m": truth.room_size_m,
             "poses": truth.poses,
             "paths": [{"range_m": p.delay_s * SPEED_OF_LIGHT_M_S / 2, "delay_s": p.delay_s,
-                       "power_db": 20 * math.log10(abs(p.gain)), "azimuth_deg": p.azimuth_deg,
+                       "power_db": _db(p.gain), "azimuth_deg": p.azimuth_deg,
                        "elevation_deg": p.elevation_deg, "order": p.order, "kind": p.kind,
                        "label": p.label} for p in sim.paths]})
         return 0
@@ -88,7 +100,9 @@ def run(args: argparse.Namespace) -> int:
           + ", ".join(f"{d:.3f} m" for d in truth.wall_distances_m))
     print(f"{'range m':>8} {'gain dB':>8} {'az deg':>7} {'el deg':>7} {'ord':>3}  kind / surfaces")  # noqa: T201
     for p in sim.paths:
-        print(f"{p.delay_s * SPEED_OF_LIGHT_M_S / 2:8.3f} {20 * math.log10(abs(p.gain)):8.1f} "  # noqa: T201
+        gain_db = _db(p.gain)
+        gain_text = f"{gain_db:8.1f}" if gain_db is not None else f"{'-inf':>8}"
+        print(f"{p.delay_s * SPEED_OF_LIGHT_M_S / 2:8.3f} {gain_text} "  # noqa: T201
               f"{p.azimuth_deg:7.1f} {p.elevation_deg:7.1f} {p.order:3d}  {p.kind:12s} {p.label}")
     if args.plot:
         print(f"wrote {args.plot}")  # noqa: T201

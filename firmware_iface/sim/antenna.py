@@ -15,7 +15,7 @@ the side/back-lobe floor, which also sets how strongly floor and ceiling echoes 
 
 TX: a vertical dipole-like omni, ``2.15 dBi + 20 log10|cos(pi/2 sin theta) / cos theta|``,
 with its zenith/nadir nulls filled to ``null_fill_db`` below the peak (mounting and ground
-plane fill them in practice). Plots: ``docs/antennas.md``.
+plane fill them in practice). Plots: ``docs/simulator.md``.
 """
 
 from __future__ import annotations

@@ -13,7 +13,10 @@ is periodic with period N and every path is shorter than N / f_s):
     codes = clip(round(y · sqrt(G_rx / P_fs) · 32767), int16)
 
 ``f_n`` is the baseband frequency of FFT bin n, so a fractional delay is an exact
-band-limited delay. The first period after a sector change carries the switch transient
+band-limited delay. The TX sends the sequence continuously, so in steady state the
+received signal is periodic and the circular synthesis is exact; an echo longer than
+N / f_s aliases onto the next period, as it does on the hardware (the sequence's
+unambiguous range). When f_s > B the noise is filtered by the same RX filter. The first period after a sector change carries the switch transient
 (the RF switch settles over :data:`SWITCH_SETTLE_S`), which is why the DSP discards it.
 The leakage coefficient ``c_k(t)`` drifts slowly in gain and phase with the device's sample
 clock ``t = start_sample / f_s``, so a calibration must be re-fitted to follow it.
@@ -21,6 +24,7 @@ clock ``t = start_sample / f_s``, so a calibration must be re-fitted to follow i
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 
@@ -43,6 +47,8 @@ from ..radio import RadioConfig
 from .antenna import OmniAntenna, SectorAntennas, wrap_deg
 from .propagation import DEFAULT_MAX_ORDER, trace_paths
 from .scene import NodePlacement, Scene
+
+log = logging.getLogger(__name__)
 
 SWITCH_SETTLE_S = 150e-9  # SP8T settling: samples before this are a transient
 LEAKAGE_SECTOR_SPREAD_DB = 3.0  # per-sector spread of the TX->RX coupling
@@ -122,8 +128,14 @@ class ChannelSimulator:
         self.leakage_isolation_db = float(leakage_isolation_db)
 
         if scene.external_paths is not None:
+            carrier = scene.external_paths.carrier_hz
+            if abs(carrier - self.radio.carrier_hz) > 1e-6 * self.radio.carrier_hz:
+                raise SceneError(f"{scene.source}: the paths were traced at carrier_hz = "
+                                 f"{carrier:g}, the radio runs at {self.radio.carrier_hz:g}; "
+                                 "trace at the radio's carrier", key="carrier_hz", value=carrier)
             self.paths = scene.external_paths.node_paths(pair, node)
         else:
+            _warn_outside_material_range(scene, self.radio.carrier_hz)
             self.paths = trace_paths(scene, self.placement, self.radio.carrier_hz, max_order)
         self.truth = self._truth(placements)
 
@@ -152,6 +164,13 @@ class ChannelSimulator:
         self.noise_power_mw = (BOLTZMANN_J_PER_K * REFERENCE_TEMPERATURE_K
                                * 10 ** (r.noise_figure_db / 10) * r.bandwidth_hz * 1e3)
         self._settle_samples = int(math.ceil(SWITCH_SETTLE_S * r.sample_rate_hz))
+        # noise over the whole sampled band at density kTF; the RX filter keeps the bins in
+        # band (when f_s == B there is nothing to filter)
+        self._noise_needs_filter = bool(np.any(self.band_mask == 0.0))
+        self._noise_sigma_codes = math.sqrt(
+            BOLTZMANN_J_PER_K * REFERENCE_TEMPERATURE_K * 10 ** (r.noise_figure_db / 10)
+            * (r.sample_rate_hz if self._noise_needs_filter else r.bandwidth_hz) * 1e3 / 2
+        ) * self._rx_volts_to_codes
         self._cache_key: bytes | None = None
         self._cache_x: np.ndarray | None = None
 
@@ -235,9 +254,10 @@ class ChannelSimulator:
         if self.noise_enabled:
             rng = np.random.Generator(np.random.PCG64([self.seed, self.node_id, sector,
                                                        int(start_sample)]))
-            sigma = math.sqrt(self.noise_power_mw / 2) * self._rx_volts_to_codes
             rng.standard_normal(out.shape, dtype=np.float32, out=out)
-            out *= np.float32(sigma)
+            out *= np.float32(self._noise_sigma_codes)
+            if self._noise_needs_filter:
+                self._band_limit(out, n, int(n_periods))
         else:
             out[:] = 0.0
         view = out.reshape(n_periods, n, 2)
@@ -251,6 +271,14 @@ class ChannelSimulator:
         clip_count = int(np.count_nonzero((out > ADC_FULL_SCALE_CODE) | (out < -ADC_FULL_SCALE_CODE - 1)))
         np.clip(out, -ADC_FULL_SCALE_CODE - 1, ADC_FULL_SCALE_CODE, out=out)
         return DwellResult(out.astype(np.int16), clip_count > 0, clip_count)
+
+    def _band_limit(self, out: np.ndarray, n: int, n_periods: int) -> None:
+        """Apply the RX filter to noise ``out`` float32 ``[n_periods * n, 2]`` in place,
+        period block by period block (exact power spectrum within each block)."""
+        z = out.view(np.complex64).reshape(n_periods, n)
+        spectrum = np.fft.fft(z, axis=1)
+        spectrum *= self.band_mask[None, :]
+        z[:] = np.fft.ifft(spectrum, axis=1)
 
     def ideal_cir(self, sector: int, n_taps: int) -> np.ndarray:
         """Noise-free band-limited CIR of ``sector``: complex128 ``[n_taps]``, tap m at
@@ -268,6 +296,23 @@ class ChannelSimulator:
         """(label, one-way range c·τ/2 in m) of the paths, optionally of some kinds only."""
         return [(p.label, p.delay_s * SPEED_OF_LIGHT_M_S / 2) for p in self.paths
                 if kinds is None or p.kind in kinds]
+
+
+def _warn_outside_material_range(scene: Scene, carrier_hz: float) -> None:
+    """Log once per material whose ITU-R P.2040 fit does not cover the carrier."""
+    used = {m.name: m for m in scene.room.materials.values()}
+    used.update({d.material.name: d.material for d in scene.room.doors})
+    used.update({b.material.name: b.material for b in scene.furniture})
+    f_ghz = carrier_hz / 1e9
+    for m in used.values():
+        lo, hi = m.range_ghz
+        if not lo <= f_ghz <= hi and m.name not in _WARNED_MATERIALS:
+            _WARNED_MATERIALS.add(m.name)
+            log.warning("material %r: its ITU-R P.2040 fit covers %g-%g GHz, not %g GHz; "
+                        "reflection coefficients are extrapolated", m.name, lo, hi, f_ghz)
+
+
+_WARNED_MATERIALS: set[str] = set()
 
 
 def pair_simulators(scene: Scene, radio: RadioConfig | None = None, pair: int = 0,

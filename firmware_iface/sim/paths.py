@@ -3,7 +3,7 @@
 A ray tracer (Sionna RT, the WHERE2 ray-tracing data, …) writes, for every node of every
 pair placement, the self-to-self paths it found; the simulated radio then applies the
 sector patterns, leakage, noise and ADC to them exactly as to the built-in model's paths.
-Schema ``sectormap.paths/1`` (JSON), documented in ``docs/scene.md``::
+Schema ``sectormap.paths/1`` (JSON), documented in ``docs/simulator.md``::
 
     {"schema": "sectormap.paths/1", "name": "...", "carrier_hz": 3.5e9,
      "room": {"width_m": 5.1, "length_m": 7.3, "height_m": 2.4},
@@ -29,6 +29,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
+from ..constants import DEFAULT_NODE_HEIGHT_M
 from ..errors import SceneError
 from .materials import builtin_materials
 from .propagation import Path
@@ -103,7 +104,7 @@ def parse_paths(data: dict, source: str = "paths") -> tuple[PathsFile, Room]:
                 raise SceneError(f"{source}: {where} must be an object", key=where, value=node)
             placement = NodePlacement(_finite(node, "x_m", where, source),
                                       _finite(node, "y_m", where, source),
-                                      _finite(node, "z_m", where, source, default=1.5),
+                                      _finite(node, "z_m", where, source, default=DEFAULT_NODE_HEIGHT_M),
                                       _finite(node, "heading_deg", where, source, default=0.0))
             paths_in = node.get("paths")
             if not isinstance(paths_in, list):

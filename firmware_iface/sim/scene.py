@@ -3,7 +3,7 @@ doors, furniture and node placements, read from TOML or JSON files.
 
 Coordinates are the ROOM frame: origin at the room's lower-left floor corner, x along the
 width (left wall x = 0, right wall x = width), y along the length (bottom wall y = 0, top
-wall y = length), z up (floor z = 0). Schema: ``docs/scene.md``.
+wall y = length), z up (floor z = 0). Schema: ``docs/simulator.md``.
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import numpy as np
 
 from ..constants import DEFAULT_NODE_HEIGHT_M
 from ..errors import SceneError
+from .antenna import DEFAULT_TX_NULL_FILL_DB
 from .materials import Material, material_table
 
 SCENE_SCHEMA = "sectormap.scene/1"
@@ -142,7 +143,7 @@ def _intersect(l1: tuple[np.ndarray, np.ndarray], l2: tuple[np.ndarray, np.ndarr
 
 @dataclass(frozen=True)
 class AntennaParams:
-    """Antenna pattern parameters (docs/antennas.md)."""
+    """Antenna pattern parameters (docs/simulator.md, Antennas)."""
 
     sector_peak_gain_dbi: float
     sector_beamwidth_deg: float
@@ -232,6 +233,24 @@ def _num(table: dict, key: str, prefix: str, source: str, *, positive: bool = Fa
     return float(value)
 
 
+def _table(value: object, key: str, source: str, default: object = None) -> dict:
+    """``value`` as a table (dict), or a SceneError naming ``key``."""
+    if value is None:
+        value = {} if default is None else default
+    if not isinstance(value, dict):
+        raise SceneError(f"{source}: {key} must be a table, got {value!r}", key=key, value=value)
+    return value
+
+
+def _list(value: object, key: str, source: str) -> list:
+    """``value`` as a list, or a SceneError naming ``key``."""
+    if value is None:
+        return []
+    if not isinstance(value, list | tuple):
+        raise SceneError(f"{source}: {key} must be a list, got {value!r}", key=key, value=value)
+    return list(value)
+
+
 def _material(materials: dict[str, Material], name: object, key: str, source: str) -> Material:
     if not isinstance(name, str) or name not in materials:
         raise SceneError(f"{source}: {key} = {name!r} is not a known material "
@@ -240,24 +259,21 @@ def _material(materials: dict[str, Material], name: object, key: str, source: st
 
 
 def scene_from_dict(data: dict, source: str = "scene") -> Scene:
-    """Build and validate a :class:`Scene` from parsed TOML/JSON (schema ``docs/scene.md``)."""
+    """Build and validate a :class:`Scene` from parsed TOML/JSON (schema: ``docs/simulator.md``)."""
     if not isinstance(data, dict):
         raise SceneError(f"{source}: a scene must be a table/object", key="", value=type(data))
     schema = data.get("schema", SCENE_SCHEMA)
     if schema != SCENE_SCHEMA:
         raise SceneError(f"{source}: schema {schema!r} is not {SCENE_SCHEMA!r}", key="schema",
                          value=schema)
-    materials = material_table(data.get("materials"), source)
+    materials = material_table(_table(data.get("materials"), "materials", source), source)
     r = data.get("room")
     if not isinstance(r, dict):
         raise SceneError(f"{source}: missing [room] table", key="room", value=r)
     width = _num(r, "width_m", "room.", source, positive=True)
     length = _num(r, "length_m", "room.", source, positive=True)
     height = _num(r, "height_m", "room.", source, positive=True)
-    mats_in = r.get("materials", {})
-    if not isinstance(mats_in, dict):
-        raise SceneError(f"{source}: room.materials must be a table", key="room.materials",
-                         value=mats_in)
+    mats_in = _table(r.get("materials"), "room.materials", source)
     for key in mats_in:
         if key not in SURFACES:
             raise SceneError(f"{source}: room.materials.{key} is not a surface "
@@ -265,7 +281,8 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
     surface_materials = {s: _material(materials, mats_in.get(s, "concrete"),
                                       f"room.materials.{s}", source) for s in SURFACES}
     rotation = {}
-    for wall, angle in dict(r.get("wall_rotation_deg", {})).items():
+    for wall, angle in _table(r.get("wall_rotation_deg"), "room.wall_rotation_deg",
+                              source).items():
         if wall not in WALLS:
             raise SceneError(f"{source}: room.wall_rotation_deg.{wall} is not a wall",
                              key=f"room.wall_rotation_deg.{wall}", value=wall)
@@ -276,8 +293,9 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
                              value=value)
         rotation[wall] = value
     doors = []
-    for i, d in enumerate(r.get("doors", [])):
+    for i, d in enumerate(_list(r.get("doors"), "room.doors", source)):
         prefix = f"room.doors[{i}]."
+        d = _table(d, prefix[:-1], source)
         wall = d.get("wall")
         if wall not in WALLS:
             raise SceneError(f"{source}: {prefix}wall = {wall!r} is not one of {WALLS}",
@@ -294,8 +312,9 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
     room = Room(width, length, height, surface_materials, rotation, tuple(doors))
 
     furniture = []
-    for i, f in enumerate(data.get("furniture", [])):
+    for i, f in enumerate(_list(data.get("furniture"), "furniture", source)):
         prefix = f"furniture[{i}]."
+        f = _table(f, prefix[:-1], source)
         lo = tuple(_num(f, k, prefix, source, minimum=0.0) for k in ("x_m", "y_m", "z_m"))
         size = tuple(_num(f, k, prefix, source, positive=True)
                      for k in ("size_x_m", "size_y_m", "size_z_m"))
@@ -310,6 +329,7 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
     ant = data.get("antenna")
     antenna = None
     if ant is not None:
+        ant = _table(ant, "antenna", source)
         from ..constants import (
             DEFAULT_ELEVATION_BEAMWIDTH_DEG,
             DEFAULT_SECTOR_BEAMWIDTH_DEG,
@@ -324,13 +344,14 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
             _num(ant, "sector_elevation_beamwidth_deg", "antenna.", source, positive=True,
                  default=DEFAULT_ELEVATION_BEAMWIDTH_DEG),
             _num(ant, "sidelobe_db", "antenna.", source, default=DEFAULT_SIDELOBE_DB),
-            _num(ant, "tx_null_fill_db", "antenna.", source, default=-10.0))
+            _num(ant, "tx_null_fill_db", "antenna.", source, default=DEFAULT_TX_NULL_FILL_DB))
 
+    pairs_in = _table(data.get("pairs"), "pairs", source)
+    generator = _table(pairs_in.get("generator"), "pairs.generator", source)
     scene = Scene(str(data.get("name", source)), str(data.get("description", "")), room,
-                  tuple(furniture), (), dict(data.get("pairs", {}).get("generator", {})),
-                  antenna, source)
+                  tuple(furniture), (), dict(generator), antenna, source)
     pairs = []
-    for i, pair in enumerate(data.get("pairs", {}).get("explicit", [])):
+    for i, pair in enumerate(_list(pairs_in.get("explicit"), "pairs.explicit", source)):
         if not (isinstance(pair, list | tuple) and len(pair) == 2):
             raise SceneError(f"{source}: pairs.explicit[{i}] must be two nodes",
                              key=f"pairs.explicit[{i}]", value=pair)
@@ -367,15 +388,31 @@ def validate_placement(scene: Scene, node: NodePlacement, key: str) -> None:
 
 
 def _validate_generator(gen: dict, source: str) -> None:
+    """Type- and range-check the pair generator's settings (they are used lazily)."""
+    prefix = "pairs.generator."
     for key in gen:
         if key not in ("count", "seed", "corner_fraction", "min_wall_m", "min_separation_m",
                        "max_separation_m"):
-            raise SceneError(f"{source}: pairs.generator.{key} is not a generator setting",
-                             key=f"pairs.generator.{key}", value=gen[key])
-    count = gen.get("count", 0)
-    if not (isinstance(count, int) and count >= 0):
-        raise SceneError(f"{source}: pairs.generator.count must be an integer >= 0, got {count!r}",
-                         key="pairs.generator.count", value=count)
+            raise SceneError(f"{source}: {prefix}{key} is not a generator setting",
+                             key=prefix + key, value=gen[key])
+    for key in ("count", "seed"):
+        value = gen.get(key, 0)
+        if isinstance(value, bool) or not (isinstance(value, int) and value >= 0):
+            raise SceneError(f"{source}: {prefix}{key} must be an integer >= 0, got {value!r}",
+                             key=prefix + key, value=value)
+    fraction = _num(gen, "corner_fraction", prefix, source, default=PAIR_CORNER_FRACTION,
+                    minimum=0.0)
+    if fraction > 1.0:
+        raise SceneError(f"{source}: {prefix}corner_fraction must be in [0, 1], got {fraction}",
+                         key=prefix + "corner_fraction", value=fraction)
+    _num(gen, "min_wall_m", prefix, source, default=PAIR_MIN_WALL_M, minimum=0.0)
+    lo = _num(gen, "min_separation_m", prefix, source, default=PAIR_MIN_SEPARATION_M,
+              minimum=0.0)
+    hi = _num(gen, "max_separation_m", prefix, source, default=PAIR_MAX_SEPARATION_M,
+              positive=True)
+    if hi < lo:
+        raise SceneError(f"{source}: {prefix}max_separation_m ({hi}) is less than "
+                         f"min_separation_m ({lo})", key=prefix + "max_separation_m", value=hi)
 
 
 def generate_pairs(scene: Scene) -> list[tuple[NodePlacement, NodePlacement]]:
