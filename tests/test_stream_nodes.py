@@ -136,11 +136,14 @@ def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
             agent = NodeAgent(1, src, srv)
             with connect_agents([(srv.pub_endpoint, None)])[0] as c:
                 _wait(lambda: c.sub.poll(0), 10.0, lambda: agent.step())
-                agent.step()
                 frames = []
-                while (ev := c.recv(0.5)) is not None:
-                    if ev.kind == "update":
-                        frames.append(s.echo_frame_from_message(ev.message))
+                deadline = time.monotonic() + 10.0
+                while not frames:
+                    assert time.monotonic() < deadline, dict(agent.counters)
+                    agent.step()
+                    while (ev := c.recv(0.2)) is not None:
+                        if ev.kind == "update":
+                            frames.append(s.echo_frame_from_message(ev.message))
     finally:
         src.close()
     f = frames[-1]
