@@ -226,3 +226,21 @@ def test_entry_point_gives_a_cir_or_a_typed_error(rows, cols, dtype, periods, di
         return
     assert cir.taps.shape == (1, 64)
     assert np.all(np.isfinite(cir.taps))
+
+
+@settings(max_examples=40, deadline=None)
+@given(periods=st.integers(1, 70), n=st.sampled_from([4, 16, 64]),
+       peak=st.sampled_from([1, 8191, 8192, 16383, 16384, 32767]), seed=st.integers(0, 2 ** 16))
+def test_int16_period_sum_is_exact_at_every_halving_bound(periods, n, peak, seed):
+    from sectormap.dsp.correlate import sum_periods_ci16
+    rng = np.random.default_rng(seed)
+    codes = rng.integers(-peak, peak + 1, size=(periods * n, 2), dtype=np.int64)
+    codes[rng.integers(codes.shape[0]), 0] = -peak  # the extreme codes are present
+    codes[rng.integers(codes.shape[0]), 1] = peak
+    kept = codes.astype(np.int16)
+    out = np.empty(2 * n, np.int32)
+    hi, lo = sum_periods_ci16(kept, periods, out)
+    assert (hi, lo) == (peak, -peak)
+    # reference: int64 sum written out independently of the int16 halving
+    ref = codes.reshape(periods, 2 * n).sum(axis=0)
+    assert np.array_equal(out, ref)
