@@ -44,6 +44,7 @@ FFT_WORKERS = 1
 FLAT_RMS_BANDWIDTH = 1.0 / math.sqrt(12.0)  # cycles per sample, the full band
 CONVERGED_FRACTION = 0.1  # passes stop once every update changes less than 0.1 σ² a tap
 SIDELOBE_MARGIN = 4.0  # a same-iteration pick must exceed 4× (6 dB) the sidelobe envelope
+FLAT_PULSE_TOLERANCE = 1e-12  # |P − 1| in every bin below this: the pulse is the flat one
 
 
 @dataclass(frozen=True)
@@ -204,7 +205,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             refine_radius_taps=cfg.refine_radius_taps * width,
             leak_coupling_taps=cfg.leak_coupling_taps * width,
             leak_guard_taps=cfg.leak_guard_taps * width)
-    flat = bool(np.all(pulse == 1.0))
+    # flat: every bin 1 to rounding (a ZC period's |X|²/N is 1 ± 1e-15): skip the multiplies
+    flat = bool(np.all(np.abs(pulse - 1.0) <= FLAT_PULSE_TOLERANCE))
     pulse_conj = None if flat else np.conj(pulse)  # None: newton_fit skips the multiply
     pulse64 = None if flat else pulse.astype(np.complex64)
     pulse_energy = float(np.sum(np.abs(pulse) ** 2))
