@@ -243,9 +243,12 @@ EXACT_FLOAT32_PERIODS = 512  # int16 sums of up to 512 periods fit float32's 24-
 INT16_MAX = 32767  # bound for exact int16 partial sums of ci16 periods (pre-widening halving)
 
 
-def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray) -> tuple[int, int]:
+def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray,
+                     work: np.ndarray | None = None) -> tuple[int, int]:
     """Exact sum of the ``periods`` rows of int16 ``kept`` ``[periods·N, 2]`` into the int32
-    or int64 row ``out`` ``[2N]``; returns (largest code, smallest code).
+    or int64 row ``out`` ``[2N]``; returns (largest code, smallest code). ``work``: an int16
+    scratch array of at least ``periods//2 · 2N`` elements to reuse (a fresh one of that
+    size is mapped from the OS and page-faulted on every call).
 
     One scan gives the extreme codes (the clip check needs them anyway); while the codes are
     small enough that the sum of two never leaves int16 (``2·max|code| ≤ 32767``), the two
@@ -261,7 +264,10 @@ def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray) -> tuple[i
     src = k
     if rows >= 2 and rows % 2 == 0 and 2 * bound <= INT16_MAX:
         half = rows // 2
-        src = np.add(k[:half], k[half:])
+        buf = None
+        if work is not None and work.size >= half * k.shape[1]:
+            buf = work.reshape(-1)[:half * k.shape[1]].reshape(half, k.shape[1])
+        src = np.add(k[:half], k[half:], out=buf)
         rows, bound = half, 2 * bound
         while rows >= 2 and rows % 2 == 0 and 2 * bound <= INT16_MAX:
             half = rows // 2
@@ -287,12 +293,16 @@ def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = Tr
     clipped = np.zeros(s_rows, bool)
     scale = np.empty(s_rows)
     flags: list[int] = []
+    most = max((c.periods for c in captures if c.format == "ci16"
+                and isinstance(c.periods, int)), default=0)
+    work = np.empty((most // 2) * 2 * n, np.int16) if most >= 2 else None
     for i, cap in enumerate(captures):
         check_capture(cap, n)
         samples = cap.samples
         clip = bool(int(cap.flags) & _CLIPPED)
         if cap.format == "ci16":
-            hi, lo = sum_periods_ci16(samples[cap.discard_periods * n:], cap.periods, acc[i])
+            hi, lo = sum_periods_ci16(samples[cap.discard_periods * n:], cap.periods, acc[i],
+                                      work)
             if check_clipping and not clip:
                 clip = hi >= cap.full_scale or lo <= -cap.full_scale
         else:
