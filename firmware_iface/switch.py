@@ -11,6 +11,7 @@ and what was seen.
 from __future__ import annotations
 
 import logging
+import time
 from collections import Counter
 
 import serial
@@ -30,9 +31,15 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SWITCH_TIMEOUT_S = 0.2  # one command's reply (a 115200 Bd round trip is ~2 ms)
 DEFAULT_SWITCH_RETRIES = 3
+# A resynchronisation drains the line until it has been quiet for this many reply timeouts,
+# so a reply that comes after its timeout is discarded instead of answering the next
+# command; the drain gives up after RESYNC_DRAIN_MAX_TIMEOUTS (a line that never stops).
+RESYNC_QUIET_TIMEOUTS = 2
+RESYNC_DRAIN_MAX_TIMEOUTS = 10
+RESYNC_POLL_S = 0.002
 
 COUNTER_NAMES = ("commands", "sets", "timeouts", "garbage", "naks", "mismatches", "retries",
-                 "resyncs")
+                 "resyncs", "late_bytes")
 
 
 class _NoReply(Exception):
@@ -77,7 +84,11 @@ class SectorSwitch:
         except (serial.SerialException, ValueError, OSError) as exc:
             raise DeviceNotFoundError(f"cannot open switch {url!r}: {exc}", device=url) from exc
         sw = cls(port, url, retries=retries, verify=verify)
-        sw._resync()
+        try:
+            sw._resync(drain=False)  # nothing of ours is in flight yet
+        except BaseException:
+            sw.close()
+            raise
         return sw
 
     def __enter__(self) -> SectorSwitch:
@@ -118,20 +129,64 @@ class SectorSwitch:
         except UnicodeDecodeError as exc:
             raise _Garbage(f"non-ASCII reply {line!r}") from exc
 
-    def _resync(self) -> None:
-        """Drop whatever is on the line and end any half-sent command with a bare EOL."""
+    def _resync(self, *, drain: bool = True) -> None:
+        """Drop whatever is on the line, end any half-sent command with a bare EOL and (with
+        ``drain``) discard everything that arrives until the line has been quiet for
+        :data:`RESYNC_QUIET_TIMEOUTS` reply timeouts: a late reply to an abandoned command
+        must not be read as the answer to the next one."""
         self.counters["resyncs"] += 1
         try:
             self._port.reset_input_buffer()
             self._port.write(p.SWITCH_EOL)
+            if drain:
+                self._drain()
             self._port.reset_input_buffer()
         except (serial.SerialException, OSError) as exc:
             raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
                                           device=self.url) from exc
 
+    def _drain(self) -> None:
+        timeout_s = self._port.timeout or DEFAULT_SWITCH_TIMEOUT_S
+        now = time.monotonic()
+        quiet_until = now + RESYNC_QUIET_TIMEOUTS * timeout_s
+        give_up = now + RESYNC_DRAIN_MAX_TIMEOUTS * timeout_s
+        while now < quiet_until and now < give_up:
+            waiting = self._port.in_waiting
+            if waiting:
+                self.counters["late_bytes"] += len(self._port.read(waiting))
+                quiet_until = time.monotonic() + RESYNC_QUIET_TIMEOUTS * timeout_s
+            else:
+                time.sleep(min(RESYNC_POLL_S, max(0.0, quiet_until - now)))
+            now = time.monotonic()
+
+    def _read_reply(self, what: str, expected) -> str:
+        """Read one reply line for a command sent without waiting (one attempt).
+
+        ``expected(reply) -> bool`` says whether a decoded, stripped reply is a valid
+        answer. No reply: :class:`DeviceTimeoutError`; not a valid answer (or not
+        terminated): :class:`ProtocolError`; the line is resynced after both.
+        """
+        try:
+            line = self._port.read_until(b"\n", p.SWITCH_MAX_REPLY_BYTES)
+        except (serial.SerialException, OSError) as exc:
+            raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
+                                          device=self.url) from exc
+        reply = line.decode("ascii", errors="replace").strip()
+        if not line:
+            self.counters["timeouts"] += 1
+            self._resync()
+            raise DeviceTimeoutError(f"switch {self.url}: no reply to {what}",
+                                     device=self.url)
+        if not line.endswith(b"\n") or not expected(reply):
+            self.counters["garbage"] += 1
+            self._resync()
+            raise ProtocolError(f"switch {self.url}: {what} answered {line!r}",
+                                device=self.url)
+        return reply
+
     def _query_port(self) -> int:
         reply = self._transact(p.SWITCH_QUERY)
-        if not reply.isdigit() or not 0 <= int(reply) <= p.SWITCH_PORTS:
+        if not _is_port(reply):
             raise _Garbage(f"state query answered {reply!r}")
         return int(reply)
 
@@ -152,6 +207,10 @@ class SectorSwitch:
             except SwitchStateError as exc:
                 last = exc
         tries = self.retries + 1
+        try:
+            self._resync()  # leave a clean line: a late reply must not answer the next command
+        except DeviceDisconnectedError as exc:
+            log.debug("switch %s: resync after the last attempt failed: %s", self.url, exc)
         if isinstance(last, _NoReply):
             raise DeviceTimeoutError(f"switch {self.url}: {what}: no reply after {tries} "
                                      f"attempt(s)", device=self.url) from last
@@ -214,22 +273,7 @@ class SectorSwitch:
         One attempt (the caller redoes the capture on failure): :class:`DeviceTimeoutError`
         without a reply, :class:`ProtocolError` for garbage; both leave the line resynced.
         """
-        try:
-            line = self._port.read_until(b"\n", p.SWITCH_MAX_REPLY_BYTES)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
-                                          device=self.url) from exc
-        reply = line.decode("ascii", errors="replace").strip()
-        if not line:
-            self.counters["timeouts"] += 1
-            self._resync()
-            raise DeviceTimeoutError(f"switch {self.url}: no reply to the state query",
-                                     device=self.url)
-        if not line.endswith(b"\n") or not reply.isdigit() or int(reply) > p.SWITCH_PORTS:
-            self.counters["garbage"] += 1
-            self._resync()
-            raise ProtocolError(f"switch {self.url}: state query answered {line!r}",
-                                device=self.url)
+        reply = self._read_reply("the state query", _is_port)
         port = int(reply)
         expected = self._readback_expect
         if expected is not None and port != p.sector_to_port(expected):
@@ -280,25 +324,12 @@ class SectorSwitch:
         sector, self._pending_set = self._pending_set, None
         if sector is None:
             raise SwitchStateError(f"switch {self.url}: no set in flight", device=self.url)
-        try:
-            line = self._port.read_until(b"\n", p.SWITCH_MAX_REPLY_BYTES)
-        except (serial.SerialException, OSError) as exc:
-            raise DeviceDisconnectedError(f"switch {self.url}: serial port failed: {exc}",
-                                          device=self.url) from exc
-        reply = line.decode("ascii", errors="replace").strip()
-        if not line:
-            self.counters["timeouts"] += 1
-            self._resync()
-            raise DeviceTimeoutError(f"switch {self.url}: no acknowledgement for sector "
-                                     f"{sector}", device=self.url)
+        reply = self._read_reply(f"the set of sector {sector}",
+                                 lambda r: r in (p.SWITCH_ACK, p.SWITCH_NAK))
         if reply == p.SWITCH_NAK:
             self.counters["naks"] += 1
             raise SwitchStateError(f"switch {self.url}: port {p.sector_to_port(sector)} "
                                    f"(sector {sector}) refused", device=self.url)
-        if not line.endswith(b"\n") or reply != p.SWITCH_ACK:
-            self.counters["garbage"] += 1
-            self._resync()
-            raise ProtocolError(f"switch {self.url}: set answered {line!r}", device=self.url)
         self.counters["sets"] += 1
         self._sector = sector
         return sector
@@ -320,3 +351,8 @@ class SectorSwitch:
                 raise _Garbage(f"{command} answered {reply!r}")
             return reply[len(prefix):]
         return self._retrying(command, attempt)
+
+
+def _is_port(reply: str) -> bool:
+    """A state-query answer: a port number 0 (all off) .. N_SECTORS."""
+    return reply.isdigit() and 0 <= int(reply) <= k.N_SECTORS

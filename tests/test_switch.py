@@ -21,7 +21,7 @@ from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.faults import FaultPlan
 from sectormap.firmware_iface.sim.protocol_sp8tsim import register_url_handler
 from sectormap.firmware_iface.sim.switch_device import PtySwitch, SwitchModel
-from sectormap.firmware_iface.switch import SectorSwitch
+from sectormap.firmware_iface.switch import RESYNC_QUIET_TIMEOUTS, SectorSwitch
 
 TIME_BOUND_S = 10
 REPLY_TIMEOUT_S = 0.1
@@ -123,14 +123,18 @@ def test_persistently_wrong_switch_raises_switch_state_error_naming_both_ports(a
     assert sw.sector is None  # never reported as selected
 
 
-def test_mute_switch_raises_timeout_within_retries_times_timeout(any_switch):
+def test_mute_switch_raises_timeout_within_its_attempts_and_resync_drains(any_switch):
     model, sw = any_switch
     model.faults.add("switch_no_reply", times=100)
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeoutError) as err:
         sw.set_sector(1)
     assert isinstance(err.value, TimeoutError)
-    assert time.monotonic() - t0 < (sw.retries + 1) * REPLY_TIMEOUT_S + 0.5
+    # each attempt waits one reply timeout; each resync (before a retry and after the last
+    # attempt) drains the line until it was quiet for RESYNC_QUIET_TIMEOUTS timeouts
+    attempts = sw.retries + 1
+    bound_s = attempts * (1 + RESYNC_QUIET_TIMEOUTS) * REPLY_TIMEOUT_S + 0.5
+    assert time.monotonic() - t0 < bound_s
 
 
 def test_endless_garbage_raises_protocol_error(any_switch):

@@ -14,6 +14,7 @@ Example::
     plan.add("stall", request="CAPTURE_ARM", errno=16)  # EBUSY on the next arm
     plan.add("unplug", request="CAPTURE_TRIGGER", after=2, replug_after_s=0.05)
     plan.add("switch_wrong_state", command="set", after=1, times=2)
+    plan.add("switch_late_reply", command="query", delay_s=0.3)  # after the host's timeout
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ FAULT_SITES = {
     "switch_no_reply": "switch",  # the switch swallows a command
     "switch_garbage": "switch",  # the switch answers with noise bytes instead
     "switch_wrong_state": "switch",  # acknowledges a set but lands on another port
+    "switch_late_reply": "switch",  # answers delay_s late (param delay_s, default 0.5)
 }
 
 
@@ -47,7 +49,7 @@ class Fault:
     ``request`` filters control faults by request name (e.g. ``"CAPTURE_TRIGGER"``);
     ``command`` filters switch faults by ``"set"``, ``"query"`` or ``"info"``;
     ``params`` holds kind-specific values (``errno``, ``replug_after_s``, ``keep_fraction``,
-    ``port``, ``garbage``).
+    ``port``, ``garbage``, ``delay_s``).
     """
 
     kind: str

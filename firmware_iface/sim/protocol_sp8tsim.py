@@ -4,8 +4,11 @@ pyserial finds this module through ``serial.protocol_handler_packages`` (the pac
 ``sectormap.firmware_iface.sim`` is registered by :func:`register_url_handler`), so
 ``serial.serial_for_url("sp8tsim://node1")`` opens the switch of the simulated node named
 ``node1`` (or with that serial) and shares its state with that node's simulated
-transceiver. Replies become readable after the time command and reply take on the wire
-at the port's baud rate, like a real UART. Read and write timeouts are honoured.
+transceiver. The line is modelled like a real UART at the port's baud rate: written bytes
+leave one after the other on the TX line (a command written while an earlier one is
+still being sent waits for it), a command takes effect when its last byte has arrived,
+and replies come back one after the other on the RX line. Read and write timeouts are
+honoured.
 """
 
 from __future__ import annotations
@@ -39,6 +42,8 @@ class Serial(SerialBase):
         self._scheduled: list[tuple[float, bytes]] = []  # replies still on the wire
         self._line = b""
         self._line_model = True
+        self._tx_free_at = 0.0  # monotonic s when the TX line has sent all written bytes
+        self._rx_free_at = 0.0  # monotonic s when the RX line has delivered every reply
         super().__init__(*args, **kwargs)
 
     # --- open / close -------------------------------------------------------------------
@@ -113,26 +118,43 @@ class Serial(SerialBase):
         return data
 
     def write(self, data) -> int:
+        """Queue ``data`` on the modelled TX line; each complete command line reaches the
+        switch when its last byte has been sent (after everything written before it), and
+        its reply follows on the RX line after the replies before it."""
         if not self.is_open:
             raise PortNotOpenError()
         data = bytes(data)
-        self._line += data
-        sent_at = time.monotonic() + self._wire_time_s(len(data))
+        now = time.monotonic()
+        tx_start = max(now, self._tx_free_at)
+        self._tx_free_at = tx_start + self._wire_time_s(len(data))
+        pending = self._line
+        buf = pending + data
+        pos = 0
         while True:
-            cuts = [i for i in (self._line.find(b"\r"), self._line.find(b"\n")) if i >= 0]
+            cuts = [i for i in (buf.find(b"\r", pos), buf.find(b"\n", pos)) if i >= 0]
             if not cuts:
                 break
             cut = min(cuts)
-            line, self._line = self._line[:cut], self._line[cut + 1:]
-            reply = self._model.handle_line(line)
+            line = buf[pos:cut]
+            pos = cut + 1
+            # the line's last byte is byte (cut - len(pending)) of this write
+            arrived = tx_start + self._wire_time_s(max(0, cut - len(pending)) + 1)
+            reply, delay_s = self._model.answer(line, at_s=arrived if self._line_model
+                                                else None)
             if reply:
                 with self._cond:
-                    self._scheduled.append((sent_at + self._wire_time_s(len(reply)), reply))
+                    start = max(arrived + delay_s, self._rx_free_at)
+                    self._rx_free_at = start + self._wire_time_s(len(reply))
+                    self._scheduled.append((self._rx_free_at, reply))
                     self._cond.notify_all()
+        self._line = buf[pos:]
         return len(data)
 
     def flush(self) -> None:
         """Wait until the written bytes are on the wire (the line model's send time)."""
+        wait_s = self._tx_free_at - time.monotonic()
+        if wait_s > 0:
+            time.sleep(wait_s)
 
     def reset_input_buffer(self) -> None:
         if not self.is_open:

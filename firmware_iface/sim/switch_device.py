@@ -22,6 +22,7 @@ import time
 import tty
 from collections import deque
 
+from .. import constants as k
 from .. import protocol as p
 from .faults import FaultPlan
 
@@ -31,6 +32,7 @@ SWITCH_MODEL_NAME = "RC-1SP8T-A18"  # model string the simulated unit reports
 GARBAGE_REPLY = b"\x8f?\xfe#~"  # what a disturbed line looks like to the host
 PTY_POLL_S = 0.05  # how often the pty thread looks at its stop flag
 HISTORY_LENGTH = 4096  # switch events kept for inspection (monotonic time, port)
+DEFAULT_LATE_REPLY_S = 0.5  # switch_late_reply fault: reply this much late (> host timeout)
 
 
 class SwitchModel:
@@ -38,7 +40,8 @@ class SwitchModel:
 
     ``baudrate`` models the serial line: a reply is held back for the time the command and
     the reply take on the wire at 10 bits a byte, so a switch round trip costs what it costs
-    on a real 115200 Bd line. ``baudrate=None`` answers at once.
+    on a real 115200 Bd line, and a set takes effect when its command has arrived
+    (``answer(at_s=…)``). ``baudrate=None`` answers at once.
     """
 
     def __init__(self, serial: str, *, faults: FaultPlan | None = None,
@@ -50,14 +53,16 @@ class SwitchModel:
         self.baudrate = baudrate
         self._lock = threading.Lock()
         self._port = initial_port
+        self._pending: deque[tuple[float, int]] = deque()  # (effective time, port) of sets
         self.commands = 0
         self.switches = 0
         self.history: deque[tuple[float, int]] = deque(maxlen=HISTORY_LENGTH)  # (t, port)
 
     @property
     def port(self) -> int:
-        """The selected RF port, 1..8, or 0 when all are off."""
+        """The selected RF port, 1..8, or 0 when all are off (now)."""
         with self._lock:
+            self._apply_pending(time.monotonic())
             return self._port
 
     def selected_sector(self) -> int | None:
@@ -68,21 +73,45 @@ class SwitchModel:
         """Time ``n_bytes`` take on the serial line, in seconds (0 without a line model)."""
         return 0.0 if not self.baudrate else 10.0 * n_bytes / self.baudrate
 
-    def handle_line(self, line: bytes) -> bytes | None:
-        """Execute one command line (without EOL); return the reply bytes or ``None``."""
+    def _apply_pending(self, t: float) -> None:
+        """Carry out the sets whose command has fully arrived by time ``t`` (lock held)."""
+        while self._pending and self._pending[0][0] <= t:
+            self._port = self._pending.popleft()[1]
+
+    def handle_line(self, line: bytes, *, at_s: float | None = None) -> bytes | None:
+        """Execute one command line (without EOL); return the reply bytes or ``None``.
+
+        See :meth:`answer` for ``at_s``; a late reply's delay is dropped here.
+        """
+        return self.answer(line, at_s=at_s)[0]
+
+    def answer(self, line: bytes, *, at_s: float | None = None) -> tuple[bytes | None, float]:
+        """Execute one command line; return ``(reply bytes or None, extra delay in s)``.
+
+        ``at_s`` (monotonic s) is when the command's last byte reaches the switch; a set
+        takes effect then (default: now), and a query answers with the port selected then.
+        Commands of one line must come in arrival order. The extra delay is that of a
+        ``switch_late_reply`` fault: the transport sends the reply that much later.
+        """
         text = line.decode("ascii", errors="replace").strip()
         if not text:
-            return None  # a bare EOL (the host's resynchronisation) is ignored
+            return None, 0.0  # a bare EOL (the host's resynchronisation) is ignored
         kind = self._command_kind(text)
         fault = self.faults.check("switch", command=kind)
         with self._lock:
+            now = time.monotonic()
+            at = now if at_s is None else max(at_s, now)
+            self._apply_pending(now)
             self.commands += 1
-            reply = self._execute(text, fault)
+            reply = self._execute(text, fault, at)
         if fault is not None and fault.kind == "switch_no_reply":
-            return None
+            return None, 0.0
         if fault is not None and fault.kind == "switch_garbage":
-            return bytes(fault.params.get("garbage", GARBAGE_REPLY)) + p.SWITCH_EOL
-        return reply.encode("ascii") + p.SWITCH_EOL
+            return bytes(fault.params.get("garbage", GARBAGE_REPLY)) + p.SWITCH_EOL, 0.0
+        delay_s = 0.0
+        if fault is not None and fault.kind == "switch_late_reply":
+            delay_s = float(fault.params.get("delay_s", DEFAULT_LATE_REPLY_S))
+        return reply.encode("ascii") + p.SWITCH_EOL, delay_s
 
     @staticmethod
     def _command_kind(text: str) -> str | None:
@@ -95,24 +124,35 @@ class SwitchModel:
             return "info"
         return None
 
-    def _execute(self, text: str, fault) -> str:
+    def _port_at(self, t: float) -> int:
+        """The port selected at time ``t`` given the sets still on their way (lock held)."""
+        port = self._port
+        for when, pending_port in self._pending:
+            if when <= t:
+                port = pending_port
+        return port
+
+    def _execute(self, text: str, fault, at: float) -> str:
         upper = text.upper()
         if upper.startswith(":SP8T:STATE:"):
             try:
                 port = int(upper.rsplit(":", 1)[1])
             except ValueError:
                 return p.SWITCH_NAK
-            if not 0 <= port <= p.SWITCH_PORTS:
+            if not 0 <= port <= k.N_SECTORS:
                 return p.SWITCH_NAK
             if fault is not None and fault.kind == "switch_wrong_state":
                 wrong = fault.params.get("port")
-                port = int(wrong) if wrong is not None else port % p.SWITCH_PORTS + 1
-            self._port = port
+                port = int(wrong) if wrong is not None else port % k.N_SECTORS + 1
+            if at <= time.monotonic():
+                self._port = port
+            else:
+                self._pending.append((at, port))
             self.switches += 1
-            self.history.append((time.monotonic(), port))
+            self.history.append((at, port))
             return p.SWITCH_ACK
         if upper == p.SWITCH_QUERY:
-            return str(self._port)
+            return str(self._port_at(at))
         if upper == p.SWITCH_MODEL_QUERY:
             return f"MN={self.model}"
         if upper == p.SWITCH_SERIAL_QUERY:
@@ -173,10 +213,13 @@ class PtySwitch:
                 self._answer(line)
 
     def _answer(self, line: bytes) -> None:
-        reply = self.model.handle_line(line)
-        wire_s = self.model.line_time_s(len(line) + 2 + (len(reply) if reply else 0))
-        if wire_s:
-            time.sleep(wire_s)
+        # the command's bytes are still on the modelled line: it takes effect when they end
+        arrived = time.monotonic() + self.model.line_time_s(len(line) + len(p.SWITCH_EOL))
+        reply, delay_s = self.model.answer(line, at_s=arrived)
+        reply_at = arrived + delay_s + self.model.line_time_s(len(reply) if reply else 0)
+        wait_s = reply_at - time.monotonic()
+        if wait_s > 0:
+            time.sleep(wait_s)
         if reply:
             try:
                 os.write(self._master, reply)
