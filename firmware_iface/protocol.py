@@ -138,6 +138,11 @@ _REQUESTS = (
     Request("SET_RX_GAIN", 0x14, Direction.OUT, "<d", ("rx_gain_db",)),
     Request("GET_SETTINGS", 0x15, Direction.IN, "<ddddd",
             ("carrier_hz", "sample_rate_hz", "bandwidth_hz", "tx_power_dbm", "rx_gain_db")),
+    # optional (EOPNOTSUPP on firmware without it); the host asks after an ERANGE
+    Request("GET_LIMITS", 0x16, Direction.IN, "<dddddddddd",
+            ("carrier_min_hz", "carrier_max_hz", "sample_rate_min_hz", "sample_rate_max_hz",
+             "bandwidth_min_hz", "bandwidth_max_hz", "tx_power_min_dbm", "tx_power_max_dbm",
+             "rx_gain_min_db", "rx_gain_max_db")),
     Request("SEQ_WRITE", 0x20, Direction.OUT, "raw"),
     Request("SEQ_COMMIT", 0x21, Direction.OUT, "<II", ("length", "crc32")),
     Request("CAPTURE_ARM", 0x30, Direction.OUT, "<IBBHH2x",
@@ -155,6 +160,15 @@ SETTING_REQUESTS = {
     "bandwidth_hz": "SET_BANDWIDTH",
     "tx_power_dbm": "SET_TX_POWER",
     "rx_gain_db": "SET_RX_GAIN",
+}
+
+# setting field -> (GET_LIMITS min field, max field, unit) for messages naming the limit
+SETTING_LIMITS = {
+    "carrier_hz": ("carrier_min_hz", "carrier_max_hz", "Hz"),
+    "sample_rate_hz": ("sample_rate_min_hz", "sample_rate_max_hz", "Hz"),
+    "bandwidth_hz": ("bandwidth_min_hz", "bandwidth_max_hz", "Hz"),
+    "tx_power_dbm": ("tx_power_min_dbm", "tx_power_max_dbm", "dBm"),
+    "rx_gain_db": ("rx_gain_min_db", "rx_gain_max_db", "dB"),
 }
 
 # --- device errno table --------------------------------------------------------------------
@@ -288,7 +302,6 @@ def read_buffer_bytes(frame_max_samples: int) -> int:
 # --- sector switch (Mini-Circuits-compatible ASCII) ----------------------------------------
 SWITCH_BAUDRATE = 115200
 SWITCH_EOL = b"\r\n"
-SWITCH_PORTS = 8
 SWITCH_ALL_OFF = 0
 SWITCH_SET = ":SP8T:STATE:{port}"
 SWITCH_QUERY = ":SP8T:STATE?"
@@ -305,5 +318,6 @@ def sector_to_port(sector: int) -> int:
 
 
 def port_to_sector(port: int) -> int | None:
-    """Switch port (1..8) to sector; ``None`` for 0 (all off)."""
+    """Switch port (1..8, one per sector: ``constants.N_SECTORS``) to sector; ``None`` for
+    0 (all off)."""
     return None if port == SWITCH_ALL_OFF else port - 1

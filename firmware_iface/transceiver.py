@@ -29,6 +29,7 @@ from . import protocol as p
 from .capture import CaptureFlags
 from .devices import find_devices, find_one
 from .errors import (
+    CommandFailedError,
     ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
@@ -79,6 +80,8 @@ class RawCapture:
 
     ``samples``: int16 ``[(discard + periods) * period_length, 2]`` for ``ci16``, int32
     ``[period_length, 2]`` for ``ci32``; missing samples are zero and flagged.
+    ``sample_offset`` is the device sample counter at the first sample, from the frame
+    headers; ``-1`` when no frame header of the capture arrived (the capture is flagged).
     """
 
     capture_id: int
@@ -284,7 +287,13 @@ class Transceiver:
     def configure(self, radio: RadioConfig) -> None:
         """Apply carrier, rate, bandwidth, TX power and RX gain; verify by read-back."""
         for field_name, req_name in p.SETTING_REQUESTS.items():
-            self._control(req_name, float(getattr(radio, field_name)))
+            value = float(getattr(radio, field_name))
+            try:
+                self._control(req_name, value)
+            except CommandFailedError as exc:
+                if exc.errno != p.ERRNO_BY_NAME["ERANGE"]:
+                    raise
+                raise self._out_of_range(field_name, value) from exc
         applied = self._control("GET_SETTINGS")
         for field_name, value in applied.items():
             want = float(getattr(radio, field_name))
@@ -292,6 +301,26 @@ class Transceiver:
                 raise ProtocolError(f"{self._name}: {field_name} read back {value!r} after "
                                     f"setting {want!r}", device=self._name)
         self._radio = radio
+
+    def limits(self) -> dict[str, float] | None:
+        """GET_LIMITS: the device's setting ranges, or ``None`` when the firmware does not
+        report them (EOPNOTSUPP)."""
+        try:
+            return dict(self._control("GET_LIMITS"))
+        except CommandFailedError as exc:
+            if exc.errno != p.ERRNO_BY_NAME["EOPNOTSUPP"]:
+                raise
+            return None
+
+    def _out_of_range(self, field_name: str, value: float) -> ConfigError:
+        """The ConfigError for a setting the device refused with ERANGE, naming the field,
+        the value and (when the firmware reports it) the device's range."""
+        lo_key, hi_key, unit = p.SETTING_LIMITS[field_name]
+        limits = self.limits()
+        where = (f"the range of {self._name}, {limits[lo_key]:g}..{limits[hi_key]:g} {unit}"
+                 if limits else f"the range of {self._name} (the firmware does not report it)")
+        return ConfigError(f"radio.{field_name} = {value:g} {unit} is outside {where}",
+                           key=f"radio.{field_name}", value=value)
 
     def upload_sequence(self, sequence: np.ndarray) -> None:
         """Upload one period of the sounding sequence.
@@ -393,7 +422,8 @@ class Transceiver:
         frames = 0
         ours = 0  # transfers that belong to this capture, good or bad
         expected_frames = -(-total // self.identity.frame_max_samples)
-        sample_offset = -1
+        sample_offset = -1  # unknown until a frame of this capture arrives
+        header_offset = -1  # from a frame whose header parsed but whose payload is bad
         done = False
         while not done:
             left = deadline - time.monotonic()
@@ -421,6 +451,8 @@ class Transceiver:
             hdr, frame_flags = result
             flags |= frame_flags
             if frame_flags & (CaptureFlags.SHORT_READ | CaptureFlags.CRC_ERROR):
+                if hdr.capture_id == capture_id and hdr.sample_count:
+                    header_offset = hdr.sample_offset
                 done = ours >= expected_frames
                 continue
             start = p.FRAME_HEADER_BYTES
@@ -439,6 +471,10 @@ class Transceiver:
             flags |= CaptureFlags.SHORT_READ
             self.counters["incomplete_captures"] += 1
             self.abort_quietly()
+        if sample_offset < 0:
+            # no good frame: the offset a damaged frame's header carried is the best known
+            # value (the capture is flagged); -1 only when no header parsed at all
+            sample_offset = header_offset
         self.counters["captures"] += 1
         radio = self._radio or RadioConfig()
         return RawCapture(capture_id, sector, fmt, periods, discard, n, sample_offset,

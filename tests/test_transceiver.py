@@ -121,14 +121,33 @@ def test_settings_reach_the_device_and_are_read_back():
             fw.rx_gain_db, fw.sequence_length) == (2.4e9, 50e6, 40e6, 3.0, 22.0, N)
 
 
-def test_out_of_range_setting_stalls_and_raises_the_device_errno():
+def test_out_of_range_setting_is_a_config_error_naming_field_value_and_device_range():
     node, trx = make()
-    with pytest.raises(CommandFailedError) as err:
+    with pytest.raises(ConfigError) as err:
         trx.configure(RadioConfig(carrier_hz=9e9, sequence_length=N))
-    assert err.value.errno == p.ERRNO_BY_NAME["ERANGE"]
-    assert "SET_CARRIER" in str(err.value) and "ERANGE" in str(err.value)
-    assert isinstance(err.value.__cause__, usb.core.USBError)
+    assert err.value.key == "radio.carrier_hz" and err.value.value == 9e9
+    message = str(err.value)
+    assert "radio.carrier_hz" in message and "9e+09" in message
+    assert "7e+07..6e+09 Hz" in message  # the simulated radio's carrier range (GET_LIMITS)
+    stall = err.value.__cause__  # the device's refusal, with its errno, from pyusb's error
+    assert isinstance(stall, CommandFailedError)
+    assert stall.errno == p.ERRNO_BY_NAME["ERANGE"] and "SET_CARRIER" in str(stall)
+    assert isinstance(stall.__cause__, usb.core.USBError)
     assert trx.counters["stalls"] == 1
+
+
+def test_out_of_range_sample_rate_names_the_rate_limit():
+    node, trx = make()
+    with pytest.raises(ConfigError, match=r"radio.sample_rate_hz = 2e\+08 Hz .*"
+                                          r"1e\+06\.\.1\.25e\+08 Hz"):
+        trx.configure(RadioConfig(sample_rate_hz=200e6, bandwidth_hz=100e6, sequence_length=N))
+
+
+def test_out_of_range_setting_without_get_limits_still_names_the_field():
+    node, trx = make()
+    node.faults.add("stall", request="GET_LIMITS", errno=p.ERRNO_BY_NAME["EOPNOTSUPP"])
+    with pytest.raises(ConfigError, match="radio.rx_gain_db = 99 dB .*does not report it"):
+        trx.configure(RadioConfig(rx_gain_db=99.0, sequence_length=N))
 
 
 def test_raw_capture_carries_the_uploaded_sequence_and_the_switched_sector_in_order():
@@ -209,15 +228,23 @@ def test_bulk_timeout_with_no_frame_raises_within_the_capture_timeout():
 
 
 def test_timeout_shorter_than_the_air_time_is_honoured():
-    radio = RadioConfig(sample_rate_hz=1e6, bandwidth_hz=1e6, sequence_length=N, periods=200)
+    long_n = 4 * N
+    radio = RadioConfig(sample_rate_hz=1e6, bandwidth_hz=1e6, sequence_length=long_n,
+                        periods=900)
     node, trx = make(radio=radio)
+    trx.upload_sequence(sequence(long_n))
+    timeout_s = 0.02
+    slack_s = 0.2  # scheduling under load; still far below the 0.92 s air time
     t0 = time.monotonic()
-    with pytest.raises(DeviceTimeoutError):  # 201 periods of 256 at 1 Msps: 51 ms on air
-        trx.capture(3, periods=200, discard=1, fmt="ci32", timeout_s=0.02)
-    assert time.monotonic() - t0 < 0.045
+    with pytest.raises(DeviceTimeoutError):  # 901 periods of 1024 at 1 Msps: 0.92 s on air
+        trx.capture(3, periods=900, discard=1, fmt="ci32", timeout_s=timeout_s)
+    assert time.monotonic() - t0 < timeout_s + slack_s
+    # raw: the frames captured so far arrive (after the simulator's ~25 ms synthesis of
+    # the 0.9 M samples), so this timeout is longer, still far below the air time
+    raw_timeout_s = 0.1
     t0 = time.monotonic()
-    raw = trx.capture(3, periods=200, discard=1, fmt="ci16", timeout_s=0.02)
-    assert time.monotonic() - t0 < 0.045
+    raw = trx.capture(3, periods=900, discard=1, fmt="ci16", timeout_s=raw_timeout_s)
+    assert time.monotonic() - t0 < raw_timeout_s + slack_s
     assert raw.flags & CaptureFlags.SHORT_READ  # the frames captured so far, flagged
     assert trx.counters["incomplete_captures"] == 1
 
