@@ -228,10 +228,23 @@ def test_node_sweeps_through_a_real_pty_switch():
     assert_sweep_truthful(caps, 0)
 
 
-@pytest.mark.parametrize("pipeline", [True, False])
-def test_switch_never_moves_during_a_captures_air_time(pipeline):
-    slow = replace(RADIO, sample_rate_hz=1e6, bandwidth_hz=1e6)  # 1.28 ms on air a dwell
-    sim, node = open_node(baud=115200, pipeline=pipeline, radio=slow)
+@pytest.mark.parametrize("pipeline, line_model", [(True, True), (True, False),
+                                                  (False, True)])
+def test_switch_never_moves_during_a_captures_air_time(pipeline, line_model):
+    # The simulated capture starts up to one period after the trigger (like the device),
+    # and without a line model a set takes effect the moment it is written: a pipelined set
+    # sent before air time + one period would land inside a capture window.
+    # periods of 16 ms (N = 16384 at 1 Msps), two a dwell: the start latency (up to one
+    # period) is well above the host's own scheduling delay after a trigger (a few ms)
+    slow = replace(RADIO, sample_rate_hz=1e6, bandwidth_hz=1e6, sequence_length=64 * N,
+                   periods=2, discard_periods=0)
+    sim = testbed.create_node(serial="N0001", name="n1", synthesiser=PatternSynthesiser(),
+                              frame_max_samples=512, switch_baudrate=None)
+    node = Node.open(1, sim.radio_args, sim.switch_url + ("" if line_model else "?line=0"),
+                     pipeline=pipeline, capture_timeout_s=0.2, control_timeout_s=0.1,
+                     switch_timeout_s=0.05)
+    k = np.arange(slow.sequence_length)
+    node.configure(slow, 8000 * np.exp(-1j * np.pi * k * (k + 1) / slow.sequence_length))
     node.sweep()
     node.sweep()
     windows = [(start, end) for start, end, _, _ in sim.firmware.capture_log]

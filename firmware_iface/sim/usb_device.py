@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import errno as errno_mod
 import logging
+import random
 import threading
 import time
 from collections import deque
@@ -132,7 +133,7 @@ class _Capture:
     periods: int
     discard: int
     period_length: int
-    trigger_time: float
+    trigger_time: float  # monotonic s the first sample is captured (trigger + latency)
     start_sample: int
     rf_sector: int | None  # what the switch had selected at trigger
     overflow: bool
@@ -167,9 +168,10 @@ class SimTransceiverFirmware:
         self.generation = 0
         self.address = 1
         self.claimed_by: object | None = None
-        # (trigger time, end of air time, RF sector, periods) of recent captures, monotonic s
+        # (capture start, end of air time, RF sector, periods) of recent captures, monotonic s
         self.capture_log: deque[tuple[float, float, int | None, int]] = deque(
             maxlen=CAPTURE_LOG_LENGTH)
+        self._start_latency = random.Random(serial)  # capture start after the trigger
         self.power_on()
 
     # --- power and plug -----------------------------------------------------------------
@@ -308,6 +310,10 @@ class SimTransceiverFirmware:
         return req.pack(r.carrier_hz, r.sample_rate_hz, r.bandwidth_hz, r.tx_power_dbm,
                         r.rx_gain_db)
 
+    def _req_get_limits(self, req, w_value, data):
+        return req.pack(*CARRIER_RANGE_HZ, *SAMPLE_RATE_RANGE_HZ, SAMPLE_RATE_RANGE_HZ[0],
+                        self.radio.sample_rate_hz, *TX_POWER_RANGE_DBM, *RX_GAIN_RANGE_DB)
+
     def _req_seq_write(self, req, w_value, data):
         if len(data) == 0 or len(data) > p.SEQ_CHUNK_BYTES or len(data) % 4:
             raise _Stall(p.ERRNO_BY_NAME["EINVAL"])
@@ -351,7 +357,10 @@ class SimTransceiverFirmware:
         if self._capture is not None:
             raise _Stall(p.ERRNO_BY_NAME["EBUSY"])
         a, self._armed = self._armed, None
-        now = time.monotonic()
+        # the capture starts at the next period boundary of the running transmission: some
+        # time within one period after the trigger (seeded per unit, so runs repeat)
+        period_s = len(self.tx_period) / self.radio.sample_rate_hz
+        now = time.monotonic() + self._start_latency.uniform(0.0, period_s)
         overflow = self.faults.check("trigger") is not None
         self._capture = _Capture(
             capture_id=a["capture_id"], sector_tag=a["sector"], fmt=p.FORMAT_NAMES[a["format"]],
@@ -476,9 +485,12 @@ class SimTransceiverFirmware:
                 corrupt = bytearray(data)
                 corrupt[p.FRAME_HEADER_BYTES + len(payload) // 2] ^= 0x5A
                 data = bytes(corrupt)
-            wait_s = done - time.monotonic()
-            if self.realtime and wait_s > BUS_SLEEP_QUANTUM_S:
-                time.sleep(wait_s)
+            now = time.monotonic()
+            wait_s = done - now
+            # bus time owed below the quantum is carried, but a frame never leaves before
+            # its last sample has been captured
+            if self.realtime and (wait_s > BUS_SLEEP_QUANTUM_S or ready_at > now):
+                time.sleep(max(wait_s, ready_at - now))
             if not self.plugged:
                 raise _no_device()
             if len(data) > len(buff) * buff.itemsize:
