@@ -41,17 +41,18 @@ class ChannelSynthesiser:
     """Synthesiser backed by the channel simulator, one instance per radio setting."""
 
     def __init__(self, scenario: str, pair: int, node: int, seed: int) -> None:
+        from .scene import load_scene
         self.scenario = scenario
         self.pair, self.node, self.seed = pair, node, seed
-        self._scene = None
+        # loaded and checked now, so a bad scenario or pair fails when the node is created
+        # (SceneError, a ConfigError), not in the middle of the first capture
+        self._scene = load_scene(scenario)
+        self._scene.pair(pair)
         self._sims: dict[tuple, object] = {}
 
     @property
     def scene(self):
-        """The scene, loaded on first use (creating a node needs no channel model)."""
-        if self._scene is None:
-            from .scene import load_scene
-            self._scene = load_scene(self.scenario)
+        """The node's scene."""
         return self._scene
 
     def simulator(self, radio: RadioConfig):
@@ -193,8 +194,44 @@ def nodes() -> list[SimNode]:
         return list(_nodes.values())
 
 
+def _reused_node(params: dict[str, str], pair: int, node: int, seed: int,
+                 api: int) -> SimNode | None:
+    """The existing node ``sim:`` args address (by serial, name or ``node<node>``), after
+    checking that every parameter the args give agrees with it (:class:`ConfigError`)."""
+    with _lock:
+        serial, name = params.get("serial"), params.get("name")
+        existing = _find_by_serial(serial) if serial else None
+        if existing is None and name:
+            existing = _nodes.get(name)
+        if existing is None and not serial and not name:
+            existing = _nodes.get(f"node{node}")
+        if existing is None:
+            return None
+        have = {"scenario": existing.scenario, "pair": existing.pair, "node": existing.node,
+                "seed": existing.seed, "api": existing.firmware.api_version,
+                "serial": existing.serial, "name": existing.name}
+        want = {"scenario": params.get("scenario"), "pair": pair if "pair" in params else None,
+                "node": node if "node" in params else None,
+                "seed": seed if "seed" in params else None,
+                "api": api if "api" in params else None, "serial": serial, "name": name}
+        conflicts = {key: (v, have[key]) for key, v in want.items()
+                     if v is not None and v != have[key]}
+        if conflicts:
+            detail = ", ".join(f"{key}={v!r} (it has {old!r})"
+                               for key, (v, old) in conflicts.items())
+            raise ConfigError(f"sim: args {params} address the existing simulated node "
+                              f"{existing.name!r} (serial {existing.serial}) but ask for "
+                              f"{detail}; give another serial= and name= for another unit",
+                              key="args", value=params)
+        return existing
+
+
 def node_from_args(params: dict[str, str]) -> SimNode:
-    """Create or reuse the node described by ``sim:`` args (already split into a dict)."""
+    """Create or reuse the node described by ``sim:`` args (already split into a dict).
+
+    An existing node is reused only when every parameter the args give matches it;
+    otherwise :class:`ConfigError` names the differences (never a silently different node).
+    """
     unknown = set(params) - set(SIM_ARG_KEYS)
     if unknown:
         raise ConfigError(f"unknown sim: argument(s) {sorted(unknown)}; known: "
@@ -208,6 +245,9 @@ def node_from_args(params: dict[str, str]) -> SimNode:
         raise ConfigError(f"sim: pair, node, seed and api must be integers, got {params}",
                           key="args", value=params) from exc
     realtime = params.get("realtime", "1") not in ("0", "false", "off")
+    existing = _reused_node(params, pair, node, seed, api)
+    if existing is not None:
+        return existing
     return create_node(scenario=params.get("scenario", DEFAULT_SCENARIO), pair=pair, node=node,
                        serial=params.get("serial"), name=params.get("name"), seed=seed,
                        api_version=api, realtime=realtime)
