@@ -188,10 +188,11 @@ DISK_FULL_CHILD = textwrap.dedent("""
     import resource, signal, sys
     sys.path.insert(0, {tests!r})
     from test_recording import RADIO, make_sweep
+    from dataclasses import replace
     from sectormap.firmware_iface.errors import RecordingError
     from sectormap.tools.recording import SessionRecorder
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # get EFBIG instead of a signal
-    rec = SessionRecorder({path!r}, radio=RADIO)
+    rec = SessionRecorder({path!r}, radio=replace(RADIO, **{radio_kw}))
     resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
     n = 0
     try:
@@ -212,7 +213,7 @@ def test_full_disk_gives_recording_error_and_keeps_committed_sweeps(tmp_path):
     # refuses them with ENOSPC: the recorder sees a real failed write().
     limit = 5 * 8 * 320 * 4 + 1000  # room for five sweeps and a bit of the sixth
     code = DISK_FULL_CHILD.format(tests=str(Path(__file__).parent), path=str(tmp_path / "rec"),
-                                  limit=limit, sweep_kw={})
+                                  limit=limit, sweep_kw={}, radio_kw={})
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout
     n_ok, message = out.split("|", 1)
@@ -230,7 +231,9 @@ def test_full_disk_gives_recording_error_and_keeps_committed_sweeps(tmp_path):
 def test_metadata_that_cannot_be_written_rolls_the_sweep_back(tmp_path):
     # tiny dwells (128 bytes a sweep) with a limit the growing metadata reaches first
     code = DISK_FULL_CHILD.format(tests=str(Path(__file__).parent), path=str(tmp_path / "rec"),
-                                  limit=20_000, sweep_kw={"n": 4, "m": 1, "d": 0})
+                                  limit=20_000, sweep_kw={"n": 4, "m": 1, "d": 0},
+                                  radio_kw={"sequence_length": 4, "periods": 1,
+                                            "discard_periods": 0})
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          timeout=60, check=True).stdout
     n_ok, message = out.split("|", 1)

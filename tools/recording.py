@@ -58,6 +58,7 @@ SECTORMAP_EXTENSION = {"name": "sectormap", "version": "1.0.0", "optional": True
 ANTENNA_EXTENSION = {"name": "antenna", "version": "1.0.0", "optional": True}
 DEFAULT_SWEEPS_PER_SEGMENT = 256  # ~13 s of one node at 20 sweeps/s; bounds meta rewrites
 COLLECTION_NAME = "session"
+UNKNOWN_SAMPLE_OFFSET = -1  # Capture.sample_offset when no frame header of the dwell arrived
 
 _FORMAT_TO_DATATYPE = {"ci16": "ci16_le", "ci32": "ci32_le"}
 _DATATYPE_TO_DTYPE = {"ci16_le": np.dtype("<i2"), "ci32_le": np.dtype("<i4")}
@@ -292,7 +293,7 @@ class SessionRecorder:
             raise RecordingError(f"recording {self.path} stopped after an earlier error: "
                                  f"{self._failed}")
         caps = list(captures)
-        _check_sweep(caps)
+        _check_sweep(caps, self.radio)
         node_id = caps[0].node_id
         stream = self._streams.setdefault(node_id, _NodeStream(self, node_id))
         datatype = _FORMAT_TO_DATATYPE[caps[0].format]
@@ -414,12 +415,12 @@ class SessionRecorder:
             n_samples = len(blob) // (2 * dtype.itemsize)
             air_samples = (c.discard_periods + c.periods) * c.period_length
             azimuth = (c.sector * k.SECTOR_SPACING_DEG) % 360.0
-            new_caps.append(json.dumps({
-                "core:sample_start": sample_start,
-                "core:global_index": int(c.sample_offset),
-                "core:frequency": carrier,
-                "core:datetime": _iso_utc(c.timestamp_s - air_samples / c.sample_rate_hz),
-            }))
+            segment = {"core:sample_start": sample_start}
+            if c.sample_offset >= 0:  # unknown (-1): SigMF's optional global index omitted
+                segment["core:global_index"] = int(c.sample_offset)
+            segment["core:frequency"] = carrier
+            segment["core:datetime"] = _iso_utc(c.timestamp_s - air_samples / c.sample_rate_hz)
+            new_caps.append(json.dumps(segment))
             new_annots.append(json.dumps({
                 "core:sample_start": sample_start,
                 "core:sample_count": n_samples,
@@ -542,7 +543,9 @@ def _jsonable(obj: object, name: str) -> object:
         raise RecordingError(f"{name} cannot be stored in the recording metadata: {exc}") from exc
 
 
-def _check_sweep(caps: list[Capture]) -> None:
+def _check_sweep(caps: list[Capture], radio: RadioConfig) -> None:
+    """A sweep the reader will accept: one node and sweep id, one format, the session's
+    rate and period length, a sector 0..7 and samples matching each dwell's layout."""
     if not caps:
         raise RecordingError("a sweep must hold at least one capture, got none")
     first = caps[0]
@@ -559,6 +562,19 @@ def _check_sweep(caps: list[Capture]) -> None:
                 f"{c.sample_rate_hz:g} Hz after {first.format} at {first.sample_rate_hz:g} Hz")
         if c.format not in _FORMAT_TO_DATATYPE:
             raise RecordingError(f"capture format must be 'ci16' or 'ci32', got {c.format!r}")
+        if c.sample_rate_hz != radio.sample_rate_hz or c.period_length != radio.sequence_length:
+            raise RecordingError(
+                f"capture node {c.node_id} sweep {c.sweep_id} sector {c.sector}: rate "
+                f"{c.sample_rate_hz:g} Hz and period length {c.period_length} must be the "
+                f"session's radio.sample_rate_hz {radio.sample_rate_hz:g} Hz and "
+                f"radio.sequence_length {radio.sequence_length}")
+        if not (isinstance(c.sector, int) and 0 <= c.sector < k.N_SECTORS) or c.periods < 1 \
+                or c.sample_offset < UNKNOWN_SAMPLE_OFFSET:
+            raise RecordingError(
+                f"capture node {c.node_id} sweep {c.sweep_id}: sector must be 0.."
+                f"{k.N_SECTORS - 1}, periods >= 1 and sample_offset >= 0 (or "
+                f"{UNKNOWN_SAMPLE_OFFSET}, unknown); got sector {c.sector!r}, periods "
+                f"{c.periods}, sample_offset {c.sample_offset}")
         arr = np.asarray(c.samples)
         want = _DATATYPE_TO_DTYPE[_FORMAT_TO_DATATYPE[c.format]]
         if arr.dtype.kind != "i" or arr.dtype.itemsize != want.itemsize or arr.ndim != 2 \
@@ -697,6 +713,10 @@ class RecordingReader:
         rate = float(g["core:sample_rate"])
         if not rate > 0:
             raise RecordingError(f"{meta_path}: core:sample_rate must be > 0, got {rate!r}")
+        radio = _radio_config(g, meta_path)
+        if rate != radio.sample_rate_hz:
+            raise RecordingError(f"{meta_path}: core:sample_rate {rate:g} Hz differs from "
+                                 f"sectormap:radio.sample_rate_hz {radio.sample_rate_hz:g} Hz")
         committed = g["sectormap:committed"]
         _check_fields(committed, {"sweeps": int, "samples": int, "bytes": int},
                       f"{meta_path}: sectormap:committed")
@@ -717,12 +737,16 @@ class RecordingReader:
                 raise RecordingError(f"{where}: core:sample_start is {a['core:sample_start']}, "
                                      f"expected {expected_start} (dwells must be contiguous)")
             c = captures[i]
+            offset = a["sectormap:sample_offset"]
             if not isinstance(c, dict) or c.get("core:sample_start") != a["core:sample_start"] \
+                    or c.get("core:global_index", UNKNOWN_SAMPLE_OFFSET) != offset \
                     or isinstance(c.get("core:global_index"), bool) \
-                    or not isinstance(c.get("core:global_index"), int):
+                    or not isinstance(c.get("core:global_index", 0), int):
                 raise RecordingError(f"{meta_path}: captures[{i}] must have core:sample_start "
-                                     f"{a['core:sample_start']} and an integer "
-                                     f"core:global_index, got {c!r}"[:300])
+                                     f"{a['core:sample_start']} and core:global_index equal to "
+                                     f"sectormap:sample_offset {offset} (absent when it is "
+                                     f"{UNKNOWN_SAMPLE_OFFSET}, unknown), got {c!r}"[:300])
+            _check_layout(a, datatype, radio, where)
             if a["sectormap:node_id"] != g["sectormap:node_id"]:
                 raise RecordingError(f"{where}: sectormap:node_id {a['sectormap:node_id']} "
                                      f"differs from the recording's {g['sectormap:node_id']}")
@@ -799,13 +823,8 @@ class RecordingReader:
         return all(s.complete for s in self.segments)
 
     def radio(self) -> RadioConfig:
-        """The session's radio settings; a :class:`RecordingError` when they are invalid."""
-        from sectormap.firmware_iface.errors import ConfigError
-        try:
-            return RadioConfig(**self.global_info["sectormap:radio"])
-        except (TypeError, ConfigError) as exc:
-            raise RecordingError(f"{self.segments[0].meta_path}: sectormap:radio invalid: "
-                                 f"{exc}") from exc
+        """The session's radio settings (validated when the recording was opened)."""
+        return _radio_config(self.global_info, self.segments[0].meta_path)
 
     def sweeps(self, node_id: int | None = None) -> Iterator[RecordedSweep]:
         """Sweeps in the order they were recorded (session sequence), both nodes interleaved."""
@@ -939,6 +958,45 @@ def _calibration_summary(ref: object) -> object:
     return out
 
 
+def _radio_config(g: Mapping, meta_path: Path) -> RadioConfig:
+    """``sectormap:radio`` as a :class:`RadioConfig`; :class:`RecordingError` naming the
+    field when a value is missing, unknown or of the wrong type or range."""
+    from sectormap.firmware_iface.errors import ConfigError
+    fields = g["sectormap:radio"]
+    try:
+        return RadioConfig(**fields)
+    except ConfigError as exc:
+        raise RecordingError(f"{meta_path}: sectormap:radio invalid: {exc}") from exc
+    except TypeError as exc:  # a key RadioConfig does not have
+        known = [f.name for f in dataclasses.fields(RadioConfig)]
+        unknown = sorted(set(fields) - set(known))
+        raise RecordingError(f"{meta_path}: sectormap:radio has unknown field(s) {unknown}; "
+                             f"known: {known}") from exc
+
+
+def _check_layout(a: Mapping, datatype: str, radio: RadioConfig, where: str) -> None:
+    """A dwell's sector, period layout and sample count agree with each other and with
+    the session's radio settings."""
+    sector = a["sectormap:sector"]
+    if not 0 <= sector < k.N_SECTORS:
+        raise RecordingError(f"{where}: sectormap:sector must be 0..{k.N_SECTORS - 1}, got "
+                             f"{sector}")
+    n = a["sectormap:period_length"]
+    if n != radio.sequence_length:
+        raise RecordingError(f"{where}: sectormap:period_length {n} differs from "
+                             f"sectormap:radio.sequence_length {radio.sequence_length}")
+    if a["sectormap:periods"] < 1:
+        raise RecordingError(f"{where}: sectormap:periods must be >= 1, got "
+                             f"{a['sectormap:periods']}")
+    expected = n if datatype == "ci32_le" else \
+        (a["sectormap:discard_periods"] + a["sectormap:periods"]) * n
+    if a["core:sample_count"] != expected:
+        raise RecordingError(
+            f"{where}: core:sample_count {a['core:sample_count']} does not match the period "
+            f"layout ({datatype}, period_length {n}, periods {a['sectormap:periods']}, "
+            f"discard_periods {a['sectormap:discard_periods']}: {expected} samples)")
+
+
 def _check_fields(obj: Mapping, spec: Mapping[str, type | tuple[type, ...]], where: str) -> None:
     for key, types in spec.items():
         if key not in obj:
@@ -948,7 +1006,11 @@ def _check_fields(obj: Mapping, spec: Mapping[str, type | tuple[type, ...]], whe
             want = types.__name__ if isinstance(types, type) else \
                 " or ".join(t.__name__ for t in types)
             raise RecordingError(f"{where}: field {key!r} must be {want}, got {value!r}")
-        if isinstance(value, int | float) and key != "sectormap:timestamp_s" and value < 0:
+        if key == "sectormap:sample_offset":
+            if value < UNKNOWN_SAMPLE_OFFSET:
+                raise RecordingError(f"{where}: field {key!r} must be >= 0 (or "
+                                     f"{UNKNOWN_SAMPLE_OFFSET}, unknown), got {value!r}")
+        elif isinstance(value, int | float) and key != "sectormap:timestamp_s" and value < 0:
             raise RecordingError(f"{where}: field {key!r} must be >= 0, got {value!r}")
 
 
