@@ -20,10 +20,15 @@ from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.capture import Capture
 from sectormap.firmware_iface.radio import RadioConfig
 
+from .bench_sweep import TARGET_SWEEPS_PER_S
+from .session_config import positive_int
+
+N_NODES = 2  # the recorder alternates the sweeps of the two nodes of a session
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sweeps", type=int, default=200, help="sweeps per run (both nodes)")
-    parser.add_argument("--periods", type=int, default=k.DEFAULT_PERIODS, help="M")
+    parser.add_argument("--sweeps", type=positive_int, default=200, help="sweeps per run (both nodes)")
+    parser.add_argument("--periods", type=positive_int, default=k.DEFAULT_PERIODS, help="M")
     parser.add_argument("--dir", default=None, help="directory to write in (default: temp)")
 
 
@@ -32,9 +37,10 @@ def _sweeps(radio: RadioConfig, n: int) -> list[list[Capture]]:
     block = rng.integers(-3000, 3000, (radio.dwell_samples, 2)).astype(np.int16)
     out = []
     for i in range(n):
-        node, sweep = 1 + i % 2, i // 2
-        out.append([Capture(node_id=node, sector=s, sweep_id=sweep, capture_id=sweep * 8 + s,
-                            sample_offset=(sweep * 8 + s) * radio.dwell_samples,
+        node, sweep = 1 + i % N_NODES, i // N_NODES
+        out.append([Capture(node_id=node, sector=s, sweep_id=sweep,
+                            capture_id=sweep * k.N_SECTORS + s,
+                            sample_offset=(sweep * k.N_SECTORS + s) * radio.dwell_samples,
                             timestamp_s=time.time(), sample_rate_hz=radio.sample_rate_hz,
                             format="ci16", period_length=radio.sequence_length,
                             periods=radio.periods, discard_periods=radio.discard_periods,
@@ -81,5 +87,5 @@ def run(args: argparse.Namespace) -> dict:
         "no_fsync_mb_per_s": n * sweep_bytes / t_fast / 1e6,
         "no_fsync_commit_ms_p99": float(np.percentile(c_fast, 99) * 1e3),
         "baseline_tofile_mb_per_s": n * sweep_bytes / t_base / 1e6,
-        "needed_sweeps_per_s": 40.0,  # two nodes at the 20 sweeps/s target of the driver
+        "needed_sweeps_per_s": N_NODES * TARGET_SWEEPS_PER_S,  # both nodes at the target
     }

@@ -16,14 +16,15 @@ import argparse
 import statistics
 import time
 
-import numpy as np
-
+from sectormap.dsp.sequences import zadoff_chu
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.node import VERIFY_MODES, Node
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.usb_device import USB3_BULK_RATE_BYTES_S
+
+from .session_config import positive_int
 
 TARGET_SWEEPS_PER_S = 20.0  # issue 4: at least 20 sweeps/s per node
 SET_BYTES = len(p.SWITCH_SET.format(port=1)) + 2 + len(p.SWITCH_ACK) + 2
@@ -33,20 +34,17 @@ BENCH_THREAD_TIMEOUT_S = 300.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper-room", help="simulated scenario")
-    parser.add_argument("--sweeps", type=int, default=30, help="timed sweeps per mode")
-    parser.add_argument("--periods", type=int, default=k.DEFAULT_PERIODS, help="M")
-    parser.add_argument("--length", type=int, default=k.DEFAULT_SEQUENCE_LENGTH, help="N")
+    parser.add_argument("--sweeps", type=positive_int, default=30,
+                        help="timed sweeps per mode")
+    parser.add_argument("--periods", type=positive_int, default=k.DEFAULT_PERIODS, help="M")
+    parser.add_argument("--length", type=positive_int, default=k.DEFAULT_SEQUENCE_LENGTH,
+                        help="N")
     parser.add_argument("--baud", type=int, default=p.SWITCH_BAUDRATE,
                         help="switch line rate modelled (0: no line model)")
     parser.add_argument("--verify", choices=VERIFY_MODES, default="during",
                         help="switch read-back mode")
     parser.add_argument("--both-nodes", action="store_true",
                         help="also sweep both nodes of the pair at once (one thread each)")
-
-
-def _zadoff_chu(n: int) -> np.ndarray:
-    i = np.arange(n)
-    return np.exp(-1j * np.pi * i * (i + n % 2) / n)
 
 
 def _switch_url(sim, args: argparse.Namespace) -> str:
@@ -71,37 +69,56 @@ def _time_mode(node: Node, fmt: str, sweeps: int) -> tuple[float, float, int]:
 
 
 def _concurrent_rate(args: argparse.Namespace, radio: RadioConfig, fmt: str) -> float:
-    """Sweeps per second per node with both simulated nodes sweeping in parallel threads."""
+    """Sweeps per second per node with both simulated nodes sweeping in parallel threads.
+
+    The nodes are closed only after both threads have ended; an exception in a thread is
+    re-raised here, and a thread still running after :data:`BENCH_THREAD_TIMEOUT_S` is an
+    error (its node is then left open rather than closed under it).
+    """
     import threading
-    nodes = []
-    for node_id in (1, 2):
-        sim = testbed.create_node(scenario=args.scenario, node=node_id,
-                                  serial=f"BENCH0{node_id}", name=f"bench{node_id}",
-                                  switch_baudrate=args.baud or None, replace=True)
-        node = Node.open(node_id, sim.radio_args, _switch_url(sim, args), verify=args.verify,
-                         fmt=fmt,
-                         baudrate=args.baud or p.SWITCH_BAUDRATE)
-        node.configure(radio, _zadoff_chu(args.length))
-        node.sweep()
-        nodes.append(node)
+    nodes: list[Node] = []
     rates: dict[int, float] = {}
+    failures: dict[int, BaseException] = {}
 
     def sweep_many(node: Node) -> None:
-        t0 = time.perf_counter()
-        for _ in range(args.sweeps):
-            node.sweep()
-        rates[node.node_id] = args.sweeps / (time.perf_counter() - t0)
+        try:
+            t0 = time.perf_counter()
+            for _ in range(args.sweeps):
+                node.sweep()
+            rates[node.node_id] = args.sweeps / (time.perf_counter() - t0)
+        except BaseException as exc:  # re-raised in the main thread below
+            failures[node.node_id] = exc
 
-    threads = [threading.Thread(target=sweep_many, args=(n,), daemon=True) for n in nodes]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join(BENCH_THREAD_TIMEOUT_S)
-    for node_id, node in enumerate(nodes, start=1):
-        node.close()
-        testbed.remove_node(f"bench{node_id}")
-    if len(rates) != 2:
-        raise RuntimeError(f"concurrent sweeps did not finish within {BENCH_THREAD_TIMEOUT_S} s")
+    threads: list[threading.Thread] = []
+    try:
+        for node_id in (1, 2):
+            sim = testbed.create_node(scenario=args.scenario, node=node_id,
+                                      serial=f"BENCH0{node_id}", name=f"bench{node_id}",
+                                      switch_baudrate=args.baud or None, replace=True)
+            node = Node.open(node_id, sim.radio_args, _switch_url(sim, args),
+                             verify=args.verify, fmt=fmt,
+                             baudrate=args.baud or p.SWITCH_BAUDRATE)
+            nodes.append(node)
+            node.configure(radio, zadoff_chu(args.length))
+            node.sweep()
+        threads = [threading.Thread(target=sweep_many, args=(n,), daemon=True) for n in nodes]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + BENCH_THREAD_TIMEOUT_S
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        if any(t.is_alive() for t in threads):
+            raise RuntimeError(f"concurrent sweeps did not finish within "
+                               f"{BENCH_THREAD_TIMEOUT_S} s")
+        for node_id, exc in sorted(failures.items()):
+            raise RuntimeError(f"node {node_id} failed while sweeping concurrently: "
+                               f"{exc}") from exc
+    finally:
+        if not any(t.is_alive() for t in threads):
+            for node in nodes:
+                node.close()
+        for node_id in (1, 2):
+            testbed.remove_node(f"bench{node_id}")
     return min(rates.values())
 
 
@@ -112,7 +129,7 @@ def run(args: argparse.Namespace) -> dict:
     node = Node.open(1, sim.radio_args, _switch_url(sim, args), verify=args.verify,
                      baudrate=args.baud or p.SWITCH_BAUDRATE)
     try:
-        seq = _zadoff_chu(args.length)
+        seq = zadoff_chu(args.length)
         node.configure(radio, seq)
         raw_rate, raw_median, raw_bytes = _time_mode(node, "ci16", args.sweeps)
         acc_rate, acc_median, acc_bytes = _time_mode(node, "ci32", args.sweeps)

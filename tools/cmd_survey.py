@@ -101,40 +101,83 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
     return sc.with_overrides(base, overrides)
 
 
+NODE_ARG_KEYS = ("radio", "switch", "pose", "calibration")  # keys of --node ID key=value,…
+SESSION_NODE_IDS = (1, 2)  # a session has node 1 (the map's frame) and node 2
+
+
 def _parse_node_arg(text: str) -> dict:
-    """``--node ID key=value,...`` → a ``[[nodes]]`` table (radio=, switch=, pose=x,y,h)."""
+    """``--node ID radio=…,switch=…,pose=x,y[,h][,calibration=FILE]`` → a ``[[nodes]]``
+    table. Values may contain commas (``radio=sim:scenario=office,node=1``): an item that
+    does not start a known key continues the previous value. Anything else — no id, an id
+    other than 1 or 2, no key at all, text before the first key, a repeated key — is a
+    :class:`ConfigError` naming the bad part."""
     parts = text.split(None, 1)
     try:
-        node_id = int(parts[0])
-    except ValueError as exc:
-        raise ConfigError(f"--node must start with the node id, got {text!r}", key="--node",
-                          value=text) from exc
+        node_id = int(parts[0]) if parts else None
+    except ValueError:
+        node_id = None
+    if node_id not in SESSION_NODE_IDS:
+        raise ConfigError(f"--node must start with the node id (1 or 2), got {text!r}",
+                          key="--node", value=text)
+    rest = parts[1].strip() if len(parts) > 1 else ""
+    if not rest:
+        raise ConfigError(f"--node {node_id}: give the node as "
+                          f"'{node_id} radio=ARGS,switch=URL,pose=x,y,heading', got {text!r}",
+                          key="--node", value=text)
+    values: dict[str, list[str]] = {}
+    current: str | None = None
+    for item in rest.replace(" ", ",").split(","):
+        key, eq, value = item.partition("=")
+        if eq and key in NODE_ARG_KEYS:
+            if key in values:
+                raise ConfigError(f"--node {node_id}: {key}= given twice in {text!r}",
+                                  key=f"nodes.{key}", value=text)
+            current = key
+            values[key] = [value]
+        elif current is None:
+            raise ConfigError(f"--node {node_id}: {item!r} is not one of "
+                              f"{[f'{k}=' for k in NODE_ARG_KEYS]} (in {text!r})",
+                              key="--node", value=item)
+        else:
+            values[current].append(item)
     d: dict[str, Any] = {"id": node_id}
-    if len(parts) > 1:
-        rest = parts[1]
-        for key in ("radio", "switch", "pose"):
-            marker = f"{key}="
-            if marker in rest:
-                start = rest.index(marker) + len(marker)
-                nxt = [rest.index(f",{o}=", start) for o in ("radio", "switch", "pose")
-                       if f",{o}=" in rest[start:]]
-                value = rest[start:min(nxt)] if nxt else rest[start:]
-                if key == "pose":
-                    try:
-                        d["pose"] = [float(v) for v in value.split(",")]
-                    except ValueError as exc:
-                        raise ConfigError(f"--node {node_id} pose must be x,y[,heading], got "
-                                          f"{value!r}", key="nodes.pose", value=value) from exc
-                else:
-                    d[key] = value
+    for key, pieces in values.items():
+        value = ",".join(pieces).strip(",")
+        if key == "pose":
+            try:
+                d["pose"] = [float(v) for v in value.split(",")]
+            except ValueError as exc:
+                raise ConfigError(f"--node {node_id} pose must be x,y[,heading], got "
+                                  f"{value!r}", key="nodes.pose", value=value) from exc
+        else:
+            if not value:
+                raise ConfigError(f"--node {node_id}: {key}= is empty in {text!r}",
+                                  key=f"nodes.{key}", value=value)
+            d[key] = value
     return d
 
 
 def _is_sim(config: sc.SessionConfig) -> bool:
-    """A session on the built-in simulated pair: no node names a switch (a node with a
-    switch URL is opened as given, whatever its transceiver args)."""
-    return all((not n.radio or n.radio.startswith("sim")) and not n.switch
-               for n in config.nodes)
+    """A session on the built-in simulated pair: no node names a transceiver, a switch or
+    a pose (a node that does is opened exactly as addressed, whatever its args)."""
+    return not any(n.radio or n.switch or n.pose is not None for n in config.nodes)
+
+
+def _check_sim_request(args: argparse.Namespace, config: sc.SessionConfig) -> None:
+    """``--sim`` runs the scenario's own pair: refuse node addresses it would ignore."""
+    if not args.sim:
+        return
+    if args.node:
+        raise ConfigError("--sim runs the scenario's simulated pair and --node opens nodes "
+                          "as addressed; give one or the other", key="--node",
+                          value=[" ".join(n) for n in args.node])
+    for n in config.nodes:
+        given = {key: v for key, v in (("radio", n.radio), ("switch", n.switch),
+                                       ("pose", n.pose)) if v}
+        if given:
+            raise ConfigError(f"--sim: node {n.id} of the session file sets {sorted(given)}, "
+                              f"which the simulated pair would ignore; remove them or drop "
+                              f"--sim", key=f"nodes[{n.id}]", value=given)
 
 
 def cmd_survey(args: argparse.Namespace) -> int:
@@ -150,6 +193,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     if config.recording_path:
         from .recording import check_new_recording_path
         check_new_recording_path(config.recording_path)
+    _check_sim_request(args, config)
     simulated = bool(args.sim) or _is_sim(config)
     if simulated:
         setup = open_sim_nodes(config, spec)

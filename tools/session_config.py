@@ -154,6 +154,20 @@ def _no_unknown(d: dict, allowed: set[str] | tuple[str, ...], prefix: str) -> No
 
 
 _RADIO_FIELDS = tuple(f.name for f in dataclasses.fields(RadioConfig))
+_RADIO_INT_MINIMUM = {"discard_periods": 0}  # the other integer radio fields are >= 1
+
+
+def positive_int(text: str) -> int:
+    """``argparse`` type of a count that must be >= 1 (``--sweeps``): the error names the
+    value."""
+    import argparse
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {value}")
+    return value
 _TOP_KEYS = ("radio", "sequence", "session", "calibration", "recording", "stream", "sim",
              "nodes")
 
@@ -164,8 +178,9 @@ def _radio(d: dict) -> RadioConfig:
     values = {}
     for name in _RADIO_FIELDS:
         default = getattr(defaults, name)
-        if isinstance(default, int):
-            values[name] = _int(d, name, "radio.", default, minimum=0)
+        if isinstance(default, int):  # sequence_length and periods >= 1, discard >= 0
+            values[name] = _int(d, name, "radio.", default,
+                                minimum=_RADIO_INT_MINIMUM.get(name, 1))
         else:
             values[name] = _float(d, name, "radio.", default)
     try:

@@ -162,13 +162,17 @@ class NodeSetup:
 
 def sim_serial(scenario: str, pair: int, node: int, seed: int) -> str:
     """Serial of the simulated transceiver of one (scenario, pair, node, seed): distinct
-    for every combination, because the simulated bus reuses a device by its serial."""
-    tag = hashlib.sha256(scenario.encode()).hexdigest()[:6]
-    return f"SIM{pair:03d}{node}-{seed}-{tag}"
+    for every combination (the simulated bus reuses a device by its serial) and within the
+    USB serial limit (``protocol.SERIAL_MAX_CHARS``, 16) for any values: ``SIM<node>-``
+    and a hash of all four parameters."""
+    from sectormap.firmware_iface import protocol as p
+    prefix = f"SIM{node}-"
+    digest = hashlib.sha256(f"{scenario}\0{pair}\0{node}\0{seed}".encode()).hexdigest()
+    return prefix + digest[:p.SERIAL_MAX_CHARS - len(prefix)].upper()
 
 
 def sim_radio_args(scenario: str, pair: int, node: int, seed: int) -> str:
-    """The driver-layer args string of a simulated transceiver (docs/protocol.md §4)."""
+    """The driver-layer args string of a simulated transceiver (docs/protocol.md §5)."""
     return (f"sim:scenario={scenario},pair={pair},node={node},seed={seed},"
             f"serial={sim_serial(scenario, pair, node, seed)}")
 
@@ -554,9 +558,13 @@ def replay_pipeline(reader: Any) -> SessionPipeline:
     radio = reader.radio()
     where = reader.segments[0].meta_path
     cfg_dict = g.get("sectormap:session_config") or {}
+    seq_dict = g.get("sectormap:sequence") or {}
+    for key, value in (("sectormap:session_config", cfg_dict), ("sectormap:sequence", seq_dict)):
+        if not isinstance(value, dict):
+            raise RecordingError(f"{where}: {key} must be an object, got {value!r}"[:300])
     try:
         cfg = sc.from_dict({key: v for key, v in cfg_dict.items() if key in sc._TOP_KEYS})
-        spec = sequence_spec(g.get("sectormap:sequence") or {}, radio)
+        spec = sequence_spec(seq_dict, radio)
     except ConfigError as exc:
         raise RecordingError(f"{where}: session config or sequence invalid: {exc}") from exc
     cals: dict[int, Any] = {}
