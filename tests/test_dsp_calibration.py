@@ -189,3 +189,23 @@ def test_calibration_without_captures_is_refused():
     with pytest.raises(CalibrationError):
         measure_calibration([], SPEC)
     assert isinstance(Calibration(device="", sample_rate_hz=1e8, sequence=SPEC).to_dict(), dict)
+
+
+def test_reanchoring_one_sweeps_leakage_leaves_the_calibration_model_untouched(calibration):
+    sectors = tuple(range(8))
+    cached = calibration.leakage_model(sectors)
+    before = [a.copy() for a in (cached.b1, cached.b2, cached.gram, cached.gram_flat,
+                                 cached.gram_inv, cached.gram_inv_flat)]
+    # a sweep whose leakage moved by 4e-3 samples (beyond the re-anchor step of 2e-3)
+    m = calibration.leakage_model(sectors)
+    n = m.shape.shape[-1]
+    f = np.fft.fftfreq(n)
+    moved = m.shape * np.exp(-2j * np.pi * f * (m.anchor + 4e-3)[:, None]) * m.c1[:, None]
+    resid = moved - m.spectra()
+    m.fit_subtract(resid, np.arange(8))
+    m.reanchor(resid, np.arange(8))
+    assert np.all(np.abs(m.anchor - m.tau0) > 1e-3)  # the premise: this copy re-anchored
+    again = calibration.leakage_model(sectors)
+    for a, b in zip(before, (again.b1, again.b2, again.gram, again.gram_flat, again.gram_inv,
+                             again.gram_inv_flat), strict=True):
+        assert np.array_equal(a, b)
