@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import signal
+import json
 import time
 from dataclasses import replace
 
 import numpy as np
 import pytest
+import sigmf
 
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
@@ -30,21 +31,7 @@ D = 1
 RADIO = RadioConfig(sequence_length=N, periods=M, discard_periods=D)
 
 
-class TimeBoundExceeded(BaseException):
-    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
-
-
-@pytest.fixture(autouse=True)
-def _time_bound_and_clean_bench():
-    def expire(signum, frame):
-        raise TimeBoundExceeded(f"test exceeded {TIME_BOUND_S} s")
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(TIME_BOUND_S)
-    testbed.reset()
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
-    testbed.reset()
+pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py
 
 
 def sequence() -> np.ndarray:
@@ -262,3 +249,28 @@ def test_pipelined_set_that_is_never_acknowledged_falls_back_to_a_plain_set():
     assert_sweep_truthful(caps, 0)
     assert node.counters["pipeline_fallbacks"] == 1
     assert node.switch.pending_set is None  # the sweep left no acknowledgement unread
+
+
+@pytest.mark.parametrize("kind, params, unknown_offset", [
+    ("crc_error", {}, False),  # the header parsed: its offset is kept
+    ("short_read", {"keep_fraction": 0.0001}, True),  # no header at all: offset unknown
+])
+def test_sector_bad_on_every_attempt_is_recorded_and_the_recording_reads_back(
+        tmp_path, kind, params, unknown_offset):
+    from sectormap.tools.recording import RecordingReader, SessionRecorder
+    sim, node = open_node(fmt="ci32")
+    sim.faults.add(kind, after=2, times=node.retries + 1, **params)  # sector 2, every attempt
+    caps = node.sweep()
+    bad = caps[2]
+    assert not bad.good and node.counters["delivered_bad"] == 1
+    assert (bad.sample_offset == -1) == unknown_offset
+    assert all(c.good and c.sample_offset >= 0 for i, c in enumerate(caps) if i != 2)
+    with SessionRecorder(tmp_path / "rec", radio=RADIO) as rec:
+        rec.write_sweep(caps)
+    reader = RecordingReader(tmp_path / "rec")
+    (sweep,) = reader.sweeps()
+    assert [(c.sector, c.sample_offset, int(c.flags)) for c in sweep.captures] == \
+        [(c.sector, c.sample_offset, int(c.flags)) for c in caps]
+    meta = json.loads((tmp_path / "rec" / "node1-000.sigmf-meta").read_text())
+    assert ("core:global_index" in meta["captures"][2]) != unknown_offset
+    sigmf.fromfile(str(tmp_path / "rec" / "node1-000.sigmf-meta"))  # valid SigMF

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -288,6 +290,22 @@ def test_missing_data_file_is_named(rec_dir):
      "schema version '2.0'.*reads schema 1.x"),
     (lambda m: m["global"].__setitem__("sectormap:schema", "someone.else"),
      "not a sectormap recording"),
+    (lambda m: m["annotations"][3].__setitem__("sectormap:sector", 12),
+     r"annotations\[3\].*sectormap:sector must be 0..7, got 12"),
+    (lambda m: m["annotations"][2].__setitem__("sectormap:periods", 3),
+     r"annotations\[2\].*core:sample_count 320 does not match the period layout"),
+    (lambda m: m["annotations"][1].__setitem__("sectormap:period_length", 7),
+     r"annotations\[1\].*period_length 7 differs from sectormap:radio.sequence_length 64"),
+    (lambda m: m["global"].__setitem__("core:sample_rate", 5e6),
+     r"core:sample_rate 5e\+06 Hz differs from sectormap:radio.sample_rate_hz 1e\+08 Hz"),
+    (lambda m: m["global"]["sectormap:radio"].__setitem__("sample_rate_hz", "fast"),
+     r"sectormap:radio invalid: .*sample_rate_hz.*'fast'"),
+    (lambda m: m["global"]["sectormap:radio"].__setitem__("colour", "red"),
+     r"sectormap:radio has unknown field\(s\) \['colour'\]"),
+    (lambda m: m["captures"][4].__setitem__("core:global_index", 5),
+     r"captures\[4\].*core:global_index equal to sectormap:sample_offset"),
+    (lambda m: m["annotations"][4].__setitem__("sectormap:sample_offset", -2),
+     r"annotations\[4\].*sample_offset' must be >= 0 \(or -1, unknown\), got -2"),
 ])
 def test_bad_metadata_field_names_the_field(rec_dir, edit, message):
     _edit_meta(rec_dir, edit)
@@ -375,3 +393,31 @@ def test_one_segment_opens_by_its_metadata_or_data_file(rec_dir):
         assert [s.sweep_id for s in reader.sweeps()] == [0, 1]
     with pytest.raises(RecordingError, match="does not exist"):
         RecordingReader(rec_dir / "node3-000.sigmf-meta")
+
+
+def test_unknown_sample_offset_is_written_without_global_index_and_read_back(tmp_path):
+    sweep = make_sweep(1, 0)
+    sweep[4] = dataclasses.replace(sweep[4], sample_offset=-1,
+                                   flags=CaptureFlags.SHORT_READ | CaptureFlags.RETRIED)
+    with SessionRecorder(tmp_path / "rec", radio=RADIO) as rec:
+        rec.write_sweep(sweep)
+    meta_path = tmp_path / "rec" / "node1-000.sigmf-meta"
+    segments = json.loads(meta_path.read_text())["captures"]
+    assert "core:global_index" not in segments[4]
+    assert [s["core:global_index"] for i, s in enumerate(segments) if i != 4] == \
+        [c.sample_offset for i, c in enumerate(sweep) if i != 4]
+    sigmf.fromfile(str(meta_path))  # still valid SigMF (the global index is optional)
+    (got,) = RecordingReader(tmp_path / "rec").sweeps()
+    assert [c.sample_offset for c in got.captures] == [c.sample_offset for c in sweep]
+
+
+@pytest.mark.parametrize("change, named", [
+    ({"period_length": 32, "samples": np.zeros((5 * 32, 2), np.int16)}, "period length 32"),
+    ({"sample_rate_hz": 50e6}, "rate 5e+07 Hz"),
+    ({"sector": 8}, "sector must be 0..7"),
+])
+def test_recorder_refuses_a_capture_the_reader_would_refuse(tmp_path, change, named):
+    sweep = [dataclasses.replace(c, **change) for c in make_sweep(1, 0)]
+    with SessionRecorder(tmp_path / "rec", radio=RADIO) as rec:
+        with pytest.raises(RecordingError, match=re.escape(named)):
+            rec.write_sweep(sweep)

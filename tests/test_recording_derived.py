@@ -133,6 +133,7 @@ def test_truncated_chunk_is_a_recording_error(tmp_path):
         load_derived(tmp_path / "derived")
 
 
+@pytest.mark.usefixtures("sim_bench")  # time bound and clean simulated bench (conftest)
 def test_replay_of_a_recorded_session_reproduces_live_results_bit_for_bit(tmp_path):
     # the live session path (driver-layer nodes on the simulated radio, calibration measured
     # at start, DSP process_sweep, live estimator) against replay_pipeline, which rebuilds

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import signal
 import socket
 import threading
 import time
@@ -27,21 +26,7 @@ TIME_BOUND_S = 10
 REPLY_TIMEOUT_S = 0.1
 
 
-class TimeBoundExceeded(BaseException):
-    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
-
-
-@pytest.fixture(autouse=True)
-def _time_bound_and_clean_bench():
-    def expire(signum, frame):
-        raise TimeBoundExceeded(f"test exceeded {TIME_BOUND_S} s")
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(TIME_BOUND_S)
-    testbed.reset()
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
-    testbed.reset()
+pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py
 
 
 @pytest.fixture
@@ -218,3 +203,41 @@ def test_socket_url_works_like_an_ethernet_units_telnet_port():
     thread.join(2.0)
     server.close()
     assert not thread.is_alive()
+
+
+# --- late replies and the line model --------------------------------------------------------
+def test_reply_arriving_after_its_timeout_is_drained_not_read_as_the_next_answer(any_switch):
+    model, sw = any_switch
+    sw.set_sector(3)
+    model.faults.add("switch_late_reply", command="query", delay_s=2 * REPLY_TIMEOUT_S)
+    assert sw.get_sector() == 3  # first query times out, its late "4" comes during resync
+    assert sw.counters["timeouts"] == 1 and sw.counters["late_bytes"] >= len(b"4\r\n")
+    # the next commands read their own replies: no garbage, no mismatch, no retry
+    sw.set_sector(0)  # a stale "4" read as this set's ack would be garbage
+    assert sw.get_sector() == 0
+    assert model.port == 1
+    assert (sw.counters["garbage"], sw.counters["mismatches"], sw.counters["retries"]) == \
+        (0, 0, 1)
+
+
+def test_simulated_line_sends_pipelined_commands_one_after_the_other():
+    baud = 9600  # slow line: the wire times dominate any scheduling delay
+    node = testbed.create_node(serial="SWL01", name="line1", scenario="noise")
+    port = serial.serial_for_url("sp8tsim://line1", baudrate=baud, timeout=1.0)
+    set_cmd = b":SP8T:STATE:3\r\n"
+    query = b":SP8T:STATE?\r\n"
+    t0 = time.monotonic()
+    port.write(set_cmd)
+    port.write(query)  # written while the set is still on the wire
+    ack, state = port.readline(), port.readline()
+    elapsed_s = time.monotonic() - t0
+    port.close()
+    assert (ack, state) == (b"1\r\n", b"3\r\n")
+    wire_s = 10.0 / baud  # one byte, 8N1
+    # the set takes effect when its last byte has arrived, not when it was written
+    set_at = node.switch.history[-1][0]
+    assert set_at - t0 >= len(set_cmd.rstrip(b"\n")) * wire_s * 0.99
+    # the query is sent after the set (one TX line) and is complete at its CR; its answer
+    # then takes its own bytes on the RX line (the set's ack travelled meanwhile)
+    query_sent_bytes = len(set_cmd) + len(query) - 1
+    assert elapsed_s >= (query_sent_bytes + len(state)) * wire_s * 0.99

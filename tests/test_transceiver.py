@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import signal
+import logging
 import time
 
 import numpy as np
@@ -16,6 +16,7 @@ from sectormap.firmware_iface.errors import (
     ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
+    DeviceError,
     DeviceNotFoundError,
     DeviceTimeoutError,
     VersionMismatchError,
@@ -31,21 +32,7 @@ M = 8
 D = 1
 
 
-class TimeBoundExceeded(BaseException):
-    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
-
-
-@pytest.fixture(autouse=True)
-def _time_bound_and_clean_bench():
-    def expire(signum, frame):
-        raise TimeBoundExceeded(f"test exceeded {TIME_BOUND_S} s")
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(TIME_BOUND_S)
-    testbed.reset()
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
-    testbed.reset()
+pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py
 
 
 def sequence(n: int = N) -> np.ndarray:
@@ -320,3 +307,65 @@ def test_status_reports_device_counters():
     assert status["captures"] == 1
     assert status["frames_sent"] == trx.counters["frames"]
     assert status["last_errno"] == 0
+
+
+# --- sim: args are never silently ignored ------------------------------------------------
+def test_sim_args_conflicting_with_an_existing_node_are_a_config_error_naming_them():
+    testbed.create_node(node=1, scenario="noise")  # node1: the "noise" scenario, pair 0
+    with pytest.raises(ConfigError) as err:
+        Transceiver.open("sim:node=1,scenario=office,pair=5")
+    message = str(err.value)
+    assert "scenario='office'" in message and "pair=5" in message and "node1" in message
+    trx = Transceiver.open("sim:node=1,scenario=noise")  # agreeing args reuse the node
+    trx.close()
+
+
+@pytest.mark.parametrize("args, named", [
+    ("sim:scenario=nosuch,serial=Q0001", "nosuch"),
+    ("sim:scenario=paper-room,pair=9999,serial=Q0002", "pair 9999"),
+])
+def test_bad_sim_scenario_or_pair_fails_at_open_with_a_config_error(args, named, caplog):
+    with caplog.at_level(logging.DEBUG), pytest.raises(ConfigError, match=named):
+        Transceiver.open(args)
+    assert not any(r.exc_info for r in caplog.records)  # no traceback logged
+
+
+def test_calibrate_on_an_unknown_scenario_says_so_without_a_traceback(tmp_path, capsys):
+    from sectormap.tools.cli import main
+    assert main(["calibrate", "--out", str(tmp_path / "c.json"), "--radio",
+                 "sim:scenario=nosuch,serial=Q0003", "--switch", "sp8tsim://Q0003"]) == 1
+    err = capsys.readouterr().err
+    assert "nosuch" in err and "Traceback" not in err and "errno" not in err.lower()
+
+
+def test_synthesis_failure_is_a_device_error_without_a_logged_traceback(caplog):
+    def broken(radio, tx, sector, n_periods, start_sample):
+        raise ValueError("channel model exploded")
+    sim = testbed.create_node(serial="BRK01", name="BRK01", synthesiser=broken,
+                              switch_baudrate=None)
+    sim.switch.handle_line(b":SP8T:STATE:1")  # an antenna connected: the model is used
+    trx = Transceiver.open("sim:serial=BRK01", control_timeout_s=0.2)
+    trx.configure(RadioConfig(sequence_length=N, periods=M, discard_periods=D))
+    trx.upload_sequence(sequence())
+    with caplog.at_level(logging.DEBUG), pytest.raises(DeviceError) as err:
+        trx.capture(0, periods=M, discard=D)
+    assert "channel model exploded" in str(err.value)
+    assert not any(r.exc_info for r in caplog.records)
+    trx.close()
+
+
+def test_capture_whose_only_frame_fails_its_crc_keeps_the_header_offset():
+    node, trx = make()
+    node.faults.add("crc_error")
+    bad = trx.capture(3, periods=M, discard=D, fmt="ci32")
+    assert bad.flags & CaptureFlags.CRC_ERROR
+    good = trx.capture(3, periods=M, discard=D, fmt="ci32")
+    assert good.flags == CaptureFlags.ACCUMULATED
+    assert 0 <= bad.sample_offset < good.sample_offset  # a real device counter value
+
+
+def test_capture_without_any_frame_header_has_the_unknown_offset():
+    node, trx = make()
+    node.faults.add("short_read", keep_fraction=0.0001)  # 1 byte: no header at all
+    bad = trx.capture(3, periods=M, discard=D, fmt="ci32")
+    assert bad.flags & CaptureFlags.SHORT_READ and bad.sample_offset == -1

@@ -14,14 +14,9 @@ from sectormap.firmware_iface.sim import testbed
 from sectormap.tools.cli import main
 
 SUBPROCESS_TIMEOUT_S = 60
+TIME_BOUND_S = SUBPROCESS_TIMEOUT_S + 10  # tests/conftest.py time_bound
 
-
-def setup_function():
-    testbed.reset()
-
-
-def teardown_function():
-    testbed.reset()
+pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py
 
 
 def test_probe_sim_json_lists_both_simulated_nodes_with_serials_versions_and_switches(capsys):

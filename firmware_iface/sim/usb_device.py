@@ -382,8 +382,9 @@ class SimTransceiverFirmware:
     def _synthesise(self, cap: _Capture) -> None:
         try:
             cap.frames = self._build_frames(cap)
-        except BaseException as exc:  # surfaced to the host as an EIO stall on next read
-            log.exception("sim %s: synthesis failed", self.serial)
+        except BaseException as exc:  # surfaced to the host as an EIO error on its next read
+            log.warning("sim %s: capture %d synthesis failed: %s", self.serial, cap.capture_id,
+                        exc)
             cap.error = exc
         finally:
             cap.ready.set()
