@@ -13,7 +13,7 @@ import signal
 
 import pytest
 
-HIL_TIME_BOUND_S = 60  # per test, enforced with SIGALRM
+HIL_TIME_BOUND_S = 60  # per test, enforced with SIGALRM (a module may set TIME_BOUND_S)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -29,13 +29,16 @@ class TimeBoundExceeded(BaseException):
 
 
 @pytest.fixture
-def time_bound():
-    """Fail a test that runs longer than :data:`HIL_TIME_BOUND_S` instead of hanging."""
+def time_bound(request):
+    """Fail a test that runs longer than its module's ``TIME_BOUND_S`` (default
+    :data:`HIL_TIME_BOUND_S`) instead of hanging."""
+    bound_s = int(getattr(request.module, "TIME_BOUND_S", HIL_TIME_BOUND_S))
+
     def expire(signum, frame):
-        raise TimeBoundExceeded(f"test exceeded {HIL_TIME_BOUND_S} s")
+        raise TimeBoundExceeded(f"test exceeded {bound_s} s")
     old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(HIL_TIME_BOUND_S)
-    yield
+    signal.alarm(bound_s)
+    yield bound_s
     signal.alarm(0)
     signal.signal(signal.SIGALRM, old)
 

@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 
+from sectormap.dsp.sequences import zadoff_chu
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.capture import CaptureFlags
 from sectormap.firmware_iface.devices import probe
@@ -22,12 +23,8 @@ pytestmark = pytest.mark.usefixtures("time_bound")
 
 RADIO = RadioConfig()  # N = 1024, M = 64, one discarded period: the real defaults
 POWER_AGREEMENT_DB = 0.2  # host average vs on-device accumulation of the same channel
+SHAPE_AGREEMENT = 0.99  # their normalised cross-correlation (1 = the same waveform)
 NOISE_AGREEMENT_DB = 0.5  # residual vs kTBF noise after removing the simulated channel
-
-
-def zadoff_chu(n: int) -> np.ndarray:
-    i = np.arange(n)
-    return np.exp(-1j * np.pi * i * (i + n % 2) / n)
 
 
 def open_node(radio_args: str, switch_url: str, **kwargs) -> Node:
@@ -38,6 +35,12 @@ def open_node(radio_args: str, switch_url: str, **kwargs) -> Node:
 
 def to_complex(samples: np.ndarray) -> np.ndarray:
     return samples[:, 0].astype(np.float64) + 1j * samples[:, 1].astype(np.float64)
+
+
+def normalised_correlation(a: np.ndarray, b: np.ndarray) -> float:
+    """|<a, b>| / (|a| |b|) of two complex waveforms ``[n]``: 1 when one is a scaled copy
+    of the other, whatever their power."""
+    return float(abs(np.vdot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
 
 
 def power_db(x: np.ndarray) -> float:
@@ -74,6 +77,7 @@ def test_on_device_accumulation_matches_host_averaging(device_pair):
         device_avg = to_complex(a.samples) / m
         assert a.format == "ci32" and a.samples.shape == (n, 2)
         assert abs(power_db(host_avg) - power_db(device_avg)) < POWER_AGREEMENT_DB
+        assert normalised_correlation(host_avg, device_avg) > SHAPE_AGREEMENT, r.sector
 
 
 def test_each_capture_holds_the_channel_of_its_tagged_sector_plus_thermal_noise(sim_node):

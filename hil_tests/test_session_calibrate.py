@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import signal
 
 import pytest
 
@@ -12,19 +11,11 @@ from sectormap.firmware_iface import constants as k
 from sectormap.tools.cli import main
 from sectormap.tools.recording import RecordingReader
 
-TEST_TIMEOUT_S = 120
+TIME_BOUND_S = 120  # per test (hil_tests/conftest.py time_bound)
 FAST = ["--set", "radio.periods=16"]
 
 
-@pytest.fixture(autouse=True)
-def time_bound():
-    def _expired(signum, frame):
-        raise TimeoutError(f"test exceeded {TEST_TIMEOUT_S} s")
-    old = signal.signal(signal.SIGALRM, _expired)
-    signal.alarm(TEST_TIMEOUT_S)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+pytestmark = pytest.mark.usefixtures("time_bound")  # hil_tests/conftest.py
 
 
 def test_calibrate_measures_the_simulated_boards_system_delay_and_refuses_overwrite(

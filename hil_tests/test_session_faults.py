@@ -6,8 +6,6 @@ the session runs through the driver layer exactly as `sectormap survey` does.
 
 from __future__ import annotations
 
-import signal
-
 import pytest
 
 from sectormap.estimator.types import MapQuality
@@ -27,18 +25,7 @@ from sectormap.tools.survey_session import (
     sim_serial,
 )
 
-TEST_TIMEOUT_S = 90
-
-
-@pytest.fixture()
-def time_bound():
-    def _expired(signum, frame):
-        raise TimeoutError(f"test exceeded {TEST_TIMEOUT_S} s")
-    old = signal.signal(signal.SIGALRM, _expired)
-    signal.alarm(TEST_TIMEOUT_S)
-    yield
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+TIME_BOUND_S = 90  # per test (hil_tests/conftest.py time_bound)
 
 
 @pytest.fixture()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import pytest
 import sigmf
+from children import stop_child
 
 from sectormap.tools.recording import RecordingReader
 
@@ -76,10 +77,7 @@ def _run_and_kill(path: Path, n_reported: int, extra_delay_s: float,
                 digests[reported[-1]] = line[2]
         time.sleep(extra_delay_s)  # land somewhere inside a later sweep
     finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-        proc.stdout.close()
-        proc.stderr.close()
+        stop_child(proc, signal.SIGKILL)
     assert proc.returncode == -signal.SIGKILL
     return reported, digests
 

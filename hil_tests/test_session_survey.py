@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import sigmf
+from children import code_snapshot, stop_child
 
 from sectormap.tools.recording import RecordingReader
 from sectormap.tools.recording_derived import load_derived
@@ -35,9 +36,21 @@ def _committed_sweeps(rec: Path) -> int:
     return total
 
 
-def _start(args: list[str]) -> subprocess.Popen:
+@pytest.fixture(scope="module")
+def env(tmp_path_factory) -> dict[str, str]:
+    """Every child of this module runs one frozen copy of the code, so a live session and
+    its replay always run the same DSP and estimator (the tree may change meanwhile)."""
+    return code_snapshot(tmp_path_factory.mktemp("code"))
+
+
+def _run(args: list[str], env: dict[str, str]) -> subprocess.CompletedProcess:
+    return subprocess.run(CLI + args, capture_output=True, text=True,
+                          timeout=SESSION_TIMEOUT_S, env=env)
+
+
+def _start(args: list[str], env: dict[str, str]) -> subprocess.Popen:
     return subprocess.Popen(CLI + args, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
+                            text=True, env=env)
 
 
 def _wait_for(proc: subprocess.Popen, cond, what: str) -> None:
@@ -47,27 +60,25 @@ def _wait_for(proc: subprocess.Popen, cond, what: str) -> None:
             raise AssertionError(f"survey exited early ({proc.returncode}) waiting for {what}:"
                                  f" {proc.stderr.read()[-2000:]}")
         if time.monotonic() > deadline:
-            proc.kill()
-            proc.wait(timeout=30)
+            stop_child(proc)
             raise AssertionError(f"timed out waiting for {what}")
         time.sleep(0.05)
 
 
-def _replay(rec: Path) -> dict:
-    """``sectormap replay --json`` of ``rec``; asserts every recorded entry reproduced."""
-    out = subprocess.run(CLI + ["replay", str(rec), "--json"], capture_output=True, text=True,
-                         timeout=SESSION_TIMEOUT_S)
+def _replay(rec: Path, env: dict[str, str]) -> dict:
+    """``sectormap replay --json`` of ``rec`` (same code as the live run); asserts every
+    recorded entry reproduced."""
+    out = _run(["replay", str(rec), "--json"], env)
+    assert out.stdout, out.stderr[-2000:]
     result = json.loads(out.stdout)
     result.pop("map")
-    if result["processing_code_changed"] and result["identical"] != result["compared"]:
-        pytest.skip("the DSP/estimator source changed between the live run and the replay")
+    assert not result["processing_code_changed"]  # the snapshot made sure of it
     assert out.returncode == 0, (result, out.stderr[-2000:])
     return result
 
 
-def test_main_job_command_prints_the_map_with_its_error_against_truth():
-    out = subprocess.run(CLI + ["survey", "--sim", "paper-room", "--quiet"],
-                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+def test_main_job_command_prints_the_map_with_its_error_against_truth(env):
+    out = _run(["survey", "--sim", "paper-room", "--quiet"], env)
     assert out.returncode == 0, out.stderr[-2000:]
     text = out.stdout
     for wall in ("x_left", "x_right", "y_bottom", "y_top"):
@@ -76,10 +87,8 @@ def test_main_job_command_prints_the_map_with_its_error_against_truth():
     assert "room-size error" in text
 
 
-def test_survey_for_a_duration_reports_walls_truth_and_error_as_json():
-    out = subprocess.run(CLI + ["survey", "--sim", "--duration", "0.5", "--json",
-                                "--no-stream"] + FAST,
-                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+def test_survey_for_a_duration_reports_walls_truth_and_error_as_json(env):
+    out = _run(["survey", "--sim", "--duration", "0.5", "--json", "--no-stream"] + FAST, env)
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout)
     assert result["summary"]["stopped_by"] == "duration"
@@ -90,19 +99,16 @@ def test_survey_for_a_duration_reports_walls_truth_and_error_as_json():
     assert set(errors) == {"x_left", "x_right", "y_bottom", "y_top"}
 
 
-def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_path):
+def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_path, env):
     rec = tmp_path / "rec"
     proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet",
-                   "--set", "recording.derived_flush_sweeps=3"] + FAST)
+                   "--set", "recording.derived_flush_sweeps=3"] + FAST, env)
     try:
         # two derived chunks (6 processed sweeps) are on disk: kill in a later sweep
         _wait_for(proc, lambda: (rec / "derived" / "d-000001.npz").exists()
                   and _committed_sweeps(rec) >= 7, "6 processed sweeps")
     finally:
-        proc.send_signal(signal.SIGKILL)
-        proc.wait(timeout=30)
-        proc.stdout.close()
-        proc.stderr.close()
+        stop_child(proc, signal.SIGKILL)
     assert proc.returncode == -signal.SIGKILL
     committed = _committed_sweeps(rec)
     for meta_path in rec.glob("node*-*.sigmf-meta"):
@@ -116,24 +122,22 @@ def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_
     assert sum(len(v) for v in ids.values()) == committed
     live = load_derived(rec / "derived")
     assert len(live) >= 6
-    result = _replay(rec)
+    result = _replay(rec, env)
     assert result["sweeps"] == committed
     assert result["compared"] == len(live)
     assert result["identical"] == result["compared"]
 
 
-def test_ctrl_c_stops_after_the_current_sweep_and_finalises_the_recording(tmp_path):
+def test_ctrl_c_stops_after_the_current_sweep_and_finalises_the_recording(tmp_path, env):
     rec = tmp_path / "rec"
     proc = _start(["survey", "--sim", "--sweeps", "0", "--record", str(rec), "--quiet",
-                   "--json"] + FAST)
+                   "--json"] + FAST, env)
     try:
         _wait_for(proc, lambda: _committed_sweeps(rec) >= 4, "4 committed sweeps")
         proc.send_signal(signal.SIGINT)
         stdout, stderr = proc.communicate(timeout=SESSION_TIMEOUT_S)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait(timeout=30)
+        stop_child(proc)  # only still running when something above failed
     assert proc.returncode == 0, stderr[-2000:]
     result = json.loads(stdout)
     assert result["summary"]["stopped_by"] == "interrupt"
@@ -150,40 +154,38 @@ def test_ctrl_c_stops_after_the_current_sweep_and_finalises_the_recording(tmp_pa
     assert meta["global"]["core:sha512"] == hashlib.sha512(data).hexdigest()
 
 
-def test_survey_refuses_to_overwrite_an_existing_recording(tmp_path):
+def test_survey_refuses_to_overwrite_an_existing_recording(tmp_path, env):
     rec = tmp_path / "rec"
     rec.mkdir()
     (rec / "keep.txt").write_text("earlier")
-    out = subprocess.run(CLI + ["survey", "--sim", "--sweeps", "1", "--record", str(rec)]
-                         + FAST, capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    out = _run(["survey", "--sim", "--sweeps", "1", "--record", str(rec)] + FAST, env)
     assert out.returncode == 1
     assert "already exists" in out.stderr and str(rec) in out.stderr
     assert [p.name for p in rec.iterdir()] == ["keep.txt"]
 
 
-def _explicit_node_session(tmp_path, radio: str, switch: str, extra: list[str]) -> None:
+def _explicit_node_session(tmp_path, radio: str, switch: str, extra: list[str],
+                           env: dict[str, str]) -> None:
     rec = tmp_path / "rec"
-    out = subprocess.run(CLI + ["survey", "--node", f"1 radio={radio},switch={switch},"
-                                "pose=0,0,0", "--sweeps", "3", "--record", str(rec),
-                                "--no-stream", "--json"] + extra,
-                         capture_output=True, text=True, timeout=SESSION_TIMEOUT_S)
+    out = _run(["survey", "--node", f"1 radio={radio},switch={switch},pose=0,0,0",
+                "--sweeps", "3", "--record", str(rec), "--no-stream", "--json"] + extra, env)
     assert out.returncode == 0, out.stderr[-2000:]
     assert RecordingReader(rec).complete
-    result = _replay(rec)
+    result = _replay(rec, env)
     assert result["identical"] == result["compared"] == 3
 
 
-def test_explicitly_addressed_node_runs_the_real_node_path(tmp_path):
+def test_explicitly_addressed_node_runs_the_real_node_path(tmp_path, env):
     # the path real radios take (args string + switch URL, pose given, calibration measured
     # because calibration.run is set), here addressed to a simulated device by its args
     _explicit_node_session(tmp_path, "sim:scenario=paper-room,pair=3,node=1,serial=EXPL01",
-                           "sp8tsim://EXPL01", FAST + ["--set", "calibration.run=true"])
+                           "sp8tsim://EXPL01", FAST + ["--set", "calibration.run=true"], env)
     ref = RecordingReader(tmp_path / "rec").global_info["sectormap:calibration"]
     assert ref["1"]["source"] == "measured at session start"
     assert ref["1"]["calibration"]["device"] == "EXPL01"
 
 
 @pytest.mark.hardware
-def test_real_node_session_records_and_replays_bit_for_bit(tmp_path, hardware):
+def test_real_node_session_records_and_replays_bit_for_bit(tmp_path, hardware, env):
     radio, switch = hardware
-    _explicit_node_session(tmp_path, radio, switch, [])
+    _explicit_node_session(tmp_path, radio, switch, [], env)
