@@ -421,3 +421,15 @@ def test_recorder_refuses_a_capture_the_reader_would_refuse(tmp_path, change, na
     with SessionRecorder(tmp_path / "rec", radio=RADIO) as rec:
         with pytest.raises(RecordingError, match=re.escape(named)):
             rec.write_sweep(sweep)
+
+
+def test_antenna_fields_describe_the_antennas_in_use(tmp_path):
+    with SessionRecorder(tmp_path / "rec", radio=RADIO,
+                         antenna={"gain_dbi": 7.5, "beamwidth_deg": 60.0}) as rec:
+        rec.write_sweep(make_sweep(1, 0))
+    meta = sigmf.fromfile(str(tmp_path / "rec" / "node1-000.sigmf-meta"))
+    assert meta.get_global_field("antenna:gain") == 7.5
+    assert meta.get_global_field("antenna:horizontal_beam_width") == 60.0
+    assert meta.get_global_field("antenna:vertical_beam_width") == 60.0  # design default
+    with pytest.raises(RecordingError, match="unknown field.*'colour'"):
+        SessionRecorder(tmp_path / "rec2", radio=RADIO, antenna={"colour": 1.0})

@@ -184,3 +184,17 @@ def test_replay_of_a_recording_whose_sequence_is_not_an_object_names_the_field(
         assert main(["replay", str(rec), "--json"]) == 1
     err = _error(capsys)
     assert "sectormap:sequence must be an object, got 5" in err
+
+
+def test_simulated_session_reports_the_scenes_antenna_override(tmp_path):
+    from sectormap.firmware_iface.sim import testbed
+    base = Path(testbed.__file__).parent / "scenarios" / "paper-room.toml"
+    scene = tmp_path / "wide-antennas.toml"
+    scene.write_text(base.read_text() + "\n[antenna]\nsector_peak_gain_dbi = 6.0\n"
+                     "sector_beamwidth_deg = 70.0\nsector_elevation_beamwidth_deg = 50.0\n")
+    cfg = sc.with_overrides(sc.SessionConfig(), {"sim.scenario": str(scene),
+                                                 "radio.periods": 4})
+    setup = open_sim_nodes(cfg, sequence_spec(cfg.sequence, cfg.radio))
+    setup.close()
+    assert setup.antenna == {"gain_dbi": 6.0, "beamwidth_deg": 70.0,
+                             "elevation_beamwidth_deg": 50.0}

@@ -222,6 +222,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 durable=config.recording_durable,
                 sweeps_per_segment=config.recording_sweeps_per_segment,
                 derived_flush_entries=config.recording_derived_flush_sweeps,
+                antenna=setup.antenna,
                 extra_global={"sectormap:processing_code_sha256": processing_code_sha256()})
         with StopFlag() as stop:
             summary = run_session(setup.nodes, pipeline, recorder=recorder,

@@ -206,6 +206,9 @@ class SessionRecorder:
     * ``durable``: ``fsync`` data, metadata and directory at every commit (power-loss
       safety). Without it a commit still survives SIGKILL of this process, not an OS crash.
     * ``extra_global``: more ``sectormap:`` fields for the global metadata (JSON-ready).
+    * ``antenna``: the sector antennas actually used, ``{"gain_dbi", "beamwidth_deg",
+      "elevation_beamwidth_deg"}`` (e.g. a simulated scene's override); missing keys are
+      the design defaults of :mod:`sectormap.firmware_iface.constants`.
 
     Use as a context manager or call :meth:`close`; :meth:`write_sweep` commits one node's
     sweep. Any I/O failure raises :class:`RecordingError` naming the file; the committed
@@ -218,7 +221,8 @@ class SessionRecorder:
                  description: str = "", durable: bool = True,
                  sweeps_per_segment: int = DEFAULT_SWEEPS_PER_SEGMENT,
                  derived_flush_entries: int | None = None,
-                 extra_global: Mapping[str, object] | None = None) -> None:
+                 extra_global: Mapping[str, object] | None = None,
+                 antenna: Mapping[str, float] | None = None) -> None:
         from .cli import software_version
         from .recording_derived import DEFAULT_FLUSH_ENTRIES, DerivedWriter
 
@@ -247,9 +251,7 @@ class SessionRecorder:
             "core:num_channels": 1,
             "core:extensions": [dict(ANTENNA_EXTENSION), dict(SECTORMAP_EXTENSION)],
             "antenna:type": "switched sector array",
-            "antenna:gain": k.DEFAULT_SECTOR_PEAK_GAIN_DBI,
-            "antenna:horizontal_beam_width": k.DEFAULT_SECTOR_BEAMWIDTH_DEG,
-            "antenna:vertical_beam_width": k.DEFAULT_ELEVATION_BEAMWIDTH_DEG,
+            **_antenna_fields(antenna),
             "sectormap:schema": RECORDING_SCHEMA,
             "sectormap:schema_version": RECORDING_SCHEMA_VERSION,
             "sectormap:software_version": self.software_version,
@@ -517,6 +519,30 @@ class SessionRecorder:
         }}
         _atomic_write_text(self.path / f"{COLLECTION_NAME}.sigmf-collection",
                            json.dumps(coll, indent=2) + "\n", durable=self.durable)
+
+
+_ANTENNA_KEYS = {  # SessionRecorder(antenna=...) key -> (SigMF antenna field, default)
+    "gain_dbi": ("antenna:gain", k.DEFAULT_SECTOR_PEAK_GAIN_DBI),
+    "beamwidth_deg": ("antenna:horizontal_beam_width", k.DEFAULT_SECTOR_BEAMWIDTH_DEG),
+    "elevation_beamwidth_deg": ("antenna:vertical_beam_width",
+                                k.DEFAULT_ELEVATION_BEAMWIDTH_DEG),
+}
+
+
+def _antenna_fields(antenna: Mapping[str, float] | None) -> dict[str, float]:
+    """The global ``antenna:*`` gain and beam widths of the sector antennas in use."""
+    given = dict(antenna or {})
+    unknown = sorted(set(given) - set(_ANTENNA_KEYS))
+    if unknown:
+        raise RecordingError(f"antenna has unknown field(s) {unknown}; known: "
+                             f"{sorted(_ANTENNA_KEYS)}")
+    out = {}
+    for key, (field_name, default) in _ANTENNA_KEYS.items():
+        value = given.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float) or value != value:
+            raise RecordingError(f"antenna.{key} must be a number, got {value!r}")
+        out[field_name] = float(value)
+    return out
 
 
 def _sigmf_spec_version() -> str:

@@ -154,6 +154,7 @@ class NodeSetup:
     system_gains: dict[int, complex] = field(default_factory=dict)  # known (simulated) gains
     truth_walls_m: tuple[float, float, float, float] | None = None
     truth: dict = field(default_factory=dict)
+    antenna: dict | None = None  # the sector antennas, when known (SessionRecorder(antenna=))
 
     def close(self) -> None:
         for n in self.nodes:
@@ -206,8 +207,12 @@ def open_sim_nodes(config: sc.SessionConfig, spec: Any) -> NodeSetup:
         for n in nodes:
             n.close()
         raise
+    sectors = sims[0].sectors  # the scene's antennas (its [antenna] table, or the default)
     return NodeSetup(
         nodes=nodes, poses=poses,
+        antenna={"gain_dbi": float(sectors.peak_gain_dbi),
+                 "beamwidth_deg": float(sectors.beamwidth_deg),
+                 "elevation_beamwidth_deg": float(sectors.elevation_beamwidth_deg)},
         system_gains={s.node_id: complex(s.adc_scale) / k.ADC_FULL_SCALE_CODE for s in sims},
         truth_walls_m=tuple(truth.walls_node1_m),
         truth={"scenario": config.sim_scenario, "pair": config.sim_pair,
