@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import usb.core
+import usb.util
 
 from . import protocol as p
 from .errors import ConfigError, DeviceError, DeviceNotFoundError
@@ -165,7 +166,18 @@ def _capability_names(mask: int) -> tuple[str, ...]:
 
 
 def describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
-    """Read serial (string descriptor), API (bcdDevice) and firmware version (GET_INFO)."""
+    """Read serial (string descriptor), API (bcdDevice) and firmware version (GET_INFO);
+    the device handle opened for it is released again."""
+    try:
+        return _describe(dev, kind)
+    finally:
+        try:
+            usb.util.dispose_resources(dev)
+        except usb.core.USBError as exc:
+            log.debug("releasing %s after probe failed: %s", dev, exc)
+
+
+def _describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
     error = None
     try:
         serial = dev.serial_number

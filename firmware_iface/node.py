@@ -117,10 +117,15 @@ class Node:
                else Transceiver.open(radio_args, control_timeout_s=control_timeout))
         try:
             sw = SectorSwitch.open(switch_url, **switch_kwargs)
-        except Exception:
+        except BaseException:
             trx.close()
             raise
-        return cls(node_id, trx, sw, **kwargs)
+        try:
+            return cls(node_id, trx, sw, **kwargs)
+        except BaseException:  # e.g. a bad node option: release both devices again
+            trx.close()
+            sw.close()
+            raise
 
     def __enter__(self) -> Node:
         return self

@@ -156,6 +156,14 @@ class Transceiver:
         return self._radio
 
     def _attach(self, device: usb.core.Device) -> None:
+        try:
+            self._attach_checked(device)
+        except BaseException:
+            if self._dev is None:  # not yet ours to close(): release what pyusb opened
+                _dispose_quietly(device)
+            raise
+
+    def _attach_checked(self, device: usb.core.Device) -> None:
         bcd = int(device.bcdDevice)
         try:
             serial = device.serial_number
@@ -577,6 +585,14 @@ class Transceiver:
             self.upload_sequence(self._sequence)
         self.counters["reconnects"] += 1
         log.info("%s: reconnected", serial)
+
+
+def _dispose_quietly(device: usb.core.Device) -> None:
+    """Release the handle pyusb opened for ``device`` (never raises)."""
+    try:
+        usb.util.dispose_resources(device)
+    except usb.core.USBError as exc:
+        log.debug("releasing %s failed: %s", device, exc)
 
 
 def _sequence_to_ci16(sequence: np.ndarray) -> np.ndarray:

@@ -274,3 +274,14 @@ def test_sector_bad_on_every_attempt_is_recorded_and_the_recording_reads_back(
     meta = json.loads((tmp_path / "rec" / "node1-000.sigmf-meta").read_text())
     assert ("core:global_index" in meta["captures"][2]) != unknown_offset
     sigmf.fromfile(str(tmp_path / "rec" / "node1-000.sigmf-meta"))  # valid SigMF
+
+
+def test_node_open_with_a_bad_option_releases_transceiver_and_switch():
+    sim = testbed.create_node(serial="N0002", name="n2", synthesiser=PatternSynthesiser(),
+                              switch_baudrate=None)
+    with pytest.raises(ConfigError, match="format") as err:
+        Node.open(1, sim.radio_args, sim.switch_url, fmt="cf32")
+    assert err.value.__traceback__ is not None  # frames alive: nothing freed by chance
+    assert testbed.usb_backend().open_handles == 0
+    node = Node.open(1, sim.radio_args, sim.switch_url)  # claimable again: not leaked
+    node.close()

@@ -369,3 +369,34 @@ def test_capture_without_any_frame_header_has_the_unknown_offset():
     node.faults.add("short_read", keep_fraction=0.0001)  # 1 byte: no header at all
     bad = trx.capture(3, periods=M, discard=D, fmt="ci32")
     assert bad.flags & CaptureFlags.SHORT_READ and bad.sample_offset == -1
+
+
+# --- no handle left behind ---------------------------------------------------------------
+def test_probe_releases_every_device_handle_it_opened():
+    from sectormap.firmware_iface.devices import describe, find_devices, probe
+    testbed.create_node(serial="LK001", name="LK001", scenario="noise")
+    testbed.create_node(serial="LK002", name="LK002", scenario="noise", api_version=0x0200)
+    devices = find_devices(testbed.usb_backend())  # kept alive: no release by chance
+    assert {describe(d, "sim").serial for d in devices} == {"LK001", "LK002"}
+    assert testbed.usb_backend().open_handles == 0
+    assert {info.serial for info in probe(sim=True)} == {"LK001", "LK002"}
+
+
+def test_refused_firmware_version_leaves_no_open_handle():
+    testbed.create_node(serial="LK003", name="LK003", scenario="noise", api_version=0x0200)
+    with pytest.raises(VersionMismatchError) as err:
+        Transceiver.open("sim:serial=LK003")
+    # checked while the exception (and its traceback's frames) is still alive
+    assert err.value.__traceback__ is not None
+    assert testbed.usb_backend().open_handles == 0
+
+
+def test_failed_claim_leaves_no_open_handle():
+    testbed.create_node(serial="LK004", name="LK004", scenario="noise")
+    first = Transceiver.open("sim:serial=LK004")
+    with pytest.raises(DeviceBusyError) as err:
+        Transceiver.open("sim:serial=LK004")
+    assert err.value.__traceback__ is not None  # frames alive: nothing freed by chance
+    assert testbed.usb_backend().open_handles == 1  # the first one's
+    first.close()
+    assert testbed.usb_backend().open_handles == 0

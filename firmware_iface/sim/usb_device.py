@@ -94,7 +94,7 @@ class NoiseSynthesiser:
         iq = self._rng.standard_normal((n, 2), dtype=np.float32)
         iq *= np.float32(self.rms_codes)
         np.rint(iq, out=iq)
-        np.clip(iq, -32768, 32767, out=iq)
+        np.clip(iq, -k.ADC_FULL_SCALE_CODE - 1, k.ADC_FULL_SCALE_CODE, out=iq)  # int16 range
         return iq.astype(np.int16), False
 
 
@@ -560,6 +560,7 @@ class SimUsbBackend(usb.backend.IBackend):
         super().__init__()
         self._lock = threading.Lock()
         self._devices: list[SimTransceiverFirmware] = []
+        self.open_handles = 0  # device handles opened and not closed (leak check for tests)
 
     def attach(self, firmware: SimTransceiverFirmware) -> None:
         with self._lock:
@@ -619,6 +620,8 @@ class SimUsbBackend(usb.backend.IBackend):
         fw = dev.firmware
         if not fw.plugged or fw.generation != dev.generation:
             raise _no_device()
+        with self._lock:
+            self.open_handles += 1
         return _Handle(fw, dev.generation)
 
     def close_device(self, dev_handle):
@@ -626,6 +629,9 @@ class SimUsbBackend(usb.backend.IBackend):
         with fw._lock:
             if fw.claimed_by is dev_handle:
                 fw.claimed_by = None
+        with self._lock:
+            if dev_handle.open:
+                self.open_handles -= 1
         dev_handle.open = False
 
     def set_configuration(self, dev_handle, config_value):
