@@ -163,3 +163,21 @@ def test_replay_of_a_recorded_session_reproduces_live_results_bit_for_bit(tmp_pa
         assert r.cir.taps.tobytes() == e.cir.taps.tobytes()
         assert entry_digest(r.cir, r.sector_echoes, r.room_map) == \
             entry_digest(e.cir, e.sector_echoes, e.room_map)
+
+
+def test_a_flushed_chunk_is_fsynced_and_so_is_its_directory(tmp_path, monkeypatch):
+    import os
+    import stat
+    synced: list[bool] = []  # True for a directory
+    real_fsync = os.fsync
+
+    def recording_fsync(fd: int) -> None:
+        synced.append(stat.S_ISDIR(os.fstat(fd).st_mode))
+        real_fsync(fd)
+    monkeypatch.setattr(os, "fsync", recording_fsync)
+    w = DerivedWriter(tmp_path / "derived", flush_entries=1, durable=True)
+    (node, sweep, seq, echoes, room_map), = _entries(1)
+    w.add(node_id=node, sweep_id=sweep, session_seq=seq, sector_echoes=echoes,
+          room_map=room_map)
+    assert synced == [False, True]  # the chunk, then the directory holding its new name
+    assert not list((tmp_path / "derived").glob(".*.tmp"))

@@ -37,9 +37,10 @@ import logging
 import os
 import re
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 import numpy as np
 
@@ -84,12 +85,15 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def _atomic_write_text(path: Path, text: str, *, durable: bool) -> None:
-    """Write ``text`` to ``path`` via a temporary file and ``os.replace`` (never half-written)."""
+def atomic_write(path: Path, write: Callable[[BinaryIO], object], *, durable: bool) -> None:
+    """Write ``path`` through ``write(binary file)`` into a temporary file in the same
+    directory, then ``os.replace`` it into place: the file is either the old or the new
+    complete version. With ``durable`` the file and then the directory are ``fsync``ed.
+    Raises :class:`RecordingError` naming the file; no temporary file is left behind."""
     tmp = path.with_name(f".{path.name}.tmp")
     try:
-        with open(tmp, "w", encoding="utf-8") as fp:
-            fp.write(text)
+        with open(tmp, "wb") as fp:
+            write(fp)
             fp.flush()
             if durable:
                 os.fsync(fp.fileno())
@@ -102,6 +106,11 @@ def _atomic_write_text(path: Path, text: str, *, durable: bool) -> None:
         except OSError:
             pass
         raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from exc
+
+
+def _atomic_write_text(path: Path, text: str, *, durable: bool) -> None:
+    """:func:`atomic_write` of UTF-8 ``text``."""
+    atomic_write(path, lambda fp: fp.write(text.encode("utf-8")), durable=durable)
 
 
 def create_recording_dir(path: str | os.PathLike) -> Path:

@@ -200,7 +200,8 @@ class DerivedWriter:
             self.flush()
 
     def flush(self) -> None:
-        """Write the pending entries as one chunk (temporary file, fsync, ``os.replace``)."""
+        """Write the pending entries as one chunk (temporary file, fsync, ``os.replace``,
+        fsync of the directory: :func:`.recording.atomic_write`)."""
         if not self._pending:
             return
         manifest = {
@@ -209,27 +210,19 @@ class DerivedWriter:
             "chunk": self._chunk, "entries": [e for e, _ in self._pending],
         }
         path = self.directory / f"d-{self._chunk:06d}.npz"
-        tmp = path.with_name(f".{path.name}.tmp")
-        try:
-            with open(tmp, "wb") as fp:
-                with zipfile.ZipFile(fp, "w", compression=zipfile.ZIP_STORED) as zf:
-                    zf.writestr("manifest.json", json.dumps(manifest, allow_nan=False))
-                    for _, arrays in self._pending:
-                        for name, arr in arrays.items():
-                            buf = io.BytesIO()
-                            np.lib.format.write_array(buf, np.ascontiguousarray(arr),
-                                                      allow_pickle=False)
-                            zf.writestr(f"{name}.npy", buf.getvalue())
-                fp.flush()
-                if self.durable:
-                    os.fsync(fp.fileno())
-            os.replace(tmp, path)
-        except OSError as exc:
-            try:
-                tmp.unlink()
-            except OSError:
-                pass
-            raise RecordingError(f"cannot write {path}: {exc.strerror or exc}") from exc
+
+        def write(fp) -> None:
+            with zipfile.ZipFile(fp, "w", compression=zipfile.ZIP_STORED) as zf:
+                zf.writestr("manifest.json", json.dumps(manifest, allow_nan=False))
+                for _, arrays in self._pending:
+                    for name, arr in arrays.items():
+                        buf = io.BytesIO()
+                        np.lib.format.write_array(buf, np.ascontiguousarray(arr),
+                                                  allow_pickle=False)
+                        zf.writestr(f"{name}.npy", buf.getvalue())
+
+        from .recording import atomic_write  # the recorder's one write policy
+        atomic_write(path, write, durable=self.durable)
         self.entries_written += len(self._pending)
         self._pending.clear()
         self._chunk += 1
