@@ -29,12 +29,17 @@ def phase_ramp(tau: np.ndarray, n: int, dtype: type = np.complex128) -> np.ndarr
     tau = np.asarray(tau, dtype=np.float64).reshape(-1)
     plan = _ramp_plan(n)
     if plan is not None:
-        a_idx, b_idx, block = plan
-        outer = np.exp((1j * TWO_PI * block / n) * np.multiply.outer(tau, a_idx))
-        inner = np.exp((1j * TWO_PI / n) * np.multiply.outer(tau, b_idx))
-        if dtype != np.complex128:
-            outer, inner = outer.astype(dtype), inner.astype(dtype)
-        return (outer[:, :, None] * inner[:, None, :]).reshape(tau.size, n)
+        ab, na, block = plan
+        # the phases of both short exponentials in one outer product, cos and sin written
+        # straight into the real and imaginary parts (no complex exp, no conversion)
+        ph = np.multiply.outer(tau * (TWO_PI / n), ab)
+        short_dtype = np.complex64 if dtype == np.complex64 else np.complex128
+        e = np.empty(ph.shape, short_dtype)
+        np.cos(ph, out=e.real, casting="same_kind")
+        np.sin(ph, out=e.imag, casting="same_kind")
+        out = np.empty((tau.size, na, block), short_dtype)
+        np.multiply(e[:, :na, None], e[:, None, na:], out=out)
+        return out.reshape(tau.size, n).astype(dtype, copy=False)
     rows = tau.size
     half = n // 2
     u = np.exp(1j * (TWO_PI / n) * tau)
@@ -50,7 +55,9 @@ def phase_ramp(tau: np.ndarray, n: int, dtype: type = np.complex128) -> np.ndarr
 
 
 @lru_cache(maxsize=8)
-def _ramp_plan(n: int) -> tuple[np.ndarray, np.ndarray, int] | None:
+def _ramp_plan(n: int) -> tuple[np.ndarray, int, int] | None:
+    """(bin indices of the outer factor × B followed by those of the inner one, number of
+    outer indices, B) for even n, or None (running product)."""
     if n % 2 or n < 64:
         return None
     half = n // 2
@@ -60,7 +67,9 @@ def _ramp_plan(n: int) -> tuple[np.ndarray, np.ndarray, int] | None:
     na = half // block
     a_idx = np.concatenate([np.arange(na), np.arange(-na, 0)]).astype(np.float64)
     b_idx = np.arange(block, dtype=np.float64)
-    return a_idx, b_idx, block
+    ab = np.concatenate([a_idx * block, b_idx])
+    ab.setflags(write=False)
+    return ab, 2 * na, block
 
 
 @lru_cache(maxsize=8)
@@ -77,9 +86,6 @@ def freq_weights(n: int) -> tuple[np.ndarray, np.ndarray]:
     return f, m
 
 
-CHUNK_ROWS = 16  # rows per block: keeps the [rows, N] temporaries in cache
-
-
 def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | float,
                tau0: np.ndarray, n_iter: int = 3, *, ramp0: np.ndarray | None = None,
                single: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -87,61 +93,51 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | 
     power ``J(τ) = |Σ_f x(f)·conj(Q(f))·e^{j2πfτ}|²`` (the ML statistic in white noise).
 
     ``x``: complex ``[R, N]`` spectra holding the component (plus anything else);
-    ``q_conj``: ``conj(Q)``, ``[N]`` or ``[R, N]`` (None: Q = 1 in every bin); ``q_energy``: ``Σ_f |Q|²``, scalar or
-    ``[R]``; ``tau0``: float ``[R]`` starting delays in samples (within ~0.3 sample);
-    ``ramp0``: ``phase_ramp(tau0)`` if the caller has it; ``single``: work in complex64
-    (relative precision ~1e-7: for echoes, not for a leakage 100 dB above the noise).
-    Returns (τ ``[R]`` samples, amplitude ``[R]`` complex128, ``e^{j2πfτ}`` ``[R, N]`` at
-    τ, complex64 if ``single``).
+    ``q_conj``: ``conj(Q)``, ``[N]`` or ``[R, N]`` (None: Q = 1 in every bin); ``q_energy``:
+    ``Σ_f |Q|²``, scalar or ``[R]``; ``tau0``: float ``[R]`` starting delays in samples
+    (within ~0.3 sample); ``ramp0``: ``phase_ramp(tau0)`` if the caller has it; ``single``:
+    work in complex64 (relative precision ~1e-7: for echoes, not for a leakage 100 dB above
+    the noise). Returns (τ ``[R]`` samples, amplitude ``[R]`` complex128, ``e^{j2πfτ}``
+    ``[R, N]`` at τ, complex64 if ``single``).
+
+    All rows in one pass (no per-row or per-block loop): the statistic and its two
+    τ-derivatives are one reduction against the weights ``[3, N]`` (1, j2πf, −(2πf)²).
     """
     n = x.shape[-1]
-    rows = x.shape[0]
-    tau_all = np.array(tau0, dtype=np.float64).reshape(-1)
-    amp_all = np.empty(rows, np.complex128)
     ctype = np.complex64 if single else np.complex128
-    ramp_all = np.empty((rows, n), ctype)
-    qc = None if q_conj is None else np.asarray(q_conj)
-    qe = np.broadcast_to(np.asarray(q_energy, dtype=np.float64), (rows,))
-    d1, d2 = _deriv_weights(n, single)
-    if single and qc is not None:
-        qc = qc.astype(np.complex64)
-    for lo in range(0, rows, CHUNK_ROWS):
-        hi = min(rows, lo + CHUNK_ROWS)
-        if qc is None:  # flat pulse (untapered ZC): conj(Q) = 1
-            w = x[lo:hi].astype(ctype, copy=False)
-        else:
-            w = x[lo:hi].astype(ctype, copy=False) * (qc[lo:hi] if qc.ndim == 2 else qc)
-        tau = tau_all[lo:hi]
-        ramp = ramp0[lo:hi].astype(ctype, copy=False) if ramp0 is not None else \
-            phase_ramp(tau, n, ctype)
-        for _ in range(n_iter):
-            v = w * ramp
-            z = v.sum(axis=-1).astype(np.complex128)  # no BLAS: single-threaded, exact order
-            z1 = np.einsum("ij,j->i", v, d1).astype(np.complex128)
-            z2 = np.einsum("ij,j->i", v, d2).astype(np.complex128)
-            g = 2.0 * (z.real * z1.real + z.imag * z1.imag)
-            h = 2.0 * (np.abs(z1) ** 2 + (z.real * z2.real + z.imag * z2.imag))
-            # at a maximum h < 0; elsewhere step uphill by at most MAX_NEWTON_STEP
-            step = np.where(h < 0, -g / np.where(h < 0, h, -1.0), np.sign(g) * MAX_NEWTON_STEP)
-            tau = tau + np.clip(step, -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
-            ramp = phase_ramp(tau, n, ctype)
-        z = np.einsum("ij,ij->i", w, ramp).astype(np.complex128)
-        tau_all[lo:hi] = tau
-        amp_all[lo:hi] = z / qe[lo:hi]
-        ramp_all[lo:hi] = ramp
-    return tau_all, amp_all, ramp_all
+    tau = np.array(tau0, dtype=np.float64).reshape(-1)
+    w = x.astype(ctype, copy=False)
+    if q_conj is not None:
+        w = w * np.asarray(q_conj).astype(ctype, copy=False)
+    ramp = ramp0.astype(ctype, copy=False) if ramp0 is not None else phase_ramp(tau, n, ctype)
+    fpow = _freq_powers(n, single)
+    rows = tau.size
+    for _ in range(n_iter):
+        v = w * ramp
+        # Σ v·f^k, k = 0, 1, 2, as real reductions of the real and imaginary parts (real
+        # einsum is several times faster than complex; no BLAS: single-threaded, exact order)
+        parts = v.view(fpow.dtype).reshape(rows, n, 2).transpose(2, 0, 1).reshape(2 * rows, n)
+        s = np.einsum("ij,kj->ik", parts, fpow).astype(np.float64)
+        sk = s[:rows] + 1j * s[rows:]
+        z, z1, z2 = sk[:, 0], (1j * TWO_PI) * sk[:, 1], -(TWO_PI * TWO_PI) * sk[:, 2]
+        g = 2.0 * (z.real * z1.real + z.imag * z1.imag)
+        h = 2.0 * (z1.real * z1.real + z1.imag * z1.imag + (z.real * z2.real + z.imag * z2.imag))
+        # at a maximum h < 0; elsewhere step uphill by at most MAX_NEWTON_STEP
+        neg = h < 0
+        step = np.where(neg, -g / np.where(neg, h, -1.0), np.sign(g) * MAX_NEWTON_STEP)
+        tau = tau + np.clip(step, -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
+        ramp = phase_ramp(tau, n, ctype)
+    z = np.einsum("ij,ij->i", w, ramp).astype(np.complex128)
+    return tau, z / np.asarray(q_energy, dtype=np.float64), ramp
 
 
 @lru_cache(maxsize=8)
-def _deriv_weights(n: int, single: bool) -> tuple[np.ndarray, np.ndarray]:
-    m3 = freq_weights(n)[1]
-    d1 = np.ascontiguousarray(m3[:, 1])
-    d2 = np.ascontiguousarray(m3[:, 2])
-    if single:
-        d1, d2 = d1.astype(np.complex64), d2.astype(np.complex64)
-    d1.setflags(write=False)
-    d2.setflags(write=False)
-    return d1, d2
+def _freq_powers(n: int, single: bool) -> np.ndarray:
+    """1, f, f² for f = fftfreq(n) as rows ``[3, n]`` (float32 if ``single``)."""
+    f = freq_weights(n)[0]
+    fp = np.stack([np.ones(n), f, f * f]).astype(np.float32 if single else np.float64)
+    fp.setflags(write=False)
+    return fp
 
 
 def rms_bandwidth(q: np.ndarray) -> float:
