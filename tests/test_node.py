@@ -282,6 +282,6 @@ def test_node_open_with_a_bad_option_releases_transceiver_and_switch():
     with pytest.raises(ConfigError, match="format") as err:
         Node.open(1, sim.radio_args, sim.switch_url, fmt="cf32")
     assert err.value.__traceback__ is not None  # frames alive: nothing freed by chance
-    assert testbed.usb_backend().open_handles == 0
+    assert sim.firmware.open_handles == 0
     node = Node.open(1, sim.radio_args, sim.switch_url)  # claimable again: not leaked
     node.close()

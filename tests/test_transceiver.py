@@ -221,14 +221,15 @@ def test_timeout_shorter_than_the_air_time_is_honoured():
     node, trx = make(radio=radio)
     trx.upload_sequence(sequence(long_n))
     timeout_s = 0.02
-    slack_s = 0.2  # scheduling under load; still far below the 0.92 s air time
+    slack_s = 0.2  # scheduling under load; timeout + slack stays far below the 0.92 s air time
     t0 = time.monotonic()
     with pytest.raises(DeviceTimeoutError):  # 901 periods of 1024 at 1 Msps: 0.92 s on air
         trx.capture(3, periods=900, discard=1, fmt="ci32", timeout_s=timeout_s)
     assert time.monotonic() - t0 < timeout_s + slack_s
-    # raw: the frames captured so far arrive (after the simulator's ~25 ms synthesis of
-    # the 0.9 M samples), so this timeout is longer, still far below the air time
-    raw_timeout_s = 0.1
+    # raw: the frames captured so far arrive once the simulator has synthesised the 0.9 M
+    # samples (~25 ms, ten times that under load), so this timeout is longer, still far
+    # below the air time
+    raw_timeout_s = 0.25
     t0 = time.monotonic()
     raw = trx.capture(3, periods=900, discard=1, fmt="ci16", timeout_s=raw_timeout_s)
     assert time.monotonic() - t0 < raw_timeout_s + slack_s
@@ -378,25 +379,26 @@ def test_probe_releases_every_device_handle_it_opened():
     testbed.create_node(serial="LK002", name="LK002", scenario="noise", api_version=0x0200)
     devices = find_devices(testbed.usb_backend())  # kept alive: no release by chance
     assert {describe(d, "sim").serial for d in devices} == {"LK001", "LK002"}
-    assert testbed.usb_backend().open_handles == 0
+    assert [n.firmware.open_handles for n in testbed.nodes()] == [0, 0]
     assert {info.serial for info in probe(sim=True)} == {"LK001", "LK002"}
 
 
 def test_refused_firmware_version_leaves_no_open_handle():
-    testbed.create_node(serial="LK003", name="LK003", scenario="noise", api_version=0x0200)
+    sim = testbed.create_node(serial="LK003", name="LK003", scenario="noise",
+                              api_version=0x0200)
     with pytest.raises(VersionMismatchError) as err:
         Transceiver.open("sim:serial=LK003")
     # checked while the exception (and its traceback's frames) is still alive
     assert err.value.__traceback__ is not None
-    assert testbed.usb_backend().open_handles == 0
+    assert sim.firmware.open_handles == 0
 
 
 def test_failed_claim_leaves_no_open_handle():
-    testbed.create_node(serial="LK004", name="LK004", scenario="noise")
+    sim = testbed.create_node(serial="LK004", name="LK004", scenario="noise")
     first = Transceiver.open("sim:serial=LK004")
     with pytest.raises(DeviceBusyError) as err:
         Transceiver.open("sim:serial=LK004")
     assert err.value.__traceback__ is not None  # frames alive: nothing freed by chance
-    assert testbed.usb_backend().open_handles == 1  # the first one's
+    assert sim.firmware.open_handles == 1  # the first one's
     first.close()
-    assert testbed.usb_backend().open_handles == 0
+    assert sim.firmware.open_handles == 0

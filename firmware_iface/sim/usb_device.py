@@ -168,6 +168,7 @@ class SimTransceiverFirmware:
         self.generation = 0
         self.address = 1
         self.claimed_by: object | None = None
+        self.open_handles = 0  # host handles opened and not closed (leak checks in tests)
         # (capture start, end of air time, RF sector, periods) of recent captures, monotonic s
         self.capture_log: deque[tuple[float, float, int | None, int]] = deque(
             maxlen=CAPTURE_LOG_LENGTH)
@@ -560,7 +561,6 @@ class SimUsbBackend(usb.backend.IBackend):
         super().__init__()
         self._lock = threading.Lock()
         self._devices: list[SimTransceiverFirmware] = []
-        self.open_handles = 0  # device handles opened and not closed (leak check for tests)
 
     def attach(self, firmware: SimTransceiverFirmware) -> None:
         with self._lock:
@@ -620,8 +620,8 @@ class SimUsbBackend(usb.backend.IBackend):
         fw = dev.firmware
         if not fw.plugged or fw.generation != dev.generation:
             raise _no_device()
-        with self._lock:
-            self.open_handles += 1
+        with fw._lock:
+            fw.open_handles += 1
         return _Handle(fw, dev.generation)
 
     def close_device(self, dev_handle):
@@ -629,10 +629,9 @@ class SimUsbBackend(usb.backend.IBackend):
         with fw._lock:
             if fw.claimed_by is dev_handle:
                 fw.claimed_by = None
-        with self._lock:
             if dev_handle.open:
-                self.open_handles -= 1
-        dev_handle.open = False
+                fw.open_handles -= 1
+            dev_handle.open = False
 
     def set_configuration(self, dev_handle, config_value):
         dev_handle.check()
