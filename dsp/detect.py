@@ -223,7 +223,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     thr_global = cfg.global_alpha * sigma2  # [S]
     alive = (sigma2 > 0) & np.isfinite(sigma2)
 
-    comps = _Components(n)
+    comps = _Components(s_rows, cfg.max_echoes, n)
     leak = None
     if leakage is not None:
         leak = leakage.copy()
@@ -302,8 +302,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             continue
         # Jacobi pass over the components with no close neighbour, Gauss–Seidel (strongest
         # first) over those that have one: Jacobi can oscillate on strongly coupled pairs
-        coupled = _neighbours(comps, np.arange(comps.size), cfg.refine_radius_taps, n)
-        free = np.setdiff1d(np.arange(comps.size), coupled)
+        coupled = _neighbours(comps, comps.live, cfg.refine_radius_taps, n)
+        free = np.setdiff1d(comps.live, coupled)
         conv = CONVERGED_FRACTION * sigma2
         _refit(resid, comps, free, pulse, pulse_conj, pulse_energy, pulse64, cfg, conv)
         # one component per row per step (rows do not interact), strongest first
@@ -321,8 +321,9 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 
     comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
     comp_amp: list[list[complex]] = [[] for _ in range(s_rows)]
-    for r, t, a in zip(comps.rows.tolist(), comps.tau.tolist(), comps.amp.tolist(),
-                       strict=True):
+    live = comps.live
+    for r, t, a in zip(comps.rows[live].tolist(), comps.tau[live].tolist(),
+                       comps.amp[live].tolist(), strict=True):
         comp_tau[r].append(t)
         comp_amp[r].append(a)
 
@@ -335,46 +336,50 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 
 
 class _Components:
-    """The fitted echo components of a sweep, kept sorted by row (sector index): τ
-    (samples), amplitude, their ramps ``e^{j2πfτ}`` and spectra ``[K, N]`` (complex64, what
-    was subtracted from the residual)."""
+    """The fitted echo components of a sweep in fixed slots, ``max_per_row`` per row
+    (sector index): slot ``row·K + i`` holds the row's i-th component in the order they
+    were added, so sorted slot indices are sorted by row. τ (samples), amplitude, their
+    ramps ``e^{j2πfτ}`` and spectra ``[S·K, N]`` (complex64, what was subtracted from the
+    residual); preallocated once per sweep (no re-concatenation as components are added)."""
 
-    def __init__(self, n: int) -> None:
-        self.rows = np.zeros(0, int)
-        self.tau = np.zeros(0)
-        self.amp = np.zeros(0, complex)
-        self.ramp = np.zeros((0, n), np.complex64)
-        self.contrib = np.zeros((0, n), np.complex64)
+    def __init__(self, s_rows: int, max_per_row: int, n: int) -> None:
+        self.per_row = max_per_row
+        cap = s_rows * max_per_row
+        self.rows = np.repeat(np.arange(s_rows), max_per_row)
+        self.tau = np.zeros(cap)
+        self.amp = np.zeros(cap, complex)
+        self.ramp = np.empty((cap, n), np.complex64)
+        self.contrib = np.empty((cap, n), np.complex64)
+        self.counts = np.zeros(s_rows, int)
+        self.live = np.zeros(0, int)  # sorted slot indices in use
 
     @property
     def size(self) -> int:
-        return int(self.rows.size)
+        return int(self.live.size)
 
     def add(self, rows: np.ndarray, tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
             contrib: np.ndarray) -> np.ndarray:
-        """Insert components; returns their indices in the sorted arrays."""
-        old_size = self.size
-        all_rows = np.concatenate([self.rows, rows])
-        order = np.argsort(all_rows, kind="stable")
-        self.rows = all_rows[order]
-        self.tau = np.concatenate([self.tau, tau])[order]
-        self.amp = np.concatenate([self.amp, amp])[order]
-        self.ramp = np.concatenate([self.ramp, ramp])[order]
-        self.contrib = np.concatenate([self.contrib, contrib])[order]
-        return np.flatnonzero(order >= old_size)
+        """Insert components (``rows`` sorted); returns their slot indices (sorted)."""
+        start = np.searchsorted(rows, rows, side="left")
+        slots = rows * self.per_row + self.counts[rows] + (np.arange(rows.size) - start)
+        self.tau[slots], self.amp[slots] = tau, amp
+        self.ramp[slots], self.contrib[slots] = ramp, contrib
+        self.counts += np.bincount(rows, minlength=self.counts.size)
+        self.live = np.union1d(self.live, slots)
+        return slots
 
 
 def _neighbours(comps: _Components, idx: np.ndarray, radius: float, n: int) -> np.ndarray:
-    """Indices of components, other than ``idx``, within ``radius`` samples of one of
-    ``idx`` in the same row; when ``idx`` is every component, the coupled ones."""
-    if idx.size == 0 or comps.size < 2:
+    """Slots of components, other than ``idx``, within ``radius`` samples of one of ``idx``
+    in the same row; when ``idx`` is every component, the coupled ones."""
+    live = comps.live
+    if idx.size == 0 or live.size < 2:
         return np.zeros(0, int)
-    same = comps.rows[idx][:, None] == comps.rows[None, :]
-    d = np.abs(comps.tau[idx][:, None] - comps.tau[None, :]) % n
-    close = same & (np.minimum(d, n - d) < radius)
-    close[np.arange(idx.size), idx] = False
-    hit = np.flatnonzero(close.any(axis=0))
-    if idx.size == comps.size:
+    same = comps.rows[idx][:, None] == comps.rows[live][None, :]
+    d = np.abs(comps.tau[idx][:, None] - comps.tau[live][None, :]) % n
+    close = same & (np.minimum(d, n - d) < radius) & (idx[:, None] != live[None, :])
+    hit = live[close.any(axis=0)]
+    if idx.size == live.size:
         return hit
     return np.setdiff1d(hit, idx)
 
@@ -419,13 +424,9 @@ def _contrib(amp: np.ndarray, ramp: np.ndarray, pulse64: np.ndarray | None) -> n
 
 
 def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> None:
-    """``resid[rows[i]] -= values[i]`` for every i; ``rows`` sorted (may repeat)."""
-    if rows.size <= 1 or bool(np.all(rows[1:] != rows[:-1])):
-        resid[rows] -= values
-        return
-    starts = np.flatnonzero(np.r_[True, rows[1:] != rows[:-1]]).tolist() + [rows.size]
-    for a, b in zip(starts[:-1], starts[1:], strict=True):  # one block per row (≤ sectors)
-        resid[rows[a]] -= values[a:b].sum(axis=0)
+    """``resid[rows[i]] -= values[i]`` for every i (``rows`` may repeat)."""
+    for i, r in enumerate(rows.tolist()):  # in place, row by row (no gather and scatter)
+        resid[r] -= values[i]
 
 
 def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,
@@ -495,11 +496,12 @@ def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
     s_rows, n = resid.shape
     both = np.empty((s_rows, 2, n), np.complex64)
     both[:, 0] = resid
-    both[:, 1] = resid * half_ramp
-    r = sfft.ifft(both, axis=-1, workers=FFT_WORKERS)
+    np.multiply(resid, half_ramp, out=both[:, 1])
+    r = sfft.ifft(both, axis=-1, workers=FFT_WORKERS, overwrite_x=True)
+    sq = r.view(np.float32).reshape(s_rows, 2, n, 2)
+    sq *= sq
     out = np.empty((s_rows, n, 2), np.float32)
-    out[:, :, 0] = r[:, 0].real ** 2 + r[:, 0].imag ** 2
-    out[:, :, 1] = r[:, 1].real ** 2 + r[:, 1].imag ** 2
+    np.add(sq[..., 0].transpose(0, 2, 1), sq[..., 1].transpose(0, 2, 1), out=out)
     return out.reshape(s_rows, 2 * n)
 
 
@@ -524,17 +526,20 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
     sep2 = 2.0 * cfg.min_separation_taps
     sel_rows: list[int] = []
     sel_cells: list[int] = []
-    for s in np.flatnonzero(ok.any(axis=-1)).tolist():
-        room = cfg.max_echoes - int(counts[s])
-        if room <= 0:
-            continue
-        cand = np.flatnonzero(ok[s])
-        if cand.size > 4 * room:
-            cand = cand[np.argpartition(pw[s, cand], -4 * room)[-4 * room:]]
-        vals = pw[s, cand].astype(np.float64)
-        order = np.argsort(vals)[::-1]
-        cells = cand[order].tolist()
-        powers = vals[order].tolist()
+    room_all = cfg.max_echoes - counts
+    act = np.flatnonzero(ok.any(axis=-1) & (room_all > 0))
+    # the candidates of every active row at once, sorted by row, then strongest first
+    rr, cc = np.nonzero(ok[act])
+    pv = pw[act[rr], cc].astype(np.float64)
+    order = np.lexsort((-pv, rr))
+    bounds = np.searchsorted(rr, np.arange(act.size + 1)).tolist()
+    cells_all = cc[order].tolist()
+    powers_all = pv[order].tolist()
+    for i, (s, room) in enumerate(zip(act.tolist(), room_all[act].tolist(), strict=True)):
+        lo = bounds[i]
+        hi = min(bounds[i + 1], lo + 4 * room)  # the row's 4·room strongest
+        cells = cells_all[lo:hi]
+        powers = powers_all[lo:hi]
         floor = powers[0] * within
         chosen: list[int] = []
         chosen_p: list[float] = []
