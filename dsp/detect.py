@@ -487,7 +487,9 @@ def _tail_floor(pw: np.ndarray) -> np.ndarray:
     n = pw.shape[-1] // 2
     lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
     tail = pw[:, 2 * lo:2 * hi:2].astype(np.float64)
-    return np.median(tail, axis=-1) / math.log(2.0)
+    m = tail.shape[-1]
+    half = np.partition(tail, [(m - 1) // 2, m // 2], axis=-1)  # the median, as np.median
+    return 0.5 * (half[:, (m - 1) // 2] + half[:, m // 2]) / math.log(2.0)
 
 
 def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
@@ -516,12 +518,11 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
     right = np.roll(pw, -1, axis=-1)
     ok = (pw >= left) & (pw > right) & search[None, :] & (pw > thr_global[:, None]) \
         & alive[:, None]
-    guarded = None
-    if guard is not None:
-        cell_tau = np.arange(n2) * 0.5
-        d = np.abs(cell_tau[None, :] - np.nan_to_num(guard, nan=-1e9)[:, None]) % (n2 / 2)
-        d = np.minimum(d, n2 / 2 - d)
-        guarded = (d < cfg.leak_guard_taps) & ~np.isnan(guard)[:, None]
+    # the guard delay of every row (None: no guard), tested only on the candidates
+    guard_tau = ([None if math.isnan(g) else g for g in guard.tolist()] if guard is not None
+                 else [None] * pw.shape[0])
+    half_n = n2 / 2
+    guard_taps = cfg.leak_guard_taps
     within = 10.0 ** (-cfg.pick_within_db / 10.0)
     sep2 = 2.0 * cfg.min_separation_taps
     sel_rows: list[int] = []
@@ -540,14 +541,17 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
         hi = min(bounds[i + 1], lo + 4 * room)  # the row's 4·room strongest
         cells = cells_all[lo:hi]
         powers = powers_all[lo:hi]
+        g_tau = guard_tau[s]
         floor = powers[0] * within
         chosen: list[int] = []
         chosen_p: list[float] = []
         for kk, pk in zip(cells, powers, strict=True):
             if pk < floor or len(chosen) >= room:
                 break
-            if guarded is not None and chosen and guarded[s, kk]:
-                continue  # near the leakage only the row's strongest peak, this iteration
+            if chosen and g_tau is not None:
+                dg = abs(kk * 0.5 - g_tau) % half_n
+                if min(dg, half_n - dg) < guard_taps:
+                    continue  # near the leakage only the row's strongest peak, this iteration
             ok_pick = True
             envelope = 0.0
             for c, pc in zip(chosen, chosen_p, strict=True):

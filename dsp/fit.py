@@ -118,16 +118,18 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | 
         # einsum is several times faster than complex; no BLAS: single-threaded, exact order)
         parts = v.view(fpow.dtype).reshape(rows, n, 2).transpose(2, 0, 1).reshape(2 * rows, n)
         s = np.einsum("ij,kj->ik", parts, fpow).astype(np.float64)
-        sk = s[:rows] + 1j * s[rows:]
-        z, z1, z2 = sk[:, 0], (1j * TWO_PI) * sk[:, 1], -(TWO_PI * TWO_PI) * sk[:, 2]
-        g = 2.0 * (z.real * z1.real + z.imag * z1.imag)
-        h = 2.0 * (z1.real * z1.real + z1.imag * z1.imag + (z.real * z2.real + z.imag * z2.imag))
-        # at a maximum h < 0; elsewhere step uphill by at most MAX_NEWTON_STEP
-        neg = h < 0
-        step = np.where(neg, -g / np.where(neg, h, -1.0), np.sign(g) * MAX_NEWTON_STEP)
+        (a0, a1, a2), (b0, b1, b2) = s[:rows].T, s[rows:].T
+        # z = Σv, z′ = j2π·Σv·f, z″ = −4π²·Σv·f²; J′ = 2·Re(z*·z′) = 4π·num and
+        # J″ = 2·(|z′|² + Re(z*·z″)) = −8π²·den, so the Newton step −J′/J″ = num / (2π·den)
+        num = a1 * b0 - a0 * b1
+        den = (a0 * a2 + b0 * b2) - (a1 * a1 + b1 * b1)
+        # at a maximum J″ < 0 (den > 0); elsewhere step uphill by at most MAX_NEWTON_STEP
+        pos = den > 0
+        step = np.where(pos, num / (TWO_PI * np.where(pos, den, 1.0)),
+                        np.sign(num) * MAX_NEWTON_STEP)
         tau = tau + np.clip(step, -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
         ramp = phase_ramp(tau, n, ctype)
-    z = np.einsum("ij,ij->i", w, ramp).astype(np.complex128)
+    z = (w * ramp).sum(axis=-1).astype(np.complex128)
     return tau, z / np.asarray(q_energy, dtype=np.float64), ramp
 
 
