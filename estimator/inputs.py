@@ -6,7 +6,7 @@ import dataclasses
 import math
 from collections.abc import Iterable
 
-from sectormap.dsp.types import Echo, SectorEchoes
+from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.errors import EstimatorError
 
@@ -56,6 +56,7 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
     index: dict[int, dict[int, SectorEchoes]] = {}
     residue = 0
     negative: list[str] = []
+    bad_capture: list[str] = []
     for se in sector_echoes:
         if not isinstance(se, SectorEchoes):
             raise EstimatorError(f"expected SectorEchoes, got {type(se).__name__}")
@@ -66,6 +67,11 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
             raise EstimatorError(f"echoes from node {se.node_id}, which has no pose "
                                  f"(poses given for nodes {sorted(by_pose)})")
         node = index.setdefault(se.node_id, {})
+        if se.flags & EchoFlags.BAD_CAPTURE:
+            # the capture behind it was not good (gap, overflow, unverified sector, ...):
+            # the sector counts as missing
+            bad_capture.append(f"node {se.node_id} sector {se.sector}: bad capture, not used")
+            continue
         if se.sector in node:
             raise EstimatorError(f"node {se.node_id} sector {se.sector} given twice in one "
                                  "estimate")
@@ -82,7 +88,11 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
     if not index:
         raise EstimatorError("no echoes given: at least one node's sweep is needed")
     quality = MapQuality.NONE
-    notes: list[str] = []
+    notes: list[str] = list(bad_capture)
+    index = {n: s for n, s in index.items() if s}
+    if not index:
+        raise EstimatorError("no usable echoes: every sector given was missing or flagged "
+                             "as a bad capture")
     for node_id, sectors in sorted(index.items()):
         missing = sorted(set(range(k.N_SECTORS)) - set(sectors))
         if missing:
@@ -104,7 +114,6 @@ def index_echoes(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose
 
 def strongest_echo(se: SectorEchoes) -> Echo | None:
     """The sector's strongest echo (the STRONGEST flag if set, else the largest |amplitude|)."""
-    from sectormap.dsp.types import EchoFlags
     if not se.echoes:
         return None
     flagged = [e for e in se.echoes if e.flags & EchoFlags.STRONGEST]

@@ -149,7 +149,8 @@ class LiveEstimator:
         self._last_seen_s: dict[int, float] = {}
         self.current: RoomMap | None = None
         self.counters = {"sweeps": 0, "rejected_sweeps": 0, "estimates": 0,
-                         "failed_estimates": 0, "negative_rtt_dropped": 0}
+                         "failed_estimates": 0, "negative_rtt_dropped": 0,
+                         "bad_capture_sectors": 0}
         self._negative_notes: list[str] = []
 
     def update(self, sweep: Iterable[SectorEchoes], now_s: float | None = None) -> RoomMap | None:
@@ -168,6 +169,10 @@ class LiveEstimator:
             log.warning("sweep rejected: %s", exc)
             return self.current
         self.counters["sweeps"] += 1
+        bad = [se for se in sweep if se.flags & EchoFlags.BAD_CAPTURE]
+        if bad:  # the capture behind them was not good: those sectors count as missing
+            self.counters["bad_capture_sectors"] += len(bad)
+            sweep = [se for se in sweep if not se.flags & EchoFlags.BAD_CAPTURE]
         sweep, dropped = _drop_negative(sweep)
         self._negative_notes = dropped
         self.counters["negative_rtt_dropped"] += len(dropped)

@@ -111,3 +111,17 @@ def test_paper_method_runs_live():
     m = live.update(_sweep(2, 0, rng, sigma_m=0.0), now_s=0.0)
     assert m.method == "paper"
     assert all(abs(e - t) < 1.5 for e, t in zip(m.walls_m, WALLS, strict=True))
+
+
+def test_bad_capture_sectors_count_as_missing():
+    rng = np.random.default_rng(6)
+    live = LiveEstimator(POSES)
+    sweep = _sweep(1, 0, rng)
+    sweep = [se if se.sector != 2 else SectorEchoes(se.node_id, se.sweep_id, 2, se.echoes,
+                                                    se.noise_floor_db, EchoFlags.BAD_CAPTURE)
+             for se in sweep]
+    live.update(sweep, now_s=0.0)
+    m = live.update(_sweep(2, 0, rng), now_s=0.0)
+    assert live.counters["bad_capture_sectors"] == 1
+    assert MapQuality.DEGRADED in m.quality
+    assert any("sectors [2] missing" in n for n in m.extras["notes"])

@@ -170,3 +170,17 @@ def test_leakage_residue_just_below_zero_delay_is_ignored_and_noted():
     assert any("leakage-residue" in n for n in m.extras["notes"])
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.02
+
+
+def test_sector_from_a_bad_capture_is_not_used_and_the_map_flagged():
+    sweeps = _sweeps()
+    se = next(s for s in sweeps if s.node_id == 1 and s.sector == 0)
+    # a bad capture whose echo would put the right wall 2 m too far
+    bogus = SectorEchoes(1, 0, 0, (Echo(0, 2 * 5.9 / 299_792_458.0, 1e-10, 40.0, 1e-2 + 0j,
+                                        EchoFlags.STRONGEST | EchoFlags.BAD_CAPTURE),),
+                         se.noise_floor_db, EchoFlags.BAD_CAPTURE)
+    sweeps = [s for s in sweeps if s is not se] + [bogus]
+    m = estimate_robust(sweeps, POSES)
+    assert MapQuality.DEGRADED in m.quality
+    assert any("bad capture" in n for n in m.extras["notes"])
+    assert abs(m.walls_m[1] - WALLS[1]) < 0.05
