@@ -237,22 +237,28 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             alive = (sigma2 > 0) & np.isfinite(sigma2)
 
     counts = np.zeros(s_rows, int)
+    sigma2 = np.array(sigma2, dtype=np.float64)  # own copy: rows are updated in place
+    # the sectors still in CLEAN (lock-step): a row without picks in one pass has an
+    # unchanged residual, so it would find none in any later pass either; it drops out
+    act = np.arange(s_rows)
     for it in range(cfg.max_echoes):
-        pw = _power_2x(resid, half_ramp)
+        every = act.size == s_rows
+        pw = _power_2x(resid if every else resid[act], half_ramp)
         if it:
             # the floor of the residual tail drops as misfit leakage residue and the
             # sidelobes of strong echoes are taken out: follow it
-            sigma2 = _tail_floor(pw)
+            sigma2[act] = _tail_floor(pw)
             thr_global = cfg.global_alpha * sigma2
         guard = None
         if it == 0 and leak is not None:
             # the leakage fit is still pulled by the echoes: its residue is not an echo yet
-            guard = np.where(leak.active, leak.tau, np.nan)
-        picks = _pick(pw, search2, thr_global, alive, counts, cfg, guard)
+            guard = np.where(leak.active, leak.tau, np.nan)[act]
+        picks = _pick(pw, search2, thr_global[act], alive[act], counts[act], cfg, guard)
         if not any(picks):
             break
-        rows = np.array([r for r in range(s_rows) for _ in picks[r]], dtype=int)
-        tau0 = np.array([t for r in range(s_rows) for t in picks[r]])
+        rows = np.array([r for i, r in enumerate(act.tolist()) for _ in picks[i]], dtype=int)
+        tau0 = np.array([t for p in picks for t in p])
+        act = np.unique(rows)
         # all picks of this iteration at once; picks are never sidelobes of each other
         # (see _pick) and the refinement below removes their mutual bias
         tau, amp, ramp = newton_fit(resid[rows], pulse_conj, pulse_energy, tau0,
