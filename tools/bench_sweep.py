@@ -30,6 +30,7 @@ TARGET_SWEEPS_PER_S = 20.0  # issue 4: at least 20 sweeps/s per node
 SET_BYTES = len(p.SWITCH_SET.format(port=1)) + 2 + len(p.SWITCH_ACK) + 2
 QUERY_BYTES = len(p.SWITCH_QUERY) + 2 + 1 + 2
 BENCH_THREAD_TIMEOUT_S = 300.0
+BENCH_THREAD_PREFIX = "bench-sweep-node"  # name of the per-node threads of --both-nodes
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -101,7 +102,8 @@ def _concurrent_rate(args: argparse.Namespace, radio: RadioConfig, fmt: str) -> 
             nodes.append(node)
             node.configure(radio, zadoff_chu(args.length))
             node.sweep()
-        threads = [threading.Thread(target=sweep_many, args=(n,), daemon=True) for n in nodes]
+        threads = [threading.Thread(target=sweep_many, args=(n,), daemon=True,
+                                    name=f"{BENCH_THREAD_PREFIX}{n.node_id}") for n in nodes]
         for t in threads:
             t.start()
         deadline = time.monotonic() + BENCH_THREAD_TIMEOUT_S
