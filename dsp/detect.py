@@ -444,14 +444,14 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     ``leak_coupling_taps`` of it (``rows``/``tau``… of this CLEAN iteration, sorted by
     row; ``resid`` has them subtracted). Returns the updated components."""
     n = resid.shape[-1]
-    lrows = np.flatnonzero(leak.active & np.isin(np.arange(resid.shape[0]), rows))
-    if lrows.size == 0:
+    if not leak.active[rows].any():
         return tau, amp, ramp, contrib
     d = np.abs(tau - leak.tau[rows]) % n
     near = np.flatnonzero(np.minimum(d, n - d) < cfg.leak_coupling_taps)
     if near.size == 0:
         return tau, amp, ramp, contrib
-    lrows = np.intersect1d(lrows, rows[near])
+    r_near = rows[near]
+    lrows = np.unique(r_near[leak.active[r_near]])  # active leakage rows with one near it
     for _ in range(cfg.leak_alternations):
         leak.fit_subtract(resid, lrows, weighted=False)
         if near.size == 0:
@@ -615,6 +615,12 @@ _C_CLIPPED = int(CaptureFlags.CLIPPED)
 _C_BAD = int(BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED)
 
 
+@lru_cache(maxsize=256)
+def _echo_flags(value: int) -> EchoFlags:
+    """``EchoFlags(value)``, cached (a flag value is built once, not once per echo)."""
+    return EchoFlags(value)
+
+
 def _sector_echoes(cir: CIR, s: int, taus: list[float], amps: list[complex], sigma2: float,
                    e_p: float, beta: float, n: int, cfg: DetectorConfig,
                    taps_row: np.ndarray) -> SectorEchoes:
@@ -653,8 +659,8 @@ def _sector_echoes(cir: CIR, s: int, taus: list[float], amps: list[complex], sig
     rtt = (tau / fs).tolist()
     echoes = tuple(Echo(sector=sector, rtt_s=rtt[i], sigma_s=float(sig[i]),
                         snr_db=float(snr_db[i]), amplitude=complex(amp[i]),
-                        flags=EchoFlags(int(flags[i])))
-                   for i in order.tolist())
+                        flags=_echo_flags(f))
+                   for i, f in zip(order.tolist(), flags[order].tolist(), strict=True))
     if not echoes or bool(low.all()):
         sector_flags |= _F_LOW
     floor_db = 10.0 * math.log10(sigma2) if sigma2 > 0 else -math.inf
