@@ -254,14 +254,11 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
     on the same radio with the room's paths removed (a loopback / anechoic calibration,
     system delay and gain given) → echoes; the paper method reads the DSP's strongest-peak
     rule (``dsp.paper_rule``)."""
-    import copy
-
     from sectormap.dsp import SequenceSpec, measure_calibration, paper_rule, process_sweep
     n = radio.sequence_length
     seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
     x = seq.generate()
-    cal_sim = copy.copy(sim)
-    cal_sim.h_paths = np.zeros_like(sim.h_paths)  # the same radio without the room
+    cal_sim = sim.without_room()
     cal_caps = _dwell_captures(cal_sim, radio, x, sweep_id=0, start_sample=0)
     cal = measure_calibration([cal_caps], seq, system_delay_s=sim.system_delay_s,
                               system_gain=sim.adc_scale / k.ADC_FULL_SCALE_CODE)

@@ -237,3 +237,17 @@ def test_node_heading_rotates_which_sector_sees_a_wall():
     straight = ChannelSimulator(scene, pair=0, node=1, noise=False)
     left0 = next(i for i, p in enumerate(straight.paths) if p.label == "left")
     assert int(np.argmax(np.abs(straight.path_gains[:, left0]))) == 4
+
+
+def test_without_room_keeps_the_leakage_and_drops_every_path():
+    radio = RadioConfig()
+    sim = ChannelSimulator(load_scene("paper-room"), radio, pair=0, node=1, noise=False)
+    empty = sim.without_room()
+    x = zadoff_chu(1024)
+    full = sim.rx_period(x, 2, 5000)
+    leak = empty.rx_period(x, 2, 5000)
+    assert not empty.paths and np.all(empty.ideal_cir(2, 64) == 0)
+    # what is left is exactly the leakage: the full channel minus the paths' response
+    paths_only = np.fft.ifft(np.fft.fft(x) * sim.h_paths[2] * sim.sys_phase) * sim.adc_scale
+    assert np.max(np.abs(full - paths_only - leak)) < 1e-6 * np.max(np.abs(leak))
+    assert len(sim.paths) > 10  # the original is untouched

@@ -24,6 +24,7 @@ clock ``t = start_sample / f_s``, so a calibration must be re-fitted to follow i
 
 from __future__ import annotations
 
+import copy
 import logging
 import math
 from dataclasses import dataclass, field
@@ -173,6 +174,17 @@ class ChannelSimulator:
         ) * self._rx_volts_to_codes
         self._cache_key: bytes | None = None
         self._cache_x: np.ndarray | None = None
+
+    def without_room(self) -> ChannelSimulator:
+        """The same node, radio, seed and leakage with no propagation paths: the setup of a
+        calibration measurement (leakage, system delay, noise and ADC only), as with the
+        antennas on an absorber."""
+        twin = copy.copy(self)
+        twin.paths = []
+        twin.path_gains = np.zeros((N_SECTORS, 0), complex)
+        twin.h_paths = np.zeros_like(self.h_paths)
+        twin._cache_key = None
+        return twin
 
     # --- construction helpers ------------------------------------------------------------
     @staticmethod
