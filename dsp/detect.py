@@ -536,8 +536,13 @@ def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.
     room_all = cfg.max_echoes - counts
     act = np.flatnonzero(ok.any(axis=-1) & (room_all > 0))
     # the candidates of every active row at once, sorted by row, then strongest first
-    rr, cc = np.nonzero(ok[act])
-    pv = pw[act[rr], cc].astype(np.float64)
+    ok_act, pw_act = ok[act], pw[act]
+    # only peaks within pick_within_db of the row's strongest can be taken: drop the rest
+    # before sorting (the greedy pass below stops at the first one under that floor)
+    floor_all = np.where(ok_act, pw_act, 0.0).max(axis=-1).astype(np.float64) * within
+    flat_idx = np.flatnonzero(ok_act & (pw_act >= floor_all[:, None]))
+    rr, cc = flat_idx // n2, flat_idx % n2  # (row-major: same order as np.nonzero)
+    pv = pw_act[rr, cc].astype(np.float64)
     order = np.lexsort((-pv, rr))
     bounds = np.searchsorted(rr, np.arange(act.size + 1)).tolist()
     cells_all = cc[order].tolist()

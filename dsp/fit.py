@@ -111,14 +111,13 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | 
         w = w * np.asarray(q_conj).astype(ctype, copy=False)
     ramp = ramp0.astype(ctype, copy=False) if ramp0 is not None else phase_ramp(tau, n, ctype)
     fpow = _freq_powers(n, single)
-    rows = tau.size
     for _ in range(n_iter):
         v = w * ramp
         # Σ v·f^k, k = 0, 1, 2, as real reductions of the real and imaginary parts (real
         # einsum is several times faster than complex; no BLAS: single-threaded, exact order)
-        parts = v.view(fpow.dtype).reshape(rows, n, 2).transpose(2, 0, 1).reshape(2 * rows, n)
-        s = np.einsum("ij,kj->ik", parts, fpow).astype(np.float64)
-        (a0, a1, a2), (b0, b1, b2) = s[:rows].T, s[rows:].T
+        # (the interleaved re, im of v against weights zero on the other part: no copy)
+        s = np.einsum("ij,kj->ik", v.view(fpow.dtype), fpow).astype(np.float64)
+        a0, a1, a2, b0, b1, b2 = s.T
         # z = Σv, z′ = j2π·Σv·f, z″ = −4π²·Σv·f²; J′ = 2·Re(z*·z′) = 4π·num and
         # J″ = 2·(|z′|² + Re(z*·z″)) = −8π²·den, so the Newton step −J′/J″ = num / (2π·den)
         num = a1 * b0 - a0 * b1
@@ -135,9 +134,14 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | 
 
 @lru_cache(maxsize=8)
 def _freq_powers(n: int, single: bool) -> np.ndarray:
-    """1, f, f² for f = fftfreq(n) as rows ``[3, n]`` (float32 if ``single``)."""
+    """Weights ``[6, 2n]`` on interleaved (re, im) pairs: rows 0–2 pick the real parts times
+    1, f, f², rows 3–5 the imaginary parts (f = fftfreq(n); float32 if ``single``)."""
     f = freq_weights(n)[0]
-    fp = np.stack([np.ones(n), f, f * f]).astype(np.float32 if single else np.float64)
+    fk = np.stack([np.ones(n), f, f * f])
+    fp = np.zeros((6, n, 2))
+    fp[:3, :, 0] = fk
+    fp[3:, :, 1] = fk
+    fp = fp.reshape(6, 2 * n).astype(np.float32 if single else np.float64)
     fp.setflags(write=False)
     return fp
 
