@@ -43,7 +43,7 @@ class Capture:
     sector: int
     sweep_id: int
     capture_id: int
-    sample_offset: int  # device sample counter at the first sample
+    sample_offset: int  # device sample counter at the first sample; -1 when unknown
     timestamp_s: float  # host wall-clock time (s since epoch) the capture completed
     sample_rate_hz: float
     format: str

@@ -186,10 +186,10 @@ class SimNodeSweepSource:
         self.pose = next(p for p in self.poses if p.node_id == node_id)
         self.truth = s.truth_body(tuple(float(w) for w in truth.walls_node1_m),
                                   list(self.poses))
-        serial = f"SIM{pair:03d}{node_id}"  # docs/protocol.md: simulated device args
-        self.node = Node.open(node_id, f"sim:scenario={scenario},pair={pair},node={node_id},"
-                              f"seed={seed},serial={serial}", f"sp8tsim://{serial}",
-                              fmt="ci32" if accumulate else "ci16")
+        from .survey_session import sim_radio_args, sim_serial
+        serial = sim_serial(scenario, pair, node_id, seed)
+        self.node = Node.open(node_id, sim_radio_args(scenario, pair, node_id, seed),
+                              f"sp8tsim://{serial}", fmt="ci32" if accumulate else "ci16")
         try:
             self.node.configure(radio, spec.generate())
             calibration = measure_calibration(
