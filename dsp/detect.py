@@ -398,12 +398,15 @@ def _refit(resid: np.ndarray, comps: _Components, idx: np.ndarray, pulse: np.nda
     if idx.size == 0:
         return np.zeros(0, bool)
     rows = comps.rows[idx]
-    x = resid[rows] + comps.contrib[idx]
-    tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, comps.tau[idx],
-                                cfg.newton_iterations, ramp0=comps.ramp[idx], single=True)
+    c_old, t_old, a_old = comps.contrib[idx], comps.tau[idx], comps.amp[idx]
+    x = resid[rows]
+    x += c_old
+    tau, amp, ramp = newton_fit(x, pulse_conj, pulse_energy, t_old, cfg.newton_iterations,
+                                ramp0=comps.ramp[idx], single=True)
     contrib = _contrib(amp, ramp, pulse64)
-    _scatter_sub(resid, rows, contrib - comps.contrib[idx])
-    moved = _moved(comps.amp[idx], amp, comps.tau[idx], tau, conv[rows])
+    np.subtract(contrib, c_old, out=c_old)
+    _scatter_sub(resid, rows, c_old)
+    moved = _moved(a_old, amp, t_old, tau, conv[rows])
     comps.tau[idx], comps.amp[idx], comps.ramp[idx], comps.contrib[idx] = (tau, amp, ramp,
                                                                             contrib)
     return moved
