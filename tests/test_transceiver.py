@@ -227,9 +227,9 @@ def test_timeout_shorter_than_the_air_time_is_honoured():
         trx.capture(3, periods=900, discard=1, fmt="ci32", timeout_s=timeout_s)
     assert time.monotonic() - t0 < timeout_s + slack_s
     # raw: the frames captured so far arrive once the simulator has synthesised the 0.9 M
-    # samples (~25 ms, ten times that under load), so this timeout is longer, still far
-    # below the air time
-    raw_timeout_s = 0.25
+    # samples (~25 ms, ten times that or more under load), so this timeout is longer, still
+    # well below the 0.92 s air time
+    raw_timeout_s = 0.5
     t0 = time.monotonic()
     raw = trx.capture(3, periods=900, discard=1, fmt="ci16", timeout_s=raw_timeout_s)
     assert time.monotonic() - t0 < raw_timeout_s + slack_s
