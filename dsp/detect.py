@@ -198,20 +198,18 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
     # the separations and radii of the config are for a flat spectrum (main lobe ±1 tap);
     # a tapered pulse's wider main lobe stretches them
-    width = _mainlobe_taps(pulse)
+    pinfo = _pulse_info(pulse)
+    width = pinfo.width
     if width > 1.0:
         cfg = dataclasses.replace(
             cfg, min_separation_taps=cfg.min_separation_taps * width,
             refine_radius_taps=cfg.refine_radius_taps * width,
             leak_coupling_taps=cfg.leak_coupling_taps * width,
             leak_guard_taps=cfg.leak_guard_taps * width)
-    # flat: every bin 1 to rounding (a ZC period's |X|²/N is 1 ± 1e-15): skip the multiplies
-    flat = bool(np.all(np.abs(pulse - 1.0) <= FLAT_PULSE_TOLERANCE))
-    pulse_conj = None if flat else np.conj(pulse)  # None: newton_fit skips the multiply
-    pulse64 = None if flat else pulse.astype(np.complex64)
-    pulse_energy = float(np.sum(np.abs(pulse) ** 2))
+    pulse_conj, pulse64 = pinfo.conj, pinfo.single  # None: flat, newton_fit skips the multiply
+    pulse_energy = pinfo.energy
     e_p = pulse_energy / n  # Σ_k |p[k]|² (Parseval, numpy's ifft normalisation)
-    beta = rms_bandwidth(pulse)
+    beta = pinfo.beta
 
     max_tap = n // 2 if cfg.max_delay_s is None else min(n // 2, int(cfg.max_delay_s * fs) + 1)
     search = np.zeros(n, bool)
@@ -473,6 +471,42 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     if near.size:
         leak.fit_subtract(resid, lrows, weighted=False)
     return tau, amp, ramp, contrib
+
+
+@dataclass(frozen=True)
+class _PulseInfo:
+    """What the detector derives from a pulse spectrum, computed once per distinct pulse:
+    main-lobe half-width (taps), ``conj(P)`` and ``P`` in complex64 (None for the flat
+    pulse), energy ``Σ_f |P|²`` and RMS bandwidth (cycles per sample)."""
+
+    width: float
+    conj: np.ndarray | None
+    single: np.ndarray | None
+    energy: float
+    beta: float
+
+
+_PULSE_CACHE: dict[bytes, _PulseInfo] = {}
+PULSE_CACHE_SIZE = 8  # distinct pulses kept (one per sequence, taper and system response)
+
+
+def _pulse_info(pulse: np.ndarray) -> _PulseInfo:
+    key = pulse.tobytes()
+    info = _PULSE_CACHE.get(key)
+    if info is None:
+        # flat: every bin 1 to rounding (a ZC period's |X|²/N is 1 ± 1e-15): no multiplies
+        flat = bool(np.all(np.abs(pulse - 1.0) <= FLAT_PULSE_TOLERANCE))
+        conj = None if flat else np.conj(pulse)
+        single = None if flat else pulse.astype(np.complex64)
+        for a in (conj, single):
+            if a is not None:
+                a.setflags(write=False)
+        info = _PulseInfo(_mainlobe_taps(pulse), conj, single,
+                          float(np.sum(np.abs(pulse) ** 2)), rms_bandwidth(pulse))
+        if len(_PULSE_CACHE) >= PULSE_CACHE_SIZE:
+            _PULSE_CACHE.pop(next(iter(_PULSE_CACHE)))
+        _PULSE_CACHE[key] = info
+    return info
 
 
 def _mainlobe_taps(pulse: np.ndarray) -> float:

@@ -126,7 +126,7 @@ def newton_fit(x: np.ndarray, q_conj: np.ndarray | None, q_energy: np.ndarray | 
         pos = den > 0
         step = np.where(pos, num / (TWO_PI * np.where(pos, den, 1.0)),
                         np.sign(num) * MAX_NEWTON_STEP)
-        tau = tau + np.clip(step, -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
+        tau = tau + np.maximum(np.minimum(step, MAX_NEWTON_STEP), -MAX_NEWTON_STEP)
         ramp = phase_ramp(tau, n, ctype)
     z = (w * ramp).sum(axis=-1).astype(np.complex128)
     return tau, z / np.asarray(q_energy, dtype=np.float64), ramp
