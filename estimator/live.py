@@ -131,7 +131,8 @@ class LiveEstimator:
                  history_sweeps: int = DEFAULT_HISTORY_SWEEPS,
                  stale_after_s: float = DEFAULT_STALE_AFTER_S,
                  carrier_hz: float = k.DEFAULT_CARRIER_HZ,
-                 bandwidth_hz: float = k.DEFAULT_BANDWIDTH_HZ) -> None:
+                 bandwidth_hz: float = k.DEFAULT_BANDWIDTH_HZ,
+                 companion_pull: bool = True) -> None:
         if method not in ("robust", "paper"):
             raise EstimatorError(f"method must be 'robust' or 'paper', got {method!r}")
         if not (isinstance(history_sweeps, int) and history_sweeps >= 1):
@@ -143,6 +144,7 @@ class LiveEstimator:
         self.method = method
         self.carrier_hz = carrier_hz
         self.bandwidth_hz = bandwidth_hz
+        self.companion_pull = bool(companion_pull)
         self.stale_after_s = float(stale_after_s)
         self._history: dict[int, deque[list[SectorEchoes]]] = {
             n: deque(maxlen=history_sweeps) for n in self.poses}
@@ -233,7 +235,8 @@ class LiveEstimator:
         by_id = {n: self.poses[n] for n in index}
         try:
             if self.method == "robust":
-                m = solve(index, by_id, quality, notes, self.carrier_hz)
+                m = solve(index, by_id, quality, notes, self.carrier_hz,
+                          companion_pull=self.companion_pull)
             else:
                 m = estimate_paper([se for s in index.values() for se in s.values()],
                                    list(by_id.values()), bandwidth_hz=self.bandwidth_hz)

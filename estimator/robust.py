@@ -52,12 +52,18 @@ from .types import MapQuality, NodePose, RoomMap
 # --- tuning constants of the robust estimator (physical meaning in the comments) ---------
 RANGE_MODEL_SIGMA_M = 0.10  # unresolved wall+floor / wall+ceiling paths bias a wall echo
 RANGE_MODEL_SIGMA_PER_M = 0.03  # ... and more paths crowd a farther echo (σ grows with range)
+# Unresolved wall+floor / wall+ceiling companions pull a fitted echo late; the pull grows
+# with range as the companions' extra delay shrinks and their elevation gain rises.
+RANGE_BIAS_PER_M = 0.015  # late pull per metre of range beyond RANGE_BIAS_START_M
+RANGE_BIAS_START_M = 1.0
+RANGE_BIAS_MAX_M = 0.08
 MIN_RANGE_SIGMA_M = 0.02  # below this a stated σ is not believed (pulse-shape mismatch)
 MIN_WALL_RANGE_M = 0.15  # a node's body keeps it at least this far from any wall
 VIEW_MIN_GAIN_DB = -13.0  # a sector "sees" an arrival within this of its boresight gain
 VERTICAL_RANGE_TOL_M = 0.25  # floor/ceiling echoes of one node agree to this across sectors
 VERTICAL_MIN_SECTOR_FRACTION = 0.6  # ... and appear in at least this share of its sectors
 VERTICAL_STANDOUT_DB = 6.0  # a wall at the floor's range stands out this much in its sector
+VERTICAL_REFERENCE_PERCENTILE = 0.0  # ... above this percentile of the cluster's sectors
 MAX_REFLECTIVITY = 1.0  # |Γ| of a passive specular reflector cannot exceed 1
 WEIGHT_EXPONENT = 0.75  # echo weight = reflectivity ** this (compresses strong reflectors)
 CANDIDATE_MERGE_M = 0.3  # candidates closer than this are one candidate
@@ -93,9 +99,11 @@ class EchoTable:
         return len(self.range_m)
 
 
-def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, NodePose]
-                ) -> EchoTable:
-    """Flatten the echoes into an :class:`EchoTable` and mark floor/ceiling echoes."""
+def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, NodePose],
+                companion_pull: bool = True) -> EchoTable:
+    """Flatten the echoes into an :class:`EchoTable` and mark floor/ceiling echoes;
+    with ``companion_pull`` correct the late pull of unresolved companions
+    (:func:`_correct_companion_pull`)."""
     rows = []
     for node_id, sectors in index.items():
         for s, se in sectors.items():
@@ -114,7 +122,26 @@ def build_table(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, Node
     table = EchoTable(a[:, 0].astype(int), a[:, 1].astype(int), a[:, 2], a[:, 3], a[:, 4],
                       amp, power_db, np.zeros(len(a), dtype=bool))
     _mark_vertical(table, index)
+    if companion_pull:
+        _correct_companion_pull(table)
     return table
+
+
+def _correct_companion_pull(t: EchoTable) -> None:
+    """Move every echo of a node that sees a floor or ceiling echo earlier by
+    :func:`range_bias_m`: where the floor and ceiling reflect, each wall and corner echo has
+    wall+floor and wall+ceiling companions 0.1–0.5 m behind it that a band-limited fit
+    cannot separate and that pull it late. A node without floor or ceiling echoes (an
+    idealised detector, a room without them) is left as it is."""
+    for node_id in np.unique(t.node):
+        sel = t.node == node_id
+        if np.any(t.vertical[sel]):
+            t.range_m[sel] -= np.array([range_bias_m(float(r)) for r in t.range_m[sel]])
+
+
+def range_bias_m(range_m: float) -> float:
+    """Expected late pull (m) of a fitted echo at ``range_m`` by its unresolved companions."""
+    return min(RANGE_BIAS_PER_M * max(range_m - RANGE_BIAS_START_M, 0.0), RANGE_BIAS_MAX_M)
 
 
 def model_sigma_m(range_m: float) -> float:
@@ -137,8 +164,9 @@ def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> N
             for j in near:
                 s = int(t.sector[j])
                 per_sector[s] = max(per_sector.get(s, -np.inf), t.power_db[j])
-            median_db = float(np.median(list(per_sector.values())))
-            if t.power_db[i] < median_db + VERTICAL_STANDOUT_DB:
+            ref_db = float(np.percentile(list(per_sector.values()),
+                                         VERTICAL_REFERENCE_PERCENTILE))
+            if t.power_db[i] < ref_db + VERTICAL_STANDOUT_DB:
                 t.vertical[i] = True
 
 
@@ -200,23 +228,26 @@ def _merge(values: list[tuple[float, float]], tol: float, keep: int) -> list[flo
 
 
 def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose],
-                    carrier_hz: float = k.DEFAULT_CARRIER_HZ) -> RoomMap:
+                    carrier_hz: float = k.DEFAULT_CARRIER_HZ, *, companion_pull: bool = True
+                    ) -> RoomMap:
     """The joint robust estimate of the four walls from one sweep (or more) of each node.
 
     ``sector_echoes``: SectorEchoes of each node (one per sector); ``poses``: node poses in
     node 1's frame. Returns a :class:`RoomMap` with per-wall 1-σ; walls nothing supports are
-    NaN and flagged WALL_UNOBSERVED.
+    NaN and flagged WALL_UNOBSERVED. ``companion_pull`` (default True, for echoes of a
+    band-limited receiver): echoes of a node that sees the floor or ceiling are moved earlier
+    by :func:`range_bias_m`; False for echo lists of an ideal detector (exact path delays).
     """
     index, by_id, quality, notes = index_echoes(sector_echoes, poses)
-    return solve(index, by_id, quality, notes, carrier_hz)
+    return solve(index, by_id, quality, notes, carrier_hz, companion_pull=companion_pull)
 
 
 def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
-          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ
-          ) -> RoomMap:
+          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ,
+          *, companion_pull: bool = True) -> RoomMap:
     """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
     wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
-    t = build_table(index, by_id)
+    t = build_table(index, by_id, companion_pull)
     nodes = sorted(by_id)
     xs = [by_id[n].x_m for n in nodes]
     ys = [by_id[n].y_m for n in nodes]

@@ -42,7 +42,7 @@ def test_estimate_improves_as_sweeps_accumulate():
     errors_first, errors_last = [], []
     for seed in range(3):
         rng = np.random.default_rng(seed)
-        live = LiveEstimator(POSES, history_sweeps=6)
+        live = LiveEstimator(POSES, history_sweeps=6, companion_pull=False)  # ideal echoes
         m = None
         for i in range(12):
             m = live.update(_sweep(1 + i % 2, i // 2, rng, sigma_m=0.15), now_s=float(i))

@@ -26,6 +26,12 @@ WALLS = (-1.2, 3.9, -6.5, 0.8)  # a 5.1 m x 7.3 m room in node 1's frame
 POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5)]
 
 
+def _ideal(echoes, poses):
+    """The synthetic echo lists are an ideal detector's (exact path delays, no unresolved
+    wall+floor companions), so the band-limited companion correction is off."""
+    return estimate_robust(echoes, poses, companion_pull=False)
+
+
 def _sweeps(walls=WALLS, poses=POSES, **kw):
     rng = np.random.default_rng(kw.pop("seed", 1))
     out = []
@@ -55,7 +61,7 @@ def test_room_frame_to_node1_frame():
 
 
 def test_exact_echoes_give_walls_within_2_cm():
-    m = estimate_robust(_sweeps(), POSES)
+    m = _ideal(_sweeps(), POSES)
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.02
     assert m.quality == MapQuality.NONE
@@ -64,7 +70,7 @@ def test_exact_echoes_give_walls_within_2_cm():
 
 def test_noisy_echoes_with_floor_ceiling_and_furniture_within_15_cm():
     furniture = (Scatterer(1.0, -1.5, 0.6), Scatterer(-0.5, -4.0, 0.5), Scatterer(3.0, -5.5, 0.4))
-    m = estimate_robust(_sweeps(node_height_m=1.5, ceiling_height_m=2.4,
+    m = _ideal(_sweeps(node_height_m=1.5, ceiling_height_m=2.4,
                                 scatterers=furniture, range_sigma_m=0.05), POSES)
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.15
@@ -72,14 +78,14 @@ def test_noisy_echoes_with_floor_ceiling_and_furniture_within_15_cm():
 
 
 def test_floor_and_ceiling_echoes_stronger_than_walls_are_not_taken_for_walls():
-    m = estimate_robust(_sweeps(node_height_m=1.5, ceiling_height_m=2.6,
+    m = _ideal(_sweeps(node_height_m=1.5, ceiling_height_m=2.6,
                                 vertical_reflectivity=3.0), POSES)
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.1
 
 
 def test_node_distances_and_sigma_are_reported_per_node():
-    m = estimate_robust(_sweeps(range_sigma_m=0.03), POSES)
+    m = _ideal(_sweeps(range_sigma_m=0.03), POSES)
     truth = node_wall_distances(WALLS, POSES[1])
     for est, true in zip(m.wall_distances_m[2], truth, strict=True):
         assert abs(est - true) < 0.1
@@ -87,7 +93,7 @@ def test_node_distances_and_sigma_are_reported_per_node():
 
 
 def test_single_node_is_flagged_and_still_close():
-    m = estimate_robust(_sweeps(poses=[POSES[0]]), [POSES[0]])
+    m = _ideal(_sweeps(poses=[POSES[0]]), [POSES[0]])
     assert MapQuality.SINGLE_NODE in m.quality
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.05
@@ -95,7 +101,7 @@ def test_single_node_is_flagged_and_still_close():
 
 def test_missing_sectors_are_flagged_degraded():
     sweeps = [se for se in _sweeps() if not (se.node_id == 1 and se.sector in (0, 1))]
-    m = estimate_robust(sweeps, POSES)
+    m = _ideal(sweeps, POSES)
     assert MapQuality.DEGRADED in m.quality
     assert abs(m.walls_m[1] - WALLS[1]) < 0.1  # node 2 still sees the right wall
 
@@ -103,7 +109,7 @@ def test_missing_sectors_are_flagged_degraded():
 def test_wall_nothing_sees_is_nan_and_flagged():
     # one node with only the sectors facing -x: no wall or corner echo places the right wall
     sweeps = [se for se in _sweeps(poses=[POSES[0]]) if se.sector in (3, 4, 5)]
-    m = estimate_robust(sweeps, [POSES[0]])
+    m = _ideal(sweeps, [POSES[0]])
     assert MapQuality.WALL_UNOBSERVED in m.quality
     assert math.isnan(m.walls_m[1])
     assert abs(m.walls_m[0] - WALLS[0]) < 0.05
@@ -125,7 +131,7 @@ def test_clearly_negative_rtt_is_dropped_and_the_map_flagged_degraded():
     bad = Echo(3, -50e-9, 1e-10, 30.0, 1e-3 + 0j, EchoFlags.NONE)
     sweeps = [s for s in sweeps if s is not se] + [
         SectorEchoes(1, 0, 3, (bad,) + se.echoes, se.noise_floor_db, se.flags)]
-    m = estimate_robust(sweeps, POSES)
+    m = _ideal(sweeps, POSES)
     assert MapQuality.DEGRADED in m.quality
     assert any("-5e-08" in n for n in m.extras["notes"])
     for est, true in zip(m.walls_m, WALLS, strict=True):
@@ -155,7 +161,7 @@ def test_no_echo_at_all_is_an_error():
 
 def test_rotated_second_node_is_handled():
     poses = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5, heading_deg=90.0)]
-    m = estimate_robust(_sweeps(poses=poses), poses)
+    m = _ideal(_sweeps(poses=poses), poses)
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.05
 
@@ -166,7 +172,7 @@ def test_leakage_residue_just_below_zero_delay_is_ignored_and_noted():
     residue = Echo(3, -2e-9, 1e-10, 30.0, 1e-3 + 0j, EchoFlags.NONE)
     sweeps = [s for s in sweeps if s is not se] + [
         SectorEchoes(1, 0, 3, (residue,) + se.echoes, se.noise_floor_db, se.flags)]
-    m = estimate_robust(sweeps, POSES)
+    m = _ideal(sweeps, POSES)
     assert any("leakage-residue" in n for n in m.extras["notes"])
     for est, true in zip(m.walls_m, WALLS, strict=True):
         assert abs(est - true) < 0.02
@@ -180,7 +186,7 @@ def test_sector_from_a_bad_capture_is_not_used_and_the_map_flagged():
                                         EchoFlags.STRONGEST | EchoFlags.BAD_CAPTURE),),
                          se.noise_floor_db, EchoFlags.BAD_CAPTURE)
     sweeps = [s for s in sweeps if s is not se] + [bogus]
-    m = estimate_robust(sweeps, POSES)
+    m = _ideal(sweeps, POSES)
     assert MapQuality.DEGRADED in m.quality
     assert any("bad capture" in n for n in m.extras["notes"])
     assert abs(m.walls_m[1] - WALLS[1]) < 0.05
