@@ -36,7 +36,7 @@ from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
 from sectormap.firmware_iface.errors import ConfigError, EstimatorError
 
 from .correlate import noise_power_from_tail
-from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from .fit import crb_delay_samples, newton_fit, rms_bandwidth
 from .leakage import LeakageModel
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
@@ -217,7 +217,6 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     if cfg.negative_taps:
         search[n - cfg.negative_taps:] = True
     search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
-    half_ramp = phase_ramp(np.array([0.5]), n)[0]
     thr_global = cfg.global_alpha * sigma2  # [S]
     alive = (sigma2 > 0) & np.isfinite(sigma2)
 
@@ -241,7 +240,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     act = np.arange(s_rows)
     for it in range(cfg.max_echoes):
         every = act.size == s_rows
-        pw = _power_2x(resid if every else resid[act], half_ramp)
+        pw = _power_2x(resid if every else resid[act])
         if it:
             # the floor of the residual tail drops as misfit leakage residue and the
             # sidelobes of strong echoes are taken out: follow it
@@ -331,7 +330,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_tau[r].append(t)
         comp_amp[r].append(a)
 
-    sigma2 = _tail_floor(_power_2x(resid, half_ramp))
+    sigma2 = _tail_floor(_power_2x(resid))
     out = []
     for s in range(s_rows):
         out.append(_sector_echoes(cir, s, comp_tau[s], comp_amp[s], sigma2[s], e_p, beta, n,
@@ -535,19 +534,23 @@ def _tail_floor(pw: np.ndarray) -> np.ndarray:
     return 0.5 * (half[:, (m - 1) // 2] + half[:, m // 2]) / math.log(2.0)
 
 
-def _power_2x(resid: np.ndarray, half_ramp: np.ndarray) -> np.ndarray:
+def _power_2x(resid: np.ndarray) -> np.ndarray:
     """|r|² of the residual on a half-sample grid, float32 ``[S, 2N]`` (straddle loss
-    ≤ 0.9 dB instead of 3.9 dB at integer taps only). Single precision: it only ranks."""
+    ≤ 0.9 dB instead of 3.9 dB at integer taps only): cell m is delay m/2. One 2N-point
+    inverse FFT of the spectrum zero-padded between its positive and negative frequencies
+    (bins of fftfreq(N) keep their frequency, so cell 2k is tap k and 2k+1 is the residual
+    interpolated at k + ½), in grid order. Single precision: it only ranks."""
     s_rows, n = resid.shape
-    both = np.empty((s_rows, 2, n), np.complex64)
-    both[:, 0] = resid
-    np.multiply(resid, half_ramp, out=both[:, 1])
-    r = sfft.ifft(both, axis=-1, workers=FFT_WORKERS, overwrite_x=True)
-    sq = r.view(np.float32).reshape(s_rows, 2, n, 2)
-    sq *= sq
-    out = np.empty((s_rows, n, 2), np.float32)
-    np.add(sq[..., 0].transpose(0, 2, 1), sq[..., 1].transpose(0, 2, 1), out=out)
-    return out.reshape(s_rows, 2 * n)
+    npos = (n + 1) // 2  # bins 0 … npos−1 have f ≥ 0 (fftfreq), the rest f < 0
+    pad = np.zeros((s_rows, 2 * n), np.complex64)
+    pad[:, :npos] = resid[:, :npos]
+    pad[:, n + npos:] = resid[:, npos:]
+    r = sfft.ifft(pad, axis=-1, workers=FFT_WORKERS, overwrite_x=True)
+    v = r.view(np.float32)
+    out = v[:, 0::2] * v[:, 0::2]
+    out += v[:, 1::2] * v[:, 1::2]
+    out *= 4.0  # the 2N-point transform's 1/(2N) against the CIR's 1/N, squared
+    return out
 
 
 def _pick(pw: np.ndarray, search: np.ndarray, thr_global: np.ndarray, alive: np.ndarray,
