@@ -76,6 +76,9 @@ FLUTTER_WEIGHT = 1.0
 UNEXPLAINED_WEIGHT = 1.0
 # A strong echo in front of a hypothesised wall is furniture or the wall itself: a mild cost.
 UNEXPLAINED_BEFORE_WEIGHT = 1.0
+# The refined fit takes a wall's echoes only from sectors within this of boresight gain at
+# the wall's normal (a sector 45° off sees it at its beam edge, behind oblique paths).
+FIT_WALL_MIN_GAIN_DB = -6.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -465,9 +468,13 @@ def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
     for n, p in by_id.items():
         for kind, idx, r_pred, az, bounces in _features(walls, p):
             v = _view(t, n, az, wavelength_m, bounces)
-            for row, r, s, w in zip(v.rows, v.range_m, v.sigma_m, v.weight, strict=True):
+            g_db = sector_gain_db(az - t.sector_az_deg[v.rows])
+            for row, r, s, w, g in zip(v.rows, v.range_m, v.sigma_m, v.weight, g_db,
+                                       strict=True):
                 z = abs(r - r_pred) / s
                 if z > ASSOCIATION_GATE_SIGMA or w <= 0:
+                    continue
+                if kind == "wall" and g < FIT_WALL_MIN_GAIN_DB:
                     continue
                 # a wall echo counts for more than a corner echo of the same strength
                 wf = w * (1.0 if kind == "wall" else CORNER_WEIGHT)
