@@ -79,6 +79,7 @@ UNEXPLAINED_BEFORE_WEIGHT = 1.0
 # The refined fit takes a wall's echoes only from sectors within this of boresight gain at
 # the wall's normal (a sector 45° off sees it at its beam edge, behind oblique paths).
 FIT_WALL_MIN_GAIN_DB = -6.0
+EDGE_CLAIM_SIGMA = 0.05  # ... but within this many σ of the wall it is the wall's, not a corner's
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -474,13 +475,18 @@ def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
                 z = abs(r - r_pred) / s
                 if z > ASSOCIATION_GATE_SIGMA or w <= 0:
                     continue
-                if kind == "wall" and g < FIT_WALL_MIN_GAIN_DB:
-                    continue
                 # a wall echo counts for more than a corner echo of the same strength
                 wf = w * (1.0 if kind == "wall" else CORNER_WEIGHT)
+                if kind == "wall" and g < FIT_WALL_MIN_GAIN_DB:
+                    if z > EDGE_CLAIM_SIGMA:
+                        continue
+                    z = -1.0  # claimed: nothing else takes it
                 if row not in best or z < best[row][0]:
-                    best[row] = (z, (int(row), kind, idx, float(wf), n))
-    return [v[1] for v in best.values()]
+                    best[row] = (z, (int(row), kind, idx, float(wf), n, float(g)))
+    # a wall's echo in a beam-edge sector is claimed by the wall when it agrees with it
+    # closely (not left to a corner) but not fitted
+    return [v[1][:5] for v in best.values()
+            if not (v[1][1] == "wall" and v[1][5] < FIT_WALL_MIN_GAIN_DB)]
 
 
 def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
