@@ -21,6 +21,8 @@ from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.scene import load_scene
 
+from .session_config import positive_int
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper-room")
@@ -28,17 +30,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="sweeps to time (median reported)")
     p.add_argument("--periods", type=positive_int, default=None,
                    help="M (default: the radio default)")
-
-
-def positive_int(text: str) -> int:
-    """argparse type: an integer >= 1."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
-    return value
 
 
 def pin_to_one_core() -> int | None:
