@@ -17,7 +17,8 @@ from sectormap.estimator.geometry import (
     room_to_node1_frame,
     sector_gain_db,
 )
-from sectormap.estimator.robust import estimate_robust
+from sectormap.estimator.inputs import index_echoes
+from sectormap.estimator.robust import build_table, estimate_robust
 from sectormap.estimator.synthetic import Scatterer, synthetic_sweep
 from sectormap.estimator.types import MapQuality, NodePose
 from sectormap.firmware_iface.errors import EstimatorError
@@ -190,3 +191,59 @@ def test_sector_from_a_bad_capture_is_not_used_and_the_map_flagged():
     assert MapQuality.DEGRADED in m.quality
     assert any("bad capture" in n for n in m.extras["notes"])
     assert abs(m.walls_m[1] - WALLS[1]) < 0.05
+
+
+
+def test_walls_at_the_ceiling_echo_range_stand_out_above_its_quietest_sectors():
+    # after a measured case: a node 2.0 m from two walls and 2.0 m below the ceiling; the walls'
+    # echoes (sectors 2, 4) and their beam edges (1, 3) join the ceiling echo's range
+    # cluster in 6 of 8 sectors, so the cluster's median is no longer the ceiling's level
+    c = 299_792_458.0
+    power_db = {1: -58.0, 2: -49.0, 3: -55.0, 4: -51.0, 5: -60.0, 6: -63.0}
+    ranges_m = {1: 2.04, 2: 2.08, 3: 2.20, 4: 2.02, 5: 2.11, 6: 2.22}
+    sweep = []
+    for s in range(8):
+        echoes = ()
+        if s in power_db:
+            echoes = (Echo(0, 2 * ranges_m[s] / c, 1e-10, 30.0,
+                           10 ** (power_db[s] / 20) + 0j),)
+        sweep.append(SectorEchoes(1, 0, s, echoes, -140.0))
+    index, by_id, _, _ = index_echoes(sweep, [POSES[0]])
+    t = build_table(index, by_id, companion_pull=False)
+    vertical = {int(s): bool(v) for s, v in zip(t.sector, t.vertical, strict=True)}
+    # the two walls stand 12-14 dB above the quietest sector's ceiling echo (-63 dB)
+    assert not vertical[2] and not vertical[4]
+    # echoes within 6 dB of the quietest are the ceiling's
+    assert vertical[5] and vertical[6]
+
+
+def test_companion_pull_moves_far_walls_earlier_by_at_most_8_cm_and_near_walls_not():
+    # with floor and ceiling seen, every echo is taken as pulled late by its unresolved
+    # wall+floor / wall+ceiling companions: 1.5 cm per metre beyond 1 m, at most 8 cm
+    kw = {"node_height_m": 1.5, "ceiling_height_m": 2.8}
+    ideal = _ideal(_sweeps(**kw), POSES)
+    pulled = estimate_robust(_sweeps(**kw), POSES)
+    d_ideal = ideal.wall_distances_m[1]
+    d_pulled = pulled.wall_distances_m[1]
+    # every wall is 1.9-6.5 m from at least one node: each moves 1-8.5 cm earlier, never
+    # later and never beyond the 8 cm cap
+    for di, dp in zip(d_ideal, d_pulled, strict=True):
+        assert 0.01 < di - dp < 0.085
+
+
+def test_late_echoes_in_beam_edge_sectors_do_not_pull_the_wall():
+    # sectors 45° off a wall's normal see it only at their beam edge (-12 dB), behind the
+    # oblique paths they face; echoes there 0.35 m behind the wall (node 1's right wall at
+    # 3.9 m, seen by sectors 1 and 7) must not move the wall, fitted from sector 0
+    c = 299_792_458.0
+    sweeps = _sweeps()
+    out = []
+    for se in sweeps:
+        if se.node_id == 1 and se.sector in (1, 7):
+            late = Echo(0, 2 * 4.25 / c, 1e-10, 30.0, 10 ** (-58 / 20) + 0j)
+            se = SectorEchoes(se.node_id, se.sweep_id, se.sector,
+                              tuple(sorted(se.echoes + (late,), key=lambda e: e.rtt_s)),
+                              se.noise_floor_db, se.flags)
+        out.append(se)
+    m = _ideal(out, POSES)
+    assert abs(m.walls_m[1] - WALLS[1]) < 0.03
