@@ -212,6 +212,11 @@ def cmd_survey(args: argparse.Namespace) -> int:
             from sectormap.firmware_iface.errors import StreamError
             try:
                 publisher = MapPublisher(config, setup.truth or None, setup.poses)
+                if status is not None:
+                    sys.stderr.write(f"map stream on {publisher.server.pub_endpoint} "
+                                     f"(snapshots {publisher.server.snapshot_endpoint}); "
+                                     "watch it with `sectormap listen` or "
+                                     "`sectormap view`\n")
             except StreamError as exc:  # e.g. the port is taken: map still printed, recorded
                 log.warning("map stream not published: %s", exc)
         if config.recording_path:
