@@ -80,12 +80,6 @@ UNEXPLAINED_BEFORE_WEIGHT = 1.0
 # the wall's normal (a sector 45° off sees it at its beam edge, behind oblique paths).
 FIT_WALL_MIN_GAIN_DB = -6.0
 EDGE_CLAIM_SIGMA = 0.05  # ... but within this many σ of the wall it is the wall's, not a corner's
-# Furniture stands in front of walls, never behind them: a cabinet or bookcase flush
-# against a wall (up to this deep) that one node's normal hits and the other's misses
-# leaves the second node's wall echo up to this far behind the chosen "wall"
-FLUSH_DEPTH_M = 0.5
-FLUSH_MIN_GAP_M = 0.15  # the far echo lies at least this far behind the chosen wall
-FLUSH_MATCH_SIGMA = 1.5  # a node "sees" the chosen wall with an echo within this many σ
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -413,7 +407,6 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     combos = [(x[0], x[1], y[0], y[1]) for x in axis_options[0] for y in axis_options[1]]
     scored = sorted(((joint_score(c), c) for c in combos), key=lambda p: -p[0])
     walls0 = np.array(scored[0][1], dtype=float)
-    _prefer_wall_behind_flush_furniture(walls0, wall_views, by_id, nodes, limits, notes)
     walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
     if chi2 > INCONSISTENT_CHI2:
         quality |= MapQuality.INCONSISTENT
@@ -429,37 +422,6 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 "candidates_m": candidates,
                 "joint_top": [(round(sc, 3), [round(v, 3) for v in c]) for sc, c in scored[:3]],
                 "vertical_rejected": int(np.count_nonzero(t.vertical))})
-
-
-def _prefer_wall_behind_flush_furniture(walls: np.ndarray, wall_views: dict, by_id: dict,
-                                        nodes: list[int], limits: tuple, notes: list[str]
-                                        ) -> None:
-    """Furniture stands in front of walls: when one node sees the chosen wall and another
-    node, whose view of that wall has no echo there, sees an echo 0.15-0.5 m behind it, the
-    near echo is furniture flush against the wall (which only the first node's normal hits)
-    and the wall is the far one. ``walls`` is changed in place."""
-    for w in range(4):
-        if math.isnan(walls[w]):
-            continue
-        seen, behind = [], []
-        for n in nodes:
-            v = wall_views[(n, w)]
-            if len(v.range_m) == 0:
-                continue
-            d = node_wall_distances_1(w, by_id[n], walls[w])
-            at = np.abs(v.range_m - d) <= FLUSH_MATCH_SIGMA * v.sigma_m
-            if np.any(at):
-                seen.append(n)
-                continue
-            far = (v.range_m >= d + FLUSH_MIN_GAP_M) & (v.range_m <= d + FLUSH_DEPTH_M)
-            if np.any(far):
-                j = np.flatnonzero(far)[np.argmax(v.weight[far])]
-                behind.append((float(v.weight[j]), n, float(v.range_m[j])))
-        if seen and behind:
-            _, n, r = max(behind)
-            c = wall_from_distance(w, by_id[n], r)
-            walls[w] = c
-            notes.append(f"wall {w}: moved behind flush furniture to {c:.2f} m")
 
 
 def node_wall_distances_1(wall: int, pose: NodePose, coord: float) -> float:

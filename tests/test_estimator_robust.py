@@ -248,23 +248,3 @@ def test_late_echoes_in_beam_edge_sectors_do_not_pull_the_wall():
     m = _ideal(out, POSES)
     assert abs(m.walls_m[1] - WALLS[1]) < 0.03
 
-
-def test_wall_behind_flush_furniture_seen_by_one_node_only_is_placed_at_the_wall():
-    # a metal bookcase 0.35 m deep against the left wall (1.2 m from node 1) hides the wall
-    # from node 1's facing sector 4 and is a stronger reflector than the wall; node 2's normal
-    # (3.2 m) misses the bookcase and sees the wall. Furniture is in front of walls, never
-    # behind them: the wall is node 2's echo, not the bookcase
-    c = 299_792_458.0
-    wavelength_m = c / 2.4e9
-    out = []
-    for se in _sweeps():
-        if se.node_id == 1 and se.sector == 4:
-            kept = tuple(e for e in se.echoes if abs(e.rtt_s * c / 2 - 1.2) > 0.1)
-            amp = wavelength_m / (4 * math.pi * 2 * 0.85)  # |Γ| = 1, 10 dBi sector gain
-            shelf = Echo(0, 2 * 0.85 / c, 1e-10, 40.0, amp * 10 ** (10 / 20) + 0j)
-            se = SectorEchoes(1, se.sweep_id, 4, tuple(sorted(kept + (shelf,),
-                                                              key=lambda e: e.rtt_s)),
-                              se.noise_floor_db, se.flags)
-        out.append(se)
-    m = _ideal(out, POSES)
-    assert abs(m.walls_m[0] - WALLS[0]) < 0.05
