@@ -52,7 +52,7 @@ def _baseline_sweep(sim: ChannelSimulator, x: np.ndarray, n_periods: int, start:
         y = fftconvolve(stream, h)[n:n + n * n_periods] * sim.adc_scale
         rng = np.random.Generator(np.random.PCG64([sim.seed, sim.node_id, k, start]))
         noise = rng.standard_normal((y.size, 2), dtype=np.float32)
-        noise *= np.float32(np.sqrt(sim.noise_power_mw / 2) * sim._rx_volts_to_codes)
+        noise *= np.float32(sim.noise_sigma_codes)
         noise[:, 0] += y.real.astype(np.float32)
         noise[:, 1] += y.imag.astype(np.float32)
         np.rint(noise, out=noise)

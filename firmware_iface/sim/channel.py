@@ -175,6 +175,12 @@ class ChannelSimulator:
         self._cache_key: bytes | None = None
         self._cache_x: np.ndarray | None = None
 
+    @property
+    def noise_sigma_codes(self) -> float:
+        """Standard deviation (ADC codes) of each of I and Q of the generated white noise,
+        before the RX filter (equal to the in-band noise when f_s == B)."""
+        return self._noise_sigma_codes
+
     def without_room(self) -> ChannelSimulator:
         """The same node, radio, seed and leakage with no propagation paths: the setup of a
         calibration measurement (leakage, system delay, noise and ADC only), as with the
