@@ -120,35 +120,30 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
         n = len(values)
         ax.step(v, np.arange(1, len(v) + 1) / max(n, 1), where="post", label=label)
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    cdf(ax, [100 * r.rel_dim_error[0] for r in results], "horizontal")
-    cdf(ax, [100 * r.rel_dim_error[1] for r in results], "vertical")
-    ax.plot([7, 15], [0.5, 0.85], "ko", label="paper: 7 % @ 50 %, 15 % @ 85 %")
-    ax.set_xlabel("relative room-dimension error [%]")
-    ax.set_ylabel("CDF")
-    ax.set_xlim(0, 40)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower right")
-    ax.set_title(f"room dimensions ({tag}, {summary['pairs']} pairs)")
-    name = out_dir / f"fig5-{tag}.png"
-    fig.tight_layout()
-    fig.savefig(name, dpi=120)
-    plt.close(fig)
-    files.append(str(name))
+    def save(name: str, series: list[tuple[list[float], str]], points: tuple, point_label: str,
+             xlabel: str, xmax: float, title: str) -> None:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for values, label in series:
+            cdf(ax, values, label)
+        ax.plot(*points, "ko", label=point_label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("CDF")
+        ax.set_xlim(0, xmax)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right")
+        ax.set_title(f"{title} ({tag}, {summary['pairs']} pairs)")
+        path = out_dir / f"{name}-{tag}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        files.append(str(path))
 
-    fig, ax = plt.subplots(figsize=(6, 4))
-    cdf(ax, [e for r in results for e in r.wall_errors_m], "node-to-wall")
-    ax.plot([0.6, 0.7, 1.2], [0.70, 0.75, 0.95], "ko",
-            label="paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %")
-    ax.set_xlabel("absolute node-to-wall error [m]")
-    ax.set_ylabel("CDF")
-    ax.set_xlim(0, 3)
-    ax.grid(True, alpha=0.3)
-    ax.legend(loc="lower right")
-    ax.set_title(f"node-to-wall distance ({tag}, {summary['pairs']} pairs)")
-    name = out_dir / f"fig6-{tag}.png"
-    fig.tight_layout()
-    fig.savefig(name, dpi=120)
-    plt.close(fig)
-    files.append(str(name))
+    save("fig5", [([100 * r.rel_dim_error[0] for r in results], "horizontal"),
+                  ([100 * r.rel_dim_error[1] for r in results], "vertical")],
+         ([7, 15], [0.5, 0.85]), "paper: 7 % @ 50 %, 15 % @ 85 %",
+         "relative room-dimension error [%]", 40, "room dimensions")
+    save("fig6", [([e for r in results for e in r.wall_errors_m], "node-to-wall")],
+         ([0.6, 0.7, 1.2], [0.70, 0.75, 0.95]),
+         "paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %",
+         "absolute node-to-wall error [m]", 3, "node-to-wall distance")
     return files
