@@ -46,60 +46,107 @@ def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
     echo: RTT the inverse-variance mean, σ the larger of the combined σ and the spread over
     sweeps divided by √n, |amplitude| the mean; clusters seen in fewer than
     :data:`MIN_PERSISTENCE` of the sweeps that observed the sector are dropped.
+
+    Clustering is one pass over the sector's echoes in RTT order (running sums per
+    cluster); the statistics of all kept clusters of one size are computed as one array
+    ``[clusters, size]`` (the same reductions, row by row, as one cluster at a time).
     """
     per_sector: dict[int, list[SectorEchoes]] = {}
     for sweep in sweeps:
         for se in sweep:
             per_sector.setdefault(se.sector, []).append(se)
+    tol_s = 2.0 * MERGE_TOL_M / k.SPEED_OF_LIGHT_M_S
+    kept: dict[int, list[list[Echo]]] = {}
+    by_size: dict[int, list[tuple[int, int]]] = {}  # cluster size -> (sector, index in kept)
+    for sector, ses in per_sector.items():
+        clusters = _cluster_sector(ses, tol_s)
+        min_seen = MIN_PERSISTENCE * len(ses)
+        # a cluster holds at most one echo per sweep: its size is the sweeps that saw it
+        kept[sector] = [c for c in clusters if len(c) >= min_seen]
+        for j, c in enumerate(kept[sector]):
+            by_size.setdefault(len(c), []).append((sector, j))
+    stats: dict[tuple[int, int], tuple[float, float, float, float]] = {}
+    for size, where in by_size.items():
+        for key, row in zip(where, _cluster_stats([kept[s][j] for s, j in where], size),
+                            strict=True):
+            stats[key] = row
+    strongest_off = ~int(EchoFlags.STRONGEST)
     out = {}
     for sector, ses in per_sector.items():
-        n_sweeps = len(ses)
-        tagged = sorted(((e, i) for i, se in enumerate(ses) for e in se.echoes),
-                        key=lambda p: p[0].rtt_s)
-        clusters: list[list[tuple[Echo, int]]] = []
-        tol_s = 2.0 * MERGE_TOL_M / k.SPEED_OF_LIGHT_M_S
-        for e, i in tagged:
-            # join the nearest open cluster within tolerance of its mean that has no echo
-            # of this sweep yet (one echo per sweep per cluster)
-            best = None
-            tol_e = max(tol_s, MERGE_TOL_SIGMA * e.sigma_s)
-            for c in clusters[-3:]:
-                mean = sum(x.rtt_s for x, _ in c) / len(c)
-                if abs(e.rtt_s - mean) <= tol_e and all(j != i for _, j in c) and (
-                        best is None or abs(e.rtt_s - mean) < best[0]):
-                    best = (abs(e.rtt_s - mean), c)
-            if best is None:
-                clusters.append([(e, i)])
-            else:
-                best[1].append((e, i))
         merged = []
-        for c in clusters:
-            seen = len({i for _, i in c})
-            if seen < MIN_PERSISTENCE * n_sweeps:
-                continue
-            rtt = np.array([e.rtt_s for e, _ in c])
-            sig = np.array([max(e.sigma_s, 1e-12) for e, _ in c])
-            w = 1.0 / sig ** 2
-            mean = float(np.sum(w * rtt) / np.sum(w))
-            s = float(1.0 / math.sqrt(np.sum(w)))
-            if len(c) > 1:
-                s = max(s, float(np.std(rtt, ddof=1)) / math.sqrt(len(c)))
-            amp = float(np.mean([abs(e.amplitude) for e, _ in c]))
-            snr = float(10 * np.log10(np.mean([10 ** (e.snr_db / 10) for e, _ in c])))
-            flags = EchoFlags.NONE
-            for e, _ in c:
-                flags |= e.flags & ~EchoFlags.STRONGEST
-            merged.append(Echo(sector, mean, s, snr, complex(amp), flags))
+        for j, c in enumerate(kept[sector]):
+            mean, s, amp, snr = stats[(sector, j)]
+            flags = 0
+            for e in c:
+                flags |= int(e.flags) & strongest_off
+            merged.append(Echo(sector, mean, s, snr, complex(amp), EchoFlags(flags)))
         if merged:
             ib = int(np.argmax([abs(e.amplitude) for e in merged]))
             merged[ib] = Echo(sector, merged[ib].rtt_s, merged[ib].sigma_s, merged[ib].snr_db,
                               merged[ib].amplitude, merged[ib].flags | EchoFlags.STRONGEST)
+        n_sweeps = len(ses)
         zero = sum(1 for se in ses if se.flags & EchoFlags.ZERO_DELAY_MAX) * 2 > n_sweeps
         flags = EchoFlags.ZERO_DELAY_MAX if zero else EchoFlags.NONE
         last = ses[-1]
         out[sector] = SectorEchoes(last.node_id, last.sweep_id, sector, tuple(merged),
                                    float(np.mean([se.noise_floor_db for se in ses])), flags)
     return out
+
+
+def _cluster_sector(ses: list[SectorEchoes], tol_s: float) -> list[list[Echo]]:
+    """One sector's echoes over sweeps (``ses``, one per sweep) grouped into clusters.
+
+    In RTT order, an echo joins the nearest of the last three clusters whose mean RTT is
+    within the tolerance (``tol_s`` or :data:`MERGE_TOL_SIGMA` × its σ, the larger) and
+    that has no echo of the same sweep yet; otherwise it opens a cluster.
+    """
+    tagged = sorted(((e, i) for i, se in enumerate(ses) for e in se.echoes),
+                    key=lambda p: p[0].rtt_s)
+    members: list[list[Echo]] = []
+    sums: list[float] = []  # running RTT sums, in member order (as sum() over the members)
+    sweeps_in: list[set[int]] = []
+    for e, i in tagged:
+        rtt = e.rtt_s
+        tol_e = max(tol_s, MERGE_TOL_SIGMA * e.sigma_s)
+        best_j = -1
+        best_d = 0.0
+        for j in range(max(0, len(members) - 3), len(members)):
+            d = abs(rtt - sums[j] / len(members[j]))
+            if d <= tol_e and i not in sweeps_in[j] and (best_j < 0 or d < best_d):
+                best_j, best_d = j, d
+        if best_j < 0:
+            members.append([e])
+            sums.append(0 + rtt)
+            sweeps_in.append({i})
+        else:
+            members[best_j].append(e)
+            sums[best_j] += rtt
+            sweeps_in[best_j].add(i)
+    return members
+
+
+def _cluster_stats(clusters: list[list[Echo]], size: int
+                   ) -> list[tuple[float, float, float, float]]:
+    """(RTT s, σ s, mean |amplitude|, SNR dB) of clusters of ``size`` echoes each.
+
+    RTT: inverse-variance mean; σ: the combined σ, or the spread of the RTTs over √size
+    when that is larger; SNR: of the mean linear SNR.
+    """
+    rtt = np.array([[e.rtt_s for e in c] for c in clusters], dtype=np.float64)
+    sig = np.array([[max(e.sigma_s, 1e-12) for e in c] for c in clusters], dtype=np.float64)
+    amp = np.array([[abs(e.amplitude) for e in c] for c in clusters], dtype=np.float64)
+    snr_lin = np.array([[10 ** (e.snr_db / 10) for e in c] for c in clusters],
+                       dtype=np.float64)
+    w = 1.0 / sig ** 2
+    w_sum = np.sum(w, axis=1)
+    mean = np.sum(w * rtt, axis=1) / w_sum
+    s = 1.0 / np.sqrt(w_sum)
+    if size > 1:
+        s = np.maximum(s, np.std(rtt, axis=1, ddof=1) / math.sqrt(size))
+    amp_mean = np.mean(amp, axis=1)
+    snr_db = 10 * np.log10(np.mean(snr_lin, axis=1))
+    return [(float(a), float(b), float(c), float(d))
+            for a, b, c, d in zip(mean, s, amp_mean, snr_db, strict=True)]
 
 
 def _drop_negative(sweep: list[SectorEchoes]) -> tuple[list[SectorEchoes], list[str]]:
@@ -148,6 +195,9 @@ class LiveEstimator:
         self.stale_after_s = float(stale_after_s)
         self._history: dict[int, deque[list[SectorEchoes]]] = {
             n: deque(maxlen=history_sweeps) for n in self.poses}
+        # each node's merged history, dropped when a sweep of that node arrives: an update
+        # re-merges only the node that swept
+        self._merged: dict[int, dict[int, SectorEchoes]] = {}
         self._last_seen_s: dict[int, float] = {}
         self.current: RoomMap | None = None
         self.counters = {"sweeps": 0, "rejected_sweeps": 0, "estimates": 0,
@@ -179,6 +229,7 @@ class LiveEstimator:
         self._negative_notes = dropped
         self.counters["negative_rtt_dropped"] += len(dropped)
         self._history[node_id].append(sweep)
+        self._merged.pop(node_id, None)
         self._last_seen_s[node_id] = now
         return self._estimate(now)
 
@@ -218,7 +269,10 @@ class LiveEstimator:
                 notes.append(f"node {node_id}: stale (no sweep for "
                              f"{now - self._last_seen_s[node_id]:.1f} s), left out")
                 continue
-            merged = merge_sweeps(list(hist))
+            merged = self._merged.get(node_id)
+            if merged is None:
+                merged = self._merged[node_id] = merge_sweeps(list(hist))
+            merged = dict(merged)  # the estimators get their own index
             missing = sorted(set(range(k.N_SECTORS)) - set(merged))
             if missing:
                 quality |= MapQuality.DEGRADED
