@@ -22,8 +22,11 @@ import collections
 import dataclasses
 import logging
 import math
+import os
+import threading
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -32,6 +35,7 @@ import numpy as np
 from sectormap.dsp.types import CIR, SectorEchoes
 from sectormap.estimator.types import NodePose, RoomMap
 from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface.capture import Capture
 from sectormap.firmware_iface.errors import ConfigError, SectormapError, StreamError
 from sectormap.firmware_iface.radio import RadioConfig
 
@@ -49,6 +53,10 @@ DEFAULT_SWEEP_RATE_HZ = 20.0  # agent pacing; one sweep's air time is ~5.3 ms at
 MAX_CIR_REQUEST_SWEEPS = 1000
 FAULT_BACKOFF_S = 0.1  # an agent whose sweep failed waits this long before the next
 SIM_CALIBRATION_SWEEPS = 4  # sweeps averaged into the calibration a simulated agent measures
+# Niceness added to the thread that runs a simulated node's sweeps. A real radio synthesises
+# nothing on the host: its captures arrive while the host computes. The simulator's sample
+# synthesis is CPU work on the host, so it yields to the host's DSP and fusion.
+SIM_RADIO_THREAD_NICE = 10
 REQ_CIRS = "CIRS?"
 
 
@@ -202,14 +210,29 @@ class SimNodeSweepSource:
         self.node_id = node_id
         self.period_s = 1.0 / sweep_rate_hz if sweep_rate_hz else 0.0
         self._next = time.monotonic()
+        # the radio: sweeps run on their own (lower-priority) thread, the next one starting
+        # as soon as the previous one's captures are handed over, as a radio captures while
+        # the host processes
+        self._radio = ThreadPoolExecutor(max_workers=1,
+                                         thread_name_prefix=f"sim-radio-node{node_id}",
+                                         initializer=_lower_thread_priority,
+                                         initargs=(SIM_RADIO_THREAD_NICE,))
+        self._pending: Future[tuple[Capture, ...]] | None = None
 
-    def __call__(self, want_cir: bool = False) -> SweepResult:
+    def _paced_sweep(self) -> tuple[Capture, ...]:
         if self.period_s:
             now = time.monotonic()
             if self._next > now:
                 time.sleep(self._next - now)
             self._next = max(self._next + self.period_s, time.monotonic() - self.period_s)
-        captures = list(self.node.sweep())
+        return self.node.sweep()
+
+    def __call__(self, want_cir: bool = False) -> SweepResult:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            pending = self._radio.submit(self._paced_sweep)
+        captures = list(pending.result())  # a failed sweep raises here, nothing is queued
+        self._pending = self._radio.submit(self._paced_sweep)
         cir, echoes = self._process(captures)
         # pre-cursor echoes (negative RTT) are detector artefacts, not paths in the room
         kept = tuple(dataclasses.replace(se, echoes=tuple(e for e in se.echoes
@@ -220,7 +243,20 @@ class SimNodeSweepSource:
                            cir=cir if want_cir else None, pose=self.pose, truth=self.truth)
 
     def close(self) -> None:
+        """Let a sweep in flight finish, then close the node."""
+        self._radio.shutdown(wait=True, cancel_futures=True)
+        self._pending = None
         self.node.close()
+
+
+def _lower_thread_priority(increment: int) -> None:
+    """Raise the calling thread's niceness by ``increment`` (Linux: niceness is per thread;
+    threads it starts inherit it). Where that is not possible the thread runs as it is."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid) + increment)
+    except (AttributeError, OSError) as exc:
+        log.debug("could not lower the simulated radio's priority: %s", exc)
 
 
 SOURCES = ("synthetic", "sim")
