@@ -9,8 +9,6 @@ hardware; tests marked ``hardware`` run only when ``--radio`` and ``--switch`` a
 
 from __future__ import annotations
 
-import signal
-
 import pytest
 
 HIL_TIME_BOUND_S = 60  # per test, enforced with SIGALRM (a module may set TIME_BOUND_S)
@@ -24,23 +22,10 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="switch pyserial URL, e.g. /dev/ttyUSB0 or socket://host:23")
 
 
-class TimeBoundExceeded(BaseException):
-    """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
-
-
 @pytest.fixture
-def time_bound(request):
-    """Fail a test that runs longer than its module's ``TIME_BOUND_S`` (default
-    :data:`HIL_TIME_BOUND_S`) instead of hanging."""
-    bound_s = int(getattr(request.module, "TIME_BOUND_S", HIL_TIME_BOUND_S))
-
-    def expire(signum, frame):
-        raise TimeBoundExceeded(f"test exceeded {bound_s} s")
-    old = signal.signal(signal.SIGALRM, expire)
-    signal.alarm(bound_s)
-    yield bound_s
-    signal.alarm(0)
-    signal.signal(signal.SIGALRM, old)
+def default_time_bound_s() -> int:
+    """Bound of a hardware-in-the-loop test whose module sets no ``TIME_BOUND_S``."""
+    return HIL_TIME_BOUND_S
 
 
 @pytest.fixture(scope="session")
