@@ -69,36 +69,24 @@ class LeakageModel:
 
     def _bases(self, rows: np.ndarray) -> None:
         n = self.shape.shape[-1]
+        f = freq_weights(n)[0]
+        wgt = leak_fit_weight(n)
         if self.b1 is None:
             s_rows = self.shape.shape[0]
             self.b1 = np.zeros((s_rows, n), np.complex128)
             self.b2 = np.zeros((s_rows, n), np.complex128)
             self.b1w = np.zeros((s_rows, n), np.complex128)
             self.b2w = np.zeros((s_rows, n), np.complex128)
-            self.gram_inv = np.zeros((s_rows, 2, 2), np.complex128)
-            self.gram_inv_flat = np.zeros((s_rows, 2, 2), np.complex128)
-            self.gram = np.zeros((s_rows, 2, 2), np.complex128)
-            self.gram_flat = np.zeros((s_rows, 2, 2), np.complex128)
-        f = freq_weights(n)[0]
-        wgt = leak_fit_weight(n)
+            # the Gram matrices hold |b1|² = |shape|² only: they do not depend on the anchor,
+            # so they are computed once here and never on re-anchoring
+            p = np.abs(self.shape) ** 2
+            d = -1j * TWO_PI * f
+            self.gram, self.gram_inv = _gram(p * wgt, d)
+            self.gram_flat, self.gram_inv_flat = _gram(p, d)
         b1 = self.shape[rows] * np.conj(phase_ramp(self.anchor[rows], n))
         b2 = b1 * (-1j * TWO_PI * f)
-        b1w, b2w = wgt * np.conj(b1), wgt * np.conj(b2)
-        gram = np.empty((rows.size, 2, 2), np.complex128)
-        gram[:, 0, 0] = np.einsum("ij,ij->i", b1w, b1)
-        gram[:, 0, 1] = np.einsum("ij,ij->i", b1w, b2)
-        gram[:, 1, 0] = np.einsum("ij,ij->i", b2w, b1)
-        gram[:, 1, 1] = np.einsum("ij,ij->i", b2w, b2)
-        self.b1[rows], self.b2[rows], self.b1w[rows], self.b2w[rows] = b1, b2, b1w, b2w
-        self.gram_inv[rows] = np.linalg.inv(gram)
-        self.gram[rows] = gram
-        flat = np.empty((rows.size, 2, 2), np.complex128)
-        flat[:, 0, 0] = np.einsum("ij,ij->i", np.conj(b1), b1)
-        flat[:, 0, 1] = np.einsum("ij,ij->i", np.conj(b1), b2)
-        flat[:, 1, 0] = np.einsum("ij,ij->i", np.conj(b2), b1)
-        flat[:, 1, 1] = np.einsum("ij,ij->i", np.conj(b2), b2)
-        self.gram_inv_flat[rows] = np.linalg.inv(flat)
-        self.gram_flat[rows] = flat
+        self.b1[rows], self.b2[rows] = b1, b2
+        self.b1w[rows], self.b2w[rows] = wgt * np.conj(b1), wgt * np.conj(b2)
         self._conj.clear()
         self._single.clear()
 
@@ -192,11 +180,9 @@ class LeakageModel:
         self.anchor[far] = self.tau[far]
         # own copies of every basis array before rebuilding rows: the originals are shared
         # with the calibration's cached model (and so with every later sweep)
-        (self.b1, self.b2, self.b1w, self.b2w, self.gram_inv, self.gram_inv_flat, self.gram,
-         self.gram_flat) = (
-            self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy(),
-            self.gram_inv.copy(), self.gram_inv_flat.copy(), self.gram.copy(),
-            self.gram_flat.copy())
+        # (the Gram matrices do not depend on the anchor and stay shared)
+        self.b1, self.b2, self.b1w, self.b2w = (
+            self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy())
         self._conj = {}
         self._single = []
         self._bases(far)
@@ -217,3 +203,17 @@ class LeakageModel:
             self._single.extend(a.astype(np.complex64)
                                 for a in (self.b1, self.b2, self.b1w, self.b2w))
         return tuple(self._single)  # type: ignore[return-value]
+
+
+def _gram(power: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gram matrices ``[S, 2, 2]`` of the bases (b1, b2 = d·b1) under the spectral weight
+    folded into ``power`` = weight·|b1|² ``[S, N]`` (d = −j2πf ``[N]``), and their inverses."""
+    g = np.empty(power.shape[:1] + (2, 2), np.complex128)
+    g[:, 0, 0] = power.sum(axis=-1)
+    g[:, 0, 1] = power @ d
+    g[:, 1, 0] = power @ np.conj(d)
+    g[:, 1, 1] = power @ (np.abs(d) ** 2)
+    g_inv = np.linalg.inv(g)
+    g.setflags(write=False)
+    g_inv.setflags(write=False)
+    return g, g_inv
