@@ -21,6 +21,8 @@ delays (leakage residue, pre-cursor sidelobes).
 
 from __future__ import annotations
 
+import math
+import threading
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -44,6 +46,7 @@ TAIL_STOP_FRACTION = 0.875
 _LN2 = float(np.log(2.0))
 _CLIPPED = int(CaptureFlags.CLIPPED)  # plain int: enum arithmetic is slow in the hot path
 FFT_WORKERS = 1  # single-threaded FFT: the DSP runs on one core per node
+_MAX_SCALED_REFERENCES = 16  # cached scaled references per correlator (period counts seen)
 
 
 def spectral_taper(n: int, taper: str = "none") -> np.ndarray:
@@ -102,6 +105,27 @@ class Correlator:
             self._r64["r"] = r
         return r
 
+    def delay_axis(self) -> np.ndarray:
+        """Round-trip delay of every tap, float64 ``[N]`` in seconds (a fresh copy)."""
+        d = self._r64.get("delay")
+        if d is None:
+            d = np.arange(self.n, dtype=np.float64) / self.sample_rate_hz
+            self._r64["delay"] = d
+        return d.copy()
+
+    def reference64_scaled(self, scale: float) -> np.ndarray:
+        """``reference · scale`` as complex64 (cached per scale): the reference for spectra of
+        period *sums*, with the 1/(periods · full_scale) of the average folded in."""
+        key = ("scaled", float(scale))
+        r = self._r64.get(key)
+        if r is None:
+            if len(self._r64) > _MAX_SCALED_REFERENCES:
+                self._r64.clear()
+            r = (self.reference * float(scale)).astype(np.complex64)
+            r.setflags(write=False)
+            self._r64[key] = r
+        return r
+
 
 def make_correlator(sequence: SequenceSpec, sample_rate_hz: float, *, taper: str = "none",
                     system_delay_s: float = 0.0, system_gain: complex = 1.0,
@@ -144,37 +168,52 @@ def make_correlator(sequence: SequenceSpec, sample_rate_hz: float, *, taper: str
 def check_capture(capture: Capture, n: int | None = None) -> None:
     """Raise :class:`CaptureFormatError` naming the problem if ``capture`` cannot be
     correlated with a period of ``n`` samples (dtype, shape, length, format, counts)."""
-    where = f"capture {capture.capture_id} (sector {capture.sector})"
     s = capture.samples
     if not isinstance(s, np.ndarray):
-        raise CaptureFormatError(f"{where}: samples must be a numpy array, got "
+        raise CaptureFormatError(f"{_where(capture)}: samples must be a numpy array, got "
                                  f"{type(s).__name__}")
     if n is not None and capture.period_length != n:
-        raise CaptureFormatError(f"{where}: period_length {capture.period_length} does not match "
-                                 f"the sequence length {n}")
+        raise CaptureFormatError(f"{_where(capture)}: period_length {capture.period_length} "
+                                 f"does not match the sequence length {n}")
     if not (isinstance(capture.periods, int) and capture.periods >= 1):
-        raise CaptureFormatError(f"{where}: periods must be >= 1, got {capture.periods!r}")
+        raise CaptureFormatError(f"{_where(capture)}: periods must be >= 1, got "
+                                 f"{capture.periods!r}")
     if not (isinstance(capture.discard_periods, int) and capture.discard_periods >= 0):
-        raise CaptureFormatError(f"{where}: discard_periods must be >= 0, got "
+        raise CaptureFormatError(f"{_where(capture)}: discard_periods must be >= 0, got "
                                  f"{capture.discard_periods!r}")
-    if not (np.isfinite(capture.full_scale) and capture.full_scale > 0):
-        raise CaptureFormatError(f"{where}: full_scale must be positive, got "
+    if not (_is_finite(capture.full_scale) and capture.full_scale > 0):
+        raise CaptureFormatError(f"{_where(capture)}: full_scale must be positive, got "
                                  f"{capture.full_scale!r}")
     n_per = capture.period_length
     if capture.format == "ci16":
-        want_dtype, want_rows = np.dtype(np.int16), (capture.discard_periods + capture.periods)
+        want_dtype, want_rows = _INT16, (capture.discard_periods + capture.periods)
     elif capture.format == "ci32":
-        want_dtype, want_rows = np.dtype(np.int32), 1
+        want_dtype, want_rows = _INT32, 1
     else:
-        raise CaptureFormatError(f"{where}: format must be 'ci16' or 'ci32', got "
+        raise CaptureFormatError(f"{_where(capture)}: format must be 'ci16' or 'ci32', got "
                                  f"{capture.format!r}")
     if s.dtype != want_dtype:
-        raise CaptureFormatError(f"{where}: {capture.format} samples must be {want_dtype}, got "
-                                 f"{s.dtype}")
+        raise CaptureFormatError(f"{_where(capture)}: {capture.format} samples must be "
+                                 f"{want_dtype}, got {s.dtype}")
     want_shape = (want_rows * n_per, 2)
     if s.shape != want_shape:
-        raise CaptureFormatError(f"{where}: {capture.format} samples must have shape "
+        raise CaptureFormatError(f"{_where(capture)}: {capture.format} samples must have shape "
                                  f"{want_shape}, got {s.shape}")
+
+
+def _where(capture: Capture) -> str:
+    return f"capture {capture.capture_id} (sector {capture.sector})"
+
+
+def _is_finite(x: object) -> bool:
+    try:
+        return math.isfinite(x)  # type: ignore[arg-type]
+    except TypeError:
+        return bool(np.isfinite(x))
+
+
+_INT16 = np.dtype(np.int16)
+_INT32 = np.dtype(np.int32)
 
 
 def average_periods(capture: Capture, *, check_clipping: bool = True
@@ -232,11 +271,17 @@ def noise_power_from_tail(taps: np.ndarray) -> np.ndarray:
     n = taps.shape[-1]
     lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
     tail = taps[..., lo:hi]
-    p = tail.real ** 2 + tail.imag ** 2
+    p = tail.real ** 2
+    p += tail.imag ** 2
     m = p.shape[-1]
-    half = np.partition(p, [(m - 1) // 2, m // 2], axis=-1)
-    median = 0.5 * (half[..., (m - 1) // 2] + half[..., m // 2])
-    return median.astype(np.float64) / _LN2
+    upper = m // 2
+    # one selection: element m//2 in place, everything before it no larger, so the lower
+    # middle element (m even) is the largest of those
+    p.partition(upper, axis=-1)
+    median = p[..., upper]
+    if m % 2 == 0:
+        median = 0.5 * (p[..., :upper].max(axis=-1) + median)
+    return np.asarray(median, dtype=np.float64) / _LN2
 
 
 EXACT_FLOAT32_PERIODS = 512  # int16 sums of up to 512 periods fit float32's 24-bit mantissa
@@ -278,44 +323,75 @@ def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray,
     return hi, lo
 
 
+def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
+    """Exact sum of the kept periods of every capture, in ADC codes.
+
+    Returns (sums ``[len(captures), N]``: complex64 when every capture is ci16 with at most
+    :data:`EXACT_FLOAT32_PERIODS` periods (the integer sums are then exact in float32),
+    complex128 otherwise; float64 ``[len]`` scale ``1 / (periods · full_scale)`` that turns
+    a row into the full-scale mean; bool ``[len]`` clipped; CaptureFlags per capture as ints
+    with CLIPPED added where found). ci16 sums: :func:`sum_periods_ci16`; ci32 captures
+    already hold the sum.
+    """
+    s_rows = len(captures)
+    for cap in captures:
+        check_capture(cap, n)
+    all16 = all(c.format == "ci16" for c in captures)
+    float32_exact = all16 and max(c.periods for c in captures) <= EXACT_FLOAT32_PERIODS
+    acc = np.empty((s_rows, 2 * n), np.float32 if float32_exact
+                   else (np.int32 if all16 else np.int64))
+    clipped = np.zeros(s_rows, bool)
+    scale = np.empty(s_rows)
+    flags: list[int] = []
+    most = max((c.periods for c in captures if c.format == "ci16"), default=0)
+    work = _scratch_int16((most // 2) * 2 * n) if most >= 2 else None
+    for i, cap in enumerate(captures):
+        clip = bool(int(cap.flags) & _CLIPPED)
+        if cap.format == "ci16":
+            hi, lo = sum_periods_ci16(cap.samples[cap.discard_periods * n:], cap.periods,
+                                      acc[i], work)
+            if check_clipping and not clip:
+                clip = hi >= cap.full_scale or lo <= -cap.full_scale
+        else:
+            acc[i] = cap.samples.reshape(2 * n)
+        scale[i] = 1.0 / (cap.periods * cap.full_scale)
+        clipped[i] = clip
+        flags.append(int(cap.flags) | (_CLIPPED if clip else 0))
+    if float32_exact:
+        sums = acc.view(np.complex64)
+    else:
+        sums = acc.astype(np.float64).view(np.complex128)
+    return sums, scale, clipped, flags
+
+
+_SCRATCH = threading.local()  # per-thread int16 scratch of the period sums (reused, so
+#                               its pages are not mapped and faulted in on every sweep)
+
+
+def _scratch_int16(size: int) -> np.ndarray:
+    buf = getattr(_SCRATCH, "int16", None)
+    if buf is None or buf.size < size:
+        buf = np.empty(size, np.int16)
+        _SCRATCH.int16 = buf
+    return buf
+
+
 def stack_averages(captures: list[Capture], n: int, *, check_clipping: bool = True,
                    dtype: type = np.complex128) -> tuple[np.ndarray, np.ndarray, list[int]]:
     """Average every capture and divide by its full scale.
 
     Returns (``dtype`` ``[len(captures), N]`` in full-scale units, bool ``[len]`` clipped,
     CaptureFlags per capture as ints with CLIPPED added where found). The period sums are
-    exact integers (:func:`sum_periods_ci16`); ``complex64`` is exact for ci16 sums of up to
+    exact integers (:func:`stack_sums`); ``complex64`` is exact for ci16 sums of up to
     :data:`EXACT_FLOAT32_PERIODS` periods, otherwise complex128 is used.
     """
-    s_rows = len(captures)
-    acc = np.empty((s_rows, 2 * n), np.int64 if any(c.format == "ci32" for c in captures)
-                   else np.int32)
-    clipped = np.zeros(s_rows, bool)
-    scale = np.empty(s_rows)
-    flags: list[int] = []
-    most = max((c.periods for c in captures if c.format == "ci16"
-                and isinstance(c.periods, int)), default=0)
-    work = np.empty((most // 2) * 2 * n, np.int16) if most >= 2 else None
-    for i, cap in enumerate(captures):
-        check_capture(cap, n)
-        samples = cap.samples
-        clip = bool(int(cap.flags) & _CLIPPED)
-        if cap.format == "ci16":
-            hi, lo = sum_periods_ci16(samples[cap.discard_periods * n:], cap.periods, acc[i],
-                                      work)
-            if check_clipping and not clip:
-                clip = hi >= cap.full_scale or lo <= -cap.full_scale
-        else:
-            acc[i] = samples.reshape(2 * n)
-        scale[i] = 1.0 / (cap.periods * cap.full_scale)
-        clipped[i] = clip
-        flags.append(int(cap.flags) | (_CLIPPED if clip else 0))
-    exact32 = acc.dtype == np.int32 and all(c.periods <= EXACT_FLOAT32_PERIODS for c in captures)
-    if np.dtype(dtype) == np.complex64 and exact32:
-        y = acc.astype(np.float32).view(np.complex64)
+    sums, scale, clipped, flags = stack_sums(captures, n, check_clipping=check_clipping)
+    if np.dtype(dtype) == np.complex64 and sums.dtype == np.complex64:
+        y = sums
         y *= scale.astype(np.float32)[:, None]
     else:
-        y = acc.astype(np.float64).view(np.complex128)
+        y = sums.astype(np.complex128)
         y *= scale[:, None]
     return y, clipped, flags
 
@@ -342,7 +418,7 @@ def make_cir(captures: list[Capture], correlator: Correlator, taps: np.ndarray,
              flags: list[int]) -> CIR:
     """Wrap taps ``[S, N]`` of ``captures`` into a :class:`CIR` with delay axis and noise."""
     taps64 = np.ascontiguousarray(taps, dtype=np.complex64)
-    delay_s = np.arange(correlator.n, dtype=np.float64) / correlator.sample_rate_hz
+    delay_s = correlator.delay_axis()
     return CIR(node_id=captures[0].node_id, sweep_id=captures[0].sweep_id,
                sectors=tuple(c.sector for c in captures),
                sample_rate_hz=correlator.sample_rate_hz, taps=taps64, delay_s=delay_s,
@@ -396,7 +472,12 @@ def _check_same_sweep(captures: list[Capture], correlator: Correlator) -> None:
 
 
 def _check_not_zero(y: np.ndarray, captures: list[Capture]) -> None:
-    zero = np.flatnonzero(~y.any(axis=-1))
+    # a real view has a fast any(); a complex array has none
+    parts = y.view(y.real.dtype) if np.iscomplexobj(y) and y.flags.c_contiguous else y
+    nonzero = parts.any(axis=-1)
+    if nonzero.all():
+        return
+    zero = np.flatnonzero(~nonzero)
     if zero.size:
         c = captures[int(zero[0])]
         raise CaptureFormatError(f"capture {c.capture_id} (sector {c.sector}) is all zero: no "

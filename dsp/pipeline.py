@@ -25,7 +25,7 @@ from .correlate import (
     make_cir,
     make_correlator,
     noise_power_from_tail,
-    stack_averages,
+    stack_sums,
 )
 from .detect import DetectorConfig, detect_echoes
 from .leakage import LeakageModel
@@ -68,11 +68,20 @@ def calibrated_cirs(captures: list[Capture], sequence: SequenceSpec,
     else:
         corr = _plain_correlator(sequence, float(captures[0].sample_rate_hz), taper)
     _check_same_sweep(captures, corr)
-    y, _clipped, flags = stack_averages(captures, corr.n, check_clipping=check_clipping,
-                                        dtype=np.complex64)
-    _check_not_zero(y, captures)
-    spec = sfft.fft(y, axis=-1, workers=FFT_WORKERS)
-    spec *= corr.reference64 if spec.dtype == np.complex64 else corr.reference
+    sums, scale, _clipped, flags = stack_sums(captures, corr.n, check_clipping=check_clipping)
+    _check_not_zero(sums, captures)
+    if sums.dtype == np.complex64:
+        # complex64 sums are exact integers: the FFT works on them in place and the average's
+        # 1/(periods · full_scale) rides on the reference
+        spec = sfft.fft(sums, axis=-1, workers=FFT_WORKERS, overwrite_x=True)
+        if scale.min() == scale.max():
+            spec *= corr.reference64_scaled(scale[0])
+        else:
+            spec *= scale.astype(np.float32)[:, None]
+            spec *= corr.reference64
+    else:
+        spec = sfft.fft(sums * scale[:, None], axis=-1, workers=FFT_WORKERS)
+        spec *= corr.reference
     sectors = tuple(c.sector for c in captures)
     leak = None
     misfit = np.zeros(len(captures), bool)
