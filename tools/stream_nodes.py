@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import gc
 import logging
 import math
 import os
@@ -58,6 +59,7 @@ SIM_CALIBRATION_SWEEPS = 4  # sweeps averaged into the calibration a simulated a
 # synthesis is CPU work on the host, so it yields to the host's DSP and fusion.
 SIM_RADIO_THREAD_NICE = 10
 REQ_CIRS = "CIRS?"
+SWEEP_SLOTS = 2  # nodes taking turns on the sounding channel (a pair)
 
 
 @dataclass(frozen=True)
@@ -89,6 +91,42 @@ class MapEstimator(Protocol):
                pose: NodePose | None) -> RoomMap | None: ...
 
 
+class SweepClock:
+    """When a node's next sweep starts: every ``period_s`` on a wall-clock grid, node ``n``
+    offset by ``(n - 1) / slots`` of a period.
+
+    The nodes of a pair sound the same channel, so they take turns: node 1 sweeps at the
+    start of each period and node 2 half a period later (``slots`` = 2), also when their
+    agents run as separate processes (the grid is the shared wall clock). A node that
+    falls behind by less than a period sweeps at once; by more, it skips to its next slot
+    instead of sweeping in a burst.
+    """
+
+    def __init__(self, period_s: float, node_id: int, slots: int = SWEEP_SLOTS) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ConfigError(f"sweep period must be > 0 s, got {period_s!r}",
+                              key="period_s", value=period_s)
+        self.period_s = float(period_s)
+        self.offset_s = ((node_id - 1) % slots) / slots * self.period_s
+        self._slot: int | None = None
+
+    def _slot_time(self, slot: int) -> float:
+        return slot * self.period_s + self.offset_s
+
+    def wait(self) -> float:
+        """Sleep until this node's next slot; return its wall-clock time (s since epoch)."""
+        now = time.time()
+        first = math.ceil((now - self.offset_s) / self.period_s)
+        if self._slot is None or self._slot_time(self._slot + 1) < now - self.period_s:
+            self._slot = first
+        else:
+            self._slot += 1
+        left = self._slot_time(self._slot) - now
+        if left > 0:
+            time.sleep(min(left, self.period_s))  # bounded: a wall-clock step never stalls
+        return self._slot_time(self._slot)
+
+
 # --- sweep sources -------------------------------------------------------------------------
 class SyntheticSweepSource:
     """Geometric echoes of a known room for one node, paced at ``sweep_rate_hz``.
@@ -118,18 +156,15 @@ class SyntheticSweepSource:
         self.pose = by_id[node_id]
         self.poses = poses
         self.period_s = 1.0 / sweep_rate_hz
+        self.clock = SweepClock(self.period_s, node_id)
         self.range_sigma_m = range_sigma_m
         self.radio = radio or RadioConfig()
         self.rng = np.random.default_rng(seed + 1000 * node_id)
         self.sweep_id = 0
-        self._next = time.monotonic()
         self.truth = s.truth_body(walls_m, list(poses))
 
     def __call__(self, want_cir: bool = False) -> SweepResult:
-        now = time.monotonic()
-        if self._next > now:
-            time.sleep(self._next - now)
-        self._next = max(self._next + self.period_s, time.monotonic() - self.period_s)
+        self.clock.wait()
         end_wall_s = time.time()
         sectors = self._synth(self.walls_m, self.pose, sweep_id=self.sweep_id,
                               range_sigma_m=self.range_sigma_m, rng=self.rng,
@@ -209,7 +244,7 @@ class SimNodeSweepSource:
         self._process = lambda captures: process_sweep(captures, spec, calibration)
         self.node_id = node_id
         self.period_s = 1.0 / sweep_rate_hz if sweep_rate_hz else 0.0
-        self._next = time.monotonic()
+        self.clock = SweepClock(self.period_s, node_id) if self.period_s else None
         # the radio: sweeps run on their own (lower-priority) thread, the next one starting
         # as soon as the previous one's captures are handed over, as a radio captures while
         # the host processes
@@ -220,11 +255,8 @@ class SimNodeSweepSource:
         self._pending: Future[tuple[Capture, ...]] | None = None
 
     def _paced_sweep(self) -> tuple[Capture, ...]:
-        if self.period_s:
-            now = time.monotonic()
-            if self._next > now:
-                time.sleep(self._next - now)
-            self._next = max(self._next + self.period_s, time.monotonic() - self.period_s)
+        if self.clock is not None:
+            self.clock.wait()
         return self.node.sweep()
 
     def __call__(self, want_cir: bool = False) -> SweepResult:
@@ -442,6 +474,7 @@ class NodeAgent:
             stop: Callable[[], bool] = lambda: False) -> None:
         """Sweep until ``stop()`` is true, ``duration_s`` passed or ``max_sweeps`` done."""
         t_end = time.monotonic() + duration_s if duration_s is not None else math.inf
+        _freeze_startup_objects()
         try:
             while not stop() and time.monotonic() < t_end:
                 if max_sweeps is not None and self.counters["sweeps"] >= max_sweeps:
@@ -458,8 +491,8 @@ class Fusion:
     """Turns the agents' echo frames into maps on ``server``.
 
     ``clients``: one :class:`StreamClient` per agent (topic ``echoes``). ``poses``: known
-    poses used when a frame carries none. ``forward_echoes``: republish every echo frame on
-    the map stream (for viewers).
+    poses used when a frame carries none. ``forward_echoes``: republish the echo frames it
+    used on the map stream (for viewers), after the map they went into.
     """
 
     def __init__(self, clients: list[StreamClient], server: StreamServer,
@@ -487,39 +520,50 @@ class Fusion:
             poller.register(sock, zmq.POLLIN)
         ready = dict(poller.poll(int(timeout_s * 1000)))
         self.server.handle_ready(ready)
-        latest: dict[int, s.EchoFrame] = {}
+        latest: dict[int, tuple[s.EchoFrame, s.Message]] = {}
         for c in self.clients:
             if c.sub in ready:
                 c.drain()
-            for ev in c.events():
-                frame = self._on_event(ev)
-                if frame is not None:
-                    if frame.node_id in latest:
-                        # a slow estimator must not build a backlog: newest sweep wins
-                        self.counters["input_coalesced"] += 1
-                    latest[frame.node_id] = frame
-        maps = sum(self._estimate(f) for f in latest.values())
+            # a slow estimator must not build a backlog: the newest sweep of each node wins,
+            # and the older ones are not even decoded
+            queued = [m for m in map(self._echo_message, c.events()) if m is not None]
+            for msg in reversed(queued):
+                frame = self._decode(msg)
+                if frame is None:
+                    continue  # malformed: an older frame of the node may still be good
+                if frame.node_id in latest:
+                    self.counters["input_coalesced"] += 1
+                else:
+                    latest[frame.node_id] = (frame, msg)
+        # oldest sweep first: the last map published holds every newest sweep
+        order = sorted(latest.values(), key=lambda fm: fm[0].sweep_end_wall_s)
+        maps = 0
+        for frame, msg in order:
+            self._published_wall_s[frame.node_id] = msg.t_wall_s
+            maps += self._estimate(frame)
+        if self.forward_echoes:  # after the maps: viewers can wait, the map should not
+            for _, msg in order:
+                self.server.publish(s.TOPIC_ECHOES, msg.body, dict(msg.arrays), key=msg.key)
         self.server.poll(0.0)
         return maps
 
-    def _on_event(self, ev: StreamEvent) -> s.EchoFrame | None:
+    def _echo_message(self, ev: StreamEvent) -> s.Message | None:
+        """The echoes message an event carries (``None`` for other events, counted)."""
         if ev.kind in ("gap", "restart", "heartbeat_missing", "malformed"):
             self.counters[f"input_{ev.kind}"] += 1
             log.info("fusion input %s: %s", ev.kind, ev.detail)
             return None
         if ev.kind not in ("update", "snapshot") or ev.message.topic != s.TOPIC_ECHOES:
             return None
-        msg = ev.message
+        return ev.message
+
+    def _decode(self, msg: s.Message) -> s.EchoFrame | None:
         try:
-            frame = s.echo_frame_from_message(msg)
+            return s.echo_frame_from_message(msg)
         except StreamError as exc:
             self.counters["input_malformed"] += 1
             log.info("fusion dropped an echo frame: %s", exc)
             return None
-        if self.forward_echoes:
-            self.server.publish(s.TOPIC_ECHOES, msg.body, dict(msg.arrays), key=msg.key)
-        self._published_wall_s[frame.node_id] = msg.t_wall_s
-        return frame
 
     def _estimate(self, frame: s.EchoFrame) -> int:
         if frame.truth is not None:
@@ -565,9 +609,19 @@ class Fusion:
 
     def run(self, *, duration_s: float | None = None,
             stop: Callable[[], bool] = lambda: False) -> None:
+        """Fuse until ``stop()`` is true or ``duration_s`` passed."""
         t_end = time.monotonic() + duration_s if duration_s is not None else math.inf
+        _freeze_startup_objects()
         while not stop() and time.monotonic() < t_end:
             self.step(0.05)
+
+
+def _freeze_startup_objects() -> None:
+    """Exclude what exists now (imported modules, sources, calibration) from later garbage
+    collections: a full collection then visits only what the loop allocates, instead of
+    pausing a sweep or a map for 10-20 ms."""
+    gc.collect()
+    gc.freeze()
 
 
 def connect_agents(endpoints: list[tuple[str, str | None]], *,
