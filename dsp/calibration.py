@@ -152,10 +152,12 @@ class Calibration:
             self._cache[key] = m
         return m.copy()
 
-    def apply(self, spectrum: np.ndarray, sectors: tuple[int, ...]
+    def apply(self, spectrum: np.ndarray, sectors: tuple[int, ...], *,
+              model: LeakageModel | None = None
               ) -> tuple[np.ndarray, LeakageModel | None, np.ndarray]:
         """Subtract the re-fitted leakage from CIR spectra ``[S, N]`` (complex64 or
-        complex128, modified in place and returned) of ``sectors``.
+        complex128, modified in place and returned) of ``sectors``. ``model``: a fresh
+        ``leakage_model(sectors)`` taken earlier (it is fitted in place), else one is taken.
 
         Returns (spectra, the fitted :class:`LeakageModel` — what was subtracted — for the
         detector's joint fit, or None without templates; bool ``[S]``: sectors whose
@@ -164,7 +166,8 @@ class Calibration:
         if not self.leakage:
             return spectrum, None, np.zeros(len(sectors), bool)
         sectors = tuple(sectors)
-        model = self.leakage_model(sectors)
+        if model is None:
+            model = self.leakage_model(sectors)
         if spectrum.dtype == np.complex64 and spectrum.shape == model.shape.shape:
             fitted = _fit_fresh_leakage(self._fresh_fit(sectors), model, spectrum)
             if fitted is not None:
@@ -326,7 +329,7 @@ def _fit_fresh_leakage(fit: _FreshFit, model: LeakageModel, spectrum: np.ndarray
     projections in double precision, updates in complex64. Sets ``model``'s coefficients
     and returns the misfit flags ``[S]``; None (nothing changed) when a row has no
     leakage component to fit (then the general path handles it)."""
-    r = np.einsum("skn,sn->sk", fit.weighted, spectrum.astype(np.complex128))
+    r = np.einsum("skn,sn->sk", fit.weighted, spectrum)  # complex128: the cast is exact
     c = np.einsum("skl,sl->sk", fit.gram_inv, r)
     if not np.all(c[:, 0]):
         return None

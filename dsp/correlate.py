@@ -271,8 +271,12 @@ def noise_power_from_tail(taps: np.ndarray) -> np.ndarray:
     n = taps.shape[-1]
     lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
     tail = taps[..., lo:hi]
-    p = tail.real ** 2
-    p += tail.imag ** 2
+    if np.iscomplexobj(tail) and tail.strides[-1] == tail.itemsize:
+        parts = tail.view(tail.real.dtype)  # interleaved (re, im): re² + im² in two passes
+        sq = parts * parts
+        p = sq[..., 0::2] + sq[..., 1::2]
+    else:
+        p = tail.real ** 2 + tail.imag ** 2
     m = p.shape[-1]
     upper = m // 2
     # one selection: element m//2 in place, everything before it no larger, so the lower
@@ -323,7 +327,8 @@ def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray,
     return hi, lo
 
 
-def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True
+def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True,
+               refuse_zero: bool = False
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[int]]:
     """Exact sum of the kept periods of every capture, in ADC codes.
 
@@ -332,7 +337,8 @@ def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True
     complex128 otherwise; float64 ``[len]`` scale ``1 / (periods · full_scale)`` that turns
     a row into the full-scale mean; bool ``[len]`` clipped; CaptureFlags per capture as ints
     with CLIPPED added where found). ci16 sums: :func:`sum_periods_ci16`; ci32 captures
-    already hold the sum.
+    already hold the sum. ``refuse_zero``: a capture whose sum is all zero raises
+    :class:`CaptureFormatError` (checked on each row while it is in cache).
     """
     s_rows = len(captures)
     for cap in captures:
@@ -355,6 +361,8 @@ def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True
                 clip = hi >= cap.full_scale or lo <= -cap.full_scale
         else:
             acc[i] = cap.samples.reshape(2 * n)
+        if refuse_zero and not acc[i].any():
+            _refuse_zero(cap)
         scale[i] = 1.0 / (cap.periods * cap.full_scale)
         clipped[i] = clip
         flags.append(int(cap.flags) | (_CLIPPED if clip else 0))
@@ -477,8 +485,9 @@ def _check_not_zero(y: np.ndarray, captures: list[Capture]) -> None:
     nonzero = parts.any(axis=-1)
     if nonzero.all():
         return
-    zero = np.flatnonzero(~nonzero)
-    if zero.size:
-        c = captures[int(zero[0])]
-        raise CaptureFormatError(f"capture {c.capture_id} (sector {c.sector}) is all zero: no "
-                                 f"signal and no noise reached the ADC")
+    _refuse_zero(captures[int(np.flatnonzero(~nonzero)[0])])
+
+
+def _refuse_zero(c: Capture) -> None:
+    raise CaptureFormatError(f"capture {c.capture_id} (sector {c.sector}) is all zero: no "
+                             f"signal and no noise reached the ADC")

@@ -14,13 +14,12 @@ import numpy as np
 import scipy.fft as sfft
 
 from sectormap.firmware_iface.capture import Capture
-from sectormap.firmware_iface.errors import CaptureFormatError
+from sectormap.firmware_iface.errors import CalibrationError, CaptureFormatError
 
 from .calibration import Calibration
 from .correlate import (
     FFT_WORKERS,
     Correlator,
-    _check_not_zero,
     _check_same_sweep,
     make_cir,
     make_correlator,
@@ -68,8 +67,15 @@ def calibrated_cirs(captures: list[Capture], sequence: SequenceSpec,
     else:
         corr = _plain_correlator(sequence, float(captures[0].sample_rate_hz), taper)
     _check_same_sweep(captures, corr)
-    sums, scale, _clipped, flags = stack_sums(captures, corr.n, check_clipping=check_clipping)
-    _check_not_zero(sums, captures)
+    sectors = tuple(c.sector for c in captures)
+    leak_model = None
+    if calibration is not None and calibration.leakage:
+        try:  # taken before the period sums stream the captures through the cache
+            leak_model = calibration.leakage_model(sectors)
+        except CalibrationError:
+            leak_model = None  # apply() raises it, after the captures have been checked
+    sums, scale, _clipped, flags = stack_sums(captures, corr.n, check_clipping=check_clipping,
+                                              refuse_zero=True)
     if sums.dtype == np.complex64:
         # complex64 sums are exact integers: the FFT works on them in place and the average's
         # 1/(periods · full_scale) rides on the reference
@@ -82,11 +88,10 @@ def calibrated_cirs(captures: list[Capture], sequence: SequenceSpec,
     else:
         spec = sfft.fft(sums * scale[:, None], axis=-1, workers=FFT_WORKERS)
         spec *= corr.reference
-    sectors = tuple(c.sector for c in captures)
     leak = None
     misfit = np.zeros(len(captures), bool)
     if calibration is not None:
-        spec, leak, misfit = calibration.apply(spec, sectors)
+        spec, leak, misfit = calibration.apply(spec, sectors, model=leak_model)
     taps = sfft.ifft(spec, axis=-1, workers=FFT_WORKERS)
     return CalibratedSweep(make_cir(captures, corr, taps, flags), spec, corr, leak, misfit)
 
