@@ -125,3 +125,18 @@ def test_bad_capture_sectors_count_as_missing():
     assert live.counters["bad_capture_sectors"] == 1
     assert MapQuality.DEGRADED in m.quality
     assert any("sectors [2] missing" in n for n in m.extras["notes"])
+
+
+def test_map_after_interleaved_updates_equals_a_fresh_estimate_of_the_held_sweeps():
+    # each node's merged history is kept between updates; it must follow every new sweep
+    rng = np.random.default_rng(7)
+    sweeps = [(1 + i % 3 % 2, _sweep(1 + i % 3 % 2, i, rng, sigma_m=0.1)) for i in range(14)]
+    live = LiveEstimator(POSES, history_sweeps=3)
+    for i, (_node, sw) in enumerate(sweeps):
+        m = live.update(sw, now_s=float(i))
+    fresh = LiveEstimator(POSES, history_sweeps=3)
+    held = [sw for node in (1, 2) for sw in [x for n, x in sweeps if n == node][-3:]]
+    for sw in held:
+        m_fresh = fresh.update(sw, now_s=13.0)
+    assert m.walls_m == m_fresh.walls_m  # the same held sweeps give the same walls, exactly
+    assert m.sigma_m == m_fresh.sigma_m
