@@ -244,3 +244,23 @@ def test_int16_period_sum_is_exact_at_every_halving_bound(periods, n, peak, seed
     # reference: int64 sum written out independently of the int16 halving
     ref = codes.reshape(periods, 2 * n).sum(axis=0)
     assert np.array_equal(out, ref)
+
+
+def test_captures_with_different_period_counts_each_give_their_path_amplitude():
+    """One sweep whose dwells averaged 4 and 16 periods: each row is scaled by its own
+    1/(periods · full scale), so both show the path at its amplitude in full-scale units."""
+    amp = 900.0 + 300.0j  # ADC codes
+    caps = [capture(received(SPEC, [(7, amp)], periods=p, discard=1), SPEC, sector=i,
+                    periods=p, discard=1) for i, p in enumerate((4, 16))]
+    cir = calibrated_cirs(caps, SPEC).cir
+    for row in cir.taps:
+        assert abs(row[7] * FULL_SCALE - amp) < 1.0  # integer rounding of the codes: < 1 code
+        assert np.delete(np.abs(row) * FULL_SCALE, 7).max() < 1.0
+
+
+def test_all_zero_capture_among_good_ones_is_refused_by_the_calibrated_path():
+    good = received(SPEC, [(3, 500.0)], periods=4, discard=1, noise_codes=3.0)
+    caps = [capture(good, SPEC, sector=0, periods=4, discard=1),
+            capture(np.zeros_like(good), SPEC, sector=1, periods=4, discard=1)]
+    with pytest.raises(CaptureFormatError, match=r"capture 1 \(sector 1\) is all zero"):
+        calibrated_cirs(caps, SPEC)
