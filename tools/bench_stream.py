@@ -34,8 +34,9 @@ log = logging.getLogger(__name__)
 EPHEMERAL = "tcp://127.0.0.1:*"
 START_TIMEOUT_S = 20.0  # interpreter start and imports of three processes on a busy machine
 MAP_RATE_TARGET_HZ = 10.0
-# A simulated sweep costs ~15 ms synthesis + ~10-25 ms DSP of CPU; two agents at 10 Hz
-# leave the second core's headroom to the fusion, so latency is not queueing.
+# A simulated sweep costs ~20 ms of synthesis and ~17 ms of DSP CPU; two agents at 10 Hz
+# taking turns (half a period apart) leave the fusion a free core, so latency is not
+# queueing.
 DEFAULT_SIM_SWEEP_RATE_HZ = 10.0
 DEFAULT_SYNTHETIC_SWEEP_RATE_HZ = 20.0
 LATENCY_P99_TARGET_MS = 50.0

@@ -202,8 +202,11 @@ class SimNodeSweepSource:
     the simulated transceiver (pyusb) and switch (pyserial), then the DSP's
     ``process_sweep`` with a calibration measured at start, as ``sectormap survey --sim``
     does. ``scenario``/``pair``/``seed`` choose the simulated room and placement; the true
-    walls and poses travel as ``truth``. Sweeps run back to back (or at most
-    ``sweep_rate_hz``); ``sweep_end_wall_s`` is the last capture's timestamp.
+    walls and poses travel as ``truth``. Sweeps run back to back, or with ``sweep_rate_hz``
+    in this node's slots of a :class:`SweepClock`; ``sweep_end_wall_s`` is the last
+    capture's timestamp. The sweeps run on a radio thread of lower priority
+    (:data:`SIM_RADIO_THREAD_NICE`) that starts the next sweep while the host processes the
+    last one; :meth:`close` ends it.
     """
 
     def __init__(self, node_id: int, *, scenario: str = "paper-room", pair: int = 0,
