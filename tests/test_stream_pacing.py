@@ -82,8 +82,8 @@ def test_sweep_clock_refuses_a_period_that_is_not_positive_and_finite(period_s):
         SweepClock(period_s, 1)
 
 
-def test_simulated_radio_captures_the_next_sweep_while_the_host_computes():
-    src = SimNodeSweepSource(1)  # back to back: no pacing
+def test_simulated_radio_captures_the_next_sweep_in_its_slot_while_the_host_computes():
+    src = SimNodeSweepSource(1, sweep_rate_hz=20.0)  # a slot every 50 ms
     try:
         first = src(False)
         radio = [t for t in threading.enumerate() if t.name.startswith("sim-radio-node1")]
@@ -91,7 +91,7 @@ def test_simulated_radio_captures_the_next_sweep_while_the_host_computes():
         main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         assert os.getpriority(os.PRIO_PROCESS, radio[0].native_id) == min(
             19, main_nice + SIM_RADIO_THREAD_NICE)
-        time.sleep(0.3)  # the host is busy elsewhere: a sweep takes well under 0.3 s
+        time.sleep(0.3)  # the host is busy elsewhere: the next slot and its sweep come sooner
         asked_wall_s = time.time()
         second = src(False)
     finally:

@@ -205,8 +205,8 @@ class SimNodeSweepSource:
     walls and poses travel as ``truth``. Sweeps run back to back, or with ``sweep_rate_hz``
     in this node's slots of a :class:`SweepClock`; ``sweep_end_wall_s`` is the last
     capture's timestamp. The sweeps run on a radio thread of lower priority
-    (:data:`SIM_RADIO_THREAD_NICE`) that starts the next sweep while the host processes the
-    last one; :meth:`close` ends it.
+    (:data:`SIM_RADIO_THREAD_NICE`) that, when paced, captures the next sweep in its slot
+    while the host processes the last one; :meth:`close` ends it.
     """
 
     def __init__(self, node_id: int, *, scenario: str = "paper-room", pair: int = 0,
@@ -248,9 +248,9 @@ class SimNodeSweepSource:
         self.node_id = node_id
         self.period_s = 1.0 / sweep_rate_hz if sweep_rate_hz else 0.0
         self.clock = SweepClock(self.period_s, node_id) if self.period_s else None
-        # the radio: sweeps run on their own (lower-priority) thread, the next one starting
-        # as soon as the previous one's captures are handed over, as a radio captures while
-        # the host processes
+        # the radio: sweeps run on their own (lower-priority) thread; when paced, the next
+        # one is under way as soon as the previous one's captures are handed over, as a
+        # radio captures while the host processes
         self._radio = ThreadPoolExecutor(max_workers=1,
                                          thread_name_prefix=f"sim-radio-node{node_id}",
                                          initializer=_lower_thread_priority,
@@ -267,7 +267,12 @@ class SimNodeSweepSource:
         if pending is None:
             pending = self._radio.submit(self._paced_sweep)
         captures = list(pending.result())  # a failed sweep raises here, nothing is queued
-        self._pending = self._radio.submit(self._paced_sweep)
+        if self.clock is not None:
+            # paced: the radio keeps to its slots while the host computes, so a DSP that
+            # runs into the next slot does not push the node out of its turn. Back to back,
+            # a sweep captured ahead would only wait for the DSP (and slow it down): the
+            # next sweep starts when the host asks for it.
+            self._pending = self._radio.submit(self._paced_sweep)
         cir, echoes = self._process(captures)
         # pre-cursor echoes (negative RTT) are detector artefacts, not paths in the room
         kept = tuple(dataclasses.replace(se, echoes=tuple(e for e in se.echoes
