@@ -262,9 +262,11 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     wall_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 1)
                   for n in nodes for w in range(4)}
 
-    def wall_score(w: int, coord: float) -> float:
-        return sum(_support(wall_views[(n, w)],
-                            node_wall_distances_1(w, by_id[n], coord)) for n in nodes)
+    @functools.cache
+    def wall_term(w: int, coord: float) -> float:
+        """Wall support: every node's best agreeing echo, reflectivity-weighted."""
+        return sum(_support(wall_views[(n, w)], node_wall_distances_1(w, by_id[n], coord))
+                   for n in nodes)
 
     candidates: list[list[float]] = []
     for w in range(4):
@@ -274,7 +276,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             for r in v.range_m:
                 c = wall_from_distance(w, by_id[n], float(r))
                 if (w in (0, 2) and c <= limits[w]) or (w in (1, 3) and c >= limits[w]):
-                    vals.append((c, wall_score(w, c)))
+                    vals.append((c, wall_term(w, c)))
         candidates.append(_merge(vals, CANDIDATE_MERGE_M, CANDIDATES_PER_WALL))
 
     # walls no sector sees directly: propose them from corner echoes and the other wall
@@ -322,12 +324,6 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                      for n in nodes for w in range(4)}
 
     @functools.cache
-    def wall_term(w: int, coord: float) -> float:
-        """Wall support: every node's best agreeing echo, reflectivity-weighted."""
-        return sum(_support(wall_views[(n, w)], node_wall_distances_1(w, by_id[n], coord))
-                   for n in nodes)
-
-    @functools.cache
     def corner_term(wx: int, cx: float, wy: int, cy: float) -> float:
         s = 0.0
         for n in nodes:
@@ -357,6 +353,28 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 s += axis_term(wa, walls[wa], wb, walls[wb])
         return s - unexplained_cost(walls)
 
+    @functools.cache
+    def wall_side_echoes(w: int, coord: float) -> list[tuple]:
+        """Per node, for wall ``w`` at ``coord``: (pose, distance m, cost of the strongest
+        echo before the wall or None, and the ranges, weights and gates of the echoes
+        beyond it, or None)."""
+        out = []
+        for n in nodes:
+            p = by_id[n]
+            d = node_wall_distances_1(w, p, coord)
+            v = wall_views[(n, w)]
+            before = v.range_m < d - ASSOCIATION_GATE_SIGMA * v.sigma_m
+            before_cost = (UNEXPLAINED_BEFORE_WEIGHT * float(np.max(v.weight[before]))
+                           if UNEXPLAINED_BEFORE_WEIGHT and np.any(before) else None)
+            beyond = v.range_m > d + ASSOCIATION_GATE_SIGMA * v.sigma_m
+            # as lists: each score below looks at a handful of echoes, where plain floats
+            # are several times faster than array calls (and give the same numbers)
+            far = (list(zip(v.range_m[beyond].tolist(), v.weight[beyond].tolist(),
+                            (ASSOCIATION_GATE_SIGMA * v.sigma_m[beyond]).tolist(),
+                            strict=True)) if np.any(beyond) else None)
+            out.append((p, d, before_cost, far))
+        return out
+
     def unexplained_cost(walls: tuple[float, ...]) -> float:
         """Strong echoes beyond a hypothesised wall, in the sectors facing it, that no
         predicted flutter (extent, d + extent, 2 extent) or corner echo explains."""
@@ -366,27 +384,27 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 continue
             wa, wb = (0, 1) if w < 2 else (2, 3)
             extent = walls[wb] - walls[wa]  # NaN when the opposite wall is unknown
-            for n in nodes:
-                p = by_id[n]
-                d = node_wall_distances_1(w, p, walls[w])
-                v = wall_views[(n, w)]
-                before = v.range_m < d - ASSOCIATION_GATE_SIGMA * v.sigma_m
-                if UNEXPLAINED_BEFORE_WEIGHT and np.any(before):
-                    cost += UNEXPLAINED_BEFORE_WEIGHT * float(np.max(v.weight[before]))
-                beyond = v.range_m > d + ASSOCIATION_GATE_SIGMA * v.sigma_m
-                if not np.any(beyond):
+            for p, d, before_cost, far in wall_side_echoes(w, walls[w]):
+                if before_cost is not None:
+                    cost += before_cost
+                if far is None:
                     continue
                 explained = [extent, d + extent, 2.0 * extent]
                 for wx, wy in CORNERS:
                     if w in (wx, wy) and not (math.isnan(walls[wx]) or math.isnan(walls[wy])):
                         explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
-                ex = np.array([e for e in explained if math.isfinite(e)])
-                r = v.range_m[beyond]
-                near = (np.min(np.abs(r[:, None] - ex[None, :]), axis=1) if ex.size
-                        else np.full(len(r), np.inf))
-                un = v.weight[beyond][near > ASSOCIATION_GATE_SIGMA * v.sigma_m[beyond]]
-                if un.size:
-                    cost += UNEXPLAINED_WEIGHT * float(np.max(un))
+                ex = [e for e in explained if math.isfinite(e)]
+                # the strongest echo beyond the wall farther than its gate from every
+                # explained range
+                strongest = -math.inf
+                for r, wt, gate in far:
+                    for e in ex:
+                        if abs(r - e) <= gate:
+                            break
+                    else:
+                        strongest = max(strongest, wt)
+                if strongest > -math.inf:
+                    cost += UNEXPLAINED_WEIGHT * strongest
         return cost
 
     options = [c if c else [float("nan")] for c in candidates]
