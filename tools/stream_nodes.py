@@ -324,7 +324,7 @@ class LatestSweepEstimator:
 
     Keeps each node's newest SectorEchoes and pose; once ``min_nodes`` nodes have reported,
     every update re-estimates the room with ``method`` (``"paper"``: the paper's method,
-    ~2 ms; ``"robust"``: the joint robust estimator, ~130 ms, too slow for 10 Hz).
+    ~1.5 ms; ``"robust"``: the joint robust estimator, ~15 ms).
     """
 
     def __init__(self, method: str = "paper", min_nodes: int = 2) -> None:
@@ -390,8 +390,8 @@ def make_estimator(name: str = "auto") -> MapEstimator:
     """The fusion's estimator by name.
 
     ``"live"``: :mod:`sectormap.estimator.live` with the paper method over a few sweeps of
-    history (~8 ms an update); ``"live-robust"``: the same with the robust joint estimator
-    (~120 ms an update: below 10 Hz); ``"paper"`` / ``"robust"``: that method on the latest
+    history (~3 ms an update); ``"live-robust"``: the same with the robust joint estimator
+    (~17 ms an update, ~25 ms in the fusion of a busy 2-core host); ``"paper"`` / ``"robust"``: that method on the latest
     sweep of each node; ``"auto"``: ``"live"`` when installed, else ``"paper"``.
     """
     if name in ("auto", "live", "live-robust"):
