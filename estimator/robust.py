@@ -28,7 +28,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -174,21 +174,22 @@ def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> N
                 t.vertical[i] = True
 
 
-def _reflectivity(t: EchoTable, sel: np.ndarray, arrival_az_deg: float,
+def _reflectivity(t: EchoTable, sel: np.ndarray, gain_db: np.ndarray,
                   wavelength_m: float, bounces: int) -> np.ndarray:
-    """Implied reflectivity (|Γ| per bounce, capped at 1) of echoes ``sel`` for an arrival
-    from ``arrival_az_deg``: amplitude × (4π · 2r / λ) / sector amplitude gain."""
-    g_db = sector_gain_db(arrival_az_deg - t.sector_az_deg[sel]) + k.DEFAULT_SECTOR_PEAK_GAIN_DBI
+    """Implied reflectivity (|Γ| per bounce, capped at 1) of echoes ``sel`` whose sectors
+    have relative gain ``gain_db`` (dB, 0 at boresight) toward the arrival: amplitude ×
+    (4π · 2r / λ) / sector amplitude gain."""
+    g_db = gain_db + k.DEFAULT_SECTOR_PEAK_GAIN_DBI
     g_amp = 10.0 ** (g_db / 20.0)
     spread = 4.0 * math.pi * 2.0 * np.maximum(t.range_m[sel], MIN_WALL_RANGE_M) / wavelength_m
     refl = t.amp[sel] * spread / g_amp
     return np.minimum(refl ** (1.0 / bounces), MAX_REFLECTIVITY)
 
 
-def _view_mask(t: EchoTable, node_id: int, arrival_az_deg: float) -> np.ndarray:
-    """Echoes of ``node_id`` in sectors that see ``arrival_az_deg``, floor/ceiling excluded."""
-    g = sector_gain_db(arrival_az_deg - t.sector_az_deg)
-    return (t.node == node_id) & (g >= VIEW_MIN_GAIN_DB) & ~t.vertical
+def _view_mask(t: EchoTable, node_id: int, gain_db: np.ndarray) -> np.ndarray:
+    """Echoes of ``node_id`` in sectors whose relative gain toward an arrival (``gain_db``,
+    one per table row) is enough to see it, floor/ceiling excluded."""
+    return (t.node == node_id) & (gain_db >= VIEW_MIN_GAIN_DB) & ~t.vertical
 
 
 @dataclass
@@ -199,17 +200,20 @@ class _View:
     sigma_m: np.ndarray
     weight: np.ndarray
     rows: np.ndarray  # indices into the table
+    gain_db: np.ndarray  # relative gain of each row's sector toward the feature (dB)
 
 
 def _view(t: EchoTable, node_id: int, az_deg: float, wavelength_m: float,
           bounces: int) -> _View:
-    sel = np.flatnonzero(_view_mask(t, node_id, az_deg))
+    gain_db = sector_gain_db(az_deg - t.sector_az_deg)  # every row, once
+    sel = np.flatnonzero(_view_mask(t, node_id, gain_db))
     if len(sel) == 0:
         z = np.zeros(0)
-        return _View(z, z, z, sel)
-    g_lin = 10.0 ** (sector_gain_db(az_deg - t.sector_az_deg[sel]) / 10.0)
-    w = _reflectivity(t, sel, az_deg, wavelength_m, bounces) ** WEIGHT_EXPONENT * np.sqrt(g_lin)
-    return _View(t.range_m[sel], t.sigma_m[sel], w, sel)
+        return _View(z, z, z, sel, z)
+    g_sel = gain_db[sel]
+    g_lin = 10.0 ** (g_sel / 10.0)
+    w = _reflectivity(t, sel, g_sel, wavelength_m, bounces) ** WEIGHT_EXPONENT * np.sqrt(g_lin)
+    return _View(t.range_m[sel], t.sigma_m[sel], w, sel, g_sel)
 
 
 def _support(view: _View, predicted_m: float) -> float:
@@ -259,8 +263,16 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
               min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
 
-    wall_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 1)
-                  for n in nodes for w in range(4)}
+    views: dict[tuple[int, float, int], _View] = {}
+
+    def view(n: int, az: float, bounces: int) -> _View:
+        """:func:`_view` of this table, each (node, azimuth, bounces) computed once."""
+        key = (n, az, bounces)
+        if key not in views:
+            views[key] = _view(t, n, az, wavelength_m, bounces)
+        return views[key]
+
+    wall_views = {(n, w): view(n, WALL_NORMAL_DEG[w], 1) for n in nodes for w in range(4)}
 
     @functools.cache
     def wall_term(w: int, coord: float) -> float:
@@ -293,7 +305,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                     p = by_id[n]
                     db = abs(oc - (p.y_m if other >= 2 else p.x_m))
                     az = _corner_az(w, other, p, oc)
-                    v = _view(t, n, az, wavelength_m, 2)
+                    v = view(n, az, 2)
                     for r in v.range_m:
                         if r > db + MIN_WALL_RANGE_M:
                             c = wall_from_distance(w, p, math.sqrt(r * r - db * db))
@@ -317,11 +329,10 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     def corner_view(n: int, az: float) -> _View:
         key = (n, round(az, 1))
         if key not in corner_views:
-            corner_views[key] = _view(t, n, az, wavelength_m, 2)
+            corner_views[key] = view(n, az, 2)
         return corner_views[key]
 
-    flutter_views = {(n, w): _view(t, n, WALL_NORMAL_DEG[w], wavelength_m, 2)
-                     for n in nodes for w in range(4)}
+    flutter_views = {(n, w): view(n, WALL_NORMAL_DEG[w], 2) for n in nodes for w in range(4)}
 
     @functools.cache
     def corner_term(wx: int, cx: float, wy: int, cy: float) -> float:
@@ -425,7 +436,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     combos = [(x[0], x[1], y[0], y[1]) for x in axis_options[0] for y in axis_options[1]]
     scored = sorted(((joint_score(c), c) for c in combos), key=lambda p: -p[0])
     walls0 = np.array(scored[0][1], dtype=float)
-    walls, sigma, used, chi2 = _refine(t, by_id, walls0, wavelength_m, limits)
+    walls, sigma, used, chi2 = _refine(t, by_id, walls0, limits, view)
     if chi2 > INCONSISTENT_CHI2:
         quality |= MapQuality.INCONSISTENT
         notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
@@ -477,18 +488,19 @@ def _features(walls: np.ndarray, p: NodePose) -> list[tuple[str, int, float, flo
     return out
 
 
-def _associate(t: EchoTable, by_id: dict[int, NodePose], walls: np.ndarray,
-               wavelength_m: float) -> list[tuple[int, str, int, float, int]]:
+def _associate(by_id: dict[int, NodePose], walls: np.ndarray,
+               view: Callable[[int, float, int], _View]
+               ) -> list[tuple[int, str, int, float, int]]:
     """Each echo to at most one predicted feature: the nearest within the gate.
 
-    Returns rows (table index, kind, feature index, weight, node id).
+    ``view(node_id, azimuth_deg, bounces)``: the node's echoes toward a feature
+    (:func:`_view`). Returns rows (table index, kind, feature index, weight, node id).
     """
     best: dict[int, tuple[float, tuple]] = {}
     for n, p in by_id.items():
         for kind, idx, r_pred, az, bounces in _features(walls, p):
-            v = _view(t, n, az, wavelength_m, bounces)
-            g_db = sector_gain_db(az - t.sector_az_deg[v.rows])
-            for row, r, s, w, g in zip(v.rows, v.range_m, v.sigma_m, v.weight, g_db,
+            v = view(n, az, bounces)
+            for row, r, s, w, g in zip(v.rows, v.range_m, v.sigma_m, v.weight, v.gain_db,
                                        strict=True):
                 z = abs(r - r_pred) / s
                 if z > ASSOCIATION_GATE_SIGMA or w <= 0:
@@ -515,16 +527,19 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
 
 
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
-            wavelength_m: float, limits: tuple[float, float, float, float]
+            limits: tuple[float, float, float, float],
+            view: Callable[[int, float, int], _View]
             ) -> tuple[np.ndarray, np.ndarray, int, float]:
-    """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ²."""
+    """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ².
+
+    ``view``: the echoes of a node toward a feature, as for :func:`_associate`."""
     walls = walls0.copy()
     free = np.flatnonzero(~np.isnan(walls))
     sigma = np.full(4, np.nan)
     chi2 = 0.0
     used = 0
     for _ in range(REFINE_ITERATIONS):
-        assoc = _associate(t, by_id, walls, wavelength_m)
+        assoc = _associate(by_id, walls, view)
         if not assoc:
             break
         rows = np.array([a[0] for a in assoc])
