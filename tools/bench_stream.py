@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import subprocess
 import sys
 import time
@@ -100,6 +101,7 @@ def run(args: argparse.Namespace) -> dict:
     if args.sweep_rate_hz is None:
         args.sweep_rate_hz = (DEFAULT_SIM_SWEEP_RATE_HZ if args.source == "sim"
                               else DEFAULT_SYNTHETIC_SWEEP_RATE_HZ)
+    load_start = os.getloadavg()[0]
     procs: list[subprocess.Popen] = []
     try:
         agents = []
@@ -125,6 +127,8 @@ def run(args: argparse.Namespace) -> dict:
             client.close()
     finally:
         codes = _stop(procs)
+    # the machine's 1-minute load average before and after (the bench itself adds ~1)
+    result["load_avg_1m"] = [round(load_start, 2), round(os.getloadavg()[0], 2)]
     result["estimator"] = fusion.get("estimator")
     result["source"] = args.source
     result["exit_codes"] = codes
