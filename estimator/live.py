@@ -100,17 +100,18 @@ def _cluster_sector(ses: list[SectorEchoes], tol_s: float) -> list[list[Echo]]:
     within the tolerance (``tol_s`` or :data:`MERGE_TOL_SIGMA` × its σ, the larger) and
     that has no echo of the same sweep yet; otherwise it opens a cluster.
     """
-    tagged = sorted(((e, i) for i, se in enumerate(ses) for e in se.echoes),
-                    key=lambda p: p[0].rtt_s)
+    # (RTT, position) sorts as a stable sort on RTT would
+    tagged = sorted((e.rtt_s, pos, i, max(tol_s, MERGE_TOL_SIGMA * e.sigma_s), e)
+                    for pos, (i, e) in enumerate((i, e) for i, se in enumerate(ses)
+                                                 for e in se.echoes))
     members: list[list[Echo]] = []
     sums: list[float] = []  # running RTT sums, in member order (as sum() over the members)
     sweeps_in: list[set[int]] = []
-    for e, i in tagged:
-        rtt = e.rtt_s
-        tol_e = max(tol_s, MERGE_TOL_SIGMA * e.sigma_s)
+    for rtt, _pos, i, tol_e, e in tagged:
         best_j = -1
         best_d = 0.0
-        for j in range(max(0, len(members) - 3), len(members)):
+        n = len(members)
+        for j in range(n - 3 if n > 3 else 0, n):
             d = abs(rtt - sums[j] / len(members[j]))
             if d <= tol_e and i not in sweeps_in[j] and (best_j < 0 or d < best_d):
                 best_j, best_d = j, d
