@@ -391,8 +391,9 @@ def make_estimator(name: str = "auto") -> MapEstimator:
 
     ``"live"``: :mod:`sectormap.estimator.live` with the paper method over a few sweeps of
     history (~3 ms an update); ``"live-robust"``: the same with the robust joint estimator
-    (~17 ms an update, ~25 ms in the fusion of a busy 2-core host); ``"paper"`` / ``"robust"``: that method on the latest
-    sweep of each node; ``"auto"``: ``"live"`` when installed, else ``"paper"``.
+    (~17 ms an update, ~25-30 ms in the fusion of a busy 2-core host); ``"paper"`` /
+    ``"robust"``: that method on the latest sweep of each node; ``"auto"``: ``"live"`` when
+    installed, else ``"paper"``.
     """
     if name in ("auto", "live", "live-robust"):
         try:
