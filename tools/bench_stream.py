@@ -179,8 +179,9 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
         "sweep_rate_hz_per_agent": args.sweep_rate_hz,
         "map_updates_missing": client.counters["missing_map"] - missing_before,
         "meets_targets": bool(rate >= MAP_RATE_TARGET_HZ and p99 < LATENCY_P99_TARGET_MS),
-        # where the latency goes (p50 and p99 of each stage, ms): sweep end -> echoes published by the agent (its
-        # DSP), -> map published by fusion (transport + estimator), -> decoded here
+        # where the latency goes (p50 and p99 of each stage, ms): sweep end -> echoes
+        # published by the agent (its DSP), -> map published by fusion (transport +
+        # estimator), -> decoded here
         **{f"{name}_ms_p50": round(float(np.median(v)), 3) if v else None
            for name, v in stages.items()},
         **{f"{name}_ms_p99": round(float(np.percentile(v, 99)), 3) if v else None
