@@ -331,11 +331,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_amp[r].append(a)
 
     sigma2 = _tail_floor(_power_2x(resid))
-    out = []
-    for s in range(s_rows):
-        out.append(_sector_echoes(cir, s, comp_tau[s], comp_amp[s], sigma2[s], e_p, beta, n,
-                                  cfg, taps[s]))
-    return out, leak
+    return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
 
 
 class _Components:
@@ -666,49 +662,62 @@ def _echo_flags(value: int) -> EchoFlags:
     return EchoFlags(value)
 
 
-def _sector_echoes(cir: CIR, s: int, taus: list[float], amps: list[complex], sigma2: float,
-                   e_p: float, beta: float, n: int, cfg: DetectorConfig,
-                   taps_row: np.ndarray) -> SectorEchoes:
+def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[complex]],
+                   sigma2: np.ndarray, e_p: float, beta: float, cfg: DetectorConfig
+                   ) -> list[SectorEchoes]:
+    """The echo list of every row: components (delays in samples, amplitudes) per row,
+    noise power per tap ``sigma2`` ``[S]``, pulse energy ``e_p`` and RMS bandwidth ``beta``
+    (cycles per sample). RTT = τ / f_s (circular: τ > N/2 is negative), SNR = |a|²·E_p/σ²,
+    σ the Cramér–Rao bound; flags as documented in :class:`EchoFlags`."""
     fs = cir.sample_rate_hz
-    cap_flags = int(cir.flags[s]) if s < len(cir.flags) else 0
-    base = (_F_CLIPPED if cap_flags & _C_CLIPPED else 0) | (_F_BAD if cap_flags & _C_BAD else 0)
-    sector_flags = base
-    p_tap = taps_row.real ** 2 + taps_row.imag ** 2
-    k_max = int(np.argmax(p_tap))
-    zero_delay = k_max == 0 or (k_max == n - 1 and p_tap[-1] > p_tap[0])
-    if zero_delay:
-        sector_flags |= _F_ZERO
-    tau = np.array(taus, dtype=np.float64)
-    tau = np.where(tau > n / 2, tau - n, tau)
-    amp = np.array(amps, dtype=np.complex128)
-    power = amp.real ** 2 + amp.imag ** 2
-    with np.errstate(divide="ignore"):
-        snr = power * e_p / sigma2 if sigma2 > 0 else np.full(tau.shape, np.inf)
-        snr_db = 10.0 * np.log10(snr)
-    sig = crb_delay_samples(snr, beta) / fs
-    order = np.argsort(tau, kind="stable")
-    flags = np.full(tau.shape, base, dtype=np.int64)
-    low = snr_db < cfg.low_snr_db
-    flags[low] |= _F_LOW
-    if tau.size:
-        strongest = int(np.argmax(power))
-        flags[strongest] |= _F_STRONG
-        if zero_delay or abs(tau[strongest]) < 0.5:
-            flags[strongest] |= _F_ZERO
-        eligible = np.flatnonzero(~low[order] & (tau[order] >= -0.5))
-        if eligible.size:
-            flags[order[eligible[0]]] |= _F_FIRST
-        near = (np.abs(tau[:, None] - tau[None, :]) < 1.0) & (power[None, :] > power[:, None])
-        flags[near.any(axis=1)] |= _F_UNRES
-    sector = cir.sectors[s]
-    rtt = (tau / fs).tolist()
-    echoes = tuple(Echo(sector=sector, rtt_s=rtt[i], sigma_s=float(sig[i]),
-                        snr_db=float(snr_db[i]), amplitude=complex(amp[i]),
-                        flags=_echo_flags(f))
-                   for i, f in zip(order.tolist(), flags[order].tolist(), strict=True))
-    if not echoes or bool(low.all()):
-        sector_flags |= _F_LOW
-    floor_db = 10.0 * math.log10(sigma2) if sigma2 > 0 else -math.inf
-    return SectorEchoes(node_id=cir.node_id, sweep_id=cir.sweep_id, sector=sector,
-                        echoes=echoes, noise_floor_db=floor_db,
-                        flags=EchoFlags(sector_flags))
+    taps = cir.taps
+    n = taps.shape[-1]
+    p_tap = taps.real ** 2 + taps.imag ** 2
+    k_max = np.argmax(p_tap, axis=-1).tolist()
+    last_wins = (p_tap[:, -1] > p_tap[:, 0]).tolist()
+    low_snr = 10.0 ** (cfg.low_snr_db / 10.0)
+    out = []
+    for s, (taus, amps) in enumerate(zip(comp_tau, comp_amp, strict=True)):
+        cap_flags = int(cir.flags[s]) if s < len(cir.flags) else 0
+        base = ((_F_CLIPPED if cap_flags & _C_CLIPPED else 0)
+                | (_F_BAD if cap_flags & _C_BAD else 0))
+        zero_delay = k_max[s] == 0 or (k_max[s] == n - 1 and last_wins[s])
+        sector_flags = base | (_F_ZERO if zero_delay else 0)
+        sig2 = float(sigma2[s])
+        tau = [t - n if t > n / 2 else t for t in taus]
+        power = [a.real * a.real + a.imag * a.imag for a in amps]
+        snr = [p * e_p / sig2 if sig2 > 0 else math.inf for p in power]
+        flags = [base | (_F_LOW if x < low_snr else 0) for x in snr]
+        m = len(tau)
+        if m:
+            strongest = max(range(m), key=power.__getitem__)
+            flags[strongest] |= _F_STRONG
+            if zero_delay or abs(tau[strongest]) < 0.5:
+                flags[strongest] |= _F_ZERO
+            for i in range(m):
+                ti, pi = tau[i], power[i]
+                for j in range(m):
+                    if power[j] > pi and abs(ti - tau[j]) < 1.0:
+                        flags[i] |= _F_UNRES
+                        break
+        order = sorted(range(m), key=tau.__getitem__)
+        sig = (crb_delay_samples(np.array(snr), beta) / fs).tolist()
+        for i in order:
+            if not flags[i] & _F_LOW and tau[i] >= -0.5:
+                flags[i] |= _F_FIRST
+                break
+        sector = cir.sectors[s]
+        echoes = tuple(
+            Echo(sector=sector, rtt_s=tau[i] / fs,
+                 sigma_s=sig[i],
+                 snr_db=10.0 * math.log10(snr[i]) if snr[i] > 0 else -math.inf,
+                 amplitude=complex(amps[i]), flags=_echo_flags(flags[i]))
+            for i in order)
+        if not echoes or all(f & _F_LOW for f in flags):
+            sector_flags |= _F_LOW
+        out.append(SectorEchoes(node_id=cir.node_id, sweep_id=cir.sweep_id, sector=sector,
+                                echoes=echoes,
+                                noise_floor_db=10.0 * math.log10(sig2) if sig2 > 0
+                                else -math.inf,
+                                flags=EchoFlags(sector_flags)))
+    return out
