@@ -88,8 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "their default ports)")
     p.add_argument("--estimator", default="auto",
                    help="auto (live if installed, else paper), live (live estimator, paper "
-                        "method), live-robust (~8 Hz at most), paper or robust (latest sweep "
-                        "of each node)")
+                        "method), live-robust (live estimator, robust method: ~17 ms an "
+                        "update), paper or robust (latest sweep of each node)")
     p.add_argument("--no-forward-echoes", action="store_true",
                    help="do not republish the agents' echoes on the map stream")
     p.add_argument("--agent-curve-secret", type=Path, default=None,
