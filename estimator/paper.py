@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 
@@ -94,6 +94,14 @@ class Reading:
     rejected: str = ""
 
 
+_READING_FIELDS = tuple(f.name for f in fields(Reading))
+
+
+def _reading_dict(r: Reading) -> dict:
+    """``dataclasses.asdict`` of a Reading (its fields are plain scalars: no deep copy)."""
+    return {name: getattr(r, name) for name in _READING_FIELDS}
+
+
 def _zero_delay_max(se: SectorEchoes | None, bandwidth_hz: float) -> bool:
     """The paper's corner test on one sector: maximum energy at 0 ns."""
     if se is None:
@@ -151,7 +159,7 @@ def apply_constraints(readings: list[Reading], poses: dict[int, NodePose],
         elif (r.wall in (0, 2) and r.coordinate_m > bounds[r.wall]) or (
                 r.wall in (1, 3) and r.coordinate_m < bounds[r.wall]):
             reason = "constraint 2"
-        out.append(Reading(**{**asdict(r), "rejected": reason}))
+        out.append(replace(r, rejected=reason))
     return out
 
 
@@ -202,5 +210,5 @@ def estimate_paper(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePo
         poses=poses_t,
         wall_distances_m={n: node_wall_distances(walls_t, p) for n, p in by_id.items()},
         method="paper", sweeps=sweeps, quality=quality,
-        extras={"readings": [asdict(r) for r in readings], "corners_occupied": occupied,
+        extras={"readings": [_reading_dict(r) for r in readings], "corners_occupied": occupied,
                 "notes": notes})
