@@ -226,3 +226,35 @@ def test_any_single_echo_is_found_within_a_few_crb(delay, snr_db, phase, seed):
     crb = 1.0 / (2 * np.pi * BETA * math.sqrt(2 * 10 ** (snr_db / 10)))
     assert abs(best.rtt_s * FS - delay) < max(6 * crb, 1e-4)
     assert best.snr_db == pytest.approx(snr_db, abs=2.0)
+
+
+def test_unresolved_flags_exactly_the_echoes_within_one_tap_of_a_stronger_one():
+    # walls 1.0 m and 1.12 m (0.8 tap apart, 60 and 50 dB: CLEAN leaves residue beside
+    # them) and a lone echo at 3 m
+    rng = np.random.default_rng(11)
+    sigma2 = 1e-6
+    d_a, d_b, d_c = (2 * r / C * FS for r in (1.0, 1.12, 3.0))
+    row = (pulse_taps(d_a, 1.0) + pulse_taps(d_b, 10 ** (-10 / 20) * 1j)
+           + pulse_taps(d_c, 10 ** (-5 / 20)) + noise(rng, sigma2))
+    (se,), _ = detect_echoes(make_cir([row], sigma2), FLAT)
+    tap_s = 1.0 / FS
+    for e in se.echoes:
+        stronger_near = any(o.snr_db > e.snr_db and abs(o.rtt_s - e.rtt_s) < tap_s
+                            for o in se.echoes)
+        assert bool(e.flags & EchoFlags.UNRESOLVED) == stronger_near, e
+    lone = [e for e in se.echoes if abs(e.range_m - 3.0) < 0.05]
+    assert len(lone) == 1 and not lone[0].flags & EchoFlags.UNRESOLVED
+    strongest = max(se.echoes, key=lambda e: e.snr_db)
+    assert strongest.flags & EchoFlags.STRONGEST
+    assert not strongest.flags & EchoFlags.UNRESOLVED
+
+
+def test_reported_sigma_is_the_cramer_rao_bound_of_the_reported_snr():
+    rng = np.random.default_rng(12)
+    sigma2 = 1e-4
+    row = pulse_taps(2 * 5.0 / C * FS, 1.0) + noise(rng, sigma2)
+    (se,), _ = detect_echoes(make_cir([row], sigma2), FLAT)
+    for e in se.echoes:
+        snr = 10 ** (e.snr_db / 10)
+        crb_s = 1.0 / (2 * math.pi * BETA * math.sqrt(2 * snr)) / FS
+        assert e.sigma_s == pytest.approx(crb_s, rel=1e-9)
