@@ -269,14 +269,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                 break
             # re-fit the picks that share a row with the others subtracted (Jacobi): their
             # mutual sidelobe pull would otherwise leave misfit residue for ghost picks
-            r = rows[multi]
-            x = resid[r] + contrib[multi]
-            t2, a2, ramp2 = newton_fit(x, pulse_conj, pulse_energy, tau[multi],
-                                       cfg.newton_iterations, ramp0=ramp[multi], single=True)
-            c2 = _contrib(a2, ramp2, pulse64)
-            _scatter_sub(resid, r, c2 - contrib[multi])
-            moved = _moved(amp[multi], a2, tau[multi], t2, conv[r])
-            tau[multi], amp[multi], ramp[multi], contrib[multi] = t2, a2, ramp2, c2
+            moved = _refit_picks(resid, rows, multi, tau, amp, ramp, contrib, pulse_conj,
+                                 pulse_energy, pulse64, cfg, conv)
             multi = multi[moved]
         if leak is not None:
             # leakage and the new echoes near it pull each other's fits; alternate until the
@@ -431,6 +425,25 @@ def _scatter_sub(resid: np.ndarray, rows: np.ndarray, values: np.ndarray) -> Non
         resid[r] -= values[i]
 
 
+def _refit_picks(resid: np.ndarray, rows: np.ndarray, sub: np.ndarray, tau: np.ndarray,
+                 amp: np.ndarray, ramp: np.ndarray, contrib: np.ndarray,
+                 pulse_conj: np.ndarray | None, pulse_energy: float,
+                 pulse64: np.ndarray | None, cfg: DetectorConfig, conv: np.ndarray
+                 ) -> np.ndarray:
+    """Re-fit the picks ``sub`` of this CLEAN iteration (indices into ``rows``, ``tau``…,
+    Jacobi among them) on the residual plus themselves; the residual and the pick arrays
+    are updated in place. Returns which of them moved by more than ``conv[row]``."""
+    r = rows[sub]
+    x = resid[r] + contrib[sub]
+    t2, a2, ramp2 = newton_fit(x, pulse_conj, pulse_energy, tau[sub], cfg.newton_iterations,
+                               ramp0=ramp[sub], single=True)
+    c2 = _contrib(a2, ramp2, pulse64)
+    _scatter_sub(resid, r, c2 - contrib[sub])
+    moved = _moved(amp[sub], a2, tau[sub], t2, conv[r])
+    tau[sub], amp[sub], ramp[sub], contrib[sub] = t2, a2, ramp2, c2
+    return moved
+
+
 def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray,
                          tau: np.ndarray, amp: np.ndarray, ramp: np.ndarray,
                          contrib: np.ndarray, pulse_conj: np.ndarray, pulse_energy: float,
@@ -452,16 +465,9 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
         leak.fit_subtract(resid, lrows, weighted=False)
         if near.size == 0:
             break
-        r = rows[near]
-        x = resid[r] + contrib[near]
-        t2, a2, ramp2 = newton_fit(x, pulse_conj, pulse_energy, tau[near],
-                                   cfg.newton_iterations, ramp0=ramp[near], single=True)
-        c2 = _contrib(a2, ramp2, pulse64)
-        _scatter_sub(resid, r, c2 - contrib[near])
-        moved = _moved(amp[near], a2, tau[near], t2, conv[r])
-        # the arrays are this iteration's own (fresh from newton_fit): update in place
-        tau[near], amp[near], ramp[near], contrib[near] = t2, a2, ramp2, c2
-        if not moved.any():
+        # the arrays are this iteration's own (fresh from newton_fit): updated in place
+        if not _refit_picks(resid, rows, near, tau, amp, ramp, contrib, pulse_conj,
+                            pulse_energy, pulse64, cfg, conv).any():
             break
     if near.size:
         leak.fit_subtract(resid, lrows, weighted=False)
