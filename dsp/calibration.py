@@ -61,7 +61,7 @@ from sectormap.firmware_iface.errors import (
 from .correlate import Correlator, make_correlator, stack_averages
 from .detect import DetectorConfig, detect_echoes
 from .fit import phase_ramp
-from .leakage import MAX_DRIFT_SAMPLES, LeakageModel
+from .leakage import LeakageModel
 from .sequences import SequenceSpec
 from .types import CIR
 
@@ -168,10 +168,6 @@ class Calibration:
         sectors = tuple(sectors)
         if model is None:
             model = self.leakage_model(sectors)
-        if spectrum.dtype == np.complex64 and spectrum.shape == model.shape.shape:
-            fitted = _fit_fresh_leakage(self._fresh_fit(sectors), model, spectrum)
-            if fitted is not None:
-                return spectrum, model, fitted
         amp0 = model.c1.copy()
         model.c1[:] = 0.0
         model.fit_subtract(spectrum, np.arange(len(sectors)))
@@ -179,15 +175,6 @@ class Calibration:
         lo, hi = LEAKAGE_GAIN_RATIO_LIMITS
         misfit = ~((ratio >= lo) & (ratio <= hi))
         return spectrum, model, misfit
-
-    def _fresh_fit(self, sectors: tuple[int, ...]) -> _FreshFit:
-        key = ("fresh", sectors)
-        f = self._cache.get(key)
-        if f is None:
-            self.leakage_model(sectors)
-            f = _FreshFit.of(self._cache[("leak", sectors)])
-            self._cache[key] = f
-        return f
 
     # --- file ----------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -286,70 +273,6 @@ def load_calibration(path: str | Path) -> Calibration:
 
 
 load = load_calibration
-
-
-@dataclass(frozen=True)
-class _FreshFit:
-    """What the first (Hann-weighted) leakage fit of a sweep needs from the calibration's
-    model, laid out for one pass over complex64 spectra: the weighted conjugate bases
-    stacked complex128 ``[S, 2, N]`` (one projection call), the bases complex64
-    ``[S, 2, N]``, the Gram matrix's inverse ``[S, 2, 2]`` and the real parts of its
-    terms in the delay-constrained normal equation, the bounds of the delay shift and the
-    calibrated amplitudes' moduli."""
-
-    weighted: np.ndarray
-    bases64: np.ndarray
-    gram_inv: np.ndarray
-    g00: np.ndarray
-    g01_g10: np.ndarray
-    g11: np.ndarray
-    shift_lo: np.ndarray
-    shift_hi: np.ndarray
-    amp0_abs: np.ndarray
-
-    @classmethod
-    def of(cls, model: LeakageModel) -> _FreshFit:
-        g = model.gram
-        base = model.anchor - model.tau0  # the total shift from the calibrated delay is bounded
-        arrays = (np.stack([model.b1w, model.b2w], axis=1),
-                  np.stack([model.b1, model.b2], axis=1).astype(np.complex64),
-                  model.gram_inv.copy(), g[:, 0, 0].real.copy(),
-                  (g[:, 0, 1] + g[:, 1, 0]).real.copy(), g[:, 1, 1].real.copy(),
-                  -MAX_DRIFT_SAMPLES - base, MAX_DRIFT_SAMPLES - base, np.abs(model.c1))
-        for a in arrays:
-            a.setflags(write=False)
-        return cls(*arrays)
-
-
-def _fit_fresh_leakage(fit: _FreshFit, model: LeakageModel, spectrum: np.ndarray
-                       ) -> np.ndarray | None:
-    """The first leakage fit of a sweep on every row of complex64 ``spectrum`` ``[S, N]``
-    (in place: left = data − fitted leakage), the same weighted least squares with the
-    real, bounded delay shift as :meth:`LeakageModel.fit_subtract` from a zero model:
-    projections in double precision, updates in complex64. Sets ``model``'s coefficients
-    and returns the misfit flags ``[S]``; None (nothing changed) when a row has no
-    leakage component to fit (then the general path handles it)."""
-    r = np.einsum("skn,sn->sk", fit.weighted, spectrum)  # complex128: the cast is exact
-    c = np.einsum("skl,sl->sk", fit.gram_inv, r)
-    if not np.all(c[:, 0]):
-        return None
-    delay_shift = (c[:, 1] / c[:, 0]).real
-    np.clip(delay_shift, fit.shift_lo, fit.shift_hi, out=delay_shift)
-    c1 = (r[:, 0] + delay_shift * r[:, 1]) / (
-        fit.g00 + delay_shift * (fit.g01_g10 + delay_shift * fit.g11))
-    c2 = c1 * delay_shift
-    coef = np.empty((c1.size, 2), np.complex64)
-    coef[:, 0] = c1
-    coef[:, 1] = c2
-    part = fit.bases64[:, 0] * coef[:, 0, None]
-    spectrum -= part
-    np.multiply(fit.bases64[:, 1], coef[:, 1, None], out=part)
-    spectrum -= part
-    model.c1[:] = c1
-    model.c2[:] = c2
-    ratio = np.abs(c1) / fit.amp0_abs
-    lo, hi = LEAKAGE_GAIN_RATIO_LIMITS
-    return ~((ratio >= lo) & (ratio <= hi))
 
 
 def _leak_template_model(cal: Calibration, sectors: tuple[int, ...]) -> LeakageModel:

@@ -131,20 +131,18 @@ class LeakageModel:
         b1, b2 = (self._single_bases()[:2] if resid.dtype == np.complex64
                   else (self.b1, self.b2))
         b1, b2 = b1[sel], b2[sel]
-        if weighted:
-            b1w, b2w = self.b1w[sel], self.b2w[sel]
-        else:
-            b1w, b2w = self._conj_bases(False)
-            b1w, b2w = b1w[sel], b2w[sel]
+        proj = self._projection_bases(weighted)[sel]  # [rows, 2, N] complex128
         gram_inv = (self.gram_inv if weighted else self.gram_inv_flat)[rows]
         gram = (self.gram if weighted else self.gram_flat)[rows]
         x = resid[sel]  # a view when every row is fitted: updated in place
         o1, o2 = self.c1[rows], self.c2[rows]
         g00, g01, g10, g11 = gram[:, 0, 0], gram[:, 0, 1], gram[:, 1, 0], gram[:, 1, 1]
-        # (weighted) LS on data = x + old model: r = Bᴴ·W·data = Bᴴ·W·x + G·c_old
-        xd = x.astype(np.complex128, copy=False)
-        r0 = np.einsum("ij,ij->i", b1w, xd) + (g00 * o1 + g01 * o2)
-        r1 = np.einsum("ij,ij->i", b2w, xd) + (g10 * o1 + g11 * o2)
+        # (weighted) LS on data = x + old model: r = Bᴴ·W·data = Bᴴ·W·x + G·c_old, both
+        # projections in one pass, in double precision (einsum casts complex64 x in place
+        # of a complex128 copy of it)
+        r = np.einsum("skn,sn->sk", proj, x)
+        r0 = r[:, 0] + (g00 * o1 + g01 * o2)
+        r1 = r[:, 1] + (g10 * o1 + g11 * o2)
         c0 = gram_inv[:, 0, 0] * r0 + gram_inv[:, 0, 1] * r1
         c1_ = gram_inv[:, 1, 0] * r0 + gram_inv[:, 1, 1] * r1
         # keep the physical model — gain, phase and a *real* delay shift δ = Re(c2/c1):
@@ -189,12 +187,15 @@ class LeakageModel:
         self.c1[far], self.c2[far] = 0.0, 0.0
         self.fit_subtract(resid, far)
 
-    def _conj_bases(self, single: bool) -> tuple[np.ndarray, np.ndarray]:
-        key = "conj64" if single else "conj128"
+    def _projection_bases(self, weighted: bool) -> np.ndarray:
+        """The conjugate bases of the (Hann-weighted or plain) projections stacked,
+        complex128 ``[S, 2, N]``; cached with the bases."""
+        key = "proj_w" if weighted else "proj"
         c = self._conj.get(key)
         if c is None:
-            dt = np.complex64 if single else np.complex128
-            c = (np.conj(self.b1).astype(dt), np.conj(self.b2).astype(dt))
+            c = (np.stack([self.b1w, self.b2w], axis=1) if weighted
+                 else np.conj(np.stack([self.b1, self.b2], axis=1)))
+            c.setflags(write=False)
             self._conj[key] = c
         return c
 
