@@ -6,6 +6,9 @@
   directory (:data:`DEFAULT_TIME_BOUND_S` here; ``hil_tests/`` overrides it).
 
 Not autouse: a module opts in with ``pytestmark = pytest.mark.usefixtures("time_bound")``.
+
+* the compiled echo detector is compiled (or loaded from numba's cache) once at the start of
+  the session, outside every time bound: a fresh checkout compiles it for ~30 s.
 """
 
 from __future__ import annotations
@@ -19,6 +22,12 @@ DEFAULT_TIME_BOUND_S = 30
 
 class TimeBoundExceeded(BaseException):
     """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_detector_ready() -> None:
+    from sectormap.dsp.detect import warm_up
+    warm_up()
 
 
 @pytest.fixture

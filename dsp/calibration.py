@@ -284,6 +284,9 @@ def _leak_template_model(cal: Calibration, sectors: tuple[int, ...]) -> LeakageM
     shape = np.zeros((s_rows, n), np.complex128)
     tau0 = np.zeros(s_rows)
     amp0 = np.zeros(s_rows, np.complex128)
+    width = max(len(t.delays_s) for t in cal.leakage)
+    comp_delay = np.zeros((s_rows, width))
+    comp_gain = np.zeros((s_rows, width), np.complex128)
     for i, s in enumerate(sectors):
         t = cal.template(s)
         if t is None:
@@ -295,7 +298,9 @@ def _leak_template_model(cal: Calibration, sectors: tuple[int, ...]) -> LeakageM
         rel = (g / g[ref])[:, None] * np.conj(phase_ramp(d - d[ref], n))
         shape[i] = corr.pulse * rel.sum(axis=0)
         tau0[i], amp0[i] = d[ref], g[ref]
-    return LeakageModel.build(shape, tau0, np.ones(s_rows, bool), c1=amp0)
+        comp_delay[i, :d.size], comp_gain[i, :d.size] = d - d[ref], g / g[ref]
+    return LeakageModel.build(shape, tau0, np.ones(s_rows, bool), c1=amp0,
+                              components=(comp_delay, comp_gain))
 
 
 def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceSpec, *,

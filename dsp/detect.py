@@ -20,11 +20,19 @@ Detection of one sweep (all sectors at once, rows of ``[S, N]`` arrays):
 4. Per echo: RTT = τ / f_s (circular: τ > N/2 is negative), SNR = |a|²·E_p/σ² with
    ``E_p = Σ_k |p[k]|²`` of the unit-peak pulse (the energy SNR; = peak SNR for a flat
    spectrum), σ = CRB ``1/(2πβ√(2·SNR))`` with β the pulse's RMS bandwidth; flags.
+
+Two implementations of this schedule: the compiled one (:mod:`~sectormap.dsp.clean_flat`,
+numba, on delay-domain residuals) for the flat pulse of a Zadoff–Chu period or a Golay pair
+with a calibration's leakage template, the default; and the spectral one here (numpy, on
+residual spectra), for any pulse, ``DetectorConfig(compiled=False)`` and installations
+without numba. They agree to a fraction of the CRB on isolated echoes
+(``tests/test_dsp_compiled.py``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -32,18 +40,23 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
+from sectormap.firmware_iface import constants as k
 from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
 from sectormap.firmware_iface.errors import ConfigError, EstimatorError
 
 from .correlate import noise_power_from_tail
-from .fit import crb_delay_samples, newton_fit, rms_bandwidth
-from .leakage import LeakageModel
+from .fit import MAX_NEWTON_STEP, crb_delay_samples, newton_fit, rms_bandwidth
+from .leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
 from .types import CIR, Echo, EchoFlags, SectorEchoes
+
+_log = logging.getLogger(__name__)
 
 FFT_WORKERS = 1
 FLAT_RMS_BANDWIDTH = 1.0 / math.sqrt(12.0)  # cycles per sample, the full band
 CONVERGED_FRACTION = 0.1  # passes stop once every update changes less than 0.1 σ² a tap
 SIDELOBE_MARGIN = 4.0  # a same-iteration pick must exceed 4× (6 dB) the sidelobe envelope
+MIN_COMPILED_TAPS = 64  # shorter CIRs take the spectral path
+WARM_UP_LOG_S = 2.0  # a warm-up that took longer than this compiled: say so
 FLAT_PULSE_TOLERANCE = 1e-12  # |P − 1| in every bin below this: the pulse is the flat one
 
 
@@ -56,10 +69,16 @@ class DetectorConfig:
     and guard cells on each side; ``os_rank_fraction``: order statistic k = fraction × cells;
     ``low_snr_db``: echoes below this SNR are flagged LOW_SNR; ``pick_within_db``,
     ``min_separation_taps``: several candidates per CLEAN iteration; ``max_delay_s``:
-    search echoes up to this RTT (None: half the period); ``negative_taps``: also search
-    this many taps before 0 (pre-cursor / leakage residue); ``newton_iterations``,
-    ``refine_passes``: Jacobi passes re-fitting every component (and the leakage) on the
-    residual plus itself.
+    search echoes up to this RTT (default: the round trip of
+    ``constants.DEFAULT_MAX_ECHO_RANGE_M``, 150 m; None: half the period, 768 m at the
+    defaults); ``negative_taps``: also search this many taps before 0 (pre-cursor /
+    leakage residue); ``newton_iterations``, ``refine_passes``: Jacobi passes re-fitting
+    every component (and the leakage) on the residual plus itself. ``compiled``: run the
+    CLEAN compiled (:mod:`~sectormap.dsp.clean_flat`, numba) when the pulse is flat and
+    the leakage model has its template's components; False, or any other pulse: the
+    spectral reference implementation of the same schedule, several times slower;
+    ``fit_window_taps``: the residual taps each side of a delay that a compiled fit sums
+    (the fitted pulse itself is never truncated).
     """
 
     pfa: float = 1e-4
@@ -70,7 +89,7 @@ class DetectorConfig:
     low_snr_db: float = 15.0
     pick_within_db: float = 25.0
     min_separation_taps: float = 2.5
-    max_delay_s: float | None = None
+    max_delay_s: float | None = 2.0 * k.DEFAULT_MAX_ECHO_RANGE_M / k.SPEED_OF_LIGHT_M_S
     negative_taps: int = 0
     newton_iterations: int = 1
     leak_alternations: int = 2
@@ -80,6 +99,8 @@ class DetectorConfig:
     local_passes: int = 2
     pick_passes: int = 3
     refine_passes: int = 1
+    compiled: bool = True
+    fit_window_taps: int = 32
 
     def __post_init__(self) -> None:
         if not (0.0 < self.pfa < 1.0):
@@ -92,6 +113,15 @@ class DetectorConfig:
             raise ConfigError(f"os_train must be >= 2 and os_guard >= 0, got "
                               f"{self.os_train!r}, {self.os_guard!r}", key="os_train",
                               value=self.os_train)
+        if not (isinstance(self.fit_window_taps, int) and self.fit_window_taps >= 4):
+            raise ConfigError(f"fit_window_taps must be an integer >= 4, got "
+                              f"{self.fit_window_taps!r}", key="fit_window_taps",
+                              value=self.fit_window_taps)
+        if self.max_delay_s is not None and not (math.isfinite(self.max_delay_s)
+                                                 and self.max_delay_s > 0):
+            raise ConfigError(f"max_delay_s must be positive (or None), got "
+                              f"{self.max_delay_s!r}", key="max_delay_s",
+                              value=self.max_delay_s)
         if not (0.0 < self.os_rank_fraction <= 1.0):
             raise ConfigError(f"os_rank_fraction must be in (0, 1], got "
                               f"{self.os_rank_fraction!r}", key="os_rank_fraction",
@@ -190,10 +220,6 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     if pulse.shape != (n,):
         raise ConfigError(f"pulse must have shape ({n},), got {pulse.shape}", key="pulse",
                           value=pulse.shape)
-    # the residual in single precision: rounding stays ~30 dB under the thermal floor even
-    # beside a leakage 110 dB above it (the leakage projections are done in double)
-    resid = (np.array(spectrum, dtype=np.complex64) if spectrum is not None
-             else sfft.fft(taps, axis=-1, workers=FFT_WORKERS).astype(np.complex64))
     fs = cir.sample_rate_hz
     sigma2 = np.asarray(cir.noise_power, dtype=np.float64)
     # the separations and radii of the config are for a flat spectrum (main lobe ±1 tap);
@@ -220,10 +246,22 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     thr_global = cfg.global_alpha * sigma2  # [S]
     alive = (sigma2 > 0) & np.isfinite(sigma2)
 
+    leak = leakage.copy() if leakage is not None else None
+    if (cfg.compiled and pulse_conj is None and cfg.newton_iterations == 1
+            and n >= MIN_COMPILED_TAPS and (leak is None or leak.comp_delay is not None)
+            and _compiled_available()):
+        spec = (np.asarray(spectrum, dtype=np.complex128) if spectrum is not None
+                else sfft.fft(taps, axis=-1, workers=FFT_WORKERS))
+        comp_tau, comp_amp, sigma2 = _clean_compiled(spec, alive, search, max_tap, leak,
+                                                     cfg)
+        return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
+
+    # the residual in single precision: rounding stays ~30 dB under the thermal floor even
+    # beside a leakage 110 dB above it (the leakage projections are done in double)
+    resid = (np.array(spectrum, dtype=np.complex64) if spectrum is not None
+             else sfft.fft(taps, axis=-1, workers=FFT_WORKERS).astype(np.complex64))
     comps = _Components(s_rows, cfg.max_echoes, n)
-    leak = None
-    if leakage is not None:
-        leak = leakage.copy()
+    if leak is not None:
         rows = np.flatnonzero(leak.active)
         if rows.size:  # fit the leakage first, on the residual plus itself
             leak.fit_subtract(resid, rows)
@@ -326,6 +364,120 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 
     sigma2 = _tail_floor(_power_2x(resid))
     return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
+
+
+@lru_cache(maxsize=1)
+def _compiled_available() -> bool:
+    """Whether the compiled CLEAN can run (numba imports); logged once if not."""
+    try:
+        from . import clean_flat  # noqa: F401
+    except ImportError as e:
+        _log.warning("numba is not available (%s): echoes are detected by the spectral "
+                     "implementation, several times slower", e)
+        return False
+    return True
+
+
+def warm_up() -> float:
+    """Compile the echo detector now (or load it from numba's on-disk cache) rather than on
+    the first sweep: one detection of a small synthetic CIR with a leakage model. The first
+    call of an installation compiles for ~30 s; later processes load the cache in under a
+    second. Returns the seconds it took (0 when the compiled detector is unavailable)."""
+    import time
+
+    if not _compiled_available():
+        return 0.0
+    t0 = time.perf_counter()
+    n = MIN_COMPILED_TAPS
+    taps = np.zeros((1, n), np.complex64)
+    taps[0, 3] = 1.0
+    taps[0, 1::7] += 1e-3
+    cir = CIR(node_id=1, sweep_id=0, sectors=(0,), sample_rate_hz=1.0, taps=taps,
+              delay_s=np.arange(n, dtype=np.float64), noise_power=np.array([1e-6]),
+              flags=(0,))
+    pulse = np.ones(n, complex)
+    leak = LeakageModel.build(pulse[None, :], np.array([0.0]), np.array([True]),
+                              c1=np.array([0.0j]),
+                              components=(np.zeros((1, 1)), np.ones((1, 1), complex)))
+    detect_echoes(cir, pulse, leakage=leak, config=DetectorConfig(max_delay_s=None))
+    took = time.perf_counter() - t0
+    if took > WARM_UP_LOG_S:
+        _log.info("compiled the echo detector in %.0f s (once per installation: numba "
+                  "caches it)", took)
+    return took
+
+
+def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, max_tap: int,
+                    leak: LeakageModel | None, cfg: DetectorConfig
+                    ) -> tuple[list[list[float]], list[list[complex]], np.ndarray]:
+    """The CLEAN schedule of :func:`detect_echoes` for the flat pulse, compiled
+    (:mod:`~sectormap.dsp.clean_flat`): the residual spectrum ``resid`` ``[S, N]`` goes to
+    the delay domain (taps and half-sample delays), every row is cleaned, the leakage
+    ``leak`` re-fitted (and re-anchored) in place. Returns the components (delays in
+    samples, amplitudes) of every row and the final noise floor per row ``[S]``."""
+    from . import clean_flat
+    from .correlate import TAIL_START_FRACTION, TAIL_STOP_FRACTION
+
+    s_rows, n = resid.shape
+    half = _half_sample_shift(n)
+    x = np.empty((2 * s_rows, n), np.complex128)
+    x[:s_rows] = resid
+    np.multiply(resid, half, out=x[s_rows:])
+    x = sfft.ifft(x, axis=-1, workers=FFT_WORKERS, overwrite_x=True)
+    # real and imaginary planes [S, 2, N] (contiguous rows for the compiled loops)
+    planes = np.empty((2 * s_rows, 2, n))
+    planes[:, 0], planes[:, 1] = x.real, x.imag
+    r, h = planes[:s_rows], planes[s_rows:]
+    if leak is not None:
+        active = leak.active.copy()
+        comp_delay, comp_gain = leak.comp_delay, leak.comp_gain
+        anchor = leak.anchor.copy()
+        c1, c2, tau0 = leak.c1, leak.c2, leak.tau0
+    else:
+        active = np.zeros(s_rows, bool)
+        comp_delay = np.zeros((s_rows, 1))
+        comp_gain = np.zeros((s_rows, 1), np.complex128)
+        c1 = np.zeros(s_rows, np.complex128)
+        c2 = np.zeros(s_rows, np.complex128)
+        anchor = np.zeros(s_rows)
+        tau0 = np.zeros(s_rows)
+    k = cfg.max_echoes
+    tau_out = np.zeros((s_rows, k))
+    amp_out = np.zeros((s_rows, k), np.complex128)
+    count = np.zeros(s_rows, np.int64)
+    sigma2_out = np.zeros(s_rows)
+    # picks look at the search region with the OS-CFAR reference cells and parabola
+    # neighbours around it (reg[2:]); reg[:2] is each row's fit region, set in the kernel
+    reach = cfg.os_guard + cfg.os_train + 2
+    neg = cfg.negative_taps
+    reg = np.array([0, 0, (-neg - reach) % n, min(n, max_tap + neg + 2 * reach)], np.int64)
+    w = min(cfg.fit_window_taps, (n - 1) // 2)
+    clean_flat.clean(
+        r, h, np.asarray(alive, np.bool_), np.asarray(search, np.bool_),
+        int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION), reg, active, comp_delay,
+        comp_gain, c1, c2, anchor, tau0, MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, k,
+        cfg.global_alpha, 10.0 ** (-cfg.pick_within_db / 10.0), 2.0 * cfg.min_separation_taps,
+        cfg.leak_guard_taps, SIDELOBE_MARGIN, cfg.os_guard, cfg.os_train, cfg.os_rank,
+        cfg.os_alpha, cfg.pick_passes, cfg.leak_alternations, cfg.leak_coupling_taps,
+        cfg.refine_radius_taps, cfg.local_passes, cfg.refine_passes, CONVERGED_FRACTION, w,
+        MAX_NEWTON_STEP, 2.0 * math.pi * FLAT_RMS_BANDWIDTH, tau_out, amp_out, count,
+        sigma2_out)
+    if leak is not None:
+        moved = np.flatnonzero(active & (anchor != leak.anchor))
+        if moved.size:  # the kernel re-linearised these rows: their bases follow
+            leak.move_anchor(moved, anchor[moved], lazy=True)
+    taus = [tau_out[s, :count[s]].tolist() for s in range(s_rows)]
+    amps = [amp_out[s, :count[s]].tolist() for s in range(s_rows)]
+    return taus, amps, sigma2_out
+
+
+@lru_cache(maxsize=8)
+def _half_sample_shift(n: int) -> np.ndarray:
+    """``e^{jπf}`` for f = fftfreq(n): the spectrum of a signal advanced by half a sample
+    (the band-limited value at k + ½ lands on tap k), complex128 ``[n]``."""
+    out = np.exp(1j * math.pi * np.fft.fftfreq(n))
+    out.setflags(write=False)
+    return out
 
 
 class _Components:

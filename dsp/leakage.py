@@ -35,7 +35,11 @@ def leak_fit_weight(n: int) -> np.ndarray:
 class LeakageModel:
     """Leakage of ``S`` rows (see module doc). ``shape`` complex ``[S, N]``; ``anchor``,
     ``active`` ``[S]``; ``c1``, ``c2`` complex ``[S]`` the current coefficients. Mutable:
-    :meth:`fit` updates the coefficients of the rows it is given."""
+    :meth:`fit` updates the coefficients of the rows it is given. ``comp_delay`` float and
+    ``comp_gain`` complex ``[S, C]`` (optional): the template as the components it was
+    built from, ``shape = P·Σ_i g_i·e^{−j2πfΔ_i}`` (delays Δ_i in samples relative to the
+    anchor, gain 0 pads) for the pulse P, so that the bases can be evaluated in the delay
+    domain in closed form."""
 
     shape: np.ndarray
     anchor: np.ndarray
@@ -51,19 +55,29 @@ class LeakageModel:
     gram: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     gram_flat: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
     tau0: np.ndarray = field(repr=False, default=None)  # type: ignore[assignment]
+    comp_delay: np.ndarray | None = field(repr=False, default=None)
+    comp_gain: np.ndarray | None = field(repr=False, default=None)
     _single: list = field(default_factory=list, repr=False)
     _conj: dict = field(default_factory=dict, repr=False)
+    _stale: np.ndarray | None = field(default=None, repr=False)  # rows re-anchored lazily
 
     @classmethod
     def build(cls, shape: np.ndarray, anchor: np.ndarray, active: np.ndarray,
-              c1: np.ndarray | None = None) -> LeakageModel:
-        """Bases for templates ``shape`` ``[S, N]`` anchored at ``anchor`` ``[S]``."""
+              c1: np.ndarray | None = None,
+              components: tuple[np.ndarray, np.ndarray] | None = None) -> LeakageModel:
+        """Bases for templates ``shape`` ``[S, N]`` anchored at ``anchor`` ``[S]``;
+        ``components``: (``comp_delay``, ``comp_gain``) of the templates, if known."""
         s_rows = shape.shape[0]
         m = cls(np.asarray(shape, np.complex128), np.array(anchor, np.float64),
                 np.array(active, bool),
                 np.zeros(s_rows, complex) if c1 is None else np.array(c1, complex),
                 np.zeros(s_rows, complex))
         m.tau0 = m.anchor.copy()
+        if components is not None:
+            m.comp_delay = np.ascontiguousarray(components[0], dtype=np.float64)
+            m.comp_gain = np.ascontiguousarray(components[1], dtype=np.complex128)
+            for a in (m.comp_delay, m.comp_gain):
+                a.setflags(write=False)
         m._bases(np.arange(s_rows))
         return m
 
@@ -93,10 +107,12 @@ class LeakageModel:
     def copy(self) -> LeakageModel:
         """An independent copy (bases and their cached conversions shared read-only,
         coefficients copied; :meth:`reanchor` gives a copy its own bases first)."""
+        self._fresh()
         return LeakageModel(self.shape, self.anchor.copy(), self.active.copy(), self.c1.copy(),
                             self.c2.copy(), self.b1, self.b2, self.b1w, self.b2w,
                             self.gram_inv, self.gram_inv_flat, self.gram, self.gram_flat,
-                            self.tau0, self._single, self._conj)
+                            self.tau0, self.comp_delay, self.comp_gain, self._single,
+                            self._conj)
 
     @property
     def tau(self) -> np.ndarray:
@@ -111,6 +127,7 @@ class LeakageModel:
 
     def spectra(self, rows: np.ndarray | None = None) -> np.ndarray:
         """Model spectra ``[len(rows), N]`` complex128 (all rows if None)."""
+        self._fresh()
         r = np.arange(self.c1.size) if rows is None else rows
         return self.c1[r, None] * self.b1[r] + self.c2[r, None] * self.b2[r]
 
@@ -124,6 +141,7 @@ class LeakageModel:
         between them converges to the joint fit."""
         if rows.size == 0:
             return
+        self._fresh()
         full = rows.size == resid.shape[0] and bool(np.all(rows == np.arange(rows.size)))
         sel = slice(None) if full else rows
         # the projections in double precision (the leakage stands ~110 dB above the noise),
@@ -169,13 +187,34 @@ class LeakageModel:
     def reanchor(self, resid: np.ndarray, rows: np.ndarray) -> None:
         """Re-linearise rows whose delay moved more than :data:`REANCHOR_SAMPLES` from the
         anchor: add the model back, rebuild the bases at the new delay, re-fit."""
+        self._fresh()
         shift = self.tau[rows] - self.anchor[rows]
         far = rows[np.abs(shift) > REANCHOR_SAMPLES]
         if far.size == 0:
             return
         resid[far] += self.spectra(far).astype(resid.dtype)
+        self.move_anchor(far, self.tau[far])
+        self.c1[far], self.c2[far] = 0.0, 0.0
+        self.fit_subtract(resid, far)
+
+    def move_anchor(self, rows: np.ndarray, anchor: np.ndarray, *, lazy: bool = False
+                    ) -> None:
+        """Anchor ``rows`` at the delays ``anchor`` (samples) and rebuild their bases; the
+        coefficients are left as they are (the caller gives them for the new anchor).
+        ``lazy``: rebuild the bases only when the model is next used (spectra, fits,
+        copies): the echo detector hands back a model whose bases a caller may never need."""
+        self._fresh()
         self.anchor = self.anchor.copy()
-        self.anchor[far] = self.tau[far]
+        self.anchor[rows] = anchor
+        self._stale = np.asarray(rows)
+        if not lazy:
+            self._fresh()
+
+    def _fresh(self) -> None:
+        """Rebuild the bases of rows re-anchored lazily (:meth:`move_anchor`)."""
+        rows, self._stale = self._stale, None
+        if rows is None or rows.size == 0:
+            return
         # own copies of every basis array before rebuilding rows: the originals are shared
         # with the calibration's cached model (and so with every later sweep)
         # (the Gram matrices do not depend on the anchor and stay shared)
@@ -183,13 +222,12 @@ class LeakageModel:
             self.b1.copy(), self.b2.copy(), self.b1w.copy(), self.b2w.copy())
         self._conj = {}
         self._single = []
-        self._bases(far)
-        self.c1[far], self.c2[far] = 0.0, 0.0
-        self.fit_subtract(resid, far)
+        self._bases(rows)
 
     def _projection_bases(self, weighted: bool) -> np.ndarray:
         """The conjugate bases of the (Hann-weighted or plain) projections stacked,
         complex128 ``[S, 2, N]``; cached with the bases."""
+        self._fresh()
         key = "proj_w" if weighted else "proj"
         c = self._conj.get(key)
         if c is None:
@@ -200,6 +238,7 @@ class LeakageModel:
         return c
 
     def _single_bases(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        self._fresh()
         if not self._single:
             self._single.extend(a.astype(np.complex64)
                                 for a in (self.b1, self.b2, self.b1w, self.b2w))

@@ -30,6 +30,9 @@ DEFAULT_SEQUENCE_LENGTH = 1024
 DEFAULT_ZC_ROOT = 1
 DEFAULT_PERIODS = 64  # coherently averaged periods a sector dwell
 DEFAULT_DISCARD_PERIODS = 1  # periods dropped after a sector switch
+# echoes are searched up to this one-way range: every path of a 50 m hall to third order
+# and its pulse tail; the rest of the CIR (to 768 m at N = 1024) only holds noise
+DEFAULT_MAX_ECHO_RANGE_M = 150.0
 
 # --- antenna and geometry ----------------------------------------------------------------
 N_SECTORS = 8

@@ -36,6 +36,13 @@ def stop_child(proc: subprocess.Popen, sig: int = signal.SIGKILL,
     return proc.returncode
 
 
+def _not_numba_cache(directory: str, names: list[str]) -> list[str]:
+    """copytree filter: byte code is left behind, numba's cache files are copied."""
+    if Path(directory).name == "__pycache__":
+        return [n for n in names if not n.endswith((".nbi", ".nbc"))]
+    return [n for n in names if n.endswith(".pyc")]
+
+
 def code_snapshot(dest: Path) -> dict[str, str]:
     """Copy the sectormap packages of this checkout to ``dest/sectormap`` and return an
     environment whose ``PYTHONPATH`` puts that copy before the installed one."""
@@ -44,8 +51,10 @@ def code_snapshot(dest: Path) -> dict[str, str]:
     pkg.mkdir(parents=True)
     (pkg / "__init__.py").write_text('"""sectormap (test snapshot)."""\n')
     for name in PACKAGES:
-        shutil.copytree(src_root / name, pkg / name,
-                        ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
+        # numba's cache of the compiled detector goes along (index and code, valid while
+        # the source file keeps its size and mtime, which copytree keeps): the copy does not
+        # compile it again
+        shutil.copytree(src_root / name, pkg / name, ignore=_not_numba_cache)
     env = dict(os.environ)
     env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(dest), env.get("PYTHONPATH")]))
     return env

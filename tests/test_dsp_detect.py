@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from sectormap.dsp import CIR, DetectorConfig, EchoFlags, detect_echoes, os_cfar_alpha, paper_rule
 from sectormap.dsp.detect import os_cfar_threshold
 from sectormap.firmware_iface.capture import CaptureFlags
+from sectormap.firmware_iface.constants import DEFAULT_MAX_ECHO_RANGE_M
 from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S as C
 from sectormap.firmware_iface.errors import ConfigError
 
@@ -214,6 +215,12 @@ def test_all_zero_cir_gives_no_echo_and_a_low_snr_sector():
     assert se.flags & EchoFlags.LOW_SNR
 
 
+# the default search reaches DEFAULT_MAX_ECHO_RANGE_M (150 m: 100 taps); max_delay_s=None
+# searches the whole first half of the period
+SEARCH_DEFAULT = DetectorConfig()
+SEARCH_ALL = DetectorConfig(max_delay_s=None)
+
+
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(delay=st.floats(1.0, 400.0), snr_db=st.floats(25.0, 70.0),
        phase=st.floats(0.0, 6.28), seed=st.integers(0, 2 ** 16))
@@ -221,7 +228,8 @@ def test_any_single_echo_is_found_within_a_few_crb(delay, snr_db, phase, seed):
     rng = np.random.default_rng(seed)
     sigma2 = 10 ** (-snr_db / 10)
     taps = pulse_taps(delay, np.exp(1j * phase)) + noise(rng, sigma2)
-    (se,), _ = detect_echoes(make_cir([taps], sigma2), FLAT)
+    cfg = SEARCH_DEFAULT if delay < 2 * DEFAULT_MAX_ECHO_RANGE_M / C * FS - 1 else SEARCH_ALL
+    (se,), _ = detect_echoes(make_cir([taps], sigma2), FLAT, config=cfg)
     best = max(se.echoes, key=lambda e: e.snr_db)
     crb = 1.0 / (2 * np.pi * BETA * math.sqrt(2 * 10 ** (snr_db / 10)))
     assert abs(best.rtt_s * FS - delay) < max(6 * crb, 1e-4)

@@ -11,7 +11,13 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sectormap.dsp import EchoFlags, SequenceSpec, measure_calibration, process_sweep
+from sectormap.dsp import (
+    DetectorConfig,
+    EchoFlags,
+    SequenceSpec,
+    measure_calibration,
+    process_sweep,
+)
 from sectormap.firmware_iface.capture import CaptureFlags
 from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S as C
 from sectormap.firmware_iface.errors import CalibrationError, CaptureFormatError
@@ -203,8 +209,10 @@ def test_golay_pair_sweeps_combine_into_a_clean_cir_for_detection():
         caps = simulated_sweep(sim, spec.generate(), RADIO, i, i * 8 * DWELL)
         cirs.append(correlate_captures(caps, corr))
     both = combine_complementary(*cirs)
-    alone, _ = detect_echoes(cirs[0], np.ones(N, complex))
-    found, _ = detect_echoes(both, np.ones(N, complex))  # |A|²+|B|² = 2N: a flat pulse
+    # searched over the whole period: member a's sidelobes are strongest near 500 m
+    whole = DetectorConfig(max_delay_s=None)
+    alone, _ = detect_echoes(cirs[0], np.ones(N, complex), config=whole)
+    found, _ = detect_echoes(both, np.ones(N, complex), config=whole)  # |A|²+|B|² = 2N: flat
     far = [e for e in found[0].echoes if e.range_m > 20.0]
     assert far == []  # member a alone has periodic sidelobes that look like far echoes
     assert any(e.range_m > 20.0 for se in alone for e in se.echoes)

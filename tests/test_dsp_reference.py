@@ -1,7 +1,10 @@
-"""The batched detector finds what the sequential one found: on paper-room sweeps (the
-bench's node and sweeps, the other node, two more placements) every sector has the same
-echoes as the reference table below, ranges within 0.5 mm (RTT within 1 mm of path) and SNR
-within 0.1 dB, and the same inputs give bit-identical echoes twice.
+"""The batched spectral detector (``DetectorConfig(compiled=False)``, the reference
+implementation of the CLEAN schedule) finds what the sequential one found: on paper-room
+sweeps (the bench's node and sweeps, the other node, two more placements) every sector has
+the same echoes as the reference table below, ranges within 0.5 mm (RTT within 1 mm of
+path) and SNR within 0.1 dB, and the same inputs give bit-identical echoes twice (with the
+default, compiled detector too). The compiled detector is held to the spectral one in
+``tests/test_dsp_compiled.py``.
 
 The table was recorded with the sequential detector (commit 19fb7b0: each CLEAN stage of
 every sector fitted component by component in numpy calls over small row sets) through
@@ -15,7 +18,7 @@ from __future__ import annotations
 
 import pytest
 
-from sectormap.dsp import SequenceSpec, measure_calibration, process_sweep
+from sectormap.dsp import DetectorConfig, SequenceSpec, measure_calibration, process_sweep
 from sectormap.firmware_iface.constants import ADC_FULL_SCALE_CODE
 from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
@@ -28,6 +31,10 @@ DWELL = (RADIO.discard_periods + RADIO.periods) * N
 SPEC = SequenceSpec("zc", N, 1)
 TX = SPEC.generate()
 RANGE_TOL_M = 0.5e-3  # 1 mm of round-trip path
+SPECTRAL = DetectorConfig(compiled=False, max_delay_s=None)
+# the calibration's own detector settings (measure_calibration), on the spectral path
+SPECTRAL_CALIBRATION = DetectorConfig(max_echoes=12, negative_taps=0, compiled=False,
+                                      max_delay_s=None)
 SNR_TOL_DB = 0.1
 
 # (pair, node, sweep index) → per sector "range_m/snr_db" of the sequential detector
@@ -143,7 +150,8 @@ def sweep(pair: int, node: int, k: int):
     twin = free_space_twin(sim)
     cal = measure_calibration([simulated_sweep(twin, TX, RADIO, i, i * 8 * DWELL)
                                for i in range(2)], SPEC, device=f"sim:node={node}",
-                              system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE)
+                              system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE,
+                              detector=SPECTRAL_CALIBRATION)
     caps = simulated_sweep(sim, TX, RADIO, 100 + k, 10 * int(RADIO.sample_rate_hz)
                            + k * 8 * DWELL)
     return caps, cal
@@ -152,7 +160,7 @@ def sweep(pair: int, node: int, k: int):
 @pytest.mark.parametrize("key", sorted(REFERENCE))
 def test_paper_room_echoes_match_the_sequential_detector(key):
     caps, cal = sweep(*key)
-    _, echoes = process_sweep(caps, SPEC, cal)
+    _, echoes = process_sweep(caps, SPEC, cal, detector=SPECTRAL)
     ref = reference_echoes(key)
     for s, (se, want) in enumerate(zip(echoes, ref, strict=True)):
         got = [(e.range_m, e.snr_db) for e in se.echoes]

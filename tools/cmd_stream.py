@@ -301,10 +301,13 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 # --- agent and fusion ------------------------------------------------------------------------
 def cmd_agent(args: argparse.Namespace) -> int:
+    from sectormap.dsp.detect import warm_up
+
     from .stream_net import StreamServer
     from .stream_nodes import NodeAgent, make_sweep_source
     pub_default, snap_default = s.agent_endpoints(args.node)
     snapshot = args.snapshot or snap_default
+    warm_up()  # compile the echo detector before sweeping, not on the first sweep
     source = make_sweep_source(args.source, args.node, seed=args.seed,
                                sweep_rate_hz=args.sweep_rate_hz, scenario=args.scenario,
                                pair=args.pair)

@@ -194,6 +194,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
         from .recording import check_new_recording_path
         check_new_recording_path(config.recording_path)
     _check_sim_request(args, config)
+    from sectormap.dsp.detect import warm_up
+    warm_up()  # compile the echo detector before the radios start, not on the first sweep
     simulated = bool(args.sim) or _is_sim(config)
     if simulated:
         setup = open_sim_nodes(config, spec)

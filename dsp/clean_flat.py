@@ -1,0 +1,1055 @@
+"""Compiled CLEAN of one sweep on delay-domain residuals, for the flat pulse.
+
+The detector's schedule (:mod:`~sectormap.dsp.detect`) needs hundreds of sub-sample fits a
+sweep; in numpy each fit is a dozen passes over 1024-bin spectra. Here the same schedule
+runs per sector in compiled loops (numba) on the residual in the delay domain:
+
+* the pulse of a flat band (every FFT bin 1: a periodic Zadoff–Chu period, a Golay pair) is
+  the periodic Dirichlet kernel ``D(d) = e^{−jπd/N}·sin(πd)/(N·sin(πd/N))`` (N even;
+  without the phase for N odd), evaluated exactly in closed form (angle addition on
+  tabulated sin/cos of πm/N: no transcendental per tap; the inner loops vectorise);
+* a component's fit is the Newton step of the matched filter on the residual plus the
+  component itself: the residual part is summed over ±``window`` taps, the component's own
+  part is its exact autocorrelation (D itself), so nothing of the fitted pulse is
+  truncated;
+* the residual is kept exact (data minus model, float64) only on each row's *fit region*:
+  the taps the fit windows of its echoes and of its leakage read, grown as echoes are
+  found. Picks, the noise floor of the CIR tail and any new part of the fit region are
+  rebuilt from the data when they are needed (the data minus every component in closed
+  form), so a fit changes ~80 taps instead of the row;
+* the leakage is the calibration's template as components (delays, gains) in the same
+  closed form, linearised about an anchor (``c1·b1 + c2·b2``, as
+  :class:`~sectormap.dsp.leakage.LeakageModel`) and re-anchored in place when its shift
+  grows past the re-linearisation threshold.
+
+Layout: data and residual as float64 (re, im) planes ``[S, 2, N]`` at the taps (``r``)
+and at the half-sample delays k + ½ (``h``); delays in samples. The first call of an
+installation compiles for ~30 s; numba caches the machine code next to this file.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+PI = math.pi
+FIT_MARGIN_TAPS = 4  # the fit region reaches this far beyond every fit window
+SERIES_BELOW = 1e-3  # |d| under this (samples): the kernel from its Taylor series
+
+
+_NO_TAU = np.zeros(0)  # no components (global arrays are compile-time constants)
+_NO_AMP = np.zeros(0, np.complex128)
+
+
+@njit(cache=True, error_model="numpy")
+def _kernel_point(d: float, n: int, even: bool) -> tuple[complex, complex, complex]:
+    """D(d), D′(d), D″(d) at one delay d (samples, |d| < N/2)."""
+    u = PI / n
+    a = PI * PI - u * u
+    if abs(d) < SERIES_BELOW:
+        g = 1.0 - a * d * d / 6.0
+        g1 = -a * d / 3.0
+        g2 = -a / 3.0
+    else:
+        s_pi = math.sin(PI * d)
+        b = n * math.sin(u * d)
+        ucot = n * u * math.cos(u * d) / b
+        g = s_pi / b
+        g1 = (PI * math.cos(PI * d) - g * n * u * math.cos(u * d)) / b
+        g2 = -a * g - 2.0 * ucot * g1
+    if not even:
+        return complex(g, 0.0), complex(g1, 0.0), complex(g2, 0.0)
+    h = complex(math.cos(u * d), -math.sin(u * d))
+    return (h * g, h * complex(g1, -u * g),
+            h * complex(g2 - u * u * g, -2.0 * u * g1))
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _run(o_re: np.ndarray, o_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
+         par: np.ndarray, sd: float, cu: float, su: float, cr: float, ci: float,
+         even: bool) -> None:
+    """The inner loop of :func:`_accumulate` over equal-length contiguous slices (the
+    output taps and the kernel tables at their offsets m): vectorised."""
+    if even:
+        for j in range(o_re.size):
+            s_m = sn[j]
+            c_m = cs[j]
+            # sin(π(m − δ)) = −(−1)^m sin(πδ); sin, cos of u(m − δ) by angle addition
+            g = -par[j] * sd / (s_m * cu - c_m * su)
+            pr = g * (c_m * cu + s_m * su)
+            pi_ = g * (c_m * su - s_m * cu)
+            o_re[j] += cr * pr - ci * pi_
+            o_im[j] += cr * pi_ + ci * pr
+    else:
+        for j in range(o_re.size):
+            g = -par[j] * sd / (sn[j] * cu - cs[j] * su)
+            o_re[j] += cr * g
+            o_im[j] += ci * g
+
+
+@njit(cache=True, error_model="numpy")
+def _accumulate(out: np.ndarray, row: int, k_start: int, length: int, coef: complex,
+                t: float, sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool) -> None:
+    """``out[row, k] += coef·D(k − t)`` for the ``length`` taps k from ``k_start`` on
+    (circularly). ``sn``, ``cs``, ``par``: the tables of :func:`_tables_nb` (offset m at
+    index m + N)."""
+    n = out.shape[2]
+    u = PI / n
+    k0 = math.floor(t + 0.5)
+    delta = t - k0
+    k0 = int(k0) % n
+    sd = math.sin(PI * delta) / n
+    cu = math.cos(u * delta)
+    su = math.sin(u * delta)
+    cr, ci = coef.real, coef.imag
+    out_re = out[row, 0]
+    out_im = out[row, 1]
+    tiny = abs(delta) < SERIES_BELOW
+    k = k_start % n
+    i = 0
+    while i < length:
+        run = min(length - i, n - k)  # until the tap index wraps
+        m = k - k0  # offset of tap k from the pulse, in (−N, N)
+        if tiny and m <= 0 < m + run:
+            # the tap at offset 0 from its Taylor series (the closed form is 0/0 there)
+            run = -m
+            if run == 0:
+                a = PI * PI - u * u
+                g0 = 1.0 - a * delta * delta / 6.0
+                v0 = coef * (complex(g0 * cu, g0 * su) if even else complex(g0, 0.0))
+                out_re[k] += v0.real
+                out_im[k] += v0.imag
+                run = 1
+                i += run
+                k = (k + run) % n
+                continue
+        _run(out_re[k:k + run], out_im[k:k + run], sn[m + n:m + n + run],
+             cs[m + n:m + n + run], par[m + n:m + n + run], sd, cu, su, cr, ci, even)
+        i += run
+        k = (k + run) % n
+
+
+@njit(cache=True, error_model="numpy")
+def _add_pulse(r: np.ndarray, row: int, coef: complex, tau: float, sn: np.ndarray,
+               cs: np.ndarray, par: np.ndarray, even: bool, reg: np.ndarray) -> None:
+    """``r[row, k] += coef·D(k − τ)`` over the row's fit region (see :func:`clean`)."""
+    _accumulate(r, row, reg[0], reg[1], coef, tau, sn, cs, par, even)
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _wsum_run(x_re: np.ndarray, x_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
+              par: np.ndarray, sd: float, cd: float, cu: float, su: float, n: int,
+              even: bool, deriv: bool) -> tuple[float, float, float, float, float, float]:
+    """The inner loop of :func:`_window_sums` over equal-length contiguous slices (residual
+    taps, kernel tables at their offsets), in real arithmetic so that it vectorises: Re, Im
+    of Σx·conj(D), Σx·conj(D′), Σx·conj(D″)."""
+    u = PI / n
+    a = PI * PI - u * u
+    nu = n * u
+    s0r = s0i = s1r = s1i = s2r = s2i = 0.0
+    if not deriv:
+        for j in range(x_re.size):
+            s_ud = sn[j] * cu - cs[j] * su  # sin(u·d), d = m − δ
+            c_ud = cs[j] * cu + sn[j] * su  # cos(u·d)
+            g = -par[j] * sd / (n * s_ud)
+            hr, hi = (c_ud, -s_ud) if even else (1.0, 0.0)
+            dr = hr * g
+            di = hi * g
+            s0r += x_re[j] * dr + x_im[j] * di
+            s0i += x_im[j] * dr - x_re[j] * di
+        return s0r, s0i, s1r, s1i, s2r, s2i
+    for j in range(x_re.size):
+        xr = x_re[j]
+        xi = x_im[j]
+        s_ud = sn[j] * cu - cs[j] * su
+        c_ud = cs[j] * cu + sn[j] * su
+        ib = 1.0 / (n * s_ud)
+        g = -par[j] * sd * ib
+        g1 = (PI * par[j] * cd - g * nu * c_ud) * ib
+        g2 = -a * g - 2.0 * (nu * c_ud * ib) * g1
+        if even:
+            hr = c_ud
+            hi = -s_ud
+            e1i = -u * g
+            e2r = g2 - u * u * g
+            e2i = -2.0 * u * g1
+        else:
+            hr = 1.0
+            hi = 0.0
+            e1i = 0.0
+            e2r = g2
+            e2i = 0.0
+        dr = hr * g
+        di = hi * g
+        d1r = hr * g1 - hi * e1i
+        d1i = hr * e1i + hi * g1
+        d2r = hr * e2r - hi * e2i
+        d2i = hr * e2i + hi * e2r
+        s0r += xr * dr + xi * di
+        s0i += xi * dr - xr * di
+        s1r += xr * d1r + xi * d1i
+        s1i += xi * d1r - xr * d1i
+        s2r += xr * d2r + xi * d2i
+        s2i += xi * d2r - xr * d2i
+    return s0r, s0i, s1r, s1i, s2r, s2i
+
+
+@njit(cache=True, error_model="numpy")
+def _window_sums(r: np.ndarray, row: int, tau: float, window: int, sn: np.ndarray,
+                 cs: np.ndarray, par: np.ndarray, even: bool, deriv: bool
+                 ) -> tuple[complex, complex, complex]:
+    """Σ r[k]·conj(D(k − τ)), −Σ r[k]·conj(D′(k − τ)), Σ r[k]·conj(D″(k − τ)) over the taps
+    within ``window`` of τ (the matched filter and its first two τ-derivatives; only the
+    first if not ``deriv``)."""
+    n = r.shape[2]
+    u = PI / n
+    k0 = math.floor(tau + 0.5)
+    delta = tau - k0
+    k0 = int(k0) % n
+    sd = math.sin(PI * delta)
+    cd = math.cos(PI * delta)
+    cu = math.cos(u * delta)
+    su = math.sin(u * delta)
+    r_re = r[row, 0]
+    r_im = r[row, 1]
+    tiny = abs(delta) < SERIES_BELOW
+    s0r = s0i = s1r = s1i = s2r = s2i = 0.0
+    # offsets m = −window … window in runs over which the tap index k0 + m does not wrap
+    # (and, when δ is tiny, without m = 0: from its Taylor series below)
+    m = -window
+    while m <= window:
+        k = (k0 + m) % n
+        run = min(window + 1 - m, n - k)
+        if tiny and m <= 0 < m + run:
+            run = -m
+            if run == 0:
+                x = complex(r_re[k], r_im[k])
+                v, d1, d2 = _kernel_point(-delta, n, even)
+                z = x * v.conjugate()
+                s0r += z.real
+                s0i += z.imag
+                if deriv:
+                    z = x * d1.conjugate()
+                    s1r += z.real
+                    s1i += z.imag
+                    z = x * d2.conjugate()
+                    s2r += z.real
+                    s2i += z.imag
+                m += 1
+                continue
+        t0r, t0i, t1r, t1i, t2r, t2i = _wsum_run(
+            r_re[k:k + run], r_im[k:k + run], sn[m + n:m + n + run], cs[m + n:m + n + run],
+            par[m + n:m + n + run], sd, cd, cu, su, n, even, deriv)
+        s0r += t0r
+        s0i += t0i
+        s1r += t1r
+        s1i += t1i
+        s2r += t2r
+        s2i += t2i
+        m += run
+    return complex(s0r, s0i), -complex(s1r, s1i), complex(s2r, s2i)
+
+
+@njit(cache=True, error_model="numpy")
+def _newton(r: np.ndarray, row: int, tau: float, self_tau: np.ndarray, self_amp: np.ndarray,
+            window: int, sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool,
+            max_step: float) -> tuple[float, complex]:
+    """One Newton step from ``tau`` on |Z(τ)|², Z the matched filter of the residual plus
+    the pulses (``self_tau``, ``self_amp``) already subtracted from it (the component being
+    fitted, and for picks the other picks of the same iteration: they are added back
+    exactly, so no pulse is truncated by the window); returns the new (τ, amplitude)."""
+    n = r.shape[2]
+    z0, z1, z2 = _window_sums(r, row, tau, window, sn, cs, par, even, True)
+    for i in range(self_tau.size):
+        s0, s1, s2 = _kernel_point(_wrap(tau - self_tau[i], n), n, even)
+        z0 += self_amp[i] * s0
+        z1 += self_amp[i] * s1
+        z2 += self_amp[i] * s2
+    jp = (z0.conjugate() * z1).real
+    jpp = (z1.real * z1.real + z1.imag * z1.imag) + (z0.conjugate() * z2).real
+    if jpp < 0.0:
+        step = -jp / jpp
+    else:
+        step = max_step if jp > 0 else -max_step
+    step = min(max(step, -max_step), max_step)
+    t_new = tau + step
+    y0, _, _ = _window_sums(r, row, t_new, window, sn, cs, par, even, False)
+    for i in range(self_tau.size):
+        k0, _, _ = _kernel_point(_wrap(t_new - self_tau[i], n), n, even)
+        y0 += self_amp[i] * k0
+    return t_new, y0
+
+
+@njit(cache=True, error_model="numpy")
+def _wrap(d: float, n: int) -> float:
+    """``d`` modulo ``n`` into [−n/2, n/2)."""
+    return (d + 0.5 * n) % n - 0.5 * n
+
+
+@njit(cache=True, error_model="numpy")
+def _move(r: np.ndarray, row: int, a_old: complex, t_old: float,
+          a_new: complex, t_new: float, sn: np.ndarray, cs: np.ndarray, par: np.ndarray,
+          even: bool, reg: np.ndarray) -> None:
+    """Residual update of a component moved from (t_old, a_old) to (t_new, a_new)."""
+    if a_old != 0:
+        _add_pulse(r, row, a_old, t_old, sn, cs, par, even, reg)
+    _add_pulse(r, row, -a_new, t_new, sn, cs, par, even, reg)
+
+
+@njit(cache=True, error_model="numpy")
+def _moved(a_old: complex, a_new: complex, t_old: float, t_new: float, conv: float,
+           beta2pi: float) -> bool:
+    dt = (t_new - t_old) * beta2pi
+    da = a_new - a_old
+    return (da.real * da.real + da.imag * da.imag) + \
+        (a_new.real * a_new.real + a_new.imag * a_new.imag) * dt * dt > conv
+
+
+@njit(cache=True, error_model="numpy")
+def _order_desc(v: np.ndarray) -> np.ndarray:
+    """Indices of ``v`` by decreasing value, ties in index order (stable insertion sort:
+    the arrays here hold a few dozen values)."""
+    m = v.size
+    idx = np.empty(m, np.int64)
+    for i in range(m):
+        j = i
+        while j > 0 and v[idx[j - 1]] < v[i]:
+            idx[j] = idx[j - 1]
+            j -= 1
+        idx[j] = i
+    return idx
+
+
+@njit(cache=True, error_model="numpy")
+def _kth_smallest(v: np.ndarray, k: int) -> float:
+    """The k-th smallest value of ``v`` (0-based; ``v`` is reordered): quickselect."""
+    lo = 0
+    hi = v.size - 1
+    while lo < hi:
+        pivot = v[(lo + hi) // 2]
+        i = lo
+        j = hi
+        while i <= j:
+            while v[i] < pivot:
+                i += 1
+            while v[j] > pivot:
+                j -= 1
+            if i <= j:
+                t = v[i]
+                v[i] = v[j]
+                v[j] = t
+                i += 1
+                j -= 1
+        if k <= j:
+            hi = j
+        elif k >= i:
+            lo = i
+        else:
+            break
+    return v[k]
+
+
+@njit(cache=True, error_model="numpy")
+def _tail_floor(r: np.ndarray, row: int, lo: int, hi: int) -> float:
+    """Noise power per tap: median of |r|² over taps lo … hi−1, divided by ln 2."""
+    p = np.empty(hi - lo)
+    for k in range(lo, hi):
+        p[k - lo] = r[row, 0, k] * r[row, 0, k] + r[row, 1, k] * r[row, 1, k]
+    m = p.size
+    upper = _kth_smallest(p, m // 2)
+    if m % 2:
+        return upper / math.log(2.0)
+    lower = p[0]
+    for i in range(m // 2):  # after the selection, p[:m//2] holds the m//2 smallest
+        if p[i] > lower:
+            lower = p[i]
+    return 0.5 * (lower + upper) / math.log(2.0)
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _run2(o_re: np.ndarray, o_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
+          par: np.ndarray, sd: float, cd: float, cu: float, su: float, n: int,
+          coef: complex, coef_d: complex, even: bool) -> None:
+    """The inner loop of :func:`_accumulate2` over equal-length contiguous slices (output
+    taps, kernel tables at offsets m ≠ 0), in real arithmetic so that it vectorises."""
+    u = PI / n
+    nu = n * u
+    ar, ai = coef.real, coef.imag
+    br, bi = coef_d.real, coef_d.imag
+    for j in range(o_re.size):
+        s_ud = sn[j] * cu - cs[j] * su  # sin(u·(m − δ))
+        c_ud = cs[j] * cu + sn[j] * su  # cos(u·(m − δ))
+        ib = 1.0 / (n * s_ud)
+        g = -par[j] * sd * ib  # sin(π(m − δ)) = −(−1)^m sin(πδ)
+        g1 = (PI * par[j] * cd - g * nu * c_ud) * ib
+        if even:
+            # D = h·g, D′ = h·(g1 − j·u·g), h = cos − j·sin of u(m − δ)
+            vr = c_ud * g
+            vi = -s_ud * g
+            dr = c_ud * g1 - s_ud * u * g
+            di = -c_ud * u * g - s_ud * g1
+        else:
+            vr = g
+            vi = 0.0
+            dr = g1
+            di = 0.0
+        o_re[j] += ar * vr - ai * vi + br * dr - bi * di
+        o_im[j] += ar * vi + ai * vr + br * di + bi * dr
+
+
+@njit(cache=True, error_model="numpy")
+def _accumulate2(out: np.ndarray, row: int, k_start: int, length: int, coef: complex,
+                 coef_d: complex, t: float, sn: np.ndarray, cs: np.ndarray, par: np.ndarray,
+                 even: bool) -> None:
+    """``out[row, k] += coef·D(k − t) + coef_d·D′(k − t)`` for the ``length`` taps k from
+    ``k_start`` on (circularly); D′ the derivative of the kernel in its argument."""
+    n = out.shape[2]
+    u = PI / n
+    k0 = math.floor(t + 0.5)
+    delta = t - k0
+    k0 = int(k0) % n
+    sd = math.sin(PI * delta)
+    cd = math.cos(PI * delta)
+    cu = math.cos(u * delta)
+    su = math.sin(u * delta)
+    out_re = out[row, 0]
+    out_im = out[row, 1]
+    tiny = abs(delta) < SERIES_BELOW
+    k = k_start % n
+    i = 0
+    while i < length:
+        run = min(length - i, n - k)
+        m = k - k0
+        if tiny and m <= 0 < m + run:
+            run = -m
+            if run == 0:
+                v, d1, _d2 = _kernel_point(-delta, n, even)
+                w = coef * v + coef_d * d1
+                out_re[k] += w.real
+                out_im[k] += w.imag
+                i += 1
+                k = (k + 1) % n
+                continue
+        _run2(out_re[k:k + run], out_im[k:k + run], sn[m + n:m + n + run],
+              cs[m + n:m + n + run], par[m + n:m + n + run], sd, cd, cu, su, n, coef,
+              coef_d, even)
+        i += run
+        k = (k + run) % n
+
+
+@njit(cache=True, error_model="numpy")
+def _leak_sub(out: np.ndarray, row: int, k_start: int, length: int, shift: float, s: int,
+              lk: tuple, sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool) -> None:
+    """``out[row] −=`` the change of row ``s``'s leakage model since the data were taken,
+    at taps k + ``shift`` for the ``length`` taps from ``k_start``. The model of anchor a
+    and coefficients (c1, c2) is ``Σ_i g_i·(c1·D(x − a − Δ_i) − c2·D′(x − a − Δ_i))`` over
+    the template's components (delays Δ_i relative to the anchor, gains g_i): its bases
+    ``b1 = Q·e^{−j2πfa}`` and ``b2 = −j2πf·b1`` in the delay domain, in closed form."""
+    cdl, cgn, anchor, c1, c2, anchor0, c10, c20 = lk
+    same = anchor[s] == anchor0[s]
+    if same and c1[s] == c10[s] and c2[s] == c20[s]:
+        return
+    for i in range(cdl.shape[1]):
+        g = cgn[s, i]
+        if g == 0:
+            continue
+        if same:
+            _accumulate2(out, row, k_start, length, -g * (c1[s] - c10[s]),
+                         g * (c2[s] - c20[s]), anchor[s] + cdl[s, i] - shift, sn, cs, par,
+                         even)
+        else:
+            _accumulate2(out, row, k_start, length, -g * c1[s], g * c2[s],
+                         anchor[s] + cdl[s, i] - shift, sn, cs, par, even)
+            _accumulate2(out, row, k_start, length, g * c10[s], -g * c20[s],
+                         anchor0[s] + cdl[s, i] - shift, sn, cs, par, even)
+
+
+@njit(cache=True, error_model="numpy")
+def _leak_basis(bases: np.ndarray, s: int, reg: np.ndarray, lk: tuple, sn: np.ndarray,
+                cs: np.ndarray, par: np.ndarray, even: bool) -> None:
+    """Row ``s``'s leakage bases b1 (``bases[0]``) and b2 (``bases[1]``) at its current
+    anchor over the fit region (re, im planes)."""
+    cdl, cgn, anchor = lk[0], lk[1], lk[2]
+    n = bases.shape[2]
+    for i in range(reg[1]):
+        k = (reg[0] + i) % n
+        bases[0, 0, k] = 0.0
+        bases[0, 1, k] = 0.0
+        bases[1, 0, k] = 0.0
+        bases[1, 1, k] = 0.0
+    for i in range(cdl.shape[1]):
+        g = cgn[s, i]
+        if g == 0:
+            continue
+        t = anchor[s] + cdl[s, i]
+        _accumulate2(bases, 0, reg[0], reg[1], g, 0j, t, sn, cs, par, even)
+        _accumulate2(bases, 1, reg[0], reg[1], 0j, -g, t, sn, cs, par, even)
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _roi_gram(bases: np.ndarray, reg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gram matrix of the leakage bases over the fit region, and its inverse (complex
+    ``[2, 2]``)."""
+    n = bases.shape[2]
+    g = np.zeros((2, 2), np.complex128)
+    for i in range(reg[1]):
+        k = (reg[0] + i) % n
+        a = complex(bases[0, 0, k], bases[0, 1, k])
+        b = complex(bases[1, 0, k], bases[1, 1, k])
+        g[0, 0] += a.conjugate() * a
+        g[0, 1] += a.conjugate() * b
+        g[1, 0] += b.conjugate() * a
+        g[1, 1] += b.conjugate() * b
+    det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+    inv = np.zeros((2, 2), np.complex128)
+    if det != 0:
+        inv[0, 0] = g[1, 1] / det
+        inv[1, 1] = g[0, 0] / det
+        inv[0, 1] = -g[0, 1] / det
+        inv[1, 0] = -g[1, 0] / det
+    return g, inv
+
+
+@njit(cache=True, fastmath=True, error_model="numpy")
+def _leak_fit(r: np.ndarray, s: int, lk: tuple, tau0: np.ndarray, bases: np.ndarray,
+              gram: np.ndarray, gram_inv: np.ndarray, max_drift: float, reg: np.ndarray
+              ) -> None:
+    """Plain least-squares re-fit of row ``s``'s leakage (c1·b1 + c2·b2, real delay shift
+    δ = Re(c2/c1) bounded by ``max_drift`` from the calibration) on the fit region
+    (``gram``: the bases' Gram matrix over it), residual updated there."""
+    c1, c2, anchor = lk[3], lk[4], lk[2]
+    n = r.shape[2]
+    o1 = c1[s]
+    o2 = c2[s]
+    p1 = 0j
+    p2 = 0j
+    for i in range(reg[1]):
+        k = (reg[0] + i) % n
+        x = complex(r[s, 0, k], r[s, 1, k])
+        p1 += complex(bases[0, 0, k], -bases[0, 1, k]) * x
+        p2 += complex(bases[1, 0, k], -bases[1, 1, k]) * x
+    g00 = gram[0, 0]
+    g01 = gram[0, 1]
+    g10 = gram[1, 0]
+    g11 = gram[1, 1]
+    r0 = p1 + (g00 * o1 + g01 * o2)
+    r1 = p2 + (g10 * o1 + g11 * o2)
+    k0 = gram_inv[0, 0] * r0 + gram_inv[0, 1] * r1
+    k1 = gram_inv[1, 0] * r0 + gram_inv[1, 1] * r1
+    dl = (k1 / k0).real if k0 != 0 else 0.0
+    base = anchor[s] - tau0[s]
+    dl = min(max(dl, -max_drift - base), max_drift - base)
+    num = r0 + dl * r1
+    den = g00 + dl * (g01 + g10) + dl * dl * g11
+    n1 = num / den.real
+    n2 = n1 * dl
+    d1 = n1 - o1
+    d2 = n2 - o2
+    for i in range(reg[1]):
+        k = (reg[0] + i) % n
+        v = d1 * complex(bases[0, 0, k], bases[0, 1, k]) + \
+            d2 * complex(bases[1, 0, k], bases[1, 1, k])
+        r[s, 0, k] -= v.real
+        r[s, 1, k] -= v.imag
+    c1[s] = n1
+    c2[s] = n2
+
+
+@njit(cache=True, error_model="numpy")
+def _reanchor(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
+              gram_inv: np.ndarray, reg: np.ndarray, threshold: float, sn: np.ndarray,
+              cs: np.ndarray, par: np.ndarray, even: bool) -> bool:
+    """Re-linearise row ``s``'s leakage when its shift δ = Re(c2/c1) exceeds ``threshold``:
+    anchor a → a + δ, c2 → 0 (the exact shift of the linear model), the residual over the
+    fit region updated by the model's change, bases and Gram matrix rebuilt there.
+    Returns whether it re-linearised."""
+    cdl, cgn, anchor, c1, c2 = lk[0], lk[1], lk[2], lk[3], lk[4]
+    if c1[s] == 0:
+        return False
+    dl = (c2[s] / c1[s]).real
+    if abs(dl) <= threshold:
+        return False
+    for i in range(cdl.shape[1]):
+        g = cgn[s, i]
+        if g == 0:
+            continue
+        _accumulate2(r, s, reg[0], reg[1], -g * c1[s], 0j, anchor[s] + dl + cdl[s, i], sn,
+                     cs, par, even)
+        _accumulate2(r, s, reg[0], reg[1], g * c1[s], -g * c2[s], anchor[s] + cdl[s, i],
+                     sn, cs, par, even)
+    anchor[s] += dl
+    c2[s] = 0j
+    _leak_basis(bases, s, reg, lk, sn, cs, par, even)
+    g2, inv = _roi_gram(bases, reg)
+    gram[:, :] = g2
+    gram_inv[:, :] = inv
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _rebuild(out: np.ndarray, data: np.ndarray, s: int, k_start: int, length: int,
+             tau: np.ndarray, amp: np.ndarray, count: int, shift: float, lk: tuple,
+             sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool, row: int,
+             ds: int = -1) -> None:
+    """``out[row]`` over taps ``k_start`` … ``k_start + length − 1`` (circularly) = row
+    ``s`` of ``data`` minus the leakage change and every component, each evaluated at
+    k + ``shift`` (0: taps, ½: half-sample grid). ``ds`` ≥ 0: take row ``ds`` of ``data``,
+    which already has the leakage change of row ``s`` removed (:func:`_refresh`)."""
+    n = data.shape[2]
+    src = s if ds < 0 else ds
+    for i in range(length):
+        k = (k_start + i) % n
+        out[row, 0, k] = data[src, 0, k]
+        out[row, 1, k] = data[src, 1, k]
+    if ds < 0:
+        _leak_sub(out, row, k_start, length, shift, s, lk, sn, cs, par, even)
+    for j in range(count):
+        _accumulate(out, row, k_start, length, -amp[j], tau[j] - shift, sn, cs, par, even)
+
+
+@njit(cache=True, error_model="numpy")
+def _refresh(dr: np.ndarray, dh: np.ndarray, snap: np.ndarray, r0: np.ndarray,
+             h0: np.ndarray, s: int, reg: np.ndarray, tail_lo: int, tail_hi: int, lk: tuple,
+             sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool) -> None:
+    """``dr``/``dh`` ``[1, 2, N]``: row ``s`` of the data (taps, half-sample grid) minus its
+    leakage change, over the pick region (both grids) and the tail (taps), recomputed only
+    when the leakage model changed since ``snap`` (anchor, c1, c2; updated)."""
+    anchor, c1, c2 = lk[2], lk[3], lk[4]
+    if snap[0] == anchor[s] and snap[1] == c1[s] and snap[2] == c2[s]:
+        return
+    _rebuild(dr, r0, s, reg[2], reg[3], _NO_TAU, _NO_AMP, 0, 0.0, lk, sn, cs, par,
+             even, 0)
+    _rebuild(dh, h0, s, reg[2], reg[3], _NO_TAU, _NO_AMP, 0, 0.5, lk, sn, cs, par,
+             even, 0)
+    _rebuild(dr, r0, s, tail_lo, tail_hi - tail_lo, _NO_TAU, _NO_AMP, 0, 0.0, lk, sn,
+             cs, par, even, 0)
+    snap[0] = anchor[s]
+    snap[1] = c1[s]
+    snap[2] = c2[s]
+
+
+@njit(cache=True, error_model="numpy")
+def _materialize(r: np.ndarray, r0: np.ndarray, s: int, k_lo: int, k_hi: int,
+                 reg: np.ndarray, tau: np.ndarray, amp: np.ndarray, count: int, lk: tuple,
+                 sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool,
+                 ds: int = -1) -> None:
+    """The exact residual at the taps k_lo … k_hi−1 outside the fit region (where it is
+    not kept up to date), rebuilt from the data (``ds``: see :func:`_rebuild`)."""
+    n = r.shape[2]
+    k = k_lo
+    while k < k_hi:
+        if (k - reg[0]) % n < reg[1]:
+            k += 1
+            continue
+        run = k + 1
+        while run < k_hi and (run - reg[0]) % n >= reg[1]:
+            run += 1
+        _rebuild(r, r0, s, k, run - k, tau, amp, count, 0.0, lk, sn, cs, par, even, s, ds)
+        k = run
+
+
+@njit(cache=True, error_model="numpy")
+def _extend(r: np.ndarray, r0: np.ndarray, s: int, lo: int, hi: int, reg: np.ndarray,
+            tau: np.ndarray, amp: np.ndarray, count: int, lk: tuple, sn: np.ndarray,
+            cs: np.ndarray, par: np.ndarray, even: bool) -> bool:
+    """Grow row ``s``'s fit region ``[reg[0], reg[0] + reg[1])`` (taps, unwrapped; the
+    residual is exact there) to cover ``[lo, hi)``, the new taps rebuilt from the data;
+    returns whether it grew."""
+    n = r.shape[2]
+    f_lo = reg[0]
+    f_len = reg[1]
+    if f_len >= n:
+        return False
+    if f_len == 0:
+        length = min(hi - lo, n)
+        _rebuild(r, r0, s, lo, length, tau, amp, count, 0.0, lk, sn, cs, par, even, s)
+        reg[0] = lo
+        reg[1] = length
+        return True
+    # the image of [lo, hi) nearest to the region
+    mid = f_lo + 0.5 * f_len
+    shift = n * math.floor((mid - 0.5 * (lo + hi)) / n + 0.5)
+    lo += shift
+    hi += shift
+    f_hi = f_lo + f_len
+    new_lo = min(lo, f_lo)
+    new_hi = max(hi, f_hi)
+    if new_lo == f_lo and new_hi == f_hi:
+        return False
+    if new_hi - new_lo >= n:
+        new_hi = new_lo + n
+    if new_lo < f_lo:
+        _rebuild(r, r0, s, new_lo, f_lo - new_lo, tau, amp, count, 0.0, lk, sn, cs, par,
+                 even, s)
+    if new_hi > f_hi:
+        _rebuild(r, r0, s, f_hi, new_hi - f_hi, tau, amp, count, 0.0, lk, sn, cs, par,
+                 even, s)
+    reg[0] = new_lo
+    reg[1] = new_hi - new_lo
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _cover(r: np.ndarray, r0: np.ndarray, s: int, t_lo: float, t_hi: float,
+           reg: np.ndarray, tau: np.ndarray, amp: np.ndarray, count: int, lk: tuple,
+           active: bool, bases: np.ndarray, gram: np.ndarray, gram_inv: np.ndarray,
+           window: int, sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool) -> None:
+    """Make the fit region of row ``s`` cover the fit windows of delays ``t_lo`` … ``t_hi``
+    (with :data:`FIT_MARGIN_TAPS` to spare); the leakage bases and their Gram matrix
+    follow it."""
+    n = r.shape[2]
+    lo = int(math.floor(t_lo)) - window - FIT_MARGIN_TAPS
+    hi = int(math.ceil(t_hi)) + window + FIT_MARGIN_TAPS + 1
+    f_lo = reg[0]
+    f_len = reg[1]
+    if f_len >= n or (f_len > 0 and (lo - f_lo) % n + (hi - lo) <= f_len):
+        return  # inside already (the cheap test of every re-fit)
+    if _extend(r, r0, s, lo, hi, reg, tau, amp, count, lk, sn, cs, par, even) and active:
+        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
+        g2, inv = _roi_gram(bases, reg)
+        gram[:, :] = g2
+        gram_inv[:, :] = inv
+
+
+@njit(cache=True, error_model="numpy")
+def _leak_tau(s: int, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray) -> float:
+    if c1[s] == 0:
+        return anchor[s]
+    return anchor[s] + (c2[s] / c1[s]).real
+
+
+@njit(cache=True, error_model="numpy")
+def _pick(pr: np.ndarray, ph: np.ndarray, n: int, search: np.ndarray, thr: float,
+          room: int, guard: float, within: float, sep2: float, guard_taps: float,
+          sidelobe: float, os_g: int, os_t: int, os_rank: int, os_alpha: float,
+          out: np.ndarray, reg: np.ndarray) -> int:
+    """Candidates of one CLEAN iteration of a row on the half-sample grid (cell 2k is tap
+    k, 2k+1 is k + ½), from its residual ``pr`` (taps) and ``ph`` (half-sample delays)
+    ``[1, 2, N]`` over the pick region: delays written to ``out``, strongest first;
+    returns how many. Same rules as :func:`sectormap.dsp.detect._pick`."""
+    n2 = 2 * n
+    if room <= 0:
+        return 0
+    # the power on both grids over the pick region (the search region with the OS-CFAR
+    # reach around it)
+    h_start, h_len = reg[2], reg[3]
+    pw = np.zeros(n2)
+    for i in range(h_len):
+        k = (h_start + i) % n
+        pw[2 * k] = pr[0, 0, k] * pr[0, 0, k] + pr[0, 1, k] * pr[0, 1, k]
+        pw[2 * k + 1] = ph[0, 0, k] * ph[0, 0, k] + ph[0, 1, k] * ph[0, 1, k]
+    cand = np.empty(2 * h_len, np.int64)
+    nc = 0
+    pmax = 0.0
+    for i in range(h_len):
+        k = (h_start + i) % n
+        if not search[k]:
+            continue
+        for c in (2 * k, 2 * k + 1):
+            p = pw[c]
+            if p > thr and p >= pw[c - 1] and p > pw[(c + 1) % n2]:
+                cand[nc] = c
+                nc += 1
+                if p > pmax:
+                    pmax = p
+    if nc == 0:
+        return 0
+    floor = pmax * within
+    keep = np.empty(nc, np.int64)
+    nk = 0
+    for i in range(nc):
+        if pw[cand[i]] >= floor:
+            keep[nk] = cand[i]
+            nk += 1
+    keep = keep[:nk]
+    order = _order_desc(pw[keep])
+    limit = min(nk, 4 * room)
+    chosen = np.empty(room, np.int64)
+    nch = 0
+    for oi in range(limit):
+        kk = keep[order[oi]]
+        pk = pw[kk]
+        if pk < floor or nch >= room:
+            break
+        if nch > 0 and guard == guard:  # not NaN
+            dg = abs(kk * 0.5 - guard) % n
+            if min(dg, n - dg) < guard_taps:
+                continue
+        ok = True
+        envelope = 0.0
+        for j in range(nch):
+            d = abs(kk - chosen[j])
+            d = min(d, n2 - d)
+            if d < sep2:
+                ok = False
+                break
+            envelope += pw[chosen[j]] / (PI * 0.5 * d) ** 2
+        if ok and pk > sidelobe * envelope:
+            chosen[nch] = kk
+            nch += 1
+    ref = np.empty(2 * os_t)
+    npass = 0
+    for j in range(nch):
+        c = chosen[j]
+        i = 0
+        for o in range(-os_g - os_t, -os_g):
+            ref[i] = pw[(c + 2 * o) % n2]
+            i += 1
+        for o in range(os_g + 1, os_g + 1 + os_t):
+            ref[i] = pw[(c + 2 * o) % n2]
+            i += 1
+        kth = _kth_smallest(ref, os_rank - 1)
+        if not pw[c] > os_alpha * kth:
+            continue
+        am = math.sqrt(pw[c - 1])
+        a0 = math.sqrt(pw[c])
+        ap = math.sqrt(pw[(c + 1) % n2])
+        den = am - 2.0 * a0 + ap
+        off = min(max(0.5 * (am - ap) / den, -0.5), 0.5) if den < 0 else 0.0
+        out[npass] = 0.5 * (c + off)
+        npass += 1
+    return npass
+
+
+@njit(cache=True, error_model="numpy")
+def _refit(r: np.ndarray, s: int, tau: np.ndarray, amp: np.ndarray,
+           idx: np.ndarray, jacobi: bool, window: int, sn: np.ndarray, cs: np.ndarray,
+           par: np.ndarray, even: bool, max_step: float, conv: float, beta2pi: float,
+           reg: np.ndarray, ctx: tuple) -> bool:
+    """Re-fit components ``idx`` of row ``s`` (Jacobi among them, or Gauss–Seidel in the
+    order given); returns whether any moved by more than ``conv``. ``ctx``: what
+    :func:`_cover` needs besides (data, count, leakage state and bases, Gram matrices)."""
+    r0, count, lk, active, bases, gram, gram_inv = ctx
+    for i in range(idx.size):
+        t = tau[idx[i]]
+        _cover(r, r0, s, t, t, reg, tau, amp, count, lk, active, bases, gram, gram_inv,
+               window, sn, cs, par, even)
+    m = idx.size
+    t_new = np.empty(m)
+    a_new = np.empty(m, np.complex128)
+    moved = False
+    st = np.empty(1)
+    sa = np.empty(1, np.complex128)
+    for i in range(m):
+        j = idx[i]
+        st[0] = tau[j]
+        sa[0] = amp[j]
+        t, a = _newton(r, s, tau[j], st, sa, window, sn, cs, par, even, max_step)
+        if jacobi:
+            t_new[i] = t
+            a_new[i] = a
+        else:
+            _move(r, s, amp[j], tau[j], a, t, sn, cs, par, even, reg)
+            moved |= _moved(amp[j], a, tau[j], t, conv, beta2pi)
+            tau[j] = t
+            amp[j] = a
+    if jacobi:
+        for i in range(m):
+            j = idx[i]
+            _move(r, s, amp[j], tau[j], a_new[i], t_new[i], sn, cs, par, even, reg)
+            moved |= _moved(amp[j], a_new[i], tau[j], t_new[i], conv, beta2pi)
+            tau[j] = t_new[i]
+            amp[j] = a_new[i]
+    return moved
+
+
+@njit(cache=True, error_model="numpy")
+def _circ_dist(a: float, b: float, n: int) -> float:
+    d = abs(a - b) % n
+    return min(d, n - d)
+
+
+@njit(cache=True, error_model="numpy")
+def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, tail_lo: int,
+          tail_hi: int, reg: np.ndarray, leak_active: np.ndarray, comp_delay: np.ndarray,
+          comp_gain: np.ndarray, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray,
+          tau0: np.ndarray, max_drift: float, reanchor: float, max_echoes: int,
+          global_alpha: float, within: float, sep2: float, guard_taps: float,
+          sidelobe: float, os_g: int, os_t: int, os_rank: int, os_alpha: float,
+          pick_passes: int, leak_alternations: int, leak_coupling: float,
+          refine_radius: float, local_passes: int, refine_passes: int,
+          conv_fraction: float, window: int, max_step: float, beta2pi: float,
+          tau_out: np.ndarray, amp_out: np.ndarray, count_out: np.ndarray,
+          sigma2_out: np.ndarray) -> None:
+    """CLEAN of every row with the schedule of :func:`sectormap.dsp.detect.detect_echoes`.
+
+    ``r``, ``h`` ``[S, 2, N]``: the data (re, im planes) at the taps and at the half-sample
+    delays, with the leakage model (``c1``, ``c2`` at ``anchor``) subtracted; ``r`` is
+    overwritten (the residual over the fit regions and the CIR tail), ``h`` is read only.
+    ``comp_delay``/``comp_gain`` ``[S, C]``: each row's leakage template as components
+    (delays in samples relative to the anchor, gains; gain 0 pads). Components go to
+    ``tau_out``/``amp_out`` ``[S, max_echoes]`` (``count_out`` per row, in the order
+    found), the re-fitted leakage to ``c1``/``c2``/``anchor`` (re-linearised when its shift
+    exceeds ``reanchor``), the final noise floor per row to ``sigma2_out``."""
+    s_rows, n = r.shape[0], r.shape[2]
+    sn, cs, par = _tables_nb(n)
+    even = n % 2 == 0
+    picks = np.empty(max_echoes)
+    r0 = r.copy()  # the data: the residual outside the fit region is rebuilt from it
+    h0 = h  # the half-sample grid is never updated: rebuilt over the pick region per pick
+    pr = np.empty((1, 2, n))
+    ph = np.empty((1, 2, n))
+    bases = np.zeros((2, 2, n))  # the row's leakage bases over its fit region
+    # the row's data minus its leakage change over the pick region and the tail (kept
+    # for the model it was computed with: `snap`)
+    dr = np.empty((1, 2, n))
+    dh = np.empty((1, 2, n))
+    snap = np.empty(3, np.complex128)
+    # the leakage model the data were taken with, and the model as it is re-fitted
+    lk = (comp_delay, comp_gain, anchor, c1, c2, anchor.copy(), c1.copy(), c2.copy())
+    for s in range(s_rows):
+        tau = tau_out[s]
+        amp = amp_out[s]
+        count = 0
+        active = leak_active[s]
+        # the Gram matrix of the leakage bases over the fit region (set as it grows)
+        gram = np.zeros((2, 2), np.complex128)
+        gram_inv = np.zeros((2, 2), np.complex128)
+        reg_s = reg.copy()
+        reg_s[0] = 0
+        reg_s[1] = 0  # the fit region: empty until the leakage or a pick needs it
+        ctx = (r0, count, lk, active, bases, gram, gram_inv)
+        if active:
+            lt = _leak_tau(s, c1, c2, anchor)
+            _cover(r, r0, s, lt, lt, reg_s, tau, amp, count, lk, active, bases, gram,
+                   gram_inv, window, sn, cs, par, even)
+            _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, reanchor, sn, cs, par, even)
+        snap[0] = math.nan
+        for it in range(max_echoes):
+            _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
+            _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs,
+                         par, even, 0)
+            sig2 = _tail_floor(r, s, tail_lo, tail_hi)
+            ok = alive[s] and sig2 > 0 and math.isfinite(sig2)
+            if not ok:
+                break
+            thr = global_alpha * sig2
+            conv = conv_fraction * sig2
+            guard = _leak_tau(s, c1, c2, anchor) if (it == 0 and active) else math.nan
+            _rebuild(pr, dr, s, reg_s[2], reg_s[3], tau, amp, count, 0.0, lk, sn, cs, par,
+                     even, 0, 0)
+            _rebuild(ph, dh, s, reg_s[2], reg_s[3], tau, amp, count, 0.5, lk, sn, cs, par,
+                     even, 0, 0)
+            npk = _pick(pr, ph, n, search, thr, max_echoes - count, guard, within, sep2,
+                        guard_taps, sidelobe, os_g, os_t, os_rank, os_alpha, picks, reg_s)
+            if npk == 0:
+                break
+            new = np.arange(count, count + npk)
+            # all picks fitted on the same residual (their pulses still in it), then all
+            # subtracted; picks that share the row re-fitted against each other
+            # (first amplitudes at the picks subtracted, then added back exactly in the
+            # fits: the same as fitting on the residual that still holds every pick)
+            p_tau = picks[:npk].copy()
+            _cover(r, r0, s, p_tau.min(), p_tau.max(), reg_s, tau, amp, count, lk, active,
+                   bases, gram, gram_inv, window, sn, cs, par, even)
+            # what a re-fit needs to grow the fit region (the picks are in the residual's
+            # model from here on)
+            ctx = (r0, count + npk, lk, active, bases, gram, gram_inv)
+            p_amp = np.empty(npk, np.complex128)
+            for i in range(npk):
+                p_amp[i], _, _ = _window_sums(r, s, p_tau[i], window, sn, cs, par, even,
+                                              False)
+            for i in range(npk):
+                _add_pulse(r, s, -p_amp[i], p_tau[i], sn, cs, par, even, reg_s)
+            for i in range(npk):
+                t, a = _newton(r, s, p_tau[i], p_tau, p_amp, window, sn, cs, par, even,
+                               max_step)
+                tau[count + i] = t
+                amp[count + i] = a
+            for i in range(npk):
+                _move(r, s, p_amp[i], p_tau[i], amp[count + i], tau[count + i], sn, cs,
+                      par, even, reg_s)
+            moved = True
+            for _ in range(pick_passes - 1):
+                if npk < 2 or not moved:
+                    break
+                moved = _refit(r, s, tau, amp, new, True, window, sn, cs, par, even,
+                               max_step, conv, beta2pi, reg_s, ctx)
+            if active:
+                lt = _leak_tau(s, c1, c2, anchor)
+                nn = 0
+                near = np.empty(npk, np.int64)
+                for i in range(npk):
+                    if _circ_dist(tau[count + i], lt, n) < leak_coupling:
+                        near[nn] = count + i
+                        nn += 1
+                if nn:
+                    near = near[:nn]
+                    for _ in range(leak_alternations):
+                        _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+                        if not _refit(r, s, tau, amp, near, True, window, sn, cs, par,
+                                      even, max_step, conv, beta2pi, reg_s, ctx):
+                            break
+                    _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+            # earlier components within refine_radius of a new one
+            old = np.empty(count, np.int64)
+            no = 0
+            for j in range(count):
+                for i in range(npk):
+                    if _circ_dist(tau[j], tau[count + i], n) < refine_radius:
+                        old[no] = j
+                        no += 1
+                        break
+            count += npk
+            if no:
+                old = old[:no]
+                for _ in range(local_passes):
+                    m_old = _refit(r, s, tau, amp, old, True, window, sn, cs, par, even,
+                                   max_step, conv, beta2pi, reg_s, ctx)
+                    m_new = _refit(r, s, tau, amp, new, True, window, sn, cs, par, even,
+                                   max_step, conv, beta2pi, reg_s, ctx)
+                    if not (m_old or m_new):
+                        break
+        conv = conv_fraction * sig2
+        ctx = (r0, count, lk, active, bases, gram, gram_inv)
+        for _ in range(refine_passes):
+            if active:
+                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+            if count == 0:
+                continue
+            coupled = np.zeros(count, np.bool_)
+            for j in range(count):
+                for i in range(count):
+                    if i != j and _circ_dist(tau[j], tau[i], n) < refine_radius:
+                        coupled[j] = True
+                        break
+            free = np.flatnonzero(~coupled)
+            _refit(r, s, tau, amp, free, True, window, sn, cs, par, even, max_step,
+                   conv, beta2pi, reg_s, ctx)
+            cpl = np.flatnonzero(coupled)
+            if cpl.size:
+                mag = np.empty(cpl.size)
+                for i in range(cpl.size):
+                    mag[i] = -abs(amp[cpl[i]])
+                cpl = cpl[_order_desc(-mag)]
+                _refit(r, s, tau, amp, cpl, False, window, sn, cs, par, even, max_step,
+                       conv, beta2pi, reg_s, ctx)
+        if active:
+            _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+            if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, reanchor, sn, cs, par,
+                         even):
+                # the shift was fitted on the linear model: once more at the new anchor
+                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+        count_out[s] = count
+        _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
+        _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs, par,
+                     even, 0)
+        sigma2_out[s] = _tail_floor(r, s, tail_lo, tail_hi)
+
+
+@njit(cache=True, error_model="numpy")
+def _tables_nb(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """sin(πm/N), cos(πm/N) and (−1)^m for the offsets m = −N … N − 1, at index m + N
+    (float64 ``[2N]`` each): the runs of the kernel loops read them contiguously."""
+    sn = np.empty(2 * n)
+    cs = np.empty(2 * n)
+    par = np.empty(2 * n)
+    u = PI / n
+    for i in range(2 * n):
+        m = i - n
+        sn[i] = math.sin(u * m)
+        cs[i] = math.cos(u * m)
+        par[i] = 1.0 if m % 2 == 0 else -1.0
+    return sn, cs, par
