@@ -45,7 +45,7 @@ from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
 from sectormap.firmware_iface.errors import ConfigError, EstimatorError
 
 from .correlate import noise_power_from_tail
-from .fit import MAX_NEWTON_STEP, crb_delay_samples, newton_fit, rms_bandwidth
+from .fit import MAX_NEWTON_STEP, TWO_PI, newton_fit, rms_bandwidth
 from .leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
 from .types import CIR, Echo, EchoFlags, SectorEchoes
 
@@ -834,6 +834,7 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
     k_max = np.argmax(p_tap, axis=-1).tolist()
     last_wins = (p_tap[:, -1] > p_tap[:, 0]).tolist()
     low_snr = 10.0 ** (cfg.low_snr_db / 10.0)
+    crb_scale = TWO_PI * beta
     out = []
     for s, (taus, amps) in enumerate(zip(comp_tau, comp_amp, strict=True)):
         cap_flags = int(cir.flags[s]) if s < len(cir.flags) else 0
@@ -859,7 +860,9 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
                         flags[i] |= _F_UNRES
                         break
         order = sorted(range(m), key=tau.__getitem__)
-        sig = (crb_delay_samples(np.array(snr), beta) / fs).tolist()
+        # the CRB of crb_delay_samples, per echo in plain arithmetic (same operations)
+        sig = [1.0 / (crb_scale * math.sqrt(2.0 * x)) / fs if x > 0 else math.inf
+               for x in snr]
         for i in order:
             if not flags[i] & _F_LOW and tau[i] >= -0.5:
                 flags[i] |= _F_FIRST
@@ -877,5 +880,5 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
                                 echoes=echoes,
                                 noise_floor_db=10.0 * math.log10(sig2) if sig2 > 0
                                 else -math.inf,
-                                flags=EchoFlags(sector_flags)))
+                                flags=_echo_flags(sector_flags)))
     return out
