@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, uint64
 
 PI = math.pi
 FIT_MARGIN_TAPS = 4  # the fit region reaches this far beyond every fit window
@@ -67,26 +67,30 @@ def _kernel_point(d: float, n: int, even: bool) -> tuple[complex, complex, compl
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def _run(o_re: np.ndarray, o_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
-         par: np.ndarray, sd: float, cu: float, su: float, cr: float, ci: float,
-         even: bool) -> None:
-    """The inner loop of :func:`_accumulate` over equal-length contiguous slices (the
-    output taps and the kernel tables at their offsets m): vectorised."""
+def _run(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
+         par: np.ndarray, m: int, length: int, sd: float, cu: float, su: float, cr: float,
+         ci: float, even: bool) -> None:
+    """The inner loop of :func:`_accumulate` over ``length`` contiguous taps from ``k`` and
+    table entries from ``m``: unsigned indices (no negative-index test), so it vectorises;
+    no array views (no reference counting)."""
+    ur = uint64(row)
+    uk = uint64(k)
+    um = uint64(m)
     if even:
-        for j in range(o_re.size):
-            s_m = sn[j]
-            c_m = cs[j]
+        for j in range(uint64(length)):
+            s_m = sn[um + j]
+            c_m = cs[um + j]
             # sin(π(m − δ)) = −(−1)^m sin(πδ); sin, cos of u(m − δ) by angle addition
-            g = -par[j] * sd / (s_m * cu - c_m * su)
+            g = -par[um + j] * sd / (s_m * cu - c_m * su)
             pr = g * (c_m * cu + s_m * su)
             pi_ = g * (c_m * su - s_m * cu)
-            o_re[j] += cr * pr - ci * pi_
-            o_im[j] += cr * pi_ + ci * pr
+            out[ur, 0, uk + j] += cr * pr - ci * pi_
+            out[ur, 1, uk + j] += cr * pi_ + ci * pr
     else:
-        for j in range(o_re.size):
-            g = -par[j] * sd / (sn[j] * cu - cs[j] * su)
-            o_re[j] += cr * g
-            o_im[j] += ci * g
+        for j in range(uint64(length)):
+            g = -par[um + j] * sd / (sn[um + j] * cu - cs[um + j] * su)
+            out[ur, 0, uk + j] += cr * g
+            out[ur, 1, uk + j] += ci * g
 
 
 @njit(cache=True, error_model="numpy")
@@ -104,8 +108,6 @@ def _accumulate(out: np.ndarray, row: int, k_start: int, length: int, coef: comp
     cu = math.cos(u * delta)
     su = math.sin(u * delta)
     cr, ci = coef.real, coef.imag
-    out_re = out[row, 0]
-    out_im = out[row, 1]
     tiny = abs(delta) < SERIES_BELOW
     k = k_start % n
     i = 0
@@ -119,14 +121,13 @@ def _accumulate(out: np.ndarray, row: int, k_start: int, length: int, coef: comp
                 a = PI * PI - u * u
                 g0 = 1.0 - a * delta * delta / 6.0
                 v0 = coef * (complex(g0 * cu, g0 * su) if even else complex(g0, 0.0))
-                out_re[k] += v0.real
-                out_im[k] += v0.imag
+                out[row, 0, k] += v0.real
+                out[row, 1, k] += v0.imag
                 run = 1
                 i += run
                 k = (k + run) % n
                 continue
-        _run(out_re[k:k + run], out_im[k:k + run], sn[m + n:m + n + run],
-             cs[m + n:m + n + run], par[m + n:m + n + run], sd, cu, su, cr, ci, even)
+        _run(out, row, k, sn, cs, par, m + n, run, sd, cu, su, cr, ci, even)
         i += run
         k = (k + run) % n
 
@@ -139,35 +140,46 @@ def _add_pulse(r: np.ndarray, row: int, coef: complex, tau: float, sn: np.ndarra
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def _wsum_run(x_re: np.ndarray, x_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
-              par: np.ndarray, sd: float, cd: float, cu: float, su: float, n: int,
-              even: bool, deriv: bool) -> tuple[float, float, float, float, float, float]:
-    """The inner loop of :func:`_window_sums` over equal-length contiguous slices (residual
-    taps, kernel tables at their offsets), in real arithmetic so that it vectorises: Re, Im
-    of Σx·conj(D), Σx·conj(D′), Σx·conj(D″)."""
+def _wsum_run(r: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
+              par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float,
+              su: float, n: int, even: bool, deriv: bool
+              ) -> tuple[float, float, float, float, float, float]:
+    """The inner loop of :func:`_window_sums` over ``length`` contiguous residual taps from
+    ``k`` (kernel tables from ``mo``), in real arithmetic with unsigned indices so that it
+    vectorises: Re, Im of Σx·conj(D), Σx·conj(D′), Σx·conj(D″)."""
     u = PI / n
     a = PI * PI - u * u
     nu = n * u
     s0r = s0i = s1r = s1i = s2r = s2i = 0.0
+    ur = uint64(row)
+    uk = uint64(k)
+    um = uint64(mo)
     if not deriv:
-        for j in range(x_re.size):
-            s_ud = sn[j] * cu - cs[j] * su  # sin(u·d), d = m − δ
-            c_ud = cs[j] * cu + sn[j] * su  # cos(u·d)
-            g = -par[j] * sd / (n * s_ud)
+        for j in range(uint64(length)):
+            s_m = sn[um + j]
+            c_m = cs[um + j]
+            s_ud = s_m * cu - c_m * su  # sin(u·d), d = m − δ
+            c_ud = c_m * cu + s_m * su  # cos(u·d)
+            g = -par[um + j] * sd / (n * s_ud)
             hr, hi = (c_ud, -s_ud) if even else (1.0, 0.0)
             dr = hr * g
             di = hi * g
-            s0r += x_re[j] * dr + x_im[j] * di
-            s0i += x_im[j] * dr - x_re[j] * di
+            xr = r[ur, 0, uk + j]
+            xi = r[ur, 1, uk + j]
+            s0r += xr * dr + xi * di
+            s0i += xi * dr - xr * di
         return s0r, s0i, s1r, s1i, s2r, s2i
-    for j in range(x_re.size):
-        xr = x_re[j]
-        xi = x_im[j]
-        s_ud = sn[j] * cu - cs[j] * su
-        c_ud = cs[j] * cu + sn[j] * su
+    for j in range(uint64(length)):
+        xr = r[ur, 0, uk + j]
+        xi = r[ur, 1, uk + j]
+        s_m = sn[um + j]
+        c_m = cs[um + j]
+        p_m = par[um + j]
+        s_ud = s_m * cu - c_m * su
+        c_ud = c_m * cu + s_m * su
         ib = 1.0 / (n * s_ud)
-        g = -par[j] * sd * ib
-        g1 = (PI * par[j] * cd - g * nu * c_ud) * ib
+        g = -p_m * sd * ib
+        g1 = (PI * p_m * cd - g * nu * c_ud) * ib
         g2 = -a * g - 2.0 * (nu * c_ud * ib) * g1
         if even:
             hr = c_ud
@@ -212,8 +224,6 @@ def _window_sums(r: np.ndarray, row: int, tau: float, window: int, sn: np.ndarra
     cd = math.cos(PI * delta)
     cu = math.cos(u * delta)
     su = math.sin(u * delta)
-    r_re = r[row, 0]
-    r_im = r[row, 1]
     tiny = abs(delta) < SERIES_BELOW
     s0r = s0i = s1r = s1i = s2r = s2i = 0.0
     # offsets m = −window … window in runs over which the tap index k0 + m does not wrap
@@ -225,7 +235,7 @@ def _window_sums(r: np.ndarray, row: int, tau: float, window: int, sn: np.ndarra
         if tiny and m <= 0 < m + run:
             run = -m
             if run == 0:
-                x = complex(r_re[k], r_im[k])
+                x = complex(r[row, 0, k], r[row, 1, k])
                 v, d1, d2 = _kernel_point(-delta, n, even)
                 z = x * v.conjugate()
                 s0r += z.real
@@ -239,9 +249,8 @@ def _window_sums(r: np.ndarray, row: int, tau: float, window: int, sn: np.ndarra
                     s2i += z.imag
                 m += 1
                 continue
-        t0r, t0i, t1r, t1i, t2r, t2i = _wsum_run(
-            r_re[k:k + run], r_im[k:k + run], sn[m + n:m + n + run], cs[m + n:m + n + run],
-            par[m + n:m + n + run], sd, cd, cu, su, n, even, deriv)
+        t0r, t0i, t1r, t1i, t2r, t2i = _wsum_run(r, row, k, sn, cs, par, m + n, run, sd, cd,
+                                                 cu, su, n, even, deriv)
         s0r += t0r
         s0i += t0i
         s1r += t1r
@@ -369,21 +378,28 @@ def _tail_floor(r: np.ndarray, row: int, lo: int, hi: int) -> float:
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
-def _run2(o_re: np.ndarray, o_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
-          par: np.ndarray, sd: float, cd: float, cu: float, su: float, n: int,
-          coef: complex, coef_d: complex, even: bool) -> None:
-    """The inner loop of :func:`_accumulate2` over equal-length contiguous slices (output
-    taps, kernel tables at offsets m ≠ 0), in real arithmetic so that it vectorises."""
+def _run2(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
+          par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float, su: float,
+          n: int, coef: complex, coef_d: complex, even: bool) -> None:
+    """The inner loop of :func:`_accumulate2` over ``length`` contiguous taps from ``k``
+    (kernel tables from ``mo``), in real arithmetic with unsigned indices, so that it
+    vectorises."""
     u = PI / n
     nu = n * u
     ar, ai = coef.real, coef.imag
     br, bi = coef_d.real, coef_d.imag
-    for j in range(o_re.size):
-        s_ud = sn[j] * cu - cs[j] * su  # sin(u·(m − δ))
-        c_ud = cs[j] * cu + sn[j] * su  # cos(u·(m − δ))
+    ur = uint64(row)
+    uk = uint64(k)
+    um = uint64(mo)
+    for j in range(uint64(length)):
+        s_m = sn[um + j]
+        c_m = cs[um + j]
+        p_m = par[um + j]
+        s_ud = s_m * cu - c_m * su  # sin(u·(m − δ))
+        c_ud = c_m * cu + s_m * su  # cos(u·(m − δ))
         ib = 1.0 / (n * s_ud)
-        g = -par[j] * sd * ib  # sin(π(m − δ)) = −(−1)^m sin(πδ)
-        g1 = (PI * par[j] * cd - g * nu * c_ud) * ib
+        g = -p_m * sd * ib  # sin(π(m − δ)) = −(−1)^m sin(πδ)
+        g1 = (PI * p_m * cd - g * nu * c_ud) * ib
         if even:
             # D = h·g, D′ = h·(g1 − j·u·g), h = cos − j·sin of u(m − δ)
             vr = c_ud * g
@@ -395,8 +411,8 @@ def _run2(o_re: np.ndarray, o_im: np.ndarray, sn: np.ndarray, cs: np.ndarray,
             vi = 0.0
             dr = g1
             di = 0.0
-        o_re[j] += ar * vr - ai * vi + br * dr - bi * di
-        o_im[j] += ar * vi + ai * vr + br * di + bi * dr
+        out[ur, 0, uk + j] += ar * vr - ai * vi + br * dr - bi * di
+        out[ur, 1, uk + j] += ar * vi + ai * vr + br * di + bi * dr
 
 
 @njit(cache=True, error_model="numpy")
@@ -414,8 +430,6 @@ def _accumulate2(out: np.ndarray, row: int, k_start: int, length: int, coef: com
     cd = math.cos(PI * delta)
     cu = math.cos(u * delta)
     su = math.sin(u * delta)
-    out_re = out[row, 0]
-    out_im = out[row, 1]
     tiny = abs(delta) < SERIES_BELOW
     k = k_start % n
     i = 0
@@ -427,14 +441,12 @@ def _accumulate2(out: np.ndarray, row: int, k_start: int, length: int, coef: com
             if run == 0:
                 v, d1, _d2 = _kernel_point(-delta, n, even)
                 w = coef * v + coef_d * d1
-                out_re[k] += w.real
-                out_im[k] += w.imag
+                out[row, 0, k] += w.real
+                out[row, 1, k] += w.imag
                 i += 1
                 k = (k + 1) % n
                 continue
-        _run2(out_re[k:k + run], out_im[k:k + run], sn[m + n:m + n + run],
-              cs[m + n:m + n + run], par[m + n:m + n + run], sd, cd, cu, su, n, coef,
-              coef_d, even)
+        _run2(out, row, k, sn, cs, par, m + n, run, sd, cd, cu, su, n, coef, coef_d, even)
         i += run
         k = (k + run) % n
 
@@ -447,10 +459,10 @@ def _leak_sub(out: np.ndarray, row: int, k_start: int, length: int, shift: float
     and coefficients (c1, c2) is ``Σ_i g_i·(c1·D(x − a − Δ_i) − c2·D′(x − a − Δ_i))`` over
     the template's components (delays Δ_i relative to the anchor, gains g_i): its bases
     ``b1 = Q·e^{−j2πfa}`` and ``b2 = −j2πf·b1`` in the delay domain, in closed form."""
+    if lk[2][s] == lk[5][s] and lk[3][s] == lk[6][s] and lk[4][s] == lk[7][s]:
+        return  # unchanged (tested before the tuple is unpacked)
     cdl, cgn, anchor, c1, c2, anchor0, c10, c20 = lk
     same = anchor[s] == anchor0[s]
-    if same and c1[s] == c10[s] and c2[s] == c20[s]:
-        return
     for i in range(cdl.shape[1]):
         g = cgn[s, i]
         if g == 0:
@@ -821,11 +833,17 @@ def _refit(r: np.ndarray, s: int, tau: np.ndarray, amp: np.ndarray,
     """Re-fit components ``idx`` of row ``s`` (Jacobi among them, or Gauss–Seidel in the
     order given); returns whether any moved by more than ``conv``. ``ctx``: what
     :func:`_cover` needs besides (data, count, leakage state and bases, Gram matrices)."""
-    r0, count, lk, active, bases, gram, gram_inv = ctx
+    n = r.shape[2]
     for i in range(idx.size):
         t = tau[idx[i]]
-        _cover(r, r0, s, t, t, reg, tau, amp, count, lk, active, bases, gram, gram_inv,
-               window, sn, cs, par, even)
+        # the fit window inside the fit region already? (tested here: the common case
+        # passes no arrays on)
+        lo = int(math.floor(t)) - window - FIT_MARGIN_TAPS
+        hi = int(math.ceil(t)) + window + FIT_MARGIN_TAPS + 1
+        if reg[1] >= n or (reg[1] > 0 and (lo - reg[0]) % n + (hi - lo) <= reg[1]):
+            continue
+        _cover(r, ctx[0], s, t, t, reg, tau, amp, ctx[1], ctx[2], ctx[3], ctx[4], ctx[5],
+               ctx[6], window, sn, cs, par, even)
     m = idx.size
     t_new = np.empty(m)
     a_new = np.empty(m, np.complex128)
