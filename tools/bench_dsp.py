@@ -10,7 +10,10 @@ with no propagation paths: leakage, noise and ADC only), then times
 * ``baseline_msps``: the same captures through :func:`scipy.signal.correlate` of the full
   capture (kept periods) with one sequence period, then the periods averaged;
 * ``echo_ms_per_sweep``: detection, sub-sample RTT and joint leakage re-fit of every echo
-  of the 8 CIRs of one sweep (:func:`sectormap.dsp.detect_echoes`, median).
+  of the 8 CIRs of one sweep (:func:`sectormap.dsp.detect_echoes`, median), by the default
+  compiled detector; ``echo_ms_spectral`` the same sweeps through the spectral reference
+  implementation of the same schedule (``DetectorConfig(compiled=False)``) in the same run,
+  ``echo_speedup`` their ratio.
 
 The process is pinned to one CPU (``os.sched_setaffinity``) and every FFT runs with
 ``workers=1``; no BLAS call is on the timed path.
@@ -19,6 +22,8 @@ The process is pinned to one CPU (``os.sched_setaffinity``) and every FFT runs w
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import math
 import os
 import platform
 import time
@@ -84,6 +89,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="CPU to pin to (default: the last one allowed)")
     parser.add_argument("--max-echoes", type=int, default=None,
                         help="echoes per sector at most (default: the detector's default)")
+    parser.add_argument("--spectral-repeats", type=int, default=20,
+                        help="timed sweeps for the spectral detector's figure")
     parser.add_argument("--no-clip-check", action="store_true",
                         help="trust the capture flags instead of scanning for clipped codes")
 
@@ -144,6 +151,14 @@ def run(args: argparse.Namespace) -> dict:
         echo_times.append(time.perf_counter() - t0)
         n_echoes.append(sum(len(se.echoes) for se in found))
 
+    spectral = dataclasses.replace(detector, compiled=False)
+    spectral_times = []
+    for i in range(args.spectral_repeats):
+        cs = sweeps_cal[i % len(sweeps_cal)]
+        t0 = time.perf_counter()
+        detect_echoes(cs.cir, pulse, config=spectral, leakage=cs.leakage, spectrum=cs.spectrum)
+        spectral_times.append(time.perf_counter() - t0)
+
     n = radio.sequence_length
     base_times = []
     for i in range(args.baseline_repeats):
@@ -158,6 +173,8 @@ def run(args: argparse.Namespace) -> dict:
         base_times.append(time.perf_counter() - t0)
 
     dsp_s = float(np.median(cir_times))
+    echo_s = float(np.median(echo_times))
+    spectral_s = float(np.median(spectral_times)) if spectral_times else math.nan
     base_s = float(np.median(base_times))
     dsp_msps = samples_per_sweep / dsp_s / 1e6
     baseline_msps = samples_per_sweep / base_s / 1e6
@@ -167,8 +184,10 @@ def run(args: argparse.Namespace) -> dict:
         "baseline_msps": round(baseline_msps, 2),
         "ratio": round(dsp_msps / baseline_msps, 1),
         "realtime_factor": round(dsp_msps * 1e6 / DEFAULT_SAMPLE_RATE_HZ, 2),
-        "echo_ms_per_sweep": round(float(np.median(echo_times)) * 1e3, 3),
+        "echo_ms_per_sweep": round(echo_s * 1e3, 3),
         "echo_ms_per_sweep_best": round(min(echo_times) * 1e3, 3),
+        "echo_ms_spectral": round(spectral_s * 1e3, 3),
+        "echo_speedup": round(spectral_s / echo_s, 1),
         "echoes_per_sweep": float(np.mean(n_echoes)),
         "cir_ms_per_sweep": round(dsp_s * 1e3, 3),
         "samples_per_sweep": samples_per_sweep,
