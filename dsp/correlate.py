@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -299,13 +300,18 @@ def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray,
     scratch array of at least ``periods//2 · 2N`` elements to reuse (a fresh one of that
     size is mapped from the OS and page-faulted on every call).
 
-    One scan gives the extreme codes (the clip check needs them anyway); while the codes are
-    small enough that the sum of two never leaves int16 (``2·max|code| ≤ 32767``), the two
-    halves of the period block are added in int16 (contiguous SIMD adds, no widening), which
-    halves the rows that the widening reduction has to cast. Integer arithmetic throughout:
-    the result is bit-for-bit the plain int32 sum.
+    With numba (:mod:`~sectormap.dsp.period_sums`): extremes and sum in one compiled pass.
+    Otherwise one scan gives the extreme codes (the clip check needs them anyway); while the
+    codes are small enough that the sum of two never leaves int16 (``2·max|code| ≤ 32767``),
+    the two halves of the period block are added in int16 (contiguous SIMD adds, no
+    widening), which halves the rows that the widening reduction has to cast. Integer
+    arithmetic throughout: the result is bit-for-bit the plain int32 sum either way.
     """
     k = kept.reshape(periods, -1)
+    fused = _fused_sums()
+    if fused is not None and periods <= MAX_INT32_PERIODS:
+        hi, lo = fused(k, out, _scratch_int32(k.shape[1]))
+        return int(hi), int(lo)
     hi = int(k.max())
     lo = int(k.min())
     bound = max(hi, -lo)
@@ -375,6 +381,25 @@ def stack_sums(captures: list[Capture], n: int, *, check_clipping: bool = True,
 
 _SCRATCH = threading.local()  # per-thread int16 scratch of the period sums (reused, so
 #                               its pages are not mapped and faulted in on every sweep)
+MAX_INT32_PERIODS = 65536  # int16 codes summed over at most this many periods fit int32
+
+
+@lru_cache(maxsize=1)
+def _fused_sums() -> Callable[..., tuple[int, int]] | None:
+    """The compiled one-pass period sum, or None without numba."""
+    try:
+        from .period_sums import sum_extremes
+    except ImportError:
+        return None
+    return sum_extremes
+
+
+def _scratch_int32(size: int) -> np.ndarray:
+    buf = getattr(_SCRATCH, "int32", None)
+    if buf is None or buf.size < size:
+        buf = np.empty(size, np.int32)
+        _SCRATCH.int32 = buf
+    return buf[:size]
 
 
 def _scratch_int16(size: int) -> np.ndarray:

@@ -232,18 +232,26 @@ def test_entry_point_gives_a_cir_or_a_typed_error(rows, cols, dtype, periods, di
 @given(periods=st.integers(1, 70), n=st.sampled_from([4, 16, 64]),
        peak=st.sampled_from([1, 8191, 8192, 16383, 16384, 32767]), seed=st.integers(0, 2 ** 16))
 def test_int16_period_sum_is_exact_at_every_halving_bound(periods, n, peak, seed):
-    from sectormap.dsp.correlate import sum_periods_ci16
+    from sectormap.dsp import correlate
     rng = np.random.default_rng(seed)
     codes = rng.integers(-peak, peak + 1, size=(periods * n, 2), dtype=np.int64)
     codes[rng.integers(codes.shape[0]), 0] = -peak  # the extreme codes are present
     codes[rng.integers(codes.shape[0]), 1] = peak
     kept = codes.astype(np.int16)
-    out = np.empty(2 * n, np.int32)
-    hi, lo = sum_periods_ci16(kept, periods, out)
-    assert (hi, lo) == (peak, -peak)
     # reference: int64 sum written out independently of the int16 halving
     ref = codes.reshape(periods, 2 * n).sum(axis=0)
-    assert np.array_equal(out, ref)
+    fused = correlate._fused_sums
+    assert fused() is not None  # the compiled one-pass sum is installed
+    try:
+        for path in (fused, lambda: None):  # compiled, then the numpy halving tree
+            correlate._fused_sums = path
+            for dtype in (np.int32, np.float32):
+                out = np.empty(2 * n, dtype)
+                hi, lo = correlate.sum_periods_ci16(kept, periods, out)
+                assert (hi, lo) == (peak, -peak)
+                assert np.array_equal(out, ref)
+    finally:
+        correlate._fused_sums = fused
 
 
 def test_captures_with_different_period_counts_each_give_their_path_amplitude():
