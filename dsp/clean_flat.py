@@ -66,6 +66,17 @@ def _kernel_point(d: float, n: int, even: bool) -> tuple[complex, complex, compl
             h * complex(g2 - u * u * g, -2.0 * u * g1))
 
 
+@njit(cache=True, error_model="numpy")
+def _offset(t: float, n: int) -> tuple[int, float, float, float, float, float]:
+    """A delay ``t`` (samples) as its nearest tap k0 (mod N) and offset δ = t − k0, with
+    sin πδ, cos πδ, cos(πδ/N), sin(πδ/N): what the kernel loops combine with their tables."""
+    u = PI / n
+    k = math.floor(t + 0.5)
+    delta = t - k
+    return (int(k) % n, delta, math.sin(PI * delta), math.cos(PI * delta),
+            math.cos(u * delta), math.sin(u * delta))
+
+
 @njit(cache=True, fastmath=True, error_model="numpy")
 def _run(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
          par: np.ndarray, m: int, length: int, sd: float, cu: float, su: float, cr: float,
@@ -101,12 +112,8 @@ def _accumulate(out: np.ndarray, row: int, k_start: int, length: int, coef: comp
     index m + N)."""
     n = out.shape[2]
     u = PI / n
-    k0 = math.floor(t + 0.5)
-    delta = t - k0
-    k0 = int(k0) % n
-    sd = math.sin(PI * delta) / n
-    cu = math.cos(u * delta)
-    su = math.sin(u * delta)
+    k0, delta, sd, _cd, cu, su = _offset(t, n)
+    sd /= n
     cr, ci = coef.real, coef.imag
     tiny = abs(delta) < SERIES_BELOW
     k = k_start % n
@@ -216,14 +223,7 @@ def _window_sums(r: np.ndarray, row: int, tau: float, window: int, sn: np.ndarra
     within ``window`` of τ (the matched filter and its first two τ-derivatives; only the
     first if not ``deriv``)."""
     n = r.shape[2]
-    u = PI / n
-    k0 = math.floor(tau + 0.5)
-    delta = tau - k0
-    k0 = int(k0) % n
-    sd = math.sin(PI * delta)
-    cd = math.cos(PI * delta)
-    cu = math.cos(u * delta)
-    su = math.sin(u * delta)
+    k0, delta, sd, cd, cu, su = _offset(tau, n)
     tiny = abs(delta) < SERIES_BELOW
     s0r = s0i = s1r = s1i = s2r = s2i = 0.0
     # offsets m = −window … window in runs over which the tap index k0 + m does not wrap
@@ -422,14 +422,7 @@ def _accumulate2(out: np.ndarray, row: int, k_start: int, length: int, coef: com
     """``out[row, k] += coef·D(k − t) + coef_d·D′(k − t)`` for the ``length`` taps k from
     ``k_start`` on (circularly); D′ the derivative of the kernel in its argument."""
     n = out.shape[2]
-    u = PI / n
-    k0 = math.floor(t + 0.5)
-    delta = t - k0
-    k0 = int(k0) % n
-    sd = math.sin(PI * delta)
-    cd = math.cos(PI * delta)
-    cu = math.cos(u * delta)
-    su = math.sin(u * delta)
+    k0, delta, sd, cd, cu, su = _offset(t, n)
     tiny = abs(delta) < SERIES_BELOW
     k = k_start % n
     i = 0
