@@ -56,7 +56,7 @@ FLAT_RMS_BANDWIDTH = 1.0 / math.sqrt(12.0)  # cycles per sample, the full band
 CONVERGED_FRACTION = 0.1  # passes stop once every update changes less than 0.1 σ² a tap
 SIDELOBE_MARGIN = 4.0  # a same-iteration pick must exceed 4× (6 dB) the sidelobe envelope
 MIN_COMPILED_TAPS = 64  # shorter CIRs take the spectral path
-WARM_UP_LOG_S = 2.0  # a warm-up that took longer than this compiled: say so
+WARM_UP_LOG_S = 2.0  # a warm-up still running after this is compiling: say so
 FLAT_PULSE_TOLERANCE = 1e-12  # |P − 1| in every bin below this: the pulse is the flat one
 
 
@@ -379,15 +379,24 @@ def _compiled_available() -> bool:
 
 
 def warm_up() -> float:
-    """Compile the echo detector now (or load it from numba's on-disk cache) rather than on
-    the first sweep: one detection of a small synthetic CIR with a leakage model. The first
-    call of an installation compiles for ~30 s; later processes load the cache in under a
-    second. Returns the seconds it took (0 when the compiled detector is unavailable)."""
+    """Compile the echo detector and the CIR stage's period sums now (or load them from
+    numba's on-disk cache) rather than on the first sweep: one detection of a small
+    synthetic CIR with a leakage model, one period sum. The first call of an installation
+    compiles for ~30 s (a warning says so after :data:`WARM_UP_LOG_S`); later processes
+    load the cache in under a second. Returns the seconds it took (0 without numba)."""
+    import threading
     import time
 
     if not _compiled_available():
         return 0.0
     t0 = time.perf_counter()
+    # loading from the cache takes well under a second: if this is still running after
+    # WARM_UP_LOG_S it is compiling, and the caller should know why nothing happens
+    notice = threading.Timer(WARM_UP_LOG_S, _log.warning,
+                             ("compiling the echo detector (the first use after an install "
+                              "takes ~30 s, once)",))
+    notice.daemon = True
+    notice.start()
     n = MIN_COMPILED_TAPS
     taps = np.zeros((1, n), np.complex64)
     taps[0, 3] = 1.0
@@ -400,10 +409,15 @@ def warm_up() -> float:
                               c1=np.array([0.0j]),
                               components=(np.zeros((1, 1)), np.ones((1, 1), complex)))
     detect_echoes(cir, pulse, leakage=leak, config=DetectorConfig(max_delay_s=None))
+    from .correlate import _fused_sums
+    fused = _fused_sums()  # and the CIR stage's compiled period sums
+    if fused is not None:
+        fused(np.zeros((2, 4), np.int16), np.zeros(4, np.float32), np.zeros(4, np.int32))
+    notice.cancel()
     took = time.perf_counter() - t0
     if took > WARM_UP_LOG_S:
-        _log.info("compiled the echo detector in %.0f s (once per installation: numba "
-                  "caches it)", took)
+        _log.warning("compiled the echo detector in %.0f s (numba caches it: later runs "
+                     "load it in under a second)", took)
     return took
 
 
@@ -435,8 +449,12 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
         c1, c2, tau0 = leak.c1, leak.c2, leak.tau0
     else:
         active = np.zeros(s_rows, bool)
+        # read-only like a LeakageModel's (read-only arrays are another numba type: a
+        # writable pair would compile the kernel a second time)
         comp_delay = np.zeros((s_rows, 1))
         comp_gain = np.zeros((s_rows, 1), np.complex128)
+        comp_delay.setflags(write=False)
+        comp_gain.setflags(write=False)
         c1 = np.zeros(s_rows, np.complex128)
         c2 = np.zeros(s_rows, np.complex128)
         anchor = np.zeros(s_rows)
