@@ -34,6 +34,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import threading
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -384,9 +386,6 @@ def warm_up() -> float:
     synthetic CIR with a leakage model, one period sum. The first call of an installation
     compiles for ~30 s (a warning says so after :data:`WARM_UP_LOG_S`); later processes
     load the cache in under a second. Returns the seconds it took (0 without numba)."""
-    import threading
-    import time
-
     if not _compiled_available():
         return 0.0
     t0 = time.perf_counter()
@@ -459,9 +458,9 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
         c2 = np.zeros(s_rows, np.complex128)
         anchor = np.zeros(s_rows)
         tau0 = np.zeros(s_rows)
-    k = cfg.max_echoes
-    tau_out = np.zeros((s_rows, k))
-    amp_out = np.zeros((s_rows, k), np.complex128)
+    slots = cfg.max_echoes
+    tau_out = np.zeros((s_rows, slots))
+    amp_out = np.zeros((s_rows, slots), np.complex128)
     count = np.zeros(s_rows, np.int64)
     sigma2_out = np.zeros(s_rows)
     # picks look at the search region with the OS-CFAR reference cells and parabola
@@ -473,7 +472,7 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
     clean_flat.clean(
         r, h, np.asarray(alive, np.bool_), np.asarray(search, np.bool_),
         int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION), reg, active, comp_delay,
-        comp_gain, c1, c2, anchor, tau0, MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, k,
+        comp_gain, c1, c2, anchor, tau0, MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, slots,
         cfg.global_alpha, 10.0 ** (-cfg.pick_within_db / 10.0), 2.0 * cfg.min_separation_taps,
         cfg.leak_guard_taps, SIDELOBE_MARGIN, cfg.os_guard, cfg.os_train, cfg.os_rank,
         cfg.os_alpha, cfg.pick_passes, cfg.leak_alternations, cfg.leak_coupling_taps,
