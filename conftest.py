@@ -8,7 +8,7 @@
 Not autouse: a module opts in with ``pytestmark = pytest.mark.usefixtures("time_bound")``.
 
 * the compiled echo detector is compiled (or loaded from numba's cache) once at the start of
-  the session, outside every time bound: a fresh checkout compiles it for ~30 s.
+  the session, outside every time bound: a fresh checkout compiles it for 20–30 s.
 """
 
 from __future__ import annotations

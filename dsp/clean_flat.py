@@ -24,7 +24,7 @@ runs per sector in compiled loops (numba) on the residual in the delay domain:
 
 Layout: data and residual as float64 (re, im) planes ``[S, 2, N]`` at the taps (``r``)
 and at the half-sample delays k + ½ (``h``); delays in samples. The first call of an
-installation compiles for ~30 s; numba caches the machine code next to this file.
+installation compiles for 20–30 s; numba caches the machine code next to this file.
 """
 
 from __future__ import annotations
@@ -39,8 +39,13 @@ FIT_MARGIN_TAPS = 4  # the fit region reaches this far beyond every fit window
 SERIES_BELOW = 1e-3  # |d| under this (samples): the kernel from its Taylor series
 
 
-_NO_TAU = np.zeros(0)  # no components (global arrays are compile-time constants)
-_NO_AMP = np.zeros(0, np.complex128)
+# integer and boolean arguments as numpy scalars: a Python literal argument makes numba
+# compile the callee once more for that literal value (Literal[int](0) is its own type)
+_ZERO = np.int64(0)
+_ONE = np.int64(1)
+_NO_DS = np.int64(-1)
+_YES = np.bool_(True)
+_NO = np.bool_(False)
 
 
 @njit(cache=True, error_model="numpy")
@@ -270,7 +275,7 @@ def _newton(r: np.ndarray, row: int, tau: float, self_tau: np.ndarray, self_amp:
     fitted, and for picks the other picks of the same iteration: they are added back
     exactly, so no pulse is truncated by the window); returns the new (τ, amplitude)."""
     n = r.shape[2]
-    z0, z1, z2 = _window_sums(r, row, tau, window, sn, cs, par, even, True)
+    z0, z1, z2 = _window_sums(r, row, tau, window, sn, cs, par, even, _YES)
     for i in range(self_tau.size):
         s0, s1, s2 = _kernel_point(_wrap(tau - self_tau[i], n), n, even)
         z0 += self_amp[i] * s0
@@ -284,7 +289,7 @@ def _newton(r: np.ndarray, row: int, tau: float, self_tau: np.ndarray, self_amp:
         step = max_step if jp > 0 else -max_step
     step = min(max(step, -max_step), max_step)
     t_new = tau + step
-    y0, _, _ = _window_sums(r, row, t_new, window, sn, cs, par, even, False)
+    y0, _, _ = _window_sums(r, row, t_new, window, sn, cs, par, even, _NO)
     for i in range(self_tau.size):
         k0, _, _ = _kernel_point(_wrap(t_new - self_tau[i], n), n, even)
         y0 += self_amp[i] * k0
@@ -489,8 +494,8 @@ def _leak_basis(bases: np.ndarray, s: int, reg: np.ndarray, lk: tuple, sn: np.nd
         if g == 0:
             continue
         t = anchor[s] + cdl[s, i]
-        _accumulate2(bases, 0, reg[0], reg[1], g, 0j, t, sn, cs, par, even)
-        _accumulate2(bases, 1, reg[0], reg[1], 0j, -g, t, sn, cs, par, even)
+        _accumulate2(bases, _ZERO, reg[0], reg[1], g, 0j, t, sn, cs, par, even)
+        _accumulate2(bases, _ONE, reg[0], reg[1], 0j, -g, t, sn, cs, par, even)
 
 
 @njit(cache=True, fastmath=True, error_model="numpy")
@@ -624,12 +629,15 @@ def _refresh(dr: np.ndarray, dh: np.ndarray, snap: np.ndarray, r0: np.ndarray,
     anchor, c1, c2 = lk[2], lk[3], lk[4]
     if snap[0] == anchor[s] and snap[1] == c1[s] and snap[2] == c2[s]:
         return
-    _rebuild(dr, r0, s, reg[2], reg[3], _NO_TAU, _NO_AMP, 0, 0.0, lk, sn, cs, par,
-             even, 0)
-    _rebuild(dh, h0, s, reg[2], reg[3], _NO_TAU, _NO_AMP, 0, 0.5, lk, sn, cs, par,
-             even, 0)
-    _rebuild(dr, r0, s, tail_lo, tail_hi - tail_lo, _NO_TAU, _NO_AMP, 0, 0.0, lk, sn,
-             cs, par, even, 0)
+    # no components (writable empty arrays: the type of every other call's)
+    no_tau = np.empty(0)
+    no_amp = np.empty(0, np.complex128)
+    _rebuild(dr, r0, s, reg[2], reg[3], no_tau, no_amp, _ZERO, 0.0, lk, sn, cs, par,
+             even, _ZERO, _NO_DS)
+    _rebuild(dh, h0, s, reg[2], reg[3], no_tau, no_amp, _ZERO, 0.5, lk, sn, cs, par,
+             even, _ZERO, _NO_DS)
+    _rebuild(dr, r0, s, tail_lo, tail_hi - tail_lo, no_tau, no_amp, _ZERO, 0.0, lk, sn,
+             cs, par, even, _ZERO, _NO_DS)
     snap[0] = anchor[s]
     snap[1] = c1[s]
     snap[2] = c2[s]
@@ -669,7 +677,8 @@ def _extend(r: np.ndarray, r0: np.ndarray, s: int, lo: int, hi: int, reg: np.nda
         return False
     if f_len == 0:
         length = min(hi - lo, n)
-        _rebuild(r, r0, s, lo, length, tau, amp, count, 0.0, lk, sn, cs, par, even, s)
+        _rebuild(r, r0, s, lo, length, tau, amp, count, 0.0, lk, sn, cs, par, even, s,
+                 _NO_DS)
         reg[0] = lo
         reg[1] = length
         return True
@@ -687,10 +696,10 @@ def _extend(r: np.ndarray, r0: np.ndarray, s: int, lo: int, hi: int, reg: np.nda
         new_hi = new_lo + n
     if new_lo < f_lo:
         _rebuild(r, r0, s, new_lo, f_lo - new_lo, tau, amp, count, 0.0, lk, sn, cs, par,
-                 even, s)
+                 even, s, _NO_DS)
     if new_hi > f_hi:
         _rebuild(r, r0, s, f_hi, new_hi - f_hi, tau, amp, count, 0.0, lk, sn, cs, par,
-                 even, s)
+                 even, s, _NO_DS)
     reg[0] = new_lo
     reg[1] = new_hi - new_lo
     return True
@@ -913,7 +922,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
     for s in range(s_rows):
         tau = tau_out[s]
         amp = amp_out[s]
-        count = 0
+        count = _ZERO
         active = leak_active[s]
         # the Gram matrix of the leakage bases over the fit region (set as it grows)
         gram = np.zeros((2, 2), np.complex128)
@@ -931,7 +940,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
         for it in range(max_echoes):
             _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
             _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs,
-                         par, even, 0)
+                         par, even, _ZERO)
             sig2 = _tail_floor(r, s, tail_lo, tail_hi)
             ok = alive[s] and sig2 > 0 and math.isfinite(sig2)
             if not ok:
@@ -940,9 +949,9 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
             conv = conv_fraction * sig2
             guard = _leak_tau(s, c1, c2, anchor) if (it == 0 and active) else math.nan
             _rebuild(pr, dr, s, reg_s[2], reg_s[3], tau, amp, count, 0.0, lk, sn, cs, par,
-                     even, 0, 0)
+                     even, _ZERO, _ZERO)
             _rebuild(ph, dh, s, reg_s[2], reg_s[3], tau, amp, count, 0.5, lk, sn, cs, par,
-                     even, 0, 0)
+                     even, _ZERO, _ZERO)
             npk = _pick(pr, ph, n, search, thr, max_echoes - count, guard, within, sep2,
                         guard_taps, sidelobe, os_g, os_t, os_rank, os_alpha, picks, reg_s)
             if npk == 0:
@@ -961,7 +970,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
             p_amp = np.empty(npk, np.complex128)
             for i in range(npk):
                 p_amp[i], _, _ = _window_sums(r, s, p_tau[i], window, sn, cs, par, even,
-                                              False)
+                                              _NO)
             for i in range(npk):
                 _add_pulse(r, s, -p_amp[i], p_tau[i], sn, cs, par, even, reg_s)
             for i in range(npk):
@@ -976,7 +985,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
             for _ in range(pick_passes - 1):
                 if npk < 2 or not moved:
                     break
-                moved = _refit(r, s, tau, amp, new, True, window, sn, cs, par, even,
+                moved = _refit(r, s, tau, amp, new, _YES, window, sn, cs, par, even,
                                max_step, conv, beta2pi, reg_s, ctx)
             if active:
                 lt = _leak_tau(s, c1, c2, anchor)
@@ -990,7 +999,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
                     near = near[:nn]
                     for _ in range(leak_alternations):
                         _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
-                        if not _refit(r, s, tau, amp, near, True, window, sn, cs, par,
+                        if not _refit(r, s, tau, amp, near, _YES, window, sn, cs, par,
                                       even, max_step, conv, beta2pi, reg_s, ctx):
                             break
                     _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
@@ -1007,9 +1016,9 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
             if no:
                 old = old[:no]
                 for _ in range(local_passes):
-                    m_old = _refit(r, s, tau, amp, old, True, window, sn, cs, par, even,
+                    m_old = _refit(r, s, tau, amp, old, _YES, window, sn, cs, par, even,
                                    max_step, conv, beta2pi, reg_s, ctx)
-                    m_new = _refit(r, s, tau, amp, new, True, window, sn, cs, par, even,
+                    m_new = _refit(r, s, tau, amp, new, _YES, window, sn, cs, par, even,
                                    max_step, conv, beta2pi, reg_s, ctx)
                     if not (m_old or m_new):
                         break
@@ -1027,7 +1036,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
                         coupled[j] = True
                         break
             free = np.flatnonzero(~coupled)
-            _refit(r, s, tau, amp, free, True, window, sn, cs, par, even, max_step,
+            _refit(r, s, tau, amp, free, _YES, window, sn, cs, par, even, max_step,
                    conv, beta2pi, reg_s, ctx)
             cpl = np.flatnonzero(coupled)
             if cpl.size:
@@ -1035,7 +1044,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
                 for i in range(cpl.size):
                     mag[i] = -abs(amp[cpl[i]])
                 cpl = cpl[_order_desc(-mag)]
-                _refit(r, s, tau, amp, cpl, False, window, sn, cs, par, even, max_step,
+                _refit(r, s, tau, amp, cpl, _NO, window, sn, cs, par, even, max_step,
                        conv, beta2pi, reg_s, ctx)
         if active:
             _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
@@ -1046,7 +1055,7 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
         count_out[s] = count
         _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
         _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs, par,
-                     even, 0)
+                     even, _ZERO)
         sigma2_out[s] = _tail_floor(r, s, tail_lo, tail_hi)
 
 

@@ -384,7 +384,7 @@ def warm_up() -> float:
     """Compile the echo detector and the CIR stage's period sums now (or load them from
     numba's on-disk cache) rather than on the first sweep: one detection of a small
     synthetic CIR with a leakage model, one period sum. The first call of an installation
-    compiles for ~30 s (a warning says so after :data:`WARM_UP_LOG_S`); later processes
+    compiles for 20–30 s (a warning says so after :data:`WARM_UP_LOG_S`); later processes
     load the cache in under a second. Returns the seconds it took (0 without numba)."""
     if not _compiled_available():
         return 0.0
@@ -393,7 +393,7 @@ def warm_up() -> float:
     # WARM_UP_LOG_S it is compiling, and the caller should know why nothing happens
     notice = threading.Timer(WARM_UP_LOG_S, _log.warning,
                              ("compiling the echo detector (the first use after an install "
-                              "takes ~30 s, once)",))
+                              "takes 20–30 s, once)",))
     notice.daemon = True
     notice.start()
     n = MIN_COMPILED_TAPS
