@@ -602,11 +602,12 @@ def _reanchor(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndar
 def _rebuild(out: np.ndarray, data: np.ndarray, s: int, k_start: int, length: int,
              tau: np.ndarray, amp: np.ndarray, count: int, shift: float, lk: tuple,
              sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool, row: int,
-             ds: int = -1) -> None:
+             ds: int) -> None:
     """``out[row]`` over taps ``k_start`` … ``k_start + length − 1`` (circularly) = row
     ``s`` of ``data`` minus the leakage change and every component, each evaluated at
     k + ``shift`` (0: taps, ½: half-sample grid). ``ds`` ≥ 0: take row ``ds`` of ``data``,
-    which already has the leakage change of row ``s`` removed (:func:`_refresh`)."""
+    which already has the leakage change of row ``s`` removed (:func:`_refresh`); −1: row
+    ``s``, leakage change subtracted here."""
     n = data.shape[2]
     src = s if ds < 0 else ds
     for i in range(length):
@@ -647,7 +648,7 @@ def _refresh(dr: np.ndarray, dh: np.ndarray, snap: np.ndarray, r0: np.ndarray,
 def _materialize(r: np.ndarray, r0: np.ndarray, s: int, k_lo: int, k_hi: int,
                  reg: np.ndarray, tau: np.ndarray, amp: np.ndarray, count: int, lk: tuple,
                  sn: np.ndarray, cs: np.ndarray, par: np.ndarray, even: bool,
-                 ds: int = -1) -> None:
+                 ds: int) -> None:
     """The exact residual at the taps k_lo … k_hi−1 outside the fit region (where it is
     not kept up to date), rebuilt from the data (``ds``: see :func:`_rebuild`)."""
     n = r.shape[2]
@@ -706,6 +707,18 @@ def _extend(r: np.ndarray, r0: np.ndarray, s: int, lo: int, hi: int, reg: np.nda
 
 
 @njit(cache=True, error_model="numpy")
+def _covered(reg: np.ndarray, t_lo: float, t_hi: float, window: int, n: int
+             ) -> tuple[bool, int, int]:
+    """Whether the fit region ``reg[:2]`` holds the fit windows of delays ``t_lo`` …
+    ``t_hi`` with :data:`FIT_MARGIN_TAPS` to spare, and the taps [lo, hi) they need."""
+    lo = int(math.floor(t_lo)) - window - FIT_MARGIN_TAPS
+    hi = int(math.ceil(t_hi)) + window + FIT_MARGIN_TAPS + 1
+    f_lo = reg[0]
+    f_len = reg[1]
+    return f_len >= n or (f_len > 0 and (lo - f_lo) % n + (hi - lo) <= f_len), lo, hi
+
+
+@njit(cache=True, error_model="numpy")
 def _cover(r: np.ndarray, r0: np.ndarray, s: int, t_lo: float, t_hi: float,
            reg: np.ndarray, tau: np.ndarray, amp: np.ndarray, count: int, lk: tuple,
            active: bool, bases: np.ndarray, gram: np.ndarray, gram_inv: np.ndarray,
@@ -713,13 +726,9 @@ def _cover(r: np.ndarray, r0: np.ndarray, s: int, t_lo: float, t_hi: float,
     """Make the fit region of row ``s`` cover the fit windows of delays ``t_lo`` … ``t_hi``
     (with :data:`FIT_MARGIN_TAPS` to spare); the leakage bases and their Gram matrix
     follow it."""
-    n = r.shape[2]
-    lo = int(math.floor(t_lo)) - window - FIT_MARGIN_TAPS
-    hi = int(math.ceil(t_hi)) + window + FIT_MARGIN_TAPS + 1
-    f_lo = reg[0]
-    f_len = reg[1]
-    if f_len >= n or (f_len > 0 and (lo - f_lo) % n + (hi - lo) <= f_len):
-        return  # inside already (the cheap test of every re-fit)
+    inside, lo, hi = _covered(reg, t_lo, t_hi, window, r.shape[2])
+    if inside:
+        return
     if _extend(r, r0, s, lo, hi, reg, tau, amp, count, lk, sn, cs, par, even) and active:
         _leak_basis(bases, s, reg, lk, sn, cs, par, even)
         g2, inv = _roi_gram(bases, reg)
@@ -838,14 +847,10 @@ def _refit(r: np.ndarray, s: int, tau: np.ndarray, amp: np.ndarray,
     n = r.shape[2]
     for i in range(idx.size):
         t = tau[idx[i]]
-        # the fit window inside the fit region already? (tested here: the common case
-        # passes no arrays on)
-        lo = int(math.floor(t)) - window - FIT_MARGIN_TAPS
-        hi = int(math.ceil(t)) + window + FIT_MARGIN_TAPS + 1
-        if reg[1] >= n or (reg[1] > 0 and (lo - reg[0]) % n + (hi - lo) <= reg[1]):
-            continue
-        _cover(r, ctx[0], s, t, t, reg, tau, amp, ctx[1], ctx[2], ctx[3], ctx[4], ctx[5],
-               ctx[6], window, sn, cs, par, even)
+        # tested here first: the common case (inside already) passes no arrays on
+        if not _covered(reg, t, t, window, n)[0]:
+            _cover(r, ctx[0], s, t, t, reg, tau, amp, ctx[1], ctx[2], ctx[3], ctx[4],
+                   ctx[5], ctx[6], window, sn, cs, par, even)
     m = idx.size
     t_new = np.empty(m)
     a_new = np.empty(m, np.complex128)
