@@ -8,7 +8,7 @@ Typical use (one sweep of one node)::
 Units and shapes are documented on every function; see ``docs/dsp.md``.
 """
 
-from .calibration import (
+from sectormap.dsp.calibration import (
     CALIBRATION_SCHEMA,
     CALIBRATION_VERSION,
     Calibration,
@@ -16,7 +16,7 @@ from .calibration import (
     load_calibration,
     measure_calibration,
 )
-from .correlate import (
+from sectormap.dsp.correlate import (
     TAPERS,
     Correlator,
     average_periods,
@@ -29,18 +29,18 @@ from .correlate import (
     noise_power_from_tail,
     spectral_taper,
 )
-from .detect import (
+from sectormap.dsp.detect import (
     DetectorConfig,
     detect_echoes,
     os_cfar_alpha,
     os_cfar_threshold,
     paper_rule,
 )
-from .fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
-from .leakage import LeakageModel, leak_fit_weight
-from .pipeline import CalibratedSweep, calibrated_cirs, process_sweep
-from .sequences import SEQUENCE_KINDS, SequenceSpec, golay_pair, mls, zadoff_chu
-from .types import CIR, Echo, EchoFlags, SectorEchoes
+from sectormap.dsp.fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from sectormap.dsp.leakage import LeakageModel, leak_fit_weight
+from sectormap.dsp.pipeline import CalibratedSweep, calibrated_cirs, process_sweep
+from sectormap.dsp.sequences import SEQUENCE_KINDS, SequenceSpec, golay_pair, mls, zadoff_chu
+from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
 
 __all__ = [
     "CALIBRATION_SCHEMA", "CALIBRATION_VERSION", "CIR", "CalibratedSweep", "Calibration",

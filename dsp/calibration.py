@@ -49,21 +49,22 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import scipy.fft as sfft
 
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.capture import Capture
-from sectormap.firmware_iface.errors import (
-    CalibrationError,
-    CaptureFormatError,
-    ConfigError,
+from sectormap.dsp.correlate import (
+    Correlator,
+    make_correlator,
+    noise_power_from_tail,
+    stack_averages,
 )
-
-from .correlate import Correlator, make_correlator, stack_averages
-from .detect import DetectorConfig, detect_echoes
-from .fit import phase_ramp
-from .leakage import LeakageModel
-from .sequences import SequenceSpec
-from .types import CIR
+from sectormap.dsp.detect import DetectorConfig, detect_echoes
+from sectormap.dsp.errors import CalibrationError, CaptureFormatError
+from sectormap.dsp.fit import phase_ramp
+from sectormap.dsp.leakage import LeakageModel
+from sectormap.dsp.sequences import SequenceSpec
+from sectormap.dsp.types import CIR
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import Capture, ConfigError
 
 log = logging.getLogger(__name__)
 
@@ -339,10 +340,8 @@ def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceS
     y = np.stack([np.mean(by_sector[s], axis=0) for s in sectors])
     gain = complex(system_gain) if system_gain is not None else 1.0 + 0j
     raw = make_correlator(sequence, fs, taper=taper, system_delay_s=0.0, system_gain=gain)
-    import scipy.fft as sfft
     spec = sfft.fft(y, axis=-1) * raw.reference
     taps = sfft.ifft(spec, axis=-1)
-    from .correlate import noise_power_from_tail
     noise = noise_power_from_tail(taps)
     if np.any(noise <= 0):
         raise CalibrationError("calibration capture has no noise floor (all-zero samples?)")

@@ -31,11 +31,10 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.signal.windows import taylor
 
-from sectormap.firmware_iface.capture import Capture, CaptureFlags
-from sectormap.firmware_iface.errors import CaptureFormatError, ConfigError
-
-from .sequences import SequenceSpec
-from .types import CIR
+from sectormap.dsp.errors import CaptureFormatError
+from sectormap.dsp.sequences import SequenceSpec
+from sectormap.dsp.types import CIR
+from sectormap.firmware_iface.base import Capture, CaptureFlags, ConfigError
 
 TAPERS = ("none", "hann", "taylor")
 TAYLOR_NBAR = 4  # Taylor taper: near-in sidelobes kept nearly level
@@ -388,7 +387,7 @@ MAX_INT32_PERIODS = 65536  # int16 codes summed over at most this many periods f
 def _fused_sums() -> Callable[..., tuple[int, int]] | None:
     """The compiled one-pass period sum, or None without numba."""
     try:
-        from .period_sums import sum_extremes
+        from sectormap.dsp.period_sums import sum_extremes
     except ImportError:
         return None
     return sum_extremes

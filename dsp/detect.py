@@ -42,14 +42,17 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
-from sectormap.firmware_iface.errors import ConfigError, EstimatorError
-
-from .correlate import noise_power_from_tail
-from .fit import MAX_NEWTON_STEP, TWO_PI, newton_fit, rms_bandwidth
-from .leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
-from .types import CIR, Echo, EchoFlags, SectorEchoes
+from sectormap.dsp.correlate import (
+    TAIL_START_FRACTION,
+    TAIL_STOP_FRACTION,
+    _fused_sums,
+    noise_power_from_tail,
+)
+from sectormap.dsp.fit import MAX_NEWTON_STEP, TWO_PI, newton_fit, rms_bandwidth
+from sectormap.dsp.leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
+from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import BAD_CAPTURE_FLAGS, CaptureFlags, ConfigError
 
 _log = logging.getLogger(__name__)
 
@@ -198,7 +201,8 @@ def paper_rule(cir: CIR, *, bandwidth_hz: float, min_delay_s: float = 0.0
     power = np.abs(cir.taps) ** 2
     usable = cir.delay_s >= min_delay_s
     if not usable.any():
-        raise EstimatorError(f"no tap at or after min_delay_s={min_delay_s!r}")
+        raise ConfigError(f"no tap at or after min_delay_s={min_delay_s!r}",
+                          key="min_delay_s", value=min_delay_s)
     masked = np.where(usable[None, :], power, -1.0)
     k = np.argmax(masked, axis=-1)
     return [(float(cir.delay_s[i]), float(cir.delay_s[i] + 1.0 / bandwidth_hz)) for i in k]
@@ -372,7 +376,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
 def _compiled_available() -> bool:
     """Whether the compiled CLEAN can run (numba imports); logged once if not."""
     try:
-        from . import clean_flat  # noqa: F401
+        from sectormap.dsp import clean_flat  # noqa: F401 - does numba import?
     except ImportError as e:
         _log.warning("numba is not available (%s): echoes are detected by the spectral "
                      "implementation, several times slower", e)
@@ -408,7 +412,6 @@ def warm_up() -> float:
                               c1=np.array([0.0j]),
                               components=(np.zeros((1, 1)), np.ones((1, 1), complex)))
     detect_echoes(cir, pulse, leakage=leak, config=DetectorConfig(max_delay_s=None))
-    from .correlate import _fused_sums
     fused = _fused_sums()  # and the CIR stage's compiled period sums
     if fused is not None:
         fused(np.zeros((2, 4), np.int16), np.zeros(4, np.float32), np.zeros(4, np.int32))
@@ -428,8 +431,7 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
     the delay domain (taps and half-sample delays), every row is cleaned, the leakage
     ``leak`` re-fitted (and re-anchored) in place. Returns the components (delays in
     samples, amplitudes) of every row and the final noise floor per row ``[S]``."""
-    from . import clean_flat
-    from .correlate import TAIL_START_FRACTION, TAIL_STOP_FRACTION
+    from sectormap.dsp import clean_flat
 
     s_rows, n = resid.shape
     half = _half_sample_shift(n)
@@ -696,7 +698,6 @@ def _mainlobe_taps(pulse: np.ndarray) -> float:
 def _tail_floor(pw: np.ndarray) -> np.ndarray:
     """Noise power per tap ``[S]`` from the integer-tap cells of a half-sample power grid
     ``[S, 2N]`` (same tail and median estimator as ``noise_power_from_tail``)."""
-    from .correlate import TAIL_START_FRACTION, TAIL_STOP_FRACTION
     n = pw.shape[-1] // 2
     lo, hi = int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION)
     tail = pw[:, 2 * lo:2 * hi:2].astype(np.float64)

@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .fit import TWO_PI, freq_weights, phase_ramp
+from sectormap.dsp.correlate import spectral_taper
+from sectormap.dsp.fit import TWO_PI, freq_weights, phase_ramp
 
 REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(δ²) error)
 MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibration (50 ps at
@@ -27,7 +28,6 @@ MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibrati
 
 def leak_fit_weight(n: int) -> np.ndarray:
     """Spectral weight of every leakage fit, float64 ``[n]`` (Hann, mean 1)."""
-    from .correlate import spectral_taper
     return spectral_taper(n, "hann")
 
 

@@ -13,11 +13,8 @@ from functools import lru_cache
 import numpy as np
 import scipy.fft as sfft
 
-from sectormap.firmware_iface.capture import Capture
-from sectormap.firmware_iface.errors import CalibrationError, CaptureFormatError
-
-from .calibration import Calibration
-from .correlate import (
+from sectormap.dsp.calibration import Calibration
+from sectormap.dsp.correlate import (
     FFT_WORKERS,
     Correlator,
     _check_same_sweep,
@@ -26,10 +23,12 @@ from .correlate import (
     noise_power_from_tail,
     stack_sums,
 )
-from .detect import DetectorConfig, detect_echoes
-from .leakage import LeakageModel
-from .sequences import SequenceSpec
-from .types import CIR, EchoFlags, SectorEchoes
+from sectormap.dsp.detect import DetectorConfig, detect_echoes
+from sectormap.dsp.errors import CalibrationError, CaptureFormatError
+from sectormap.dsp.leakage import LeakageModel
+from sectormap.dsp.sequences import SequenceSpec
+from sectormap.dsp.types import CIR, EchoFlags, SectorEchoes
+from sectormap.firmware_iface.base import Capture
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,8 +32,8 @@ from typing import Any
 import numpy as np
 from scipy.signal import max_len_seq
 
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import ConfigError
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import ConfigError
 
 SEQUENCE_KINDS = ("zc", "mls", "golay")
 SPEC_SCHEMA = "sectormap.sequence/1"

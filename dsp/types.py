@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S
+
 
 class EchoFlags(enum.IntFlag):
     """Conditions of one detected echo or of a sector's echo list."""
@@ -48,7 +50,6 @@ class CIR:
     @property
     def range_m(self) -> np.ndarray:
         """One-way range of each tap (c·delay/2) in metres, shape ``[n_delay]``."""
-        from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S
         return self.delay_s * SPEED_OF_LIGHT_M_S / 2.0
 
 
@@ -70,7 +71,6 @@ class Echo:
 
     @property
     def range_m(self) -> float:
-        from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S
         return self.rtt_s * SPEED_OF_LIGHT_M_S / 2.0
 
 

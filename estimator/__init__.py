@@ -17,13 +17,12 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from sectormap.dsp.types import SectorEchoes
-from sectormap.firmware_iface import constants as _k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .live import LiveEstimator
-from .paper import estimate_paper
-from .robust import estimate_robust
-from .types import WALL_NAMES, MapQuality, NodePose, RoomMap
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.live import LiveEstimator
+from sectormap.estimator.paper import estimate_paper
+from sectormap.estimator.robust import estimate_robust
+from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, RoomMap
+from sectormap.firmware_iface import base as _k
 
 METHODS = ("robust", "paper")
 

@@ -32,18 +32,30 @@ import logging
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sectormap.dsp.types import SectorEchoes
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import ConfigError, EstimatorError, SectormapError
-from sectormap.firmware_iface.radio import RadioConfig
-
-from . import cir_echoes
-from .types import NodePose, RoomMap
+from sectormap.dsp import (
+    DetectorConfig,
+    SequenceSpec,
+    detect_echoes,
+    make_correlator,
+    measure_calibration,
+    paper_rule,
+    process_sweep,
+)
+from sectormap.dsp.types import CIR, SectorEchoes
+from sectormap.estimator import cir_echoes
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.paper import estimate_paper
+from sectormap.estimator.robust import estimate_robust
+from sectormap.estimator.types import WALL_NAMES, NodePose, RoomMap
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
+from sectormap.firmware_iface.sim.channel import pair_simulators
+from sectormap.firmware_iface.sim.scene import load_scene, scene_from_dict
 
 log = logging.getLogger(__name__)
 
@@ -83,7 +95,6 @@ class PairResult:
 
 def _scene_for(scenario: str, pair: int, seed: int, paths_file: str | None):
     """The scene and pair index inside it for evaluation pair ``pair``."""
-    from sectormap.firmware_iface.sim.scene import scene_from_dict
     if paths_file:
         return _cached_scene(paths_file), pair
     if scenario == "random-rooms":
@@ -98,7 +109,6 @@ _SCENES: dict = {}
 
 
 def _cached_scene(name: str):
-    from sectormap.firmware_iface.sim.scene import load_scene
     if name not in _SCENES:
         _SCENES[name] = load_scene(name)
     return _SCENES[name]
@@ -163,8 +173,6 @@ def noise_power_per_tap(sim, radio: RadioConfig) -> float:
 def _dsp_echoes(cirs: np.ndarray, noise: float, node_id: int, sweep_id: int,
                 sectors: tuple[int, ...], radio: RadioConfig) -> list[SectorEchoes]:
     """The DSP package's detector (``sectormap.dsp.detect_echoes``) on fast-chain CIRs."""
-    from sectormap.dsp import DetectorConfig, SequenceSpec, detect_echoes
-    from sectormap.dsp.types import CIR
     fs = radio.sample_rate_hz
     n = radio.sequence_length
     seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
@@ -181,7 +189,6 @@ _PULSES: dict = {}
 
 
 def _pulse(seq, fs: float) -> np.ndarray:
-    from sectormap.dsp import make_correlator
     key = (seq, fs)
     if key not in _PULSES:
         _PULSES[key] = make_correlator(seq, fs).pulse
@@ -228,25 +235,6 @@ def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
     return out
 
 
-def _dwell_captures(sim, radio: RadioConfig, tx_period: np.ndarray, sweep_id: int,
-                    start_sample: int) -> list:
-    """One simulated sweep of ``sim``: 8 ci16 captures of (discard + M) periods each."""
-    from sectormap.firmware_iface.capture import Capture
-    n = radio.sequence_length
-    per = radio.discard_periods + radio.periods
-    caps = []
-    for s in range(k.N_SECTORS):
-        res = sim.dwell(tx_period, s, per, start_sample=start_sample)
-        caps.append(Capture(
-            node_id=sim.node_id, sector=s, sweep_id=sweep_id, capture_id=s,
-            sample_offset=start_sample, timestamp_s=0.0, sample_rate_hz=radio.sample_rate_hz,
-            format="ci16", period_length=n, periods=radio.periods,
-            discard_periods=radio.discard_periods, full_scale=float(k.ADC_FULL_SCALE_CODE),
-            samples=res.iq, flags=res.flags))
-        start_sample += per * n
-    return caps
-
-
 def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
                      ) -> list[SectorEchoes]:
     """The full chain for one node: simulated ADC dwells (leakage, system delay, switch
@@ -254,16 +242,15 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
     on the same radio with the room's paths removed (a loopback / anechoic calibration,
     system delay and gain given) → echoes; the paper method reads the DSP's strongest-peak
     rule (``dsp.paper_rule``)."""
-    from sectormap.dsp import SequenceSpec, measure_calibration, paper_rule, process_sweep
     n = radio.sequence_length
     seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
     x = seq.generate()
     cal_sim = sim.without_room()
-    cal_caps = _dwell_captures(cal_sim, radio, x, sweep_id=0, start_sample=0)
+    cal_caps = cal_sim.sweep_captures(x, sweep_id=0, start_sample=0)
     cal = measure_calibration([cal_caps], seq, system_delay_s=sim.system_delay_s,
                               system_gain=sim.adc_scale / k.ADC_FULL_SCALE_CODE)
     start = (k.N_SECTORS * (radio.discard_periods + radio.periods) * n) * (sweep_id + 1)
-    caps = _dwell_captures(sim, radio, x, sweep_id=sweep_id, start_sample=start)
+    caps = sim.sweep_captures(x, sweep_id=sweep_id, start_sample=start)
     cir, echoes = process_sweep(caps, seq, cal)
     if method != "paper":
         return echoes
@@ -284,8 +271,6 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
 def estimate(method: str, echoes: list[SectorEchoes], poses: list[NodePose],
              radio: RadioConfig) -> RoomMap:
     """Run one estimator by name on the echoes of both nodes."""
-    from .paper import estimate_paper
-    from .robust import estimate_robust
     if method == "paper":
         return estimate_paper(echoes, poses, bandwidth_hz=radio.bandwidth_hz)
     if method == "robust":
@@ -298,7 +283,6 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
                   seed: int = 0, paths_file: str | None = None, chain: str = "cir",
                   radio: RadioConfig | None = None, detector: str = "dsp") -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth."""
-    from sectormap.firmware_iface.sim.channel import pair_simulators
     radio = radio or RadioConfig()
     scene, index = _scene_for(scenario, pair, seed, paths_file)
     sims = pair_simulators(scene, radio, index, seed=seed + pair)
@@ -328,6 +312,24 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
             errs.append(abs(e - t) if math.isfinite(e) else math.inf)
     return PairResult(pair, tw, m.walls_m, m.sigma_m, rel, errs, int(m.quality),
                       extras={"notes": m.extras.get("notes", [])})
+
+
+def map_errors(room_map: RoomMap, truth_walls_m: Sequence[float]) -> dict:
+    """Errors of a map against the true walls (x_left, x_right, y_bottom, y_top, m):
+    ``wall_error_m`` per wall (estimate − truth, ``None`` when unobserved), the largest
+    absolute one, and the relative width and length errors (fractions, signed)."""
+    walls = np.asarray(room_map.walls_m, dtype=float)
+    truth = np.asarray(truth_walls_m, dtype=float)
+    err = walls - truth
+    tw, tl = truth[1] - truth[0], truth[3] - truth[2]
+    return {"wall_error_m": {n: (float(e) if math.isfinite(e) else None)
+                             for n, e in zip(WALL_NAMES, err, strict=True)},
+            "max_abs_wall_error_m": float(np.nanmax(np.abs(err))) if
+            np.isfinite(err).any() else None,
+            "rel_width_error": float((room_map.width_m - tw) / tw)
+            if math.isfinite(room_map.width_m) else None,
+            "rel_length_error": float((room_map.length_m - tl) / tl)
+            if math.isfinite(room_map.length_m) else None}
 
 
 def percentiles(values: list[float], qs: dict[str, float]) -> dict[str, float]:

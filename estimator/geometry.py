@@ -20,10 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .types import WALL_NAMES, NodePose
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.types import WALL_NAMES, NodePose
+from sectormap.firmware_iface import base as k
 
 # Outward normal azimuth (deg, node-1 frame) of each wall, in WALL_NAMES order.
 WALL_NORMAL_DEG = (180.0, 0.0, 270.0, 90.0)

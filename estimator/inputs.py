@@ -7,11 +7,10 @@ import math
 from collections.abc import Iterable
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .geometry import validate_poses
-from .types import MapQuality, NodePose
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import validate_poses
+from sectormap.estimator.types import MapQuality, NodePose
+from sectormap.firmware_iface import base as k
 
 # An RTT above this is outside any room this system maps (one-way range 1536 m, the
 # unambiguous range of the default sounding): such a value is an input error.

@@ -21,14 +21,13 @@ from collections.abc import Iterable
 import numpy as np
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .geometry import validate_poses
-from .inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
-from .paper import estimate_paper
-from .robust import solve
-from .types import MapQuality, NodePose, RoomMap
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import validate_poses
+from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
+from sectormap.estimator.paper import estimate_paper
+from sectormap.estimator.robust import solve
+from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.firmware_iface import base as k
 
 log = logging.getLogger(__name__)
 

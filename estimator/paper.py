@@ -22,10 +22,8 @@ from dataclasses import dataclass, fields, replace
 import numpy as np
 
 from sectormap.dsp.types import EchoFlags, SectorEchoes
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .geometry import (
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import (
     CORNERS,
     corner_sector,
     heading_is_wall_aligned,
@@ -33,8 +31,9 @@ from .geometry import (
     orthogonal_sector,
     wall_from_distance,
 )
-from .inputs import index_echoes, strongest_echo
-from .types import MapQuality, NodePose, RoomMap
+from sectormap.estimator.inputs import index_echoes, strongest_echo
+from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.firmware_iface import base as k
 
 # Eq. (1): Cp(d) = 0.75 + d/30 for d <= 7.5 m, else 1 (paper's empirical corner correction).
 CP_BASE = 0.75

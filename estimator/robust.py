@@ -35,10 +35,8 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from sectormap.dsp.types import SectorEchoes
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import EstimatorError
-
-from .geometry import (
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import (
     CORNERS,
     WALL_NORMAL_DEG,
     node_wall_distances,
@@ -46,8 +44,9 @@ from .geometry import (
     sector_gain_db,
     wall_from_distance,
 )
-from .inputs import index_echoes
-from .types import MapQuality, NodePose, RoomMap
+from sectormap.estimator.inputs import index_echoes
+from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.firmware_iface import base as k
 
 # --- tuning constants of the robust estimator (physical meaning in the comments) ---------
 RANGE_MODEL_SIGMA_M = 0.10  # unresolved wall+floor / wall+ceiling paths bias a wall echo

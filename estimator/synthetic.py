@@ -14,10 +14,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
-from sectormap.firmware_iface import constants as k
-
-from .geometry import expected_features, sector_azimuth_deg, sector_gain_db
-from .types import NodePose
+from sectormap.estimator.geometry import expected_features, sector_azimuth_deg, sector_gain_db
+from sectormap.estimator.types import NodePose
+from sectormap.firmware_iface import base as k
 
 # a sector whose modelled gain toward an arrival is below this does not report it (dB)
 REPORT_MIN_GAIN_DB = -15.0

@@ -19,8 +19,9 @@ from dataclasses import dataclass, field
 import usb.core
 import usb.util
 
-from . import protocol as p
-from .errors import ConfigError, DeviceError, DeviceNotFoundError
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.firmware_iface.errors import DeviceError, DeviceNotFoundError
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +45,7 @@ def _usb_backend(params: dict[str, str]) -> tuple[object, dict[str, str]]:
 
 
 def _sim_backend(params: dict[str, str]) -> tuple[object, dict[str, str]]:
-    from .sim import testbed
+    from sectormap.firmware_iface.sim import testbed
     sim_node = testbed.node_from_args(params)
     return testbed.usb_backend(), {"serial": sim_node.serial}
 
@@ -55,11 +56,6 @@ BACKENDS: dict[str, tuple] = {
     "usb": (_usb_backend, USB_ARG_KEYS),
     "sim": (_sim_backend, None),  # the sim validates its own keys
 }
-
-
-def register_backend(kind: str, resolver, keys: tuple[str, ...] | None = None) -> None:
-    """Add an args-string kind: ``resolver(params) -> (pyusb backend, match dict)``."""
-    BACKENDS[kind.lower()] = (resolver, keys)
 
 
 def parse_args(args: str) -> DeviceArgs:
@@ -203,7 +199,7 @@ def _describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
             error = f"GET_INFO failed: {exc}"
     args = f"usb:serial={serial}" if serial else f"usb:bus={dev.bus},address={dev.address}"
     if kind == "sim":
-        from .sim import testbed
+        from sectormap.firmware_iface.sim import testbed
         sim_node = testbed.get_node(serial) if serial else None
         args = sim_node.radio_args if sim_node else f"sim:serial={serial}"
     return DeviceInfo(args, serial, p.api_version_str(bcd), bcd, compatible, firmware, dev.bus,
@@ -217,7 +213,7 @@ def probe(*, sim: bool = False) -> list[DeviceInfo]:
     simulated node exists yet.
     """
     if sim:
-        from .sim import testbed
+        from sectormap.firmware_iface.sim import testbed
         if not testbed.nodes():
             for node in (1, 2):
                 testbed.create_node(node=node)
@@ -229,6 +225,6 @@ def probe(*, sim: bool = False) -> list[DeviceInfo]:
 
 def iter_sim_switch_urls() -> Iterator[tuple[str, str]]:
     """(serial, switch URL) of each simulated node, for listings."""
-    from .sim import testbed
+    from sectormap.firmware_iface.sim import testbed
     for sim_node in testbed.nodes():
         yield sim_node.serial, sim_node.switch_url

@@ -19,21 +19,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import constants as k
-from .capture import BAD_CAPTURE_FLAGS, Capture, CaptureFlags
-from .errors import (
-    CommandFailedError,
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import (
+    BAD_CAPTURE_FLAGS,
+    Capture,
+    CaptureFlags,
     ConfigError,
+    RadioConfig,
+)
+from sectormap.firmware_iface.errors import (
+    CommandFailedError,
     DeviceDisconnectedError,
     DeviceError,
     DeviceTimeoutError,
     ProtocolError,
     SwitchStateError,
 )
-from .protocol import is_transient
-from .radio import RadioConfig
-from .switch import SectorSwitch
-from .transceiver import DEFAULT_RECONNECT_TIMEOUT_S, RawCapture, Transceiver
+from sectormap.firmware_iface.protocol import is_transient
+from sectormap.firmware_iface.switch import SectorSwitch
+from sectormap.firmware_iface.transceiver import (
+    DEFAULT_RECONNECT_TIMEOUT_S,
+    RawCapture,
+    Transceiver,
+)
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,12 @@ import struct
 import zlib
 from dataclasses import dataclass
 
-from .errors import CommandFailedError, DeviceError, ProtocolError, VersionMismatchError
+from sectormap.firmware_iface.errors import (
+    CommandFailedError,
+    DeviceError,
+    ProtocolError,
+    VersionMismatchError,
+)
 
 # --- identity and versions ---------------------------------------------------------------
 USB_VENDOR_ID = 0x1209  # pid.codes open-hardware vendor id

@@ -16,10 +16,10 @@ from collections import Counter
 
 import serial
 
-from . import constants as k
-from . import protocol as p
-from .errors import (
-    ConfigError,
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.firmware_iface.errors import (
     DeviceDisconnectedError,
     DeviceNotFoundError,
     DeviceTimeoutError,
@@ -75,7 +75,7 @@ class SectorSwitch:
         if not timeout_s > 0:
             raise ConfigError(f"switch timeout_s must be > 0, got {timeout_s!r}",
                               key="timeout_s", value=timeout_s)
-        from .sim.protocol_sp8tsim import register_url_handler
+        from sectormap.firmware_iface.sim.protocol_sp8tsim import register_url_handler
         register_url_handler()  # adds the sp8tsim:// scheme to pyserial's URL handlers
         try:
             port = serial.serial_for_url(url, baudrate=baudrate, bytesize=serial.EIGHTBITS,

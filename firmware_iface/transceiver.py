@@ -24,20 +24,18 @@ import numpy as np
 import usb.core
 import usb.util
 
-from . import constants as k
-from . import protocol as p
-from .capture import CaptureFlags
-from .devices import find_devices, find_one
-from .errors import (
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.base import CaptureFlags, ConfigError, RadioConfig
+from sectormap.firmware_iface.devices import find_devices, find_one
+from sectormap.firmware_iface.errors import (
     CommandFailedError,
-    ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
     DeviceError,
     DeviceTimeoutError,
     ProtocolError,
 )
-from .radio import RadioConfig
 
 log = logging.getLogger(__name__)
 

@@ -13,11 +13,10 @@ import numpy as np
 import pytest
 
 from sectormap.dsp.sequences import zadoff_chu
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.capture import CaptureFlags
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import CaptureFlags, RadioConfig
 from sectormap.firmware_iface.devices import probe
 from sectormap.firmware_iface.node import Node
-from sectormap.firmware_iface.radio import RadioConfig
 
 pytestmark = pytest.mark.usefixtures("time_bound")
 

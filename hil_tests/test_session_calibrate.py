@@ -7,9 +7,9 @@ import json
 import pytest
 
 from sectormap.dsp.calibration import load_calibration
-from sectormap.firmware_iface import constants as k
+from sectormap.firmware_iface import base as k
 from sectormap.tools.cli import main
-from sectormap.tools.recording import RecordingReader
+from sectormap.tools.record.reader import RecordingReader
 
 TIME_BOUND_S = 120  # per test (hil_tests/conftest.py time_bound)
 FAST = ["--set", "radio.periods=16"]

@@ -9,21 +9,21 @@ from __future__ import annotations
 import pytest
 
 from sectormap.estimator.types import MapQuality
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim import testbed
-from sectormap.tools import session_config as sc
-from sectormap.tools.recording import RecordingReader, SessionRecorder
-from sectormap.tools.survey_session import (
+from sectormap.tools.record.reader import RecordingReader
+from sectormap.tools.record.writer import SessionRecorder
+from sectormap.tools.session import config as sc
+from sectormap.tools.session.pipeline import (
     MAX_CONSECUTIVE_SWEEP_ERRORS,
-    LiveEstimatorAdapter,
     SessionPipeline,
-    make_processor,
-    open_sim_nodes,
+    SweepProcessor,
     run_session,
     sequence_spec,
-    session_calibrations,
-    sim_serial,
+    session_estimator,
 )
+from sectormap.tools.session.setup import open_sim_nodes, session_calibrations
+from sectormap.tools.session.sources import sim_serial
 
 TIME_BOUND_S = 90  # per test (hil_tests/conftest.py time_bound)
 
@@ -35,11 +35,11 @@ def session(time_bound):
     setup = open_sim_nodes(cfg, spec)
     plans = {n.node_id: testbed.get_node(sim_serial(cfg.sim_scenario, cfg.sim_pair, n.node_id,
                                                     cfg.sim_seed)).faults
-             for n in setup.nodes}
+             for n in setup.sources}
     try:
         cals, _ = session_calibrations(cfg, setup, spec, simulated=True)
-        pipeline = SessionPipeline(make_processor(spec, cals),
-                                   LiveEstimatorAdapter("robust", cfg.radio, setup.poses),
+        pipeline = SessionPipeline(SweepProcessor(spec, cals),
+                                   session_estimator("robust", cfg.radio, setup.poses),
                                    setup.poses)
         yield cfg, setup, pipeline, plans
     finally:
@@ -55,7 +55,7 @@ def test_transient_device_faults_are_retried_counted_and_every_sweep_recorded(se
     plans[1].add("switch_no_reply", command="set", after=3)
     plans[2].add("sequence_gap", after=7)
     with SessionRecorder(tmp_path / "rec", radio=cfg.radio) as rec:
-        summary = run_session(setup.nodes, pipeline, recorder=rec, max_sweeps=3)
+        summary = run_session(setup.sources, pipeline, recorder=rec, max_sweeps=3)
     assert all(f.fired for plan in plans.values() for f in plan.faults)  # faults happened
     assert summary["sweeps"] == {1: 3, 2: 3}
     assert summary["sweep_errors"] == {1: 0, 2: 0}
@@ -70,7 +70,7 @@ def test_a_node_that_keeps_failing_is_dropped_and_the_session_goes_on(session, t
     cfg, setup, pipeline, plans = session
     plans[2].add("switch_wrong_state", command="set", times=10_000)
     with SessionRecorder(tmp_path / "rec", radio=cfg.radio) as rec:
-        summary = run_session(setup.nodes, pipeline, recorder=rec, max_sweeps=4)
+        summary = run_session(setup.sources, pipeline, recorder=rec, max_sweeps=4)
     assert summary["dropped_nodes"] == [2]
     assert summary["sweep_errors"][2] == MAX_CONSECUTIVE_SWEEP_ERRORS
     assert summary["sweeps"] == {1: 4, 2: 0}

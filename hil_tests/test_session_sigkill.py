@@ -26,15 +26,16 @@ import pytest
 import sigmf
 from children import stop_child
 
-from sectormap.tools.recording import RecordingReader
+from sectormap.tools.record.reader import RecordingReader
 
 RADIO_KW = {"periods": 8}  # fewer periods than the default keep the test fast
 CHILD = textwrap.dedent("""
     import hashlib
-    from sectormap.firmware_iface.radio import RadioConfig
-    from sectormap.tools import session_config as sc
-    from sectormap.tools.survey_session import open_sim_nodes, sequence_spec
-    from sectormap.tools.recording import SessionRecorder
+    from sectormap.firmware_iface.base import RadioConfig
+    from sectormap.tools.session import config as sc
+    from sectormap.tools.session.pipeline import sequence_spec
+    from sectormap.tools.session.setup import open_sim_nodes
+    from sectormap.tools.record.writer import SessionRecorder
     cfg = sc.SessionConfig(radio=RadioConfig(**{radio_kw!r}))
     spec = sequence_spec(cfg.sequence, cfg.radio)
     setup = open_sim_nodes(cfg, spec)
@@ -43,8 +44,8 @@ CHILD = textwrap.dedent("""
                           sweeps_per_segment={per_segment})
     print("ready", flush=True)
     while True:
-        for node in setup.nodes:
-            caps = list(node.sweep())
+        for source in setup.sources:
+            caps = source.sweep().captures
             rec.write_sweep(caps)
             digest = hashlib.sha256(b"".join(c.samples.tobytes() for c in caps)).hexdigest()
             print(caps[0].node_id, caps[0].sweep_id, digest, flush=True)

@@ -18,8 +18,8 @@ import pytest
 import sigmf
 from children import code_snapshot, stop_child
 
-from sectormap.tools.recording import RecordingReader
-from sectormap.tools.recording_derived import load_derived
+from sectormap.tools.record.derived import load_derived
+from sectormap.tools.record.reader import RecordingReader
 
 CLI = [sys.executable, "-m", "sectormap.tools.cli"]
 SESSION_TIMEOUT_S = 120.0  # hard bound on any child session

@@ -19,12 +19,11 @@ from sectormap.dsp import (
     measure_calibration,
     process_sweep,
 )
-from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S as C
-from sectormap.firmware_iface.errors import CalibrationError
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.dsp.errors import CalibrationError
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S as C
+from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.paths import scene_from_paths
-from sectormap.tools.bench_dsp import free_space_twin, simulated_sweep
 
 RADIO = RadioConfig()
 N = RADIO.sequence_length
@@ -58,15 +57,15 @@ def wall_sim():
 
 @pytest.fixture(scope="module")
 def calibration(wall_sim):
-    twin = free_space_twin(wall_sim)
-    sweeps = [simulated_sweep(twin, TX, RADIO, i, i * 8 * DWELL) for i in range(2)]
+    twin = wall_sim.without_room()
+    sweeps = [twin.sweep_captures(TX, i, i * 8 * DWELL) for i in range(2)]
     return measure_calibration(sweeps, SPEC, device="sim:node=1",
                                system_gain=wall_sim.adc_scale / 32767.0)
 
 
 @pytest.fixture(scope="module")
 def later_sweep(wall_sim):
-    return simulated_sweep(wall_sim, TX, RADIO, 7, LATER)
+    return wall_sim.sweep_captures(TX, 7, LATER)
 
 
 def test_premise_leakage_is_30_db_above_the_echo_and_has_drifted(wall_sim, later_sweep):
@@ -112,7 +111,7 @@ def test_system_gain_makes_taps_power_gain_relative_to_tx(calibration, wall_sim,
 
 def test_known_reflector_calibration_matches_loopback(wall_sim):
     strong = ChannelSimulator(one_wall_scene(2e-3, 6.0), radio=RADIO, seed=3)  # 10 dB < leak
-    sweeps = [simulated_sweep(strong, TX, RADIO, i, i * 8 * DWELL) for i in range(2)]
+    sweeps = [strong.sweep_captures(TX, i, i * 8 * DWELL) for i in range(2)]
     cal = measure_calibration(sweeps, SPEC, reflector=(0, 2 * 6.0 / C))
     assert cal.system_delay_method == "reflector"
     assert abs(cal.system_delay_s - strong.system_delay_s) < 20e-12  # 3 mm
@@ -172,7 +171,7 @@ def test_unreadable_calibration_file_is_refused(tmp_path):
 
 def test_capture_of_another_sequence_is_flagged_not_trusted(wall_sim, calibration):
     other = SequenceSpec("zc", N, 5).generate()
-    caps = simulated_sweep(wall_sim, other, RADIO, 9, LATER)
+    caps = wall_sim.sweep_captures(other, 9, LATER)
     _, echoes = process_sweep(caps, SPEC, calibration)
     for se in echoes:
         assert se.flags & EchoFlags.LEAKAGE_MISFIT and se.flags & EchoFlags.BAD_CAPTURE

@@ -17,9 +17,8 @@ from sectormap.dsp import (
     make_correlator,
     spectral_taper,
 )
-from sectormap.firmware_iface.capture import Capture, CaptureFlags
-from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S
-from sectormap.firmware_iface.errors import CaptureFormatError
+from sectormap.dsp.errors import CaptureFormatError
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S, Capture, CaptureFlags
 
 FS = 100e6
 FULL_SCALE = 32767.0

@@ -19,10 +19,8 @@ from hypothesis import strategies as st
 
 from sectormap.dsp import CIR, DetectorConfig, EchoFlags, detect_echoes, os_cfar_alpha, paper_rule
 from sectormap.dsp.detect import os_cfar_threshold
-from sectormap.firmware_iface.capture import CaptureFlags
-from sectormap.firmware_iface.constants import DEFAULT_MAX_ECHO_RANGE_M
-from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S as C
-from sectormap.firmware_iface.errors import ConfigError
+from sectormap.firmware_iface.base import DEFAULT_MAX_ECHO_RANGE_M, CaptureFlags, ConfigError
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S as C
 
 FS = 100e6
 N = 1024

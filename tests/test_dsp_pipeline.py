@@ -18,14 +18,12 @@ from sectormap.dsp import (
     measure_calibration,
     process_sweep,
 )
-from sectormap.firmware_iface.capture import CaptureFlags
-from sectormap.firmware_iface.constants import SPEED_OF_LIGHT_M_S as C
-from sectormap.firmware_iface.errors import CalibrationError, CaptureFormatError
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.dsp.errors import CalibrationError, CaptureFormatError
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S as C
+from sectormap.firmware_iface.base import CaptureFlags, RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.paths import scene_from_paths
 from sectormap.firmware_iface.sim.scene import load_scene
-from sectormap.tools.bench_dsp import free_space_twin, simulated_sweep
 
 RADIO = RadioConfig()
 N = RADIO.sequence_length
@@ -50,11 +48,11 @@ def two_wall_scene(tx_gain: float = 1.0):
 @pytest.fixture(scope="module")
 def setup():
     sim = ChannelSimulator(two_wall_scene(), radio=RADIO, seed=11)
-    twin = free_space_twin(sim)
-    cal = measure_calibration([simulated_sweep(twin, TX, RADIO, i, i * 8 * DWELL)
+    twin = sim.without_room()
+    cal = measure_calibration([twin.sweep_captures(TX, i, i * 8 * DWELL)
                                for i in range(2)], SPEC, device="sim:node=1",
                               system_gain=sim.adc_scale / 32767.0)
-    caps = simulated_sweep(sim, TX, RADIO, 5, 3 * int(RADIO.sample_rate_hz))
+    caps = sim.sweep_captures(TX, 5, 3 * int(RADIO.sample_rate_hz))
     return sim, cal, caps
 
 
@@ -114,7 +112,7 @@ def test_clipped_dwell_flags_its_echoes(setup):
     sim, cal, _ = setup
     loud = ChannelSimulator(two_wall_scene(), radio=dataclasses.replace(RADIO, rx_gain_db=40.0),
                             seed=11)
-    caps = simulated_sweep(loud, TX, loud.radio, 1, 0)
+    caps = loud.sweep_captures(TX, 1, 0)
     assert any(c.flags & CaptureFlags.CLIPPED for c in caps)
     stripped = [dataclasses.replace(c, flags=CaptureFlags.NONE) for c in caps]
     _, echoes = process_sweep(stripped, SPEC, None)  # found by scanning the codes
@@ -125,9 +123,9 @@ def test_clipped_dwell_flags_its_echoes(setup):
 def test_paper_room_sweep_runs_and_finds_the_near_walls():
     scene = load_scene("paper-room")
     sim = ChannelSimulator(scene, radio=RADIO, pair=0, node=1, seed=0)
-    cal = measure_calibration([simulated_sweep(free_space_twin(sim), TX, RADIO, 0, 0)], SPEC,
+    cal = measure_calibration([sim.without_room().sweep_captures(TX, 0, 0)], SPEC,
                               system_gain=sim.adc_scale / 32767.0)
-    cir, echoes = process_sweep(simulated_sweep(sim, TX, RADIO, 3, 10**9), SPEC, cal)
+    cir, echoes = process_sweep(sim.sweep_captures(TX, 3, 10**9), SPEC, cal)
     walls = sorted(sim.truth.wall_distances_m)[:2]  # the two nearest walls
     ranges = [e.range_m for se in echoes for e in se.echoes if e.snr_db > 20]
     for w in walls:
@@ -185,9 +183,9 @@ def test_mls_sounding_ranges_the_wall_too():
     sim = ChannelSimulator(two_wall_scene(), radio=radio, seed=11)
     tx = mls.generate()
     dwell = (radio.discard_periods + radio.periods) * radio.sequence_length
-    cal = measure_calibration([simulated_sweep(free_space_twin(sim), tx, radio, i, i * 8 * dwell)
+    cal = measure_calibration([sim.without_room().sweep_captures(tx, i, i * 8 * dwell)
                                for i in range(2)], mls, system_gain=sim.adc_scale / 32767.0)
-    _, echoes = process_sweep(simulated_sweep(sim, tx, radio, 4, 10**8), mls, cal)
+    _, echoes = process_sweep(sim.sweep_captures(tx, 4, 10**8), mls, cal)
     best = max(echoes[0].echoes, key=lambda e: e.snr_db)
     assert best.range_m == pytest.approx(2.2, abs=0.01)
 
@@ -206,7 +204,7 @@ def test_golay_pair_sweeps_combine_into_a_clean_cir_for_detection():
     for i, spec in enumerate((a, b)):
         corr = make_correlator(spec, RADIO.sample_rate_hz, system_delay_s=sim.system_delay_s,
                                system_gain=sim.adc_scale / 32767.0)
-        caps = simulated_sweep(sim, spec.generate(), RADIO, i, i * 8 * DWELL)
+        caps = sim.sweep_captures(spec.generate(), i, i * 8 * DWELL)
         cirs.append(correlate_captures(caps, corr))
     both = combine_complementary(*cirs)
     # searched over the whole period: member a's sidelobes are strongest near 500 m

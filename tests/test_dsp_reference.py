@@ -19,11 +19,9 @@ from __future__ import annotations
 import pytest
 
 from sectormap.dsp import DetectorConfig, SequenceSpec, measure_calibration, process_sweep
-from sectormap.firmware_iface.constants import ADC_FULL_SCALE_CODE
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.base import ADC_FULL_SCALE_CODE, RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.scene import load_scene
-from sectormap.tools.bench_dsp import free_space_twin, simulated_sweep
 
 RADIO = RadioConfig()
 N = RADIO.sequence_length
@@ -147,12 +145,12 @@ def reference_echoes(key: tuple[int, int, int]) -> list[list[tuple[float, float]
 
 def sweep(pair: int, node: int, k: int):
     sim = ChannelSimulator(load_scene("paper-room"), radio=RADIO, pair=pair, node=node, seed=0)
-    twin = free_space_twin(sim)
-    cal = measure_calibration([simulated_sweep(twin, TX, RADIO, i, i * 8 * DWELL)
+    twin = sim.without_room()
+    cal = measure_calibration([twin.sweep_captures(TX, i, i * 8 * DWELL)
                                for i in range(2)], SPEC, device=f"sim:node={node}",
                               system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE,
                               detector=SPECTRAL_CALIBRATION)
-    caps = simulated_sweep(sim, TX, RADIO, 100 + k, 10 * int(RADIO.sample_rate_hz)
+    caps = sim.sweep_captures(TX, 100 + k, 10 * int(RADIO.sample_rate_hz)
                            + k * 8 * DWELL)
     return caps, cal
 

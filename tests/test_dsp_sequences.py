@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from sectormap.dsp.sequences import SequenceSpec, golay_pair, mls, zadoff_chu
-from sectormap.firmware_iface.errors import ConfigError
+from sectormap.firmware_iface.base import ConfigError
 
 
 def periodic_autocorrelation(x: np.ndarray) -> np.ndarray:

@@ -17,8 +17,7 @@ from sectormap.estimator.evaluate import (
     random_room,
     run_evaluation,
 )
-from sectormap.firmware_iface.errors import ConfigError
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.firmware_iface.sim.channel import pair_simulators
 from sectormap.firmware_iface.sim.scene import load_scene, scene_from_dict
 

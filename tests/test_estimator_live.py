@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.live import LiveEstimator, merge_sweeps
 from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import MapQuality, NodePose
-from sectormap.firmware_iface.errors import EstimatorError
 
 WALLS = (-1.5, 3.5, -5.0, 1.0)
 POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 1.5, -2.5)]

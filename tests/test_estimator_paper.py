@@ -8,6 +8,7 @@ import math
 import pytest
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.paper import (
     corner_correction,
     corner_readings_m,
@@ -18,7 +19,6 @@ from sectormap.estimator.paper import (
 )
 from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import MapQuality, NodePose
-from sectormap.firmware_iface.errors import EstimatorError
 
 C = 299_792_458.0
 BW = 100e6

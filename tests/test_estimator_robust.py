@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.geometry import (
     corner_sector,
     expected_features,
@@ -21,7 +22,6 @@ from sectormap.estimator.inputs import index_echoes
 from sectormap.estimator.robust import build_table, estimate_robust
 from sectormap.estimator.synthetic import Scatterer, synthetic_sweep
 from sectormap.estimator.types import MapQuality, NodePose
-from sectormap.firmware_iface.errors import EstimatorError
 
 WALLS = (-1.2, 3.9, -6.5, 0.8)  # a 5.1 m x 7.3 m room in node 1's frame
 POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5)]

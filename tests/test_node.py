@@ -11,15 +11,9 @@ import pytest
 import sigmf
 
 from sectormap.firmware_iface import protocol as p
-from sectormap.firmware_iface.capture import BAD_CAPTURE_FLAGS, CaptureFlags
-from sectormap.firmware_iface.errors import (
-    CommandFailedError,
-    ConfigError,
-    DeviceTimeoutError,
-    SwitchStateError,
-)
+from sectormap.firmware_iface.base import BAD_CAPTURE_FLAGS, CaptureFlags, ConfigError, RadioConfig
+from sectormap.firmware_iface.errors import CommandFailedError, DeviceTimeoutError, SwitchStateError
 from sectormap.firmware_iface.node import Node
-from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.switch_device import PtySwitch
 from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
@@ -257,7 +251,8 @@ def test_pipelined_set_that_is_never_acknowledged_falls_back_to_a_plain_set():
 ])
 def test_sector_bad_on_every_attempt_is_recorded_and_the_recording_reads_back(
         tmp_path, kind, params, unknown_offset):
-    from sectormap.tools.recording import RecordingReader, SessionRecorder
+    from sectormap.tools.record.reader import RecordingReader
+    from sectormap.tools.record.writer import SessionRecorder
     sim, node = open_node(fmt="ci32")
     sim.faults.add(kind, after=2, times=node.retries + 1, **params)  # sector 2, every attempt
     caps = node.sweep()

@@ -8,10 +8,10 @@ import threading
 
 import pytest
 
+from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.errors import DeviceTimeoutError
 from sectormap.firmware_iface.node import Node
-from sectormap.firmware_iface.radio import RadioConfig
-from sectormap.tools import bench_sweep
+from sectormap.tools.bench import sweep as bench_sweep
 
 TIME_BOUND_S = 30  # tests/conftest.py time_bound
 pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py

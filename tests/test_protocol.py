@@ -8,11 +8,7 @@ import zlib
 import pytest
 
 from sectormap.firmware_iface import protocol as p
-from sectormap.firmware_iface.errors import (
-    CommandFailedError,
-    ProtocolError,
-    VersionMismatchError,
-)
+from sectormap.firmware_iface.errors import CommandFailedError, ProtocolError, VersionMismatchError
 
 
 def test_request_codes_are_unique_and_vendor_typed():

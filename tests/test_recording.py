@@ -19,10 +19,10 @@ import pytest
 import sigmf
 
 from sectormap.estimator.types import NodePose
-from sectormap.firmware_iface.capture import Capture, CaptureFlags
-from sectormap.firmware_iface.errors import RecordingError
-from sectormap.firmware_iface.radio import RadioConfig
-from sectormap.tools.recording import RecordingReader, SessionRecorder
+from sectormap.firmware_iface.base import Capture, CaptureFlags, RadioConfig
+from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.reader import RecordingReader
+from sectormap.tools.record.writer import SessionRecorder
 
 N, M, D = 64, 4, 1  # small period layout: 320 samples a ci16 dwell
 RADIO = RadioConfig(sequence_length=N, periods=M, discard_periods=D)
@@ -191,8 +191,8 @@ DISK_FULL_CHILD = textwrap.dedent("""
     sys.path.insert(0, {tests!r})
     from test_recording import RADIO, make_sweep
     from dataclasses import replace
-    from sectormap.firmware_iface.errors import RecordingError
-    from sectormap.tools.recording import SessionRecorder
+    from sectormap.tools.record.errors import RecordingError
+    from sectormap.tools.record.writer import SessionRecorder
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # get EFBIG instead of a signal
     rec = SessionRecorder({path!r}, radio=replace(RADIO, **{radio_kw}))
     resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit}))
@@ -376,7 +376,7 @@ def test_damaged_recordings_give_one_line_errors_through_the_cli(rec_dir, capsys
 
 
 def test_new_recording_path_is_checked_before_a_session_starts(tmp_path):
-    from sectormap.tools.recording import check_new_recording_path
+    from sectormap.tools.record.files import check_new_recording_path
     (tmp_path / "taken").mkdir()
     with pytest.raises(RecordingError, match="taken-2"):  # suggests a free name
         check_new_recording_path(tmp_path / "taken")

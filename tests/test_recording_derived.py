@@ -10,26 +10,27 @@ import pytest
 
 from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import NodePose
-from sectormap.firmware_iface.errors import RecordingError
-from sectormap.firmware_iface.radio import RadioConfig
-from sectormap.tools import session_config as sc
-from sectormap.tools.recording import RecordingReader, SessionRecorder
-from sectormap.tools.recording_derived import (
+from sectormap.firmware_iface.base import RadioConfig
+from sectormap.tools.record.derived import (
     DerivedWriter,
     derived_summary,
     entry_digest,
     load_derived,
 )
-from sectormap.tools.survey_session import (
-    LiveEstimatorAdapter,
+from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.reader import RecordingReader
+from sectormap.tools.record.writer import SessionRecorder
+from sectormap.tools.session import config as sc
+from sectormap.tools.session.pipeline import (
     SessionPipeline,
-    make_processor,
-    open_sim_nodes,
+    SweepProcessor,
     replay_pipeline,
     run_session,
     sequence_spec,
-    session_calibrations,
+    session_estimator,
 )
+from sectormap.tools.session.setup import open_sim_nodes, session_calibrations
+from sectormap.tools.session.sources import Sweep
 
 WALLS = (-2.0, 4.5, -1.5, 5.0)
 POSES = {1: NodePose(1, 0.0, 0.0, 0.0), 2: NodePose(2, 1.5, 1.0, 0.0)}
@@ -37,13 +38,13 @@ RADIO = RadioConfig(periods=4)
 
 
 def _entries(n: int):
-    est = LiveEstimatorAdapter("robust", RADIO, POSES)
+    est = session_estimator("robust", RADIO, POSES)
     out = []
     for i in range(n):
         node = 1 + i % 2
         echoes = synthetic_sweep(WALLS, POSES[node], sweep_id=i // 2, range_sigma_m=0.02,
                                  rng=np.random.default_rng(i))
-        room_map = est.update(node, echoes, POSES[node], now_s=100.0 + i)
+        room_map = est.update(node, echoes, POSES[node], 100.0 + i)
         out.append((node, i // 2, i, echoes, room_map))
     return out
 
@@ -74,7 +75,7 @@ def test_chunks_open_with_numpy_without_pickle_and_carry_a_versioned_manifest(tm
     spec = sequence_spec(cfg.sequence, cfg.radio)
     setup = open_sim_nodes(cfg, spec)
     try:
-        cir, _ = make_processor(spec, {})(list(setup.nodes[0].sweep()))
+        cir, _ = SweepProcessor(spec, {})(setup.sources[0].sweep())
     finally:
         setup.close()
     w = DerivedWriter(tmp_path / "derived", flush_entries=1)
@@ -143,12 +144,12 @@ def test_replay_of_a_recorded_session_reproduces_live_results_bit_for_bit(tmp_pa
     setup = open_sim_nodes(cfg, spec)
     try:
         cals, cal_ref = session_calibrations(cfg, setup, spec, simulated=True)
-        live = SessionPipeline(make_processor(spec, cals),
-                               LiveEstimatorAdapter("robust", RADIO, setup.poses), setup.poses)
+        live = SessionPipeline(SweepProcessor(spec, cals),
+                               session_estimator("robust", RADIO, setup.poses), setup.poses)
         with SessionRecorder(tmp_path / "rec", radio=RADIO, sequence=spec.to_dict(),
                              poses=setup.poses, calibration=cal_ref,
                              session_config=cfg.to_dict(), derived_flush_entries=3) as rec:
-            summary = run_session(setup.nodes, live, recorder=rec, max_sweeps=3)
+            summary = run_session(setup.sources, live, recorder=rec, max_sweeps=3)
     finally:
         setup.close()
     assert summary["sweeps"] == {1: 3, 2: 3}
@@ -157,7 +158,7 @@ def test_replay_of_a_recorded_session_reproduces_live_results_bit_for_bit(tmp_pa
     reader = RecordingReader(tmp_path / "rec")
     replay = replay_pipeline(reader)
     for sweep in reader.sweeps():
-        r = replay.step(list(sweep.captures))
+        r = replay.step(Sweep.of_captures(sweep.captures))
         e = recorded[sweep.session_seq]
         assert (r.node_id, r.sweep_id) == (e.node_id, e.sweep_id)
         assert r.cir.taps.tobytes() == e.cir.taps.tobytes()

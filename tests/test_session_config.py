@@ -7,9 +7,9 @@ import tomllib
 
 import pytest
 
-from sectormap.firmware_iface import constants as k
-from sectormap.firmware_iface.errors import ConfigError
-from sectormap.tools import session_config as sc
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.session import config as sc
 
 
 def test_written_default_loads_to_the_documented_defaults(tmp_path):
@@ -111,7 +111,7 @@ def test_parse_override_reads_toml_values(text, key, value):
 
 def test_default_file_is_valid_toml_with_every_section():
     data = tomllib.loads(sc.DEFAULT_TOML)
-    assert set(data) == set(sc._TOP_KEYS)
+    assert set(data) == set(sc.TOP_KEYS)
 
 
 def test_survey_write_config_and_bad_config_through_the_cli(tmp_path, capsys):
@@ -131,7 +131,7 @@ def test_survey_write_config_and_bad_config_through_the_cli(tmp_path, capsys):
 
 
 def test_node_flag_parses_radio_switch_and_pose_with_commas():
-    from sectormap.tools.cmd_survey import _parse_node_arg
+    from sectormap.tools.commands.survey import _parse_node_arg
     d = _parse_node_arg("2 radio=usb:serial=AB12,switch=socket://10.0.0.5:23,pose=1.5,-3,90")
     assert d == {"id": 2, "radio": "usb:serial=AB12", "switch": "socket://10.0.0.5:23",
                  "pose": [1.5, -3.0, 90.0]}
@@ -145,7 +145,7 @@ def test_node_flag_parses_radio_switch_and_pose_with_commas():
 
 def test_node_flag_accepts_the_id_and_spec_as_one_or_two_words():
     from sectormap.tools.cli import build_parser
-    from sectormap.tools.cmd_survey import _config_from_args
+    from sectormap.tools.commands.survey import _config_from_args
     args = build_parser().parse_args([
         "survey", "--node", "1", "radio=usb:serial=A1,switch=/dev/ttyUSB0,pose=0,0,0",
         "--node", "2 radio=usb:serial=B2,switch=/dev/ttyUSB1,pose=1.5,-3,90"])

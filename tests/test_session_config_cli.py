@@ -11,12 +11,13 @@ from pathlib import Path
 import pytest
 
 from sectormap.firmware_iface import protocol as p
-from sectormap.firmware_iface.errors import ConfigError
-from sectormap.firmware_iface.radio import RadioConfig
-from sectormap.tools import session_config as sc
+from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.cli import main
-from sectormap.tools.cmd_survey import _parse_node_arg
-from sectormap.tools.survey_session import open_sim_nodes, sequence_spec, sim_serial
+from sectormap.tools.commands.survey import _parse_node_arg
+from sectormap.tools.session import config as sc
+from sectormap.tools.session.pipeline import sequence_spec
+from sectormap.tools.session.setup import open_sim_nodes
+from sectormap.tools.session.sources import sim_serial
 
 TIME_BOUND_S = 60  # tests/conftest.py time_bound
 FAST = ["--set", "radio.periods=4"]
@@ -48,8 +49,8 @@ def test_sim_nodes_open_for_seed_12345_and_pair_239():
                                                  "radio.periods": 4})
     setup = open_sim_nodes(cfg, sequence_spec(cfg.sequence, cfg.radio))
     try:
-        assert [n.node_id for n in setup.nodes] == [1, 2]
-        assert {n.transceiver.serial for n in setup.nodes} == {
+        assert [n.node_id for n in setup.sources] == [1, 2]
+        assert {n.serial for n in setup.sources} == {
             sim_serial("paper-room", 239, node, 12345) for node in (1, 2)}
     finally:
         setup.close()
@@ -137,8 +138,8 @@ def _record(tmp_path: Path) -> Path:
     import numpy as np
 
     from sectormap.estimator.types import NodePose
-    from sectormap.firmware_iface.capture import Capture
-    from sectormap.tools.recording import SessionRecorder
+    from sectormap.firmware_iface.base import Capture
+    from sectormap.tools.record.writer import SessionRecorder
     radio = RadioConfig(sequence_length=64, periods=2, discard_periods=1)
     rng = np.random.default_rng(0)
     with SessionRecorder(tmp_path / "rec", radio=radio,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from sim_scenes import box_room_scene, lone_wall_scene
 
-from sectormap.firmware_iface.radio import RadioConfig
+from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.antenna import OmniAntenna, SectorAntennas
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.materials import builtin_materials

@@ -10,8 +10,8 @@ import sys
 import numpy as np
 import pytest
 
-from sectormap.firmware_iface.errors import SceneError
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
+from sectormap.firmware_iface.sim.errors import SceneError
 from sectormap.firmware_iface.sim.paths import export_paths
 from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES, load_scene, scene_from_dict
 

@@ -27,8 +27,8 @@ def _walls(k: int) -> tuple[float, float, float, float]:
 def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
     """Run ``plan``: bind, report endpoints, then each phase publishes ``n`` maps."""
     from sectormap.estimator.types import NodePose, RoomMap
-    from sectormap.tools import stream as s
-    from sectormap.tools.stream_net import StreamServer
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import StreamServer
 
     srv = StreamServer(plan.get("pub", EPHEMERAL), plan.get("snapshot", EPHEMERAL),
                        sndhwm=plan.get("sndhwm", 1000), heartbeat_interval_s=plan["hb_s"])
@@ -103,8 +103,8 @@ def publisher():
 
 
 def test_late_joiner_gets_snapshot_then_every_later_update_without_gap_or_duplicate(publisher):
-    from sectormap.tools import stream as s
-    from sectormap.tools.stream_net import StreamClient
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import StreamClient
 
     n_maps = 800
     pub = publisher({"hb_s": 0.2, "phases": [{"n": 200, "rate_hz": 500},
@@ -152,8 +152,8 @@ def _consume(c, topic: str, last: int, delay_s: float, timeout_s: float):
 
 
 def test_slow_subscriber_does_not_slow_publisher_and_every_gap_is_exact(publisher):
-    from sectormap.tools import stream as s
-    from sectormap.tools.stream_net import StreamClient
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import StreamClient
 
     n = 10_000
     pub = publisher({"hb_s": 0.1, "sndhwm": 50, "phases": [
@@ -180,7 +180,7 @@ def test_slow_subscriber_does_not_slow_publisher_and_every_gap_is_exact(publishe
 
 
 def test_publisher_restart_and_missing_heartbeats_are_reported(publisher):
-    from sectormap.tools.stream_net import StreamClient
+    from sectormap.tools.stream.net import StreamClient
 
     first = publisher({"hb_s": 0.1, "linger_s": 0.3, "phases": [{"n": 20, "rate_hz": 200}]})
     with StreamClient(first.info["pub"], first.info["snapshot"]) as c:

@@ -10,7 +10,8 @@ import time
 
 import pytest
 
-from sectormap.firmware_iface.errors import ConfigError, StreamError
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.stream.errors import StreamError
 
 EPHEMERAL = "tcp://127.0.0.1:*"
 START_TIMEOUT_S = 20.0
@@ -22,8 +23,8 @@ def curve_publisher_main(secret_file: str, authorized_dir: str, out: mp.Queue, s
     from pathlib import Path
 
     from sectormap.estimator.types import NodePose, RoomMap
-    from sectormap.tools import stream as s
-    from sectormap.tools.stream_net import CurveServerKeys, StreamServer
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import CurveServerKeys, StreamServer
 
     keys = CurveServerKeys(Path(secret_file), Path(authorized_dir))
     with StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1, curve=keys) as srv:
@@ -75,14 +76,14 @@ def test_keys_command_writes_a_pair_and_refuses_to_overwrite(keys):
     assert "public-key" in public and "secret-key" not in public
     assert "secret-key" in secret
     assert (key_dir / "viewer.key_secret").stat().st_mode & 0o077 == 0
-    from sectormap.tools.stream_net import create_key_pair
+    from sectormap.tools.stream.net import create_key_pair
     with pytest.raises(ConfigError, match="already exists"):
         create_key_pair(key_dir, "viewer")
 
 
 def test_authorised_client_receives_and_unauthorised_clients_receive_nothing(curve_server):
-    from sectormap.tools import stream as s
-    from sectormap.tools.stream_net import CurveClientKeys, StreamClient
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import CurveClientKeys, StreamClient
 
     info, key_dir = curve_server
     server_key = key_dir / "server.key"

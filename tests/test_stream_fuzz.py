@@ -14,8 +14,8 @@ import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sectormap.tools import stream as s
-from sectormap.tools.stream_net import StreamClient
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.net import StreamClient
 
 CTX = mp.get_context("spawn")
 START_TIMEOUT_S = 20.0
@@ -156,7 +156,7 @@ def test_fuzzed_frames_over_a_socket_never_crash_the_subscriber(socket_pair, top
 
 
 def test_a_publisher_inventing_keys_cannot_grow_a_clients_state_without_bound():
-    from sectormap.tools.stream_net import MAX_STATE_ENTRIES
+    from sectormap.tools.stream.net import MAX_STATE_ENTRIES
     ctx = zmq.Context()
     try:
         pub = ctx.socket(zmq.PUB)

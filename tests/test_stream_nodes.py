@@ -7,26 +7,27 @@ import time
 
 import pytest
 
-from sectormap.firmware_iface.errors import ConfigError
-from sectormap.tools import stream as s
-from sectormap.tools.stream_net import StreamClient, StreamServer
-from sectormap.tools.stream_nodes import (
+from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.session.agent import NodeAgent
+from sectormap.tools.session.estimators import Estimator, LatestSweepEstimator, make_estimator
+from sectormap.tools.session.fusion import Fusion, connect_agents
+from sectormap.tools.session.sources import (
     SYNTHETIC_POSES,
     SYNTHETIC_WALLS_M,
-    Fusion,
-    LatestSweepEstimator,
-    NodeAgent,
+    Sweep,
+    SweepSource,
     SyntheticSweepSource,
-    connect_agents,
-    make_estimator,
-    make_sweep_source,
+    open_source,
 )
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.net import StreamClient, StreamServer
 
 EPHEMERAL = "tcp://127.0.0.1:*"
 C_M_S = 299_792_458.0
 
 
-class SlowEstimator:
+class SlowEstimator(Estimator):
     """Counts the sweeps it is given and takes ``delay_s`` over each."""
 
     def __init__(self, delay_s: float) -> None:
@@ -34,10 +35,26 @@ class SlowEstimator:
         self.inner = LatestSweepEstimator("paper")
         self.calls: list[tuple[int, int]] = []
 
-    def update(self, node_id, sector_echoes, pose):
+    def update(self, node_id, sector_echoes, pose, now_s):
         self.calls.append((node_id, sector_echoes[0].sweep_id))
         time.sleep(self.delay_s)
-        return self.inner.update(node_id, sector_echoes, pose)
+        return self.inner.update(node_id, sector_echoes, pose, now_s)
+
+
+class FlakySource(SweepSource):
+    """Every third sweep of a synthetic source fails with a device timeout."""
+
+    def __init__(self) -> None:
+        self.good = SyntheticSweepSource(1, sweep_rate_hz=1000.0)
+        self.node_id = 1
+        self.calls = 0
+
+    def sweep(self, want_cir=False):
+        from sectormap.firmware_iface.errors import DeviceTimeoutError
+        self.calls += 1
+        if self.calls % 3 == 0:
+            raise DeviceTimeoutError("bulk read timed out", device="SIM0001")
+        return self.good.sweep(want_cir)
 
 
 def _wait(pred, timeout_s: float, step) -> None:
@@ -115,22 +132,22 @@ def test_agent_publishes_cirs_only_for_requested_sweeps_in_process():
 
 def test_synthetic_source_reports_truth_and_pose():
     src = SyntheticSweepSource(2, sweep_rate_hz=1000.0)
-    r = src(False)
-    assert r.pose == SYNTHETIC_POSES[1] and r.cir is None
-    assert r.truth["walls_m"] == list(SYNTHETIC_WALLS_M)
+    r = src.sweep(False)
+    assert src.pose == SYNTHETIC_POSES[1] and r.cir is None and r.captures == ()
+    assert src.truth.walls_m == SYNTHETIC_WALLS_M
     assert [se.sector for se in r.sectors] == list(range(8))
-    assert src(False).sweep_id == r.sweep_id + 1
+    assert src.sweep(False).sweep_id == r.sweep_id + 1
 
 
 def test_unknown_source_and_estimator_names_are_refused_by_name():
     with pytest.raises(ConfigError, match="'radar'"):
-        make_sweep_source("radar", 1)
+        open_source("radar", 1)
     with pytest.raises(ConfigError, match="'magic'"):
         make_estimator("magic")
 
 
 def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
-    src = make_sweep_source("sim", 1)
+    src = open_source("sim", 1, radio_thread=True)
     try:
         with StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1) as srv:
             agent = NodeAgent(1, src, srv)
@@ -150,24 +167,14 @@ def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
     assert f.node_id == 1 and len(f.sectors) == 8
     assert f.pose is not None and f.truth is not None and len(f.truth["walls_m"]) == 4
     assert f.sweep_end_wall_s <= time.time()
-    assert all(e.rtt_s >= 0.0 for se in f.sectors for e in se.echoes)
+    # what the DSP found before time zero is the leakage's residue, within one tap
+    assert all(e.rtt_s >= -LEAKAGE_RESIDUE_RTT_S for se in f.sectors for e in se.echoes)
     assert sum(len(se.echoes) for se in f.sectors) > 0
 
 
 def test_agent_survives_failing_sweeps_and_reports_them_in_its_heartbeat():
-    from sectormap.firmware_iface.errors import DeviceTimeoutError
-
-    good = SyntheticSweepSource(1, sweep_rate_hz=1000.0)
-    calls = {"n": 0}
-
-    def flaky(want_cir: bool):
-        calls["n"] += 1
-        if calls["n"] % 3 == 0:
-            raise DeviceTimeoutError("bulk read timed out", device="SIM0001")
-        return good(want_cir)
-
     with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
-        agent = NodeAgent(1, flaky, srv)
+        agent = NodeAgent(1, FlakySource(), srv)
         with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
             _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
             for _ in range(9):
@@ -188,16 +195,19 @@ def test_agent_drops_non_finite_echoes_and_sends_an_unknown_noise_floor_as_null(
     import math
 
     from sectormap.dsp.types import Echo, SectorEchoes
-    from sectormap.tools.stream_nodes import SweepResult
 
-    def source(want_cir: bool) -> SweepResult:
-        good = Echo(0, 33.4e-9, 1e-10, 25.0, 1e-3 + 0j)
-        bad = Echo(0, 40.0e-9, 1e-10, math.inf, 1e-3 + 0j)
-        se = SectorEchoes(1, 0, 0, (good, bad), noise_floor_db=-math.inf)
-        return SweepResult(1, 0, time.time(), (se,), pose=SYNTHETIC_POSES[0])
+    class OneSweep(SweepSource):
+        node_id = 1
+        pose = SYNTHETIC_POSES[0]
+
+        def sweep(self, want_cir=False):
+            good = Echo(0, 33.4e-9, 1e-10, 25.0, 1e-3 + 0j)
+            bad = Echo(0, 40.0e-9, 1e-10, math.inf, 1e-3 + 0j)
+            se = SectorEchoes(1, 0, 0, (good, bad), noise_floor_db=-math.inf)
+            return Sweep(1, 0, time.time(), sectors=(se,))
 
     with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
-        agent = NodeAgent(1, source, srv)
+        agent = NodeAgent(1, OneSweep(), srv)
         with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
             _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
             agent.step()

@@ -10,18 +10,18 @@ import time
 
 import pytest
 
-from sectormap.firmware_iface.errors import ConfigError
-from sectormap.tools import stream as s
-from sectormap.tools.stream_net import StreamClient, StreamServer
-from sectormap.tools.stream_nodes import (
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.session.agent import NodeAgent
+from sectormap.tools.session.estimators import LatestSweepEstimator
+from sectormap.tools.session.fusion import Fusion
+from sectormap.tools.session.sources import (
     SIM_RADIO_THREAD_NICE,
-    Fusion,
-    LatestSweepEstimator,
-    NodeAgent,
-    SimNodeSweepSource,
     SweepClock,
     SyntheticSweepSource,
+    open_source,
 )
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.net import StreamClient, StreamServer
 
 pytestmark = pytest.mark.usefixtures("time_bound")
 TIME_BOUND_S = 30
@@ -83,22 +83,22 @@ def test_sweep_clock_refuses_a_period_that_is_not_positive_and_finite(period_s):
 
 
 def test_simulated_radio_captures_the_next_sweep_in_its_slot_while_the_host_computes():
-    src = SimNodeSweepSource(1, sweep_rate_hz=20.0)  # a slot every 50 ms
+    src = open_source("sim", 1, sweep_rate_hz=20.0, radio_thread=True)  # a slot every 50 ms
     try:
-        first = src(False)
-        radio = [t for t in threading.enumerate() if t.name.startswith("sim-radio-node1")]
+        first = src.sweep()
+        radio = [t for t in threading.enumerate() if t.name.startswith("radio-node1")]
         assert len(radio) == 1
         main_nice = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
         assert os.getpriority(os.PRIO_PROCESS, radio[0].native_id) == min(
             19, main_nice + SIM_RADIO_THREAD_NICE)
         time.sleep(0.3)  # the host is busy elsewhere: the next slot and its sweep come sooner
         asked_wall_s = time.time()
-        second = src(False)
+        second = src.sweep()
     finally:
         src.close()
     assert second.sweep_id == first.sweep_id + 1
     # its last sample was captured before the host asked for it
-    assert second.sweep_end_wall_s < asked_wall_s
+    assert second.end_s < asked_wall_s
 
 
 def test_fusion_publishes_the_map_before_the_echoes_it_used_and_forwards_only_those():

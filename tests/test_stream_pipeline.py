@@ -12,10 +12,10 @@ import time
 import numpy as np
 import pytest
 
-from sectormap.tools import stream as s
-from sectormap.tools.bench_stream import _read_ready, _stop
-from sectormap.tools.stream_net import StreamClient
-from sectormap.tools.stream_nodes import SYNTHETIC_POSES, SYNTHETIC_WALLS_M
+from sectormap.tools.bench.stream import _read_ready, _stop
+from sectormap.tools.session.sources import SYNTHETIC_POSES, SYNTHETIC_WALLS_M
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.net import StreamClient
 
 EPHEMERAL = "tcp://127.0.0.1:*"
 START_TIMEOUT_S = 30.0
@@ -203,8 +203,8 @@ def test_view_refuses_an_unknown_image_type(tmp_path, capsys):
 
 
 def test_listen_lines_name_what_each_event_carries():
-    from sectormap.tools.cmd_stream import _event_line, event_record
-    from sectormap.tools.stream_net import StreamEvent
+    from sectormap.tools.commands.listen import _event_line, event_record
+    from sectormap.tools.stream.net import StreamEvent
     pub = "ab" * 16
     hb = s.decode(s.encode(s.TOPIC_HEARTBEAT, publisher=pub, seq=7, t_mono_s=1.0, t_wall_s=2.0,
                            body=s.heartbeat_body({"map": 41, "heartbeat": 7}, 1.0,

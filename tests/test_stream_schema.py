@@ -12,8 +12,8 @@ from hypothesis import strategies as st
 
 from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.types import MapQuality, NodePose, RoomMap
-from sectormap.firmware_iface.errors import StreamError
-from sectormap.tools import stream as s
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.errors import StreamError
 
 PUB = "0123456789abcdef0123456789abcdef"
 

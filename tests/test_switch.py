@@ -9,8 +9,8 @@ import time
 import pytest
 import serial
 
+from sectormap.firmware_iface.base import ConfigError
 from sectormap.firmware_iface.errors import (
-    ConfigError,
     DeviceNotFoundError,
     DeviceTimeoutError,
     ProtocolError,

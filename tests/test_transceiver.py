@@ -10,10 +10,9 @@ import pytest
 import usb.core
 
 from sectormap.firmware_iface import protocol as p
-from sectormap.firmware_iface.capture import CaptureFlags
+from sectormap.firmware_iface.base import CaptureFlags, ConfigError, RadioConfig
 from sectormap.firmware_iface.errors import (
     CommandFailedError,
-    ConfigError,
     DeviceBusyError,
     DeviceDisconnectedError,
     DeviceError,
@@ -21,7 +20,6 @@ from sectormap.firmware_iface.errors import (
     DeviceTimeoutError,
     VersionMismatchError,
 )
-from sectormap.firmware_iface.radio import RadioConfig
 from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
 from sectormap.firmware_iface.transceiver import Transceiver

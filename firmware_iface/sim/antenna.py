@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import (
+from sectormap.firmware_iface.base import (
     DEFAULT_ELEVATION_BEAMWIDTH_DEG,
     DEFAULT_SECTOR_BEAMWIDTH_DEG,
     DEFAULT_SECTOR_PEAK_GAIN_DBI,

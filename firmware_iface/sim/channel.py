@@ -31,8 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..capture import CaptureFlags
-from ..constants import (
+from sectormap.firmware_iface.base import (
     ADC_FULL_SCALE_CODE,
     ADC_FULL_SCALE_DBM,
     BOLTZMANN_J_PER_K,
@@ -42,12 +41,15 @@ from ..constants import (
     N_SECTORS,
     REFERENCE_TEMPERATURE_K,
     SPEED_OF_LIGHT_M_S,
+    Capture,
+    CaptureFlags,
+    ConfigError,
+    RadioConfig,
 )
-from ..errors import ConfigError, SceneError
-from ..radio import RadioConfig
-from .antenna import OmniAntenna, SectorAntennas, wrap_deg
-from .propagation import DEFAULT_MAX_ORDER, trace_paths
-from .scene import NodePlacement, Scene
+from sectormap.firmware_iface.sim.antenna import OmniAntenna, SectorAntennas, wrap_deg
+from sectormap.firmware_iface.sim.errors import SceneError
+from sectormap.firmware_iface.sim.propagation import DEFAULT_MAX_ORDER, trace_paths
+from sectormap.firmware_iface.sim.scene import NodePlacement, Scene
 
 log = logging.getLogger(__name__)
 
@@ -191,6 +193,29 @@ class ChannelSimulator:
         twin.h_paths = np.zeros_like(self.h_paths)
         twin._cache_key = None
         return twin
+
+    def sweep_captures(self, tx_period: np.ndarray, sweep_id: int, start_sample: int,
+                       sectors: tuple[int, ...] = tuple(range(N_SECTORS))) -> list[Capture]:
+        """One sweep of ci16 :class:`Capture` values straight from the channel model (the
+        node's simulated devices and protocol are bypassed; for DSP studies and
+        benchmarks): a dwell of ``discard_periods + periods`` periods per sector in
+        ``sectors``, each following the last from device sample ``start_sample``, stamped
+        on the device clock (``timestamp_s`` = end of the dwell / sample rate)."""
+        radio = self.radio
+        n = radio.sequence_length
+        per = radio.discard_periods + radio.periods
+        caps = []
+        for i, sector in enumerate(sectors):
+            start = start_sample + i * per * n
+            res = self.dwell(tx_period, sector, per, start_sample=start)
+            caps.append(Capture(
+                node_id=self.node_id, sector=sector, sweep_id=sweep_id,
+                capture_id=sweep_id * len(sectors) + i, sample_offset=start,
+                timestamp_s=(start + per * n) / radio.sample_rate_hz,
+                sample_rate_hz=radio.sample_rate_hz, format="ci16", period_length=n,
+                periods=radio.periods, discard_periods=radio.discard_periods,
+                full_scale=float(ADC_FULL_SCALE_CODE), samples=res.iq, flags=res.flags))
+        return caps
 
     # --- construction helpers ------------------------------------------------------------
     @staticmethod

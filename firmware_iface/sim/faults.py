@@ -22,7 +22,7 @@ from __future__ import annotations
 import threading
 from dataclasses import dataclass, field
 
-from ..errors import ConfigError
+from sectormap.firmware_iface.base import ConfigError
 
 # kind -> site where the device asks for it
 FAULT_SITES = {

@@ -17,8 +17,8 @@ from importlib import resources
 
 import numpy as np
 
-from ..constants import SPEED_OF_LIGHT_M_S, VACUUM_PERMITTIVITY_F_PER_M
-from ..errors import SceneError
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S, VACUUM_PERMITTIVITY_F_PER_M
+from sectormap.firmware_iface.sim.errors import SceneError
 
 MATERIALS_SCHEMA = "sectormap.materials/1"
 

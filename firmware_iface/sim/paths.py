@@ -29,11 +29,17 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
-from ..constants import DEFAULT_NODE_HEIGHT_M
-from ..errors import SceneError
-from .materials import builtin_materials
-from .propagation import Path
-from .scene import SURFACES, NodePlacement, Room, Scene, validate_placement
+from sectormap.firmware_iface.base import DEFAULT_NODE_HEIGHT_M
+from sectormap.firmware_iface.sim.errors import SceneError
+from sectormap.firmware_iface.sim.materials import builtin_materials
+from sectormap.firmware_iface.sim.propagation import Path
+from sectormap.firmware_iface.sim.scene import (
+    SURFACES,
+    NodePlacement,
+    Room,
+    Scene,
+    validate_placement,
+)
 
 PATHS_SCHEMA = "sectormap.paths/1"
 
@@ -153,7 +159,7 @@ def scene_from_paths(data: dict, source: str = "paths") -> Scene:
 def export_paths(scene: Scene, pairs: list[int], carrier_hz: float, out: str | FilePath,
                  max_order: int | None = None) -> None:
     """Write the built-in model's paths of ``pairs`` of ``scene`` as a paths file."""
-    from .propagation import DEFAULT_MAX_ORDER, trace_paths
+    from sectormap.firmware_iface.sim.propagation import DEFAULT_MAX_ORDER, trace_paths
     doc = {"schema": PATHS_SCHEMA, "name": f"{scene.name} (built-in model)",
            "carrier_hz": carrier_hz,
            "room": {"width_m": scene.room.width_m, "length_m": scene.room.length_m,

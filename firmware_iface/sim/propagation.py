@@ -26,9 +26,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..constants import SPEED_OF_LIGHT_M_S
-from .materials import Material
-from .scene import WALLS, Box, NodePlacement, Scene
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S
+from sectormap.firmware_iface.sim.materials import Material
+from sectormap.firmware_iface.sim.scene import WALLS, Box, NodePlacement, Scene
 
 DEFAULT_MAX_ORDER = 3
 FURNITURE_MAX_ORDER = 2

@@ -65,7 +65,7 @@ class Serial(SerialBase):
                 self._line_model = values[0] not in ("0", "false", "off")
             else:
                 raise SerialException(f"sp8tsim: unknown option {option!r} in {url!r}")
-        from .testbed import find_switch
+        from sectormap.firmware_iface.sim.testbed import find_switch
         model = find_switch(parts.netloc)
         if model is None:
             raise SerialException(f"sp8tsim: no simulated switch named {parts.netloc!r}")

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..constants import DEFAULT_NODE_HEIGHT_M
-from ..errors import SceneError
-from .antenna import DEFAULT_TX_NULL_FILL_DB
-from .materials import Material, material_table
+from sectormap.firmware_iface.base import DEFAULT_NODE_HEIGHT_M
+from sectormap.firmware_iface.sim.antenna import DEFAULT_TX_NULL_FILL_DB
+from sectormap.firmware_iface.sim.errors import SceneError
+from sectormap.firmware_iface.sim.materials import Material, material_table
 
 SCENE_SCHEMA = "sectormap.scene/1"
 WALLS = ("left", "right", "bottom", "top")
@@ -209,7 +209,7 @@ def load_scene(name_or_path: str | Path) -> Scene:
         raise SceneError(f"{source}: not valid {'JSON' if suffix == '.json' else 'TOML'}: {exc}",
                          key="file", value=source) from exc
     if isinstance(data, dict) and str(data.get("schema", "")).startswith("sectormap.paths/"):
-        from .paths import scene_from_paths
+        from sectormap.firmware_iface.sim.paths import scene_from_paths
         return scene_from_paths(data, source)
     return scene_from_dict(data, source)
 
@@ -330,7 +330,7 @@ def scene_from_dict(data: dict, source: str = "scene") -> Scene:
     antenna = None
     if ant is not None:
         ant = _table(ant, "antenna", source)
-        from ..constants import (
+        from sectormap.firmware_iface.base import (
             DEFAULT_ELEVATION_BEAMWIDTH_DEG,
             DEFAULT_SECTOR_BEAMWIDTH_DEG,
             DEFAULT_SECTOR_PEAK_GAIN_DBI,

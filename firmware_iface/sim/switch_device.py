@@ -22,9 +22,9 @@ import time
 import tty
 from collections import deque
 
-from .. import constants as k
-from .. import protocol as p
-from .faults import FaultPlan
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.sim.faults import FaultPlan
 
 log = logging.getLogger(__name__)
 

@@ -19,12 +19,16 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .. import protocol as p
-from ..errors import ConfigError
-from ..radio import RadioConfig
-from .faults import FaultPlan
-from .switch_device import SwitchModel
-from .usb_device import NoiseSynthesiser, SimTransceiverFirmware, SimUsbBackend, Synthesiser
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.base import ConfigError, RadioConfig
+from sectormap.firmware_iface.sim.faults import FaultPlan
+from sectormap.firmware_iface.sim.switch_device import SwitchModel
+from sectormap.firmware_iface.sim.usb_device import (
+    NoiseSynthesiser,
+    SimTransceiverFirmware,
+    SimUsbBackend,
+    Synthesiser,
+)
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +45,7 @@ class ChannelSynthesiser:
     """Synthesiser backed by the channel simulator, one instance per radio setting."""
 
     def __init__(self, scenario: str, pair: int, node: int, seed: int) -> None:
-        from .scene import load_scene
+        from sectormap.firmware_iface.sim.scene import load_scene
         self.scenario = scenario
         self.pair, self.node, self.seed = pair, node, seed
         # loaded and checked now, so a bad scenario or pair fails when the node is created
@@ -57,7 +61,7 @@ class ChannelSynthesiser:
 
     def simulator(self, radio: RadioConfig):
         """The ChannelSimulator for ``radio`` (built once per setting)."""
-        from .channel import ChannelSimulator
+        from sectormap.firmware_iface.sim.channel import ChannelSimulator
         key = (radio.carrier_hz, radio.sample_rate_hz, radio.bandwidth_hz, radio.tx_power_dbm,
                radio.rx_gain_db, radio.sequence_length)
         sim = self._sims.get(key)

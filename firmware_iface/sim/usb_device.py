@@ -34,12 +34,11 @@ import usb.backend
 import usb.util
 from usb.core import USBError, USBTimeoutError
 
-from .. import constants as k
-from .. import protocol as p
-from ..errors import ConfigError
-from ..radio import RadioConfig
-from .faults import FaultPlan
-from .switch_device import SwitchModel
+from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface import protocol as p
+from sectormap.firmware_iface.base import ConfigError, RadioConfig
+from sectormap.firmware_iface.sim.faults import FaultPlan
+from sectormap.firmware_iface.sim.switch_device import SwitchModel
 
 log = logging.getLogger(__name__)
 

@@ -1,0 +1,188 @@
+"""Map rate and latency through two node agents, fusion and a subscriber, each its own process.
+
+Starts ``sectormap agent --node 1`` and ``--node 2`` (simulated sweep source) and
+``sectormap fusion`` as subprocesses on ephemeral 127.0.0.1 ports, subscribes to the map
+stream from this process and measures, over ``--duration`` seconds:
+
+* ``map_rate_hz``: map updates decoded per second by the subscriber;
+* ``latency_ms_p50`` / ``latency_ms_p99``: from the wall-clock time of the last sample of
+  the newest sweep a map used (``source_wall_s`` in its body) to the moment this
+  subscriber had decoded that map;
+* gaps and missing updates the subscriber saw.
+
+Targets: ``map_rate_hz`` >= 10 and ``latency_ms_p99`` < 50 on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import selectors
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.errors import StreamError
+from sectormap.tools.stream.net import StreamClient
+
+log = logging.getLogger(__name__)
+
+EPHEMERAL = "tcp://127.0.0.1:*"
+START_TIMEOUT_S = 20.0  # interpreter start and imports of three processes on a busy machine
+MAP_RATE_TARGET_HZ = 10.0
+# A simulated sweep costs ~20 ms of synthesis and ~17 ms of DSP CPU; two agents at 10 Hz
+# taking turns (half a period apart) leave the fusion a free core, so latency is not
+# queueing.
+DEFAULT_SIM_SWEEP_RATE_HZ = 10.0
+DEFAULT_SYNTHETIC_SWEEP_RATE_HZ = 20.0
+LATENCY_P99_TARGET_MS = 50.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=10.0, metavar="S",
+                   help="measurement time in seconds (default 10)")
+    p.add_argument("--sweep-rate-hz", type=float, default=None,
+                   help="at most this many sweeps per second per agent (default: "
+                        f"{DEFAULT_SIM_SWEEP_RATE_HZ:g} with --source sim, "
+                        f"{DEFAULT_SYNTHETIC_SWEEP_RATE_HZ:g} with synthetic)")
+    p.add_argument("--source", default="sim", choices=("sim", "synthetic"),
+                   help="agents' sweep source: sim (simulated node through driver layer "
+                        "and DSP, default) or synthetic (geometric echoes, no DSP)")
+    p.add_argument("--estimator", default="auto", help="fusion estimator")
+    p.add_argument("--warmup", type=float, default=1.0, metavar="S",
+                   help="seconds ignored after the first map (default 1)")
+
+
+def _spawn(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _read_ready(proc: subprocess.Popen, what: str, timeout_s: float) -> dict:
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise StreamError(f"{what} exited with {proc.returncode}: "
+                              f"{proc.stderr.read()[-2000:]}")
+        if sel.select(timeout=0.2):
+            line = proc.stdout.readline()
+            if line.strip().startswith("{"):
+                msg = json.loads(line)
+                if msg.get("event") == "ready":
+                    return msg
+    raise StreamError(f"{what} did not report ready within {timeout_s} s") \
+        from TimeoutError(timeout_s)
+
+
+def _stop(procs: list[subprocess.Popen]) -> dict[str, int | None]:
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    codes = {}
+    for i, p in enumerate(procs):
+        try:
+            p.wait(timeout=5.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(timeout=5.0)
+        codes[str(i)] = p.returncode
+    return codes
+
+
+def run(args: argparse.Namespace) -> dict:
+    if args.sweep_rate_hz is None:
+        args.sweep_rate_hz = (DEFAULT_SIM_SWEEP_RATE_HZ if args.source == "sim"
+                              else DEFAULT_SYNTHETIC_SWEEP_RATE_HZ)
+    load_start = os.getloadavg()[0]
+    procs: list[subprocess.Popen] = []
+    try:
+        agents = []
+        for node in (1, 2):
+            p = _spawn(["agent", "--node", str(node), "--source", args.source,
+                        "--sweep-rate-hz", str(args.sweep_rate_hz), "--seed", str(node),
+                        "--pub", EPHEMERAL, "--snapshot", EPHEMERAL])
+            procs.append(p)
+        for node, p in zip((1, 2), procs, strict=True):
+            agents.append(_read_ready(p, f"agent {node}", START_TIMEOUT_S))
+        fusion_argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
+                       "--estimator", args.estimator]
+        for a in agents:
+            fusion_argv += ["--agent", f"{a['pub']},{a['snapshot']}"]
+        procs.append(_spawn(fusion_argv))
+        fusion = _read_ready(procs[-1], "fusion", START_TIMEOUT_S)
+        client = StreamClient(fusion["pub"], fusion["snapshot"],
+                              topics=(s.TOPIC_MAP, s.TOPIC_HEARTBEAT))
+        try:
+            client.sync(START_TIMEOUT_S)
+            result = _measure(client, args)
+        finally:
+            client.close()
+    finally:
+        codes = _stop(procs)
+    # the machine's 1-minute load average before and after (the bench itself adds ~1)
+    result["load_avg_1m"] = [round(load_start, 2), round(os.getloadavg()[0], 2)]
+    result["estimator"] = fusion.get("estimator")
+    result["source"] = args.source
+    result["exit_codes"] = codes
+    return result
+
+
+def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
+    latencies_ms: list[float] = []
+    stages: dict[str, list[float]] = {"agent": [], "fusion": [], "delivery": []}
+    first_map_deadline = time.monotonic() + START_TIMEOUT_S
+    t_start = t_end = None
+    n_maps = 0
+    missing_before = 0
+    while t_end is None or time.monotonic() < t_end:
+        if t_end is None and time.monotonic() > first_map_deadline:
+            raise StreamError(f"no map from fusion within {START_TIMEOUT_S} s") \
+                from TimeoutError(START_TIMEOUT_S)
+        ev = client.recv(0.2)
+        if ev is None or ev.kind != "update" or ev.message.topic != s.TOPIC_MAP:
+            continue
+        decoded_wall_s = time.time()
+        if t_start is None:
+            t_start = time.monotonic() + args.warmup
+            t_end = t_start + args.duration
+        if time.monotonic() < t_start:
+            missing_before = client.counters["missing_map"]
+            continue
+        n_maps += 1
+        body = ev.message.body
+        src, pub = body.get("source_wall_s"), body.get("source_published_wall_s")
+        if isinstance(src, float):
+            latencies_ms.append((decoded_wall_s - src) * 1e3)
+        if isinstance(src, float) and isinstance(pub, float):
+            stages["agent"].append((pub - src) * 1e3)
+            stages["fusion"].append((ev.message.t_wall_s - pub) * 1e3)
+            stages["delivery"].append((decoded_wall_s - ev.message.t_wall_s) * 1e3)
+    elapsed_s = args.duration
+    lat = np.array(latencies_ms) if latencies_ms else np.array([np.nan])
+    rate = n_maps / elapsed_s
+    p99 = float(np.percentile(lat, 99))
+    return {
+        "map_rate_hz": round(rate, 2),
+        "latency_ms_p50": round(float(np.percentile(lat, 50)), 3),
+        "latency_ms_p99": round(p99, 3),
+        "latency_ms_max": round(float(np.max(lat)), 3),
+        "maps": n_maps,
+        "duration_s": elapsed_s,
+        "sweep_rate_hz_per_agent": args.sweep_rate_hz,
+        "map_updates_missing": client.counters["missing_map"] - missing_before,
+        "meets_targets": bool(rate >= MAP_RATE_TARGET_HZ and p99 < LATENCY_P99_TARGET_MS),
+        # where the latency goes (p50 and p99 of each stage, ms): sweep end -> echoes
+        # published by the agent (its DSP), -> map published by fusion (transport +
+        # estimator), -> decoded here
+        **{f"{name}_ms_p50": round(float(np.median(v)), 3) if v else None
+           for name, v in stages.items()},
+        **{f"{name}_ms_p99": round(float(np.percentile(v, 99)), 3) if v else None
+           for name, v in stages.items()},
+    }

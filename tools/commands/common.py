@@ -1,0 +1,133 @@
+"""What several commands share: JSON output, signal handling and the stream options."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import signal
+import sys
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import numpy as np
+
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.stream import schema as s
+from sectormap.tools.stream.net import (
+    CurveClientKeys,
+    CurveServerKeys,
+    StreamClient,
+    StreamServer,
+)
+
+
+def print_json(obj: object) -> None:
+    """Print one JSON object on stdout (the ``--json`` output of every command)."""
+    sys.stdout.write(json.dumps(obj, indent=None, sort_keys=True, default=_json_default) + "\n")
+    sys.stdout.flush()
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def print_ready(**fields: object) -> None:
+    """The one JSON line a server process prints when its sockets are bound."""
+    print(json.dumps({"event": "ready", **fields}), flush=True)  # noqa: T201 - output
+
+
+@contextlib.contextmanager
+def stop_on_signals() -> Iterator[Callable[[], bool]]:
+    """Yield a callable that turns true on SIGTERM or SIGINT; restore the handlers after."""
+    state = {"stop": False}
+
+    def handler(signum: int, frame: object) -> None:
+        state["stop"] = True
+    old = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield lambda: state["stop"]
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+# --- stream options ----------------------------------------------------------------------
+def add_client_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of a command that subscribes to a map stream."""
+    p.add_argument("--endpoint", default=s.DEFAULT_MAP_ENDPOINT,
+                   help=f"publisher endpoint (default {s.DEFAULT_MAP_ENDPOINT})")
+    p.add_argument("--snapshot", default=s.DEFAULT_MAP_SNAPSHOT_ENDPOINT,
+                   help="snapshot endpoint, or 'none' "
+                        f"(default {s.DEFAULT_MAP_SNAPSHOT_ENDPOINT})")
+    p.add_argument("--topics", default=",".join(s.TOPICS),
+                   help="comma-separated topics (default all)")
+    p.add_argument("--curve-secret", type=Path, default=None,
+                   help="this client's secret certificate (NAME.key_secret)")
+    p.add_argument("--curve-server-key", type=Path, default=None,
+                   help="the server's public certificate (NAME.key)")
+    p.add_argument("--timeout", type=float, default=s.DEFAULT_SNAPSHOT_TIMEOUT_S, metavar="S",
+                   help="seconds to wait for the stream to answer")
+
+
+def add_server_arguments(p: argparse.ArgumentParser, default: tuple[str, str] | None) -> None:
+    """Options of a command that publishes a stream (``default``: its endpoints)."""
+    p.add_argument("--pub", default=None,
+                   help="publisher bind endpoint" + (f" (default {default[0]})" if default
+                                                     else " (default per node)"))
+    p.add_argument("--snapshot", default=None,
+                   help="snapshot/request bind endpoint, or 'none'")
+    p.add_argument("--hwm", type=int, default=s.DEFAULT_SNDHWM,
+                   help="messages queued per subscriber before dropping for it")
+    p.add_argument("--heartbeat-s", type=float, default=s.DEFAULT_HEARTBEAT_INTERVAL_S)
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds (default: until interrupted)")
+    p.add_argument("--curve-secret", type=Path, default=None,
+                   help="server secret certificate; enables CURVE")
+    p.add_argument("--curve-authorized", type=Path, default=None,
+                   help="directory of authorised client public certificates")
+
+
+def client_curve(args: argparse.Namespace) -> CurveClientKeys | None:
+    if (args.curve_secret is None) != (args.curve_server_key is None):
+        raise ConfigError("CURVE needs both --curve-secret and --curve-server-key",
+                          key="curve", value=None)
+    if args.curve_secret is None:
+        return None
+    return CurveClientKeys(args.curve_secret, args.curve_server_key)
+
+
+def server_curve(args: argparse.Namespace) -> CurveServerKeys | None:
+    if (args.curve_secret is None) != (args.curve_authorized is None):
+        raise ConfigError("CURVE needs both --curve-secret and --curve-authorized",
+                          key="curve", value=None)
+    if args.curve_secret is None:
+        return None
+    return CurveServerKeys(args.curve_secret, args.curve_authorized)
+
+
+def open_server(args: argparse.Namespace, pub_default: str, snapshot_default: str
+                ) -> StreamServer:
+    """The stream server of a publishing command's options."""
+    snapshot = args.snapshot or snapshot_default
+    return StreamServer(args.pub or pub_default,
+                        None if snapshot.lower() == "none" else snapshot, sndhwm=args.hwm,
+                        heartbeat_interval_s=args.heartbeat_s, curve=server_curve(args))
+
+
+def open_client(args: argparse.Namespace, heartbeat_events: bool = False) -> StreamClient:
+    """A synchronised client of a subscribing command's options."""
+    topics = [t for t in args.topics.split(",") if t]
+    snapshot = None if args.snapshot.lower() == "none" else args.snapshot
+    client = StreamClient(args.endpoint, snapshot, topics=topics, curve=client_curve(args),
+                          heartbeat_events=s.TOPIC_HEARTBEAT in topics and heartbeat_events)
+    try:
+        client.sync(args.timeout)
+    except BaseException:
+        client.close()
+        raise
+    return client

@@ -1,0 +1,152 @@
+"""``sectormap evaluate``: simulator → echoes → estimator over many node pairs, with the
+paper's statistics (relative room-dimension error p50/p85, node-to-wall error
+p70/p75/p95/max) and optional CDF plots like the paper's Figs. 5 and 6."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from sectormap.estimator.evaluate import (
+    CHAINS,
+    DETECTORS,
+    EXTRA_SCENARIOS,
+    METHODS,
+    RTT_BINNINGS,
+    run_evaluation,
+    stderr_progress,
+)
+from sectormap.firmware_iface.base import RadioConfig
+from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES
+from sectormap.tools.commands.common import print_json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate", help="evaluate an estimator over simulated node pairs",
+        description=__doc__,
+        epilog="scenarios: " + ", ".join(SCENARIO_NAMES + EXTRA_SCENARIOS)
+        + " (or --paths FILE for externally ray-traced paths)")
+    p.add_argument("--scenario", default="paper-room",
+                   help="shipped scenario, random-rooms, empty-room, or a scene file "
+                        "(default: paper-room)")
+    p.add_argument("--pairs", type=int, default=200, help="node pairs to evaluate (default 200)")
+    p.add_argument("--method", choices=METHODS, default="robust",
+                   help="estimator (default: robust)")
+    p.add_argument("--rtt-binning", choices=RTT_BINNINGS, default="none",
+                   help="'floor': bin path delays down into 1/B taps, as the paper's ray "
+                        "tracer did (default: none, band-limited receiver)")
+    p.add_argument("--chain", choices=CHAINS, default="cir",
+                   help="'cir': simulator CIR + post-correlation noise (fast, default); "
+                        "'full': simulated ADC dwells through the DSP")
+    p.add_argument("--detector", choices=DETECTORS, default="dsp",
+                   help="echo detector for the robust method on the 'cir' chain: the DSP "
+                        "package's (default) or the estimator's built-in CLEAN")
+    p.add_argument("--seed", type=int, default=0, help="noise / random-room seed (default 0)")
+    p.add_argument("--paths", metavar="FILE", default=None,
+                   help="evaluate on an external paths file (sectormap.paths/1)")
+    p.add_argument("--periods", type=int, default=None,
+                   help="averaged periods M per dwell (default: the radio default)")
+    p.add_argument("--plot", metavar="DIR", default=None,
+                   help="write CDF plots (Figs. 5 and 6 style) into DIR")
+    p.add_argument("--per-pair", metavar="FILE", default=None,
+                   help="write per-pair results as JSON lines into FILE")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--quiet", action="store_true", help="no progress line on stderr")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    radio = RadioConfig() if args.periods is None else RadioConfig(periods=args.periods)
+    summary, results = run_evaluation(
+        args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
+        paths_file=args.paths, chain=args.chain, radio=radio, detector=args.detector,
+        progress=None if args.quiet else stderr_progress)
+    if args.per_pair:
+        with open(args.per_pair, "w") as fh:
+            for r in results:
+                fh.write(json.dumps(_jsonable({
+                    "pair": r.pair, "truth_walls_m": r.truth_walls_m, "walls_m": r.walls_m,
+                    "sigma_m": r.sigma_m, "rel_dim_error": r.rel_dim_error,
+                    "wall_errors_m": r.wall_errors_m, "quality": r.quality, "error": r.error})) + "\n")
+    if args.plot:
+        summary["plots"] = plot_cdfs(results, summary, Path(args.plot))
+    if args.json:
+        print_json(_jsonable(summary))
+    else:
+        _print_table(summary)
+    return 0
+
+
+def _jsonable(obj: object) -> object:
+    """Replace inf/NaN (not valid JSON) by strings "inf"/"nan"."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return "nan" if math.isnan(obj) else ("inf" if obj > 0 else "-inf")
+    if isinstance(obj, dict):
+        return {k: _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def _print_table(s: dict) -> None:
+    rel, wall = s["rel_dim_error"], s["wall_error_m"]
+    print(f"method {s['method']}  scenario {s['scenario']}  pairs {s['pairs']}  "  # noqa: T201
+          f"rtt_binning {s['rtt_binning']}  chain {s['chain']}  detector {s['detector']}  "
+          f"seed {s['seed']}")
+    print(f"relative room-dimension error: p50 {100 * rel['p50']:.1f} %  "  # noqa: T201
+          f"p85 {100 * rel['p85']:.1f} %   (paper: 7 %, 15 %)")
+    print(f"node-to-wall error: p70 {wall['p70']:.2f} m  p75 {wall['p75']:.2f} m  "  # noqa: T201
+          f"p95 {wall['p95']:.2f} m  max {wall['max']:.2f} m   (paper: 0.6, 0.7, 1.2, 1.8 m)")
+    print(f"failed pairs {s['failed_pairs']}  flagged pairs {s['flagged_pairs']}  "  # noqa: T201
+          f"unobserved walls {s['unobserved_walls']}  elapsed {s['elapsed_s']:.1f} s")
+    for name in s.get("plots", []):
+        print(f"plot: {name}")  # noqa: T201
+
+
+def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
+    """Figs. 5 and 6 style CDFs with the paper's reference points; returns the file names."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tag = f"{summary['scenario']}-{summary['method']}-{summary['rtt_binning']}"
+    files = []
+
+    def cdf(ax, values, label):
+        v = np.sort(np.asarray(values, float))
+        v = v[np.isfinite(v)]
+        n = len(values)
+        ax.step(v, np.arange(1, len(v) + 1) / max(n, 1), where="post", label=label)
+
+    def save(name: str, series: list[tuple[list[float], str]], points: tuple, point_label: str,
+             xlabel: str, xmax: float, title: str) -> None:
+        fig, ax = plt.subplots(figsize=(6, 4))
+        for values, label in series:
+            cdf(ax, values, label)
+        ax.plot(*points, "ko", label=point_label)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("CDF")
+        ax.set_xlim(0, xmax)
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="lower right")
+        ax.set_title(f"{title} ({tag}, {summary['pairs']} pairs)")
+        path = out_dir / f"{name}-{tag}.png"
+        fig.tight_layout()
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        files.append(str(path))
+
+    save("fig5", [([100 * r.rel_dim_error[0] for r in results], "horizontal"),
+                  ([100 * r.rel_dim_error[1] for r in results], "vertical")],
+         ([7, 15], [0.5, 0.85]), "paper: 7 % @ 50 %, 15 % @ 85 %",
+         "relative room-dimension error [%]", 40, "room dimensions")
+    save("fig6", [([e for r in results for e in r.wall_errors_m], "node-to-wall")],
+         ([0.6, 0.7, 1.2], [0.70, 0.75, 0.95]),
+         "paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %",
+         "absolute node-to-wall error [m]", 3, "node-to-wall distance")
+    return files

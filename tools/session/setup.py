@@ -1,0 +1,162 @@
+"""Opening a session: its nodes as sweep sources, and each node's calibration.
+
+:func:`open_session_sources` opens the configured nodes — the built-in simulated pair, or
+real nodes by their addresses — through the source registry (:mod:`.sources`);
+:func:`session_calibrations` loads or measures every node's calibration and returns the
+reference a recording embeds, so that a replay applies exactly the calibration the live
+run used.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sectormap.dsp.calibration import Calibration, load_calibration, measure_calibration
+from sectormap.dsp.sequences import SequenceSpec
+from sectormap.estimator.types import NodePose
+from sectormap.firmware_iface.base import ConfigError
+from sectormap.tools.session import config as sc
+from sectormap.tools.session.sources import (
+    SIM_NODE_IDS,
+    NodeSweepSource,
+    Truth,
+    open_source,
+)
+
+log = logging.getLogger(__name__)
+
+CALIBRATION_SWEEPS = 4  # sweeps averaged into a calibration measured at session start
+
+
+@dataclass
+class SessionNodes:
+    """The opened nodes of a session with what is known about them."""
+
+    sources: list[NodeSweepSource]
+    truth: Truth | None = None  # ground truth when simulated
+    antenna: dict | None = None  # the sector antennas, when known (SessionRecorder(antenna=))
+    truth_info: dict = field(default_factory=dict)  # JSON-ready truth for output and metadata
+
+    @property
+    def poses(self) -> dict[int, NodePose]:
+        return {s.node_id: s.pose for s in self.sources if s.pose is not None}
+
+    def close(self) -> None:
+        for s in self.sources:
+            s.close()
+
+
+def is_simulated(config: sc.SessionConfig) -> bool:
+    """A session on the built-in simulated pair: no node names a transceiver, a switch or
+    a pose (a node that does is opened exactly as addressed, whatever its args)."""
+    return not any(n.radio or n.switch or n.pose is not None for n in config.nodes)
+
+
+def _open_all(opener: Any, ids: list[int]) -> list[NodeSweepSource]:
+    sources: list[NodeSweepSource] = []
+    try:
+        for node_id in ids:
+            sources.append(opener(node_id))
+    except BaseException:
+        for s in sources:
+            s.close()
+        raise
+    return sources
+
+
+def open_sim_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes:
+    """Both nodes of the configured scenario and pair, opened through the driver layer
+    (pyusb on the simulated USB bus, pyserial on the simulated switch), with their true
+    poses, the room's truth and the simulated boards' system gain."""
+    sources = _open_all(lambda n: open_source(
+        "sim", n, scenario=config.sim_scenario, pair=config.sim_pair, seed=config.sim_seed,
+        radio=config.radio, spec=spec, accumulate=config.accumulate), list(SIM_NODE_IDS))
+    truth = sources[0].truth
+    assert truth is not None  # a simulated source always knows its room
+    info = {"scenario": config.sim_scenario, "pair": config.sim_pair,
+            "walls_m": list(truth.walls_m),
+            "room_size_m": [truth.walls_m[1] - truth.walls_m[0],
+                            truth.walls_m[3] - truth.walls_m[2]],
+            "wall_distances_m": {str(s.node_id): _wall_distances(truth.walls_m, s.pose)
+                                 for s in sources if s.pose is not None}}
+    return SessionNodes(sources=sources, truth=truth, antenna=sources[0].antenna,
+                        truth_info=info)
+
+
+def _wall_distances(walls_m: tuple[float, ...], pose: NodePose) -> list[float]:
+    """Distances (m) from a pose to the four walls (left, right, bottom, top)."""
+    xl, xr, yb, yt = walls_m
+    return [pose.x_m - xl, xr - pose.x_m, pose.y_m - yb, yt - pose.y_m]
+
+
+def open_real_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes:
+    """Open the configured real nodes through the driver layer."""
+    by_id = {n.id: n for n in config.nodes}
+    for n in config.nodes:
+        if n.pose is None:
+            raise ConfigError(f"node {n.id} needs a pose [x_m, y_m, heading_deg]",
+                              key=f"nodes[{n.id}].pose", value=None)
+    return SessionNodes(sources=_open_all(lambda i: open_source(
+        "node", i, radio_args=by_id[i].radio, switch=by_id[i].switch,
+        pose=NodePose(i, *by_id[i].pose), radio=config.radio, spec=spec,
+        accumulate=config.accumulate), sorted(by_id)))
+
+
+def open_session_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes:
+    """The simulated pair or the real nodes, as the configuration says."""
+    return open_sim_nodes(config, spec) if is_simulated(config) else \
+        open_real_nodes(config, spec)
+
+
+def measure_node_calibration(source: NodeSweepSource, spec: SequenceSpec, *,
+                             sweeps: int = CALIBRATION_SWEEPS) -> Calibration:
+    """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps."""
+    data = [list(source.sweep().captures) for _ in range(sweeps)]
+    device = source.serial or f"node{source.node_id}"
+    return measure_calibration(data, spec, device=device, system_gain=source.system_gain)
+
+
+def _sha256(path: str) -> str:
+    try:
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    except OSError as exc:
+        raise ConfigError(f"cannot read calibration file {path}: {exc.strerror}",
+                          key="calibration.path", value=path) from exc
+
+
+def session_calibrations(config: sc.SessionConfig, nodes: SessionNodes, spec: SequenceSpec,
+                         *, simulated: bool) -> tuple[dict[int, Calibration | None], dict]:
+    """Each node's calibration (file, or measured now) and the reference to record.
+
+    The reference embeds every calibration's full contents, so a replay applies exactly the
+    calibration the live run used even if the file changes or was never written.
+    """
+    by_id = {n.id: n for n in config.nodes}
+    cals: dict[int, Calibration | None] = {}
+    ref: dict[str, Any] = {}
+    for source in nodes.sources:
+        nc = by_id.get(source.node_id)
+        path = (nc.calibration if nc is not None and nc.calibration else "") or \
+            config.calibration_path
+        cal: Calibration | None
+        if path and not config.calibration_run:
+            cal = load_calibration(path)
+            cal.check(sample_rate_hz=config.radio.sample_rate_hz, sequence=spec,
+                      device=source.serial)
+            ref[str(source.node_id)] = {"source": "file", "path": str(Path(path).resolve()),
+                                        "sha256": _sha256(path), "calibration": cal.to_dict()}
+        elif simulated or config.calibration_run:
+            cal = measure_node_calibration(source, spec)
+            ref[str(source.node_id)] = {"source": "measured at session start",
+                                        "calibration": cal.to_dict()}
+        else:
+            cal = None
+            ref[str(source.node_id)] = None
+            log.warning("node %d runs uncalibrated (no calibration file): leakage and "
+                        "system delay stay in its CIRs", source.node_id)
+        cals[source.node_id] = cal
+    return cals, ref
