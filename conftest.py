@@ -5,10 +5,15 @@
   module's ``TIME_BOUND_S``, else the ``default_time_bound_s`` fixture of the test's
   directory (:data:`DEFAULT_TIME_BOUND_S` here; ``hil_tests/`` overrides it).
 
-Not autouse: a module opts in with ``pytestmark = pytest.mark.usefixtures("time_bound")``.
+* ``compiled_detector``: the compiled echo detector and period sums compiled (or loaded
+  from numba's on-disk cache) once per session, before the first test that uses them and
+  outside every time bound: a fresh install compiles them for 20–30 s. A module whose
+  tests run the DSP — in process, or in a ``sectormap`` subprocess, which then loads the
+  cache — asks for it; a run of modules that do not (``pytest tests/test_protocol.py``)
+  compiles nothing.
 
-* the compiled echo detector is compiled (or loaded from numba's cache) once at the start of
-  the session, outside every time bound: a fresh checkout compiles it for 20–30 s.
+Neither is autouse: a module opts in with
+``pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")``.
 """
 
 from __future__ import annotations
@@ -24,9 +29,10 @@ class TimeBoundExceeded(BaseException):
     """Raised by SIGALRM when a test runs past its bound (not caught by except Exception)."""
 
 
-@pytest.fixture(scope="session", autouse=True)
-def _compiled_detector_ready() -> None:
-    from sectormap.dsp.detect import warm_up
+@pytest.fixture(scope="session")
+def compiled_detector() -> None:
+    """Compile the echo detector (or load it from numba's cache) once, outside time bounds."""
+    from sectormap.dsp.detect import warm_up  # numba: paid only by the tests that ask
     warm_up()
 
 

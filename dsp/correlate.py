@@ -34,7 +34,7 @@ from scipy.signal.windows import taylor
 from sectormap.dsp.errors import CaptureFormatError
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.dsp.types import CIR
-from sectormap.firmware_iface.base import Capture, CaptureFlags, ConfigError
+from sectormap.firmware_iface.base import INT16_MAX, Capture, CaptureFlags, ConfigError
 
 TAPERS = ("none", "hann", "taylor")
 TAYLOR_NBAR = 4  # Taylor taper: near-in sidelobes kept nearly level
@@ -289,7 +289,6 @@ def noise_power_from_tail(taps: np.ndarray) -> np.ndarray:
 
 
 EXACT_FLOAT32_PERIODS = 512  # int16 sums of up to 512 periods fit float32's 24-bit mantissa
-INT16_MAX = 32767  # bound for exact int16 partial sums of ci16 periods (pre-widening halving)
 
 
 def sum_periods_ci16(kept: np.ndarray, periods: int, out: np.ndarray,

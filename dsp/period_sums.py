@@ -7,8 +7,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, uint64
 
-INT16_MIN = -32768
-INT16_MAX = 32767
+from sectormap.firmware_iface.base import INT16_MAX, INT16_MIN
 
 
 @njit(cache=True, error_model="numpy")

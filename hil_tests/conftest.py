@@ -28,13 +28,19 @@ def default_time_bound_s() -> int:
     return HIL_TIME_BOUND_S
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    radio, switch = config.getoption("--radio"), config.getoption("--switch")
+    if bool(radio) != bool(switch):  # half a device pair: a usage error, not a skip
+        given, missing = ("--radio", "--switch") if radio else ("--switch", "--radio")
+        raise pytest.UsageError(f"{given} needs {missing}: give both to run on hardware "
+                                f"(e.g. --radio usb:serial=ABC123 --switch /dev/ttyUSB0)")
+
+
 @pytest.fixture(scope="session")
 def hardware(request) -> tuple[str, str] | None:
     """``(radio_args, switch_url)`` when real devices were given, else ``None``."""
     radio = request.config.getoption("--radio")
     switch = request.config.getoption("--switch")
-    if bool(radio) != bool(switch):
-        pytest.skip("give both --radio and --switch to run on hardware")
     return (radio, switch) if radio else None
 
 

@@ -15,7 +15,7 @@ TIME_BOUND_S = 120  # per test (hil_tests/conftest.py time_bound)
 FAST = ["--set", "radio.periods=16"]
 
 
-pytestmark = pytest.mark.usefixtures("time_bound")  # hil_tests/conftest.py
+pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")  # conftest.py
 
 
 def test_calibrate_measures_the_simulated_boards_system_delay_and_refuses_overwrite(

@@ -26,6 +26,7 @@ from sectormap.tools.session.setup import open_sim_nodes, session_calibrations
 from sectormap.tools.session.sources import sim_serial
 
 TIME_BOUND_S = 90  # per test (hil_tests/conftest.py time_bound)
+pytestmark = pytest.mark.usefixtures("compiled_detector")  # conftest.py
 
 
 @pytest.fixture()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -21,6 +22,8 @@ from children import code_snapshot, stop_child
 from sectormap.tools.record.derived import load_derived
 from sectormap.tools.record.reader import RecordingReader
 
+# the survey children load the compiled detector from numba's cache, compiled first here
+pytestmark = pytest.mark.usefixtures("compiled_detector")  # conftest.py
 CLI = [sys.executable, "-m", "sectormap.tools.cli"]
 SESSION_TIMEOUT_S = 120.0  # hard bound on any child session
 FAST = ["--set", "radio.periods=8"]  # fewer averaged periods keep the sessions short
@@ -77,14 +80,55 @@ def _replay(rec: Path, env: dict[str, str]) -> dict:
     return result
 
 
-def test_main_job_command_prints_the_map_with_its_error_against_truth(env):
+# The README's main job (paper-room pair 0, robust live estimator on the full ADC chain)
+# must stay within the accuracy the project documents for that room: node-to-wall error
+# p95 0.42 m on the full chain (docs/results.md), the paper's own p85 room-size error 15 %.
+# Pair 0 has the metal bookcase flush against its left wall (0.34 m, its worst wall): a
+# survey whose walls are off by more than half a metre, or whose room is more than 10 %
+# off, has regressed. The error must also lie within 3 of the map's own σ.
+MAIN_JOB_MAX_WALL_ERROR_M = 0.5
+MAIN_JOB_MAX_REL_SIZE_ERROR = 0.10
+WALL_ROW = re.compile(r"^\s*(x_left|x_right|y_bottom|y_top)\s+([+-]\d+\.\d+) ± (\d+\.\d+)"
+                      r"\s+truth\s+([+-]\d+\.\d+)\s+error\s+([+-]\d+\.\d+)\s*$")
+SIZE_ROW = re.compile(r"room-size error: width ([+-]\d+\.\d+) %, length ([+-]\d+\.\d+) %")
+
+
+def _check_accuracy(walls: dict[str, tuple[float, float, float, float]],
+                    rel_width: float, rel_length: float, rounding_m: float) -> None:
+    """``walls``: name → (estimate, σ, truth, reported error), all m."""
+    assert set(walls) == {"x_left", "x_right", "y_bottom", "y_top"}
+    for name, (est, sigma, truth, err) in walls.items():
+        assert err == pytest.approx(est - truth, abs=rounding_m), name  # says what it shows
+        assert abs(err) <= MAIN_JOB_MAX_WALL_ERROR_M, (name, err)
+        assert 0.0 < sigma and abs(err) <= 3.0 * sigma, (name, err, sigma)
+    assert abs(rel_width) <= MAIN_JOB_MAX_REL_SIZE_ERROR
+    assert abs(rel_length) <= MAIN_JOB_MAX_REL_SIZE_ERROR
+
+
+def test_main_job_command_prints_the_map_within_the_documented_error_against_truth(env):
     out = _run(["survey", "--sim", "paper-room", "--quiet"], env)
     assert out.returncode == 0, out.stderr[-2000:]
-    text = out.stdout
-    for wall in ("x_left", "x_right", "y_bottom", "y_top"):
-        line = next(ln for ln in text.splitlines() if ln.strip().startswith(wall))
-        assert "truth" in line and "error" in line
-    assert "room-size error" in text
+    rows = {m[1]: tuple(float(v) for v in m.groups()[1:])
+            for m in map(WALL_ROW.match, out.stdout.splitlines()) if m}
+    size = SIZE_ROW.search(out.stdout)
+    assert size is not None, out.stdout
+    # printed to 3 decimals: the printed error equals printed estimate − truth within 2 mm
+    _check_accuracy(rows, float(size[1]) / 100, float(size[2]) / 100, rounding_m=0.002)
+
+
+def test_main_job_json_reports_the_same_accuracy_and_its_error_is_map_minus_truth(env):
+    out = _run(["survey", "--sim", "paper-room", "--quiet", "--json", "--no-stream"], env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    r = json.loads(out.stdout)
+    names = ("x_left", "x_right", "y_bottom", "y_top")
+    walls = {n: (r["map"]["walls_m"][i], r["map"]["sigma_m"][i], r["truth"]["walls_m"][i],
+                 r["error"]["wall_error_m"][n]) for i, n in enumerate(names)}
+    _check_accuracy(walls, r["error"]["rel_width_error"], r["error"]["rel_length_error"],
+                    rounding_m=1e-12)
+    true_w = r["truth"]["walls_m"][1] - r["truth"]["walls_m"][0]
+    assert r["error"]["rel_width_error"] == pytest.approx(
+        (r["map"]["width_m"] - true_w) / true_w, abs=1e-12)
+    assert r["map"]["quality_flags"] == []  # an unflagged map of both nodes
 
 
 def test_survey_for_a_duration_reports_walls_truth_and_error_as_json(env):
@@ -97,6 +141,8 @@ def test_survey_for_a_duration_reports_walls_truth_and_error_as_json(env):
     assert len(result["truth"]["walls_m"]) == 4
     errors = result["error"]["wall_error_m"]
     assert set(errors) == {"x_left", "x_right", "y_bottom", "y_top"}
+    # fewer periods (9 dB less processing gain) and fewer sweeps: the same bound holds
+    assert all(abs(e) <= MAIN_JOB_MAX_WALL_ERROR_M for e in errors.values()), errors
 
 
 def test_sigkilled_survey_recording_opens_and_replays_to_the_live_estimates(tmp_path, env):

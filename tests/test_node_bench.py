@@ -22,7 +22,7 @@ RADIO = RadioConfig(sequence_length=ARGS.length, periods=ARGS.periods)
 
 
 def test_concurrent_rate_of_two_noise_nodes_is_positive():
-    assert bench_sweep._concurrent_rate(ARGS, RADIO, "ci32") > 0
+    assert bench_sweep.concurrent_rate(ARGS, RADIO, "ci32") > 0
 
 
 def test_a_sweep_failing_in_a_bench_thread_is_raised_and_nodes_close_after_the_threads(
@@ -50,6 +50,6 @@ def test_a_sweep_failing_in_a_bench_thread_is_raised_and_nodes_close_after_the_t
     monkeypatch.setattr(Node, "close", close)
     with pytest.raises(RuntimeError, match="node 2 failed while sweeping concurrently: "
                                            "node 2 lost its transceiver"):
-        bench_sweep._concurrent_rate(ARGS, RADIO, "ci16")
+        bench_sweep.concurrent_rate(ARGS, RADIO, "ci16")
     assert sweeping.is_set()
     assert closed_while_sweeping == [False, False]  # both closed, after the threads ended

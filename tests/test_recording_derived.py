@@ -32,6 +32,7 @@ from sectormap.tools.session.pipeline import (
 from sectormap.tools.session.setup import open_sim_nodes, session_calibrations
 from sectormap.tools.session.sources import Sweep
 
+pytestmark = pytest.mark.usefixtures("compiled_detector")  # conftest.py
 WALLS = (-2.0, 4.5, -1.5, 5.0)
 POSES = {1: NodePose(1, 0.0, 0.0, 0.0), 2: NodePose(2, 1.5, 1.0, 0.0)}
 RADIO = RadioConfig(periods=4)

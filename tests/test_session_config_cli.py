@@ -22,7 +22,7 @@ from sectormap.tools.session.sources import sim_serial
 TIME_BOUND_S = 60  # tests/conftest.py time_bound
 FAST = ["--set", "radio.periods=4"]
 
-pytestmark = pytest.mark.usefixtures("sim_bench")  # tests/conftest.py
+pytestmark = pytest.mark.usefixtures("compiled_detector", "sim_bench")  # conftest.py files
 
 
 def _error(capsys) -> str:

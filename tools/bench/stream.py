@@ -26,6 +26,7 @@ import time
 
 import numpy as np
 
+from sectormap.tools.session.estimators import DEFAULT_FUSION_ESTIMATOR, ESTIMATORS
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
 from sectormap.tools.stream.net import StreamClient
@@ -53,7 +54,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source", default="sim", choices=("sim", "synthetic"),
                    help="agents' sweep source: sim (simulated node through driver layer "
                         "and DSP, default) or synthetic (geometric echoes, no DSP)")
-    p.add_argument("--estimator", default="auto", help="fusion estimator")
+    p.add_argument("--estimator", default=DEFAULT_FUSION_ESTIMATOR, choices=tuple(ESTIMATORS),
+                   help=f"fusion estimator (default {DEFAULT_FUSION_ESTIMATOR})")
     p.add_argument("--warmup", type=float, default=1.0, metavar="S",
                    help="seconds ignored after the first map (default 1)")
 

@@ -69,7 +69,7 @@ def _time_mode(node: Node, fmt: str, sweeps: int) -> tuple[float, float, int]:
     return sweeps / total, statistics.median(times), per_sweep_bytes
 
 
-def _concurrent_rate(args: argparse.Namespace, radio: RadioConfig, fmt: str) -> float:
+def concurrent_rate(args: argparse.Namespace, radio: RadioConfig, fmt: str) -> float:
     """Sweeps per second per node with both simulated nodes sweeping in parallel threads.
 
     The nodes are closed only after both threads have ended; an exception in a thread is
@@ -157,9 +157,9 @@ def run(args: argparse.Namespace) -> dict:
         testbed.remove_node("bench")
     both = {}
     if args.both_nodes:
-        both = {"sweeps_per_s_per_node_both_raw": round(_concurrent_rate(args, radio, "ci16"), 2),
+        both = {"sweeps_per_s_per_node_both_raw": round(concurrent_rate(args, radio, "ci16"), 2),
                 "sweeps_per_s_per_node_both_accumulated":
-                    round(_concurrent_rate(args, radio, "ci32"), 2)}
+                    round(concurrent_rate(args, radio, "ci32"), 2)}
     wire_raw_s = air_s + line_s + raw_bytes / USB3_BULK_RATE_BYTES_S
     wire_acc_s = air_s + line_s + acc_bytes / USB3_BULK_RATE_BYTES_S
     return {

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 
 from sectormap.dsp.detect import warm_up
+from sectormap.estimator.types import NodePose
+from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.commands.common import (
     add_server_arguments,
     open_server,
@@ -12,10 +14,8 @@ from sectormap.tools.commands.common import (
     stop_on_signals,
 )
 from sectormap.tools.session.agent import NodeAgent
-from sectormap.tools.session.sources import open_source
+from sectormap.tools.session.sources import SOURCES, SweepSource, open_source
 from sectormap.tools.stream import schema as s
-
-AGENT_SOURCES = ("synthetic", "sim")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,30 +24,56 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "CIRS? request, CIRs. Prints one JSON line with its "
                                    "endpoints when ready.")
     p.add_argument("--node", type=int, required=True, help="node id (1 or 2)")
-    p.add_argument("--source", default="synthetic", choices=AGENT_SOURCES,
+    p.add_argument("--source", default="synthetic", choices=tuple(SOURCES),
                    help="synthetic: geometric echoes of the built-in room; sim: the simulated "
-                        "node through driver layer and DSP")
+                        "node through driver layer and DSP; node: a real node (--radio, "
+                        "--switch, --pose)")
     p.add_argument("--sweep-rate-hz", type=float, default=None,
                    help="at most this many sweeps per second (synthetic default 20; sim "
                         "default: back to back)")
     p.add_argument("--scenario", default="paper-room", help="sim: scenario name or file")
     p.add_argument("--pair", type=int, default=0, help="sim: node-pair placement")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--radio", metavar="ARGS", help="node: transceiver args, e.g. usb:serial=A1")
+    p.add_argument("--switch", metavar="URL", help="node: switch URL, e.g. /dev/ttyUSB0")
+    p.add_argument("--pose", metavar="X,Y[,HEADING]",
+                   help="node: the node's pose in node 1's frame (m, m, deg)")
     p.add_argument("--max-sweeps", type=int, default=None)
     add_server_arguments(p, default=None)
     p.set_defaults(func=cmd_agent)
 
 
+def _pose(node_id: int, text: str | None) -> NodePose:
+    try:
+        values = [float(v) for v in (text or "").split(",")]
+        if len(values) not in (2, 3):
+            raise ValueError(text)
+    except ValueError as exc:
+        raise ConfigError(f"--pose must be X,Y[,HEADING] in m, m, deg; got {text!r}",
+                          key="--pose", value=text) from exc
+    return NodePose(node_id, *values)
+
+
+def _open(args: argparse.Namespace) -> SweepSource:
+    if args.source == "synthetic":
+        return open_source("synthetic", args.node, seed=args.seed,
+                           sweep_rate_hz=args.sweep_rate_hz)
+    if args.source == "node" and not (args.radio and args.switch):
+        raise ConfigError("--source node needs --radio ARGS and --switch URL",
+                          key="--radio", value=args.radio)
+    warm_up()  # compile the echo detector before sweeping, not on the first sweep
+    if args.source == "sim":
+        return open_source("sim", args.node, scenario=args.scenario, pair=args.pair,
+                           seed=args.seed, sweep_rate_hz=args.sweep_rate_hz,
+                           radio_thread=True)
+    return open_source("node", args.node, radio_args=args.radio, switch=args.switch,
+                       pose=_pose(args.node, args.pose), sweep_rate_hz=args.sweep_rate_hz,
+                       radio_thread=True)
+
+
 def cmd_agent(args: argparse.Namespace) -> int:
     pub_default, snap_default = s.agent_endpoints(args.node)
-    if args.source == "sim":
-        warm_up()  # compile the echo detector before sweeping, not on the first sweep
-        source = open_source("sim", args.node, scenario=args.scenario, pair=args.pair,
-                             seed=args.seed, sweep_rate_hz=args.sweep_rate_hz,
-                             radio_thread=True)
-    else:
-        source = open_source("synthetic", args.node, seed=args.seed,
-                             sweep_rate_hz=args.sweep_rate_hz)
+    source = _open(args)
     try:
         with stop_on_signals() as stop, open_server(args, pub_default, snap_default) as server:
             agent = NodeAgent(args.node, source, server)

@@ -13,13 +13,15 @@ from sectormap.tools.commands.common import (
     stop_on_signals,
 )
 from sectormap.tools.record.inputs import InputRecorder
-from sectormap.tools.session.estimators import ESTIMATORS, make_estimator
+from sectormap.tools.session.estimators import (
+    DEFAULT_FUSION_ESTIMATOR,
+    ESTIMATORS,
+    make_estimator,
+)
 from sectormap.tools.session.fusion import Fusion, connect_agents
 from sectormap.tools.session.pipeline import processing_code_sha256
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.net import CurveClientKeys
-
-DEFAULT_FUSION_ESTIMATOR = "live"
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -141,6 +141,7 @@ ESTIMATORS: dict[str, Callable[..., Estimator]] = {
     "paper": lambda **kw: LatestSweepEstimator("paper", **kw),
     "robust": lambda **kw: LatestSweepEstimator("robust", **kw),
 }
+DEFAULT_FUSION_ESTIMATOR = "live"  # what `sectormap fusion` runs unless told otherwise
 # the live estimator of each method, as a session file's `session.method` names it
 LIVE_ESTIMATOR_OF_METHOD = {"paper": "live", "robust": "live-robust"}
 

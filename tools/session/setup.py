@@ -114,8 +114,9 @@ def open_session_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionN
 
 def measure_node_calibration(source: NodeSweepSource, spec: SequenceSpec, *,
                              sweeps: int = CALIBRATION_SWEEPS) -> Calibration:
-    """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps."""
-    data = [list(source.sweep().captures) for _ in range(sweeps)]
+    """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps, taken
+    at once on the calling thread (not paced, not on the source's radio thread)."""
+    data = [list(source.node.sweep()) for _ in range(sweeps)]
     device = source.serial or f"node{source.node_id}"
     return measure_calibration(data, spec, device=device, system_gain=source.system_gain)
 
