@@ -47,10 +47,8 @@ from sectormap.dsp import (
     process_sweep,
 )
 from sectormap.dsp.types import CIR, SectorEchoes
-from sectormap.estimator import cir_echoes
+from sectormap.estimator import METHODS, cir_echoes, estimate
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.paper import estimate_paper
-from sectormap.estimator.robust import estimate_robust
 from sectormap.estimator.types import WALL_NAMES, NodePose, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
@@ -59,7 +57,6 @@ from sectormap.firmware_iface.sim.scene import load_scene, scene_from_dict
 
 log = logging.getLogger(__name__)
 
-METHODS = ("paper", "robust")
 RTT_BINNINGS = ("none", "floor")
 CHAINS = ("cir", "full")
 EXTRA_SCENARIOS = ("random-rooms", "empty-room")
@@ -268,17 +265,6 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
     return out
 
 
-def estimate(method: str, echoes: list[SectorEchoes], poses: list[NodePose],
-             radio: RadioConfig) -> RoomMap:
-    """Run one estimator by name on the echoes of both nodes."""
-    if method == "paper":
-        return estimate_paper(echoes, poses, bandwidth_hz=radio.bandwidth_hz)
-    if method == "robust":
-        return estimate_robust(echoes, poses, carrier_hz=radio.carrier_hz)
-    raise ConfigError(f"method must be one of {METHODS}, got {method!r}", key="method",
-                      value=method)
-
-
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = "cir",
                   radio: RadioConfig | None = None, detector: str = "dsp") -> PairResult:
@@ -298,7 +284,8 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     tw = truth.walls_node1_m
     true_dims = (tw[1] - tw[0], tw[3] - tw[2])
     try:
-        m = estimate(method, echoes, poses, radio)
+        m = estimate(echoes, poses, method, carrier_hz=radio.carrier_hz,
+                     bandwidth_hz=radio.bandwidth_hz)
     except EstimatorError as exc:
         return PairResult(pair, tw, (math.nan,) * 4, (math.nan,) * 4, (math.inf, math.inf),
                           [math.inf] * 8, -1, str(exc))

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from sectormap.estimator import METHODS
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.stream.schema import DEFAULT_MAP_ENDPOINT
@@ -27,7 +28,7 @@ from sectormap.tools.stream.schema import DEFAULT_MAP_SNAPSHOT_ENDPOINT as DEFAU
 
 DEFAULT_SCENARIO = "paper-room"
 SEQUENCE_KINDS = ("zc", "mls", "golay")  # as sectormap.dsp.sequences
-ESTIMATOR_METHODS = ("robust", "paper")
+ESTIMATOR_METHODS = METHODS  # the session file's session.method
 
 
 @dataclass(frozen=True)

@@ -21,9 +21,8 @@ import logging
 from collections.abc import Callable, Sequence
 
 from sectormap.dsp.types import SectorEchoes
+from sectormap.estimator import METHODS, estimate
 from sectormap.estimator.live import LiveEstimator
-from sectormap.estimator.paper import estimate_paper
-from sectormap.estimator.robust import estimate_robust
 from sectormap.estimator.types import NodePose, RoomMap
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 
@@ -101,15 +100,10 @@ class LatestSweepEstimator(Estimator):
 
     def __init__(self, method: str = "paper", *, poses: Sequence[NodePose] = (),
                  min_nodes: int = SESSION_NODES, radio: RadioConfig | None = None) -> None:
-        radio = radio or RadioConfig()
-        if method == "paper":
-            self._fn: Callable[..., RoomMap] = lambda e, q: estimate_paper(
-                e, q, bandwidth_hz=radio.bandwidth_hz)
-        elif method == "robust":
-            self._fn = lambda e, q: estimate_robust(e, q, carrier_hz=radio.carrier_hz)
-        else:
-            raise ConfigError(f"unknown estimator method {method!r} (paper, robust)",
+        if method not in METHODS:
+            raise ConfigError(f"unknown estimator method {method!r} (one of {METHODS})",
                               key="method", value=method)
+        self.radio = radio or RadioConfig()
         self.method = self.name = method
         self.min_nodes = min_nodes
         self._echoes: dict[int, list[SectorEchoes]] = {}
@@ -129,8 +123,9 @@ class LatestSweepEstimator(Estimator):
         ready = sorted(n for n in self._echoes if n in self._poses)
         if len(ready) < self.min_nodes:
             return None
-        room = self._fn([se for n in ready for se in self._echoes[n]],
-                        [self._poses[n] for n in ready])
+        room = estimate([se for n in ready for se in self._echoes[n]],
+                        [self._poses[n] for n in ready], self.method,
+                        carrier_hz=self.radio.carrier_hz, bandwidth_hz=self.radio.bandwidth_hz)
         self._counters["estimates"] += 1
         return room
 
