@@ -1,24 +1,31 @@
-"""The live estimator: improves with sweeps, survives bad sweeps, flags dropouts."""
+"""The live estimator: improves with sweeps, survives bad sweeps, flags dropouts.
+
+Sweeps come from the tests' own image-source generator (``estimator_image_sources``), not
+from ``sectormap.estimator.synthetic`` (built on the estimator's own geometry). Tolerances
+follow from the per-echo range noise σ_r and the number of echoes averaged (see each test).
+"""
 
 from __future__ import annotations
 
 import math
 
+import estimator_image_sources as isrc
+import estimator_paper_reference as ref
 import numpy as np
 import pytest
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.live import LiveEstimator, merge_sweeps
-from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import MapQuality, NodePose
 
 WALLS = (-1.5, 3.5, -5.0, 1.0)
 POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 1.5, -2.5)]
+C = 299_792_458.0
 
 
 def _sweep(node: int, sweep_id: int, rng, sigma_m=0.08, sectors=tuple(range(8))):
-    return synthetic_sweep(WALLS, POSES[node - 1], sweep_id=sweep_id, rng=rng,
+    return isrc.node_sweep(WALLS, POSES[node - 1], sweep_id=sweep_id, rng=rng,
                            range_sigma_m=sigma_m, sectors=sectors)
 
 
@@ -28,19 +35,35 @@ def _rms_error(m) -> float:
 
 def test_merge_averages_persistent_echoes_and_drops_one_off_spurs():
     rng = np.random.default_rng(3)
-    sweeps = [_sweep(1, i, rng, sigma_m=0.05) for i in range(6)]
+    sigma_r = 0.05
+    sweeps = [_sweep(1, i, rng, sigma_m=sigma_r) for i in range(6)]
+    # sector 0 of node 1 sees the right wall (3.5 m) and the right/top corner (3.64 m);
+    # a spur at 40 ns (6.0 m) replaces it in the seventh sweep
     spur = SectorEchoes(1, 6, 0, (Echo(0, 40e-9, 1e-10, 20.0, 1e-4 + 0j),), -140.0)
-    sweeps.append([spur] + [se for se in _sweep(1, 6, rng, 0.05) if se.sector != 0])
+    sweeps.append([spur] + [se for se in _sweep(1, 6, rng, sigma_r) if se.sector != 0])
     merged = merge_sweeps(sweeps)
     ranges = [e.range_m for e in merged[0].echoes]
     assert all(abs(r - 6.0) > 0.2 for r in ranges)  # 40 ns (6.0 m) seen once: dropped
+    assert len(ranges) == 2  # the wall and the corner, each seen in 6 of 7 sweeps
     wall = min(merged[0].echoes, key=lambda e: abs(e.range_m - 3.5))
-    assert abs(wall.range_m - 3.5) < 0.06  # 7 sweeps of 5 cm noise: about 2 cm
+    # 6 sweeps of 5 cm noise: the mean has σ = 0.05/√6 = 2.0 cm; within 4σ
+    sigma_mean = sigma_r / math.sqrt(6)
+    assert abs(wall.range_m - 3.5) < 4 * sigma_mean
+    # its stated σ: the combined σ 0.05/√6, or the spread over √6 when larger; the spread
+    # of 6 samples exceeds its σ by 2.0x with probability 1e-3 (χ²₅)
+    sigma_stated = wall.sigma_s * C / 2
+    assert sigma_mean * (1 - 1e-9) <= sigma_stated < 2.1 * sigma_mean
 
 
 def test_estimate_improves_as_sweeps_accumulate():
+    # 15 cm noise per echo; after one sweep of each node a wall rests on 2 echoes (σ 0.15/√2
+    # = 10.6 cm), after 6 sweeps of each on 12 (σ 0.15/√12 = 4.3 cm): pure averaging gives
+    # a ratio of 1/√6 = 0.41. The estimator's inward bias of 1-3 cm
+    # (test_estimator_robust.py::test_noisy_echoes_give_unbiased_walls) does not average
+    # away (measured ratio 0.52), so the bound is 0.6 (a merge that did not average would
+    # stay near 1) and the final error at most twice the averaged σ.
     errors_first, errors_last = [], []
-    for seed in range(3):
+    for seed in range(5):
         rng = np.random.default_rng(seed)
         live = LiveEstimator(POSES, history_sweeps=6, companion_pull=False)  # ideal echoes
         m = None
@@ -50,12 +73,12 @@ def test_estimate_improves_as_sweeps_accumulate():
                 errors_first.append(_rms_error(m))
         errors_last.append(_rms_error(m))
     assert np.mean(errors_last) < 0.6 * np.mean(errors_first)
-    assert np.mean(errors_last) < 0.1
+    assert np.mean(errors_last) < 2 * 0.15 / math.sqrt(12)
 
 
 def test_node_dropout_is_flagged_not_wrong():
     rng = np.random.default_rng(1)
-    live = LiveEstimator(POSES, stale_after_s=2.0)
+    live = LiveEstimator(POSES, stale_after_s=2.0, companion_pull=False)  # ideal echoes
     for i in range(2):
         live.update(_sweep(1, i, rng), now_s=float(i))
         live.update(_sweep(2, i, rng), now_s=float(i))
@@ -64,7 +87,10 @@ def test_node_dropout_is_flagged_not_wrong():
     for i in range(2, 6):
         m = live.update(_sweep(1, i, rng), now_s=float(i))
     assert MapQuality.SINGLE_NODE in m.quality and MapQuality.DEGRADED in m.quality
-    assert _rms_error(m) < 0.15
+    assert m.extras["sweeps_per_node"] == {1: 6}
+    # node 1 alone, 6 sweeps of 8 cm noise: each wall from 6 facing echoes, σ = 0.08/√6 =
+    # 3.3 cm; the rms over 4 walls of unbiased Gaussian errors exceeds 2.2σ with p < 1e-3
+    assert _rms_error(m) < 2.2 * 0.08 / math.sqrt(6)
 
 
 def test_sector_dropout_is_flagged():
@@ -105,12 +131,29 @@ def test_bad_configuration_is_refused():
 
 
 def test_paper_method_runs_live():
+    # one exact sweep per node: the merged history is that sweep, so the live map is the
+    # paper's method on it, computed here from the paper's equations (estimator_paper_
+    # reference) to floating-point precision. The 1.5 m (c/2B) interval of eq. (3) holds
+    # only for the orthogonal sector's two readings: with exact RTTs they are the true
+    # distance and the true distance + 1.5 m; the corner readings (√2/2·Cp) and so the
+    # walls have no such bound (the walls here are 0.31-0.42 m off: the +1/BW readings).
     rng = np.random.default_rng(5)
     live = LiveEstimator(POSES, method="paper")
-    live.update(_sweep(1, 0, rng, sigma_m=0.0), now_s=0.0)
-    m = live.update(_sweep(2, 0, rng, sigma_m=0.0), now_s=0.0)
+    s1 = _sweep(1, 0, rng, sigma_m=0.0)
+    s2 = _sweep(2, 0, rng, sigma_m=0.0)
+    live.update(s1, now_s=0.0)
+    m = live.update(s2, now_s=0.0)
     assert m.method == "paper"
-    assert all(abs(e - t) < 1.5 for e, t in zip(m.walls_m, WALLS, strict=True))
+    expected, _ = ref.paper_estimate(s1 + s2, POSES)
+    assert m.walls_m == pytest.approx(expected, abs=1e-9)
+    for p in POSES:
+        true_d = isrc.wall_distances(WALLS, p)
+        for w in range(4):
+            lo, hi = sorted(r["distance_m"] for r in m.extras["readings"]
+                            if r["node_id"] == p.node_id and r["wall"] == w
+                            and r["equation"] == "4")
+            assert lo == pytest.approx(true_d[w], abs=1e-9)
+            assert hi == pytest.approx(true_d[w] + C / (2 * 100e6), abs=1e-9)
 
 
 def test_bad_capture_sectors_count_as_missing():
