@@ -36,7 +36,13 @@ from sectormap.dsp.detect import (
     os_cfar_threshold,
     paper_rule,
 )
-from sectormap.dsp.fit import crb_delay_samples, newton_fit, phase_ramp, rms_bandwidth
+from sectormap.dsp.fit import (
+    crb_delay,
+    crb_delay_samples,
+    newton_fit,
+    phase_ramp,
+    rms_bandwidth,
+)
 from sectormap.dsp.leakage import LeakageModel, leak_fit_weight
 from sectormap.dsp.pipeline import CalibratedSweep, calibrated_cirs, process_sweep
 from sectormap.dsp.sequences import SEQUENCE_KINDS, SequenceSpec, golay_pair, mls, zadoff_chu
@@ -47,8 +53,9 @@ __all__ = [
     "Correlator", "DetectorConfig", "Echo", "EchoFlags", "LeakageModel", "LeakageTemplate",
     "SEQUENCE_KINDS", "SectorEchoes", "SequenceSpec", "TAPERS", "average_periods",
     "calibrated_cirs", "check_capture", "cir_from_periods", "cir_per_period",
-    "combine_complementary", "correlate_captures", "crb_delay_samples", "detect_echoes",
-    "golay_pair", "leak_fit_weight", "load_calibration", "make_correlator", "measure_calibration", "mls",
+    "combine_complementary", "correlate_captures", "crb_delay", "crb_delay_samples",
+    "detect_echoes", "golay_pair", "leak_fit_weight", "load_calibration", "make_correlator",
+    "measure_calibration", "mls",
     "newton_fit", "noise_power_from_tail", "os_cfar_alpha", "os_cfar_threshold", "paper_rule",
     "phase_ramp", "process_sweep", "rms_bandwidth", "spectral_taper", "zadoff_chu",
 ]

@@ -30,9 +30,13 @@ installation compiles for 20–30 s; numba caches the machine code next to this 
 from __future__ import annotations
 
 import math
+from dataclasses import Field, dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit, uint64
+
+from sectormap.firmware_iface.base import ConfigError
 
 PI = math.pi
 FIT_MARGIN_TAPS = 4  # the fit region reaches this far beyond every fit window
@@ -46,6 +50,303 @@ _ONE = np.int64(1)
 _NO_DS = np.int64(-1)
 _YES = np.bool_(True)
 _NO = np.bool_(False)
+
+
+# --- the kernel's arguments, by name -----------------------------------------------------
+# The kernel takes four records instead of ~40 positional scalars and arrays, so that no two
+# values of the same type can be exchanged by position: a frozen, keyword-only, validated
+# :class:`CleanParams` (every scalar named, typed and checked against its physical range),
+# converted by name into the :class:`KernelParams` the kernel reads (``p.max_drift_samples``;
+# plain int and float: one numba type whatever the caller passed), and the arrays in the
+# NamedTuples :class:`KernelData`, :class:`KernelLeakage`, :class:`KernelOutput`, built by
+# name. :func:`clean` checks the arrays against the parameters and runs the kernel.
+
+class KernelParams(NamedTuple):
+    """The scalars of the compiled CLEAN, as the kernel reads them (``p.max_echoes``).
+    Built only by :meth:`CleanParams.kernel`; fields, units and ranges documented there."""
+
+    n_taps: int
+    tail_lo: int
+    tail_hi: int
+    pick_start: int
+    pick_length: int
+    max_echoes: int
+    fit_window_taps: int
+    os_guard_cells: int
+    os_train_cells: int
+    os_rank: int
+    pick_passes: int
+    leak_alternations: int
+    local_passes: int
+    refine_passes: int
+    max_drift_samples: float
+    reanchor_samples: float
+    global_alpha: float
+    os_alpha: float
+    pick_within_fraction: float
+    min_separation_cells: float
+    leak_guard_taps: float
+    sidelobe_margin: float
+    leak_coupling_taps: float
+    refine_radius_taps: float
+    converged_fraction: float
+    max_newton_step_samples: float
+    two_pi_beta: float
+
+
+MAX_PASSES = 100  # a schedule's pass counts: more than this is a mistake, not a setting
+MAX_SLOTS = 256  # echoes per row at most
+MAX_DRIFT_BOUND_SAMPLES = 0.05  # 500 ps at 100 Msps: 10× the design bound of a board path
+MAX_ALPHA = 745.2  # −ln of the smallest positive double: Pfa ≥ 5e−324
+MAX_SIDELOBE_MARGIN = 1e4  # 40 dB
+ALPHA_REL_TOL = 1e-9  # os_alpha against the OS-CFAR scale of global_alpha's Pfa
+
+
+@dataclass(frozen=True, kw_only=True)
+class CleanParams:
+    """The settings of one compiled CLEAN (:func:`clean`), every one named, typed and
+    checked against its physical range on construction (:class:`ConfigError` naming the
+    field and the value). Keyword-only: no value can land in another's place by position.
+
+    Integers (``int`` or a numpy integer; not bool):
+
+    * ``n_taps``: CIR length N (taps), ≥ 16;
+    * ``tail_lo``, ``tail_hi``: the noise-floor taps ``[tail_lo, tail_hi)``,
+      0 ≤ lo < hi ≤ N;
+    * ``pick_start``, ``pick_length``: the pick region (taps, circular: the search region
+      with the OS-CFAR reach around it), 0 ≤ start < N, 1 ≤ length ≤ N;
+    * ``max_echoes``: component slots per row, 1 … :data:`MAX_SLOTS`;
+    * ``fit_window_taps``: residual taps each side of a delay a fit sums, 4 … (N − 1)//2;
+    * ``os_guard_cells``, ``os_train_cells``, ``os_rank``: OS-CFAR guard and training cells
+      each side and the rank (1-based) of the order statistic, guard ≥ 0, training ≥ 1,
+      guard + training < N/2, 1 ≤ rank ≤ 2·training;
+    * ``pick_passes``, ``leak_alternations``, ``local_passes``, ``refine_passes``: pass
+      counts of the schedule, 0 … :data:`MAX_PASSES`.
+
+    Floats (``float`` or a numpy float, finite):
+
+    * ``max_drift_samples``: bound on the leakage's delay change from its calibration
+      (samples), (0, :data:`MAX_DRIFT_BOUND_SAMPLES`]: a board coupling path drifts by
+      picoseconds;
+    * ``reanchor_samples``: re-linearise the leakage once its shift passes this (samples),
+      (0, ``max_drift_samples``): at or above the drift bound it could never trigger;
+    * ``global_alpha``: the global threshold over σ², −ln Pfa, (0, :data:`MAX_ALPHA`];
+    * ``os_alpha``: the OS-CFAR threshold over the order statistic: the scale
+      :func:`~sectormap.dsp.detect.os_cfar_alpha` gives for the same Pfa, training cells
+      and rank (to :data:`ALPHA_REL_TOL`) — both thresholds are for one false-alarm rate;
+    * ``pick_within_fraction``: same-iteration picks above this fraction of the row's
+      strongest (a power ratio), (0, 1];
+    * ``min_separation_cells``: same-iteration picks at least this far apart, in
+      half-sample cells (2 per tap), [2, N]: closer than one tap, two picks are on one
+      main lobe of the flat pulse;
+    * ``leak_guard_taps``, ``leak_coupling_taps``, ``refine_radius_taps``: distances
+      (taps) within which a pick near the leakage waits, an echo alternates with the
+      leakage fit, components are re-fitted together; [0, ``fit_window_taps``]: a fit sees
+      nothing farther;
+    * ``sidelobe_margin``: a pick must exceed this times the sidelobe envelope of the
+      stronger ones (a power ratio), [1, :data:`MAX_SIDELOBE_MARGIN`];
+    * ``converged_fraction``: passes stop once every update changes less than this
+      fraction of σ² a tap, (0, 1];
+    * ``max_newton_step_samples``: largest Newton step (samples), [¼, 1]: the one step
+      from a pick (on the half-sample grid, parabola-interpolated: within ¼ sample of the
+      peak) must be able to reach the peak, and beyond one sample the quadratic model of
+      the peak fails;
+    * ``two_pi_beta``: 2π × the pulse's RMS bandwidth (radians per sample), (0, π]: β is
+      at most Nyquist, ½ cycle per sample (π/√3 for the flat band).
+    """
+
+    n_taps: int
+    tail_lo: int
+    tail_hi: int
+    pick_start: int
+    pick_length: int
+    max_echoes: int
+    fit_window_taps: int
+    os_guard_cells: int
+    os_train_cells: int
+    os_rank: int
+    pick_passes: int
+    leak_alternations: int
+    local_passes: int
+    refine_passes: int
+    max_drift_samples: float
+    reanchor_samples: float
+    global_alpha: float
+    os_alpha: float
+    pick_within_fraction: float
+    min_separation_cells: float
+    leak_guard_taps: float
+    sidelobe_margin: float
+    leak_coupling_taps: float
+    refine_radius_taps: float
+    converged_fraction: float
+    max_newton_step_samples: float
+    two_pi_beta: float
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if _is_int(f):
+                ok = isinstance(v, int | np.integer) and not isinstance(v, bool | np.bool_)
+            else:
+                ok = isinstance(v, float | np.floating) and math.isfinite(v)
+            if not ok:
+                kind = "an integer" if _is_int(f) else "a finite float"
+                raise ConfigError(f"clean parameter {f.name} must be {kind}, got "
+                                  f"{type(v).__name__} {v!r}", key=f.name, value=v)
+        n = self.n_taps
+        w = self.fit_window_taps
+        self._range("n_taps", 16, None)
+        self._range("tail_lo", 0, self.tail_hi, hi_open=True)
+        self._range("tail_hi", self.tail_lo, n, lo_open=True)
+        self._range("pick_start", 0, n, hi_open=True)
+        self._range("pick_length", 1, n)
+        self._range("max_echoes", 1, MAX_SLOTS)
+        self._range("fit_window_taps", 4, (n - 1) // 2)
+        self._range("os_guard_cells", 0, None)
+        self._range("os_train_cells", 1, n / 2 - self.os_guard_cells, hi_open=True)
+        self._range("os_rank", 1, 2 * self.os_train_cells)
+        for name in ("pick_passes", "leak_alternations", "local_passes", "refine_passes"):
+            self._range(name, 0, MAX_PASSES)
+        self._range("max_drift_samples", 0.0, MAX_DRIFT_BOUND_SAMPLES, lo_open=True)
+        self._range("reanchor_samples", 0.0, self.max_drift_samples, lo_open=True,
+                    hi_open=True)
+        self._range("global_alpha", 0.0, MAX_ALPHA, lo_open=True)
+        self._range("os_alpha", 0.0, None, lo_open=True)
+        from sectormap.dsp.detect import os_cfar_alpha  # (detect imports this module lazily)
+        want = os_cfar_alpha(2 * self.os_train_cells, self.os_rank,
+                             math.exp(-self.global_alpha))
+        if not abs(self.os_alpha - want) <= ALPHA_REL_TOL * want:
+            raise ConfigError(f"clean parameter os_alpha must be the OS-CFAR scale of the "
+                              f"false-alarm rate of global_alpha={self.global_alpha!r} "
+                              f"({self.os_train_cells} training cells each side, rank "
+                              f"{self.os_rank}): {want!r}, got {self.os_alpha!r}",
+                              key="os_alpha", value=self.os_alpha)
+        self._range("pick_within_fraction", 0.0, 1.0, lo_open=True)
+        self._range("min_separation_cells", 2.0, n)
+        for name in ("leak_guard_taps", "leak_coupling_taps", "refine_radius_taps"):
+            self._range(name, 0.0, w)
+        self._range("sidelobe_margin", 1.0, MAX_SIDELOBE_MARGIN)
+        self._range("converged_fraction", 0.0, 1.0, lo_open=True)
+        self._range("max_newton_step_samples", 0.25, 1.0)
+        self._range("two_pi_beta", 0.0, PI, lo_open=True)
+        # the kernel's record, by name (plain int and float: one numba type)
+        kp = KernelParams(**{f.name: (int if _is_int(f) else float)(getattr(self, f.name))
+                             for f in fields(self)})
+        object.__setattr__(self, "_kernel", kp)
+        object.__setattr__(self, "_kernel_tuple", tuple(kp))
+
+    def _range(self, name: str, lo: float | None, hi: float | None, *, lo_open: bool = False,
+               hi_open: bool = False) -> None:
+        """Raise :class:`ConfigError` unless field ``name`` lies in the interval (None: no
+        bound on that side)."""
+        v = getattr(self, name)
+        if ((lo is None or (v > lo if lo_open else v >= lo))
+                and (hi is None or (v < hi if hi_open else v <= hi))):
+            return
+        interval = (("(" if lo_open else "[") + ("−∞" if lo is None else f"{lo:g}") + ", "
+                    + ("∞" if hi is None else f"{hi:g}") + (")" if hi_open else "]"))
+        raise ConfigError(f"clean parameter {name} must be in {interval}, got {v!r}",
+                          key=name, value=v)
+
+    def kernel(self) -> KernelParams:
+        """The kernel's record of these settings (built once, on construction)."""
+        return self._kernel
+
+    def kernel_tuple(self) -> tuple:
+        """``tuple(self.kernel())``: the record's values in its own field order, as they
+        cross into compiled code (see :func:`_clean`)."""
+        return self._kernel_tuple
+
+
+def _is_int(f: Field) -> bool:
+    """Whether a :class:`CleanParams` field is an integer one (else a float one)."""
+    return f.type in ("int", int)
+
+
+if set(KernelParams._fields) != {f.name for f in fields(CleanParams)}:  # pragma: no cover
+    raise ImportError("KernelParams and CleanParams must have the same fields")
+
+
+class KernelData(NamedTuple):
+    """The CIR of a sweep for :func:`clean`: ``taps``, ``half`` float64 ``[S, 2, N]`` — the
+    data (re, im planes) at the taps and at the half-sample delays k + ½, the leakage model
+    subtracted; ``taps`` is overwritten (the residual over the fit regions and the CIR
+    tail), ``half`` is read only. ``alive`` bool ``[S]``: rows with a usable noise floor;
+    ``search`` bool ``[N]``: the taps searched for echoes."""
+
+    taps: np.ndarray
+    half: np.ndarray
+    alive: np.ndarray
+    search: np.ndarray
+
+
+class KernelLeakage(NamedTuple):
+    """Each row's leakage model for :func:`clean` (``S`` rows, ``C`` template components):
+    ``active`` bool ``[S]``; ``comp_delay`` float64 ``[S, C]`` (samples, relative to the
+    anchor) and ``comp_gain`` complex128 ``[S, C]`` (0 pads) — the template, read only;
+    ``c1``, ``c2`` complex128 ``[S]`` and ``anchor`` float64 ``[S]`` (samples) — the linear
+    model ``c1·b1 + c2·b2`` about the anchor, re-fitted in place; ``tau0`` float64 ``[S]`` —
+    the calibrated delay (samples) the drift is bounded from."""
+
+    active: np.ndarray
+    comp_delay: np.ndarray
+    comp_gain: np.ndarray
+    c1: np.ndarray
+    c2: np.ndarray
+    anchor: np.ndarray
+    tau0: np.ndarray
+
+
+class KernelOutput(NamedTuple):
+    """What :func:`clean` writes: ``tau`` float64 ``[S, max_echoes]`` (samples) and ``amp``
+    complex128 ``[S, max_echoes]`` — each row's components in the order found; ``count``
+    int64 ``[S]`` — how many; ``sigma2`` float64 ``[S]`` — the final noise power per tap."""
+
+    tau: np.ndarray
+    amp: np.ndarray
+    count: np.ndarray
+    sigma2: np.ndarray
+
+
+_F64 = np.dtype(np.float64)
+_C128 = np.dtype(np.complex128)
+_I64 = np.dtype(np.int64)
+_BOOL = np.dtype(np.bool_)
+
+
+def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
+          params: CleanParams) -> None:
+    """CLEAN of every row of a sweep with the schedule of
+    :func:`sectormap.dsp.detect.detect_echoes`, compiled: ``data`` is cleaned (its taps
+    overwritten by the residual), ``leakage`` re-fitted in place (re-linearised when its
+    shift exceeds ``params.reanchor_samples``), the components and noise floors written to
+    ``out``. The arrays' shapes and dtypes are checked against ``params`` first
+    (:class:`ConfigError` naming the array)."""
+    s_rows = data.taps.shape[0]
+    n = params.n_taps
+    k = params.max_echoes
+    m = leakage.comp_delay.shape[-1]
+    for name, a, shape, dtype in (
+            ("data.taps", data.taps, (s_rows, 2, n), _F64),
+            ("data.half", data.half, (s_rows, 2, n), _F64),
+            ("data.alive", data.alive, (s_rows,), _BOOL),
+            ("data.search", data.search, (n,), _BOOL),
+            ("leakage.active", leakage.active, (s_rows,), _BOOL),
+            ("leakage.comp_delay", leakage.comp_delay, (s_rows, m), _F64),
+            ("leakage.comp_gain", leakage.comp_gain, (s_rows, m), _C128),
+            ("leakage.c1", leakage.c1, (s_rows,), _C128),
+            ("leakage.c2", leakage.c2, (s_rows,), _C128),
+            ("leakage.anchor", leakage.anchor, (s_rows,), _F64),
+            ("leakage.tau0", leakage.tau0, (s_rows,), _F64),
+            ("out.tau", out.tau, (s_rows, k), _F64),
+            ("out.amp", out.amp, (s_rows, k), _C128),
+            ("out.count", out.count, (s_rows,), _I64),
+            ("out.sigma2", out.sigma2, (s_rows,), _F64)):
+        if a.shape != shape or a.dtype != dtype:
+            raise ConfigError(f"clean: {name} must be {dtype.name} {shape}, got "
+                              f"{a.dtype.name} {a.shape}", key=name, value=a.shape)
+    _clean(tuple(data), tuple(leakage), tuple(out), params.kernel_tuple())
 
 
 @njit(cache=True, error_model="numpy")
@@ -887,31 +1188,24 @@ def _circ_dist(a: float, b: float, n: int) -> float:
 
 
 @njit(cache=True, error_model="numpy")
-def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, tail_lo: int,
-          tail_hi: int, reg: np.ndarray, leak_active: np.ndarray, comp_delay: np.ndarray,
-          comp_gain: np.ndarray, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray,
-          tau0: np.ndarray, max_drift: float, reanchor: float, max_echoes: int,
-          global_alpha: float, within: float, sep2: float, guard_taps: float,
-          sidelobe: float, os_g: int, os_t: int, os_rank: int, os_alpha: float,
-          pick_passes: int, leak_alternations: int, leak_coupling: float,
-          refine_radius: float, local_passes: int, refine_passes: int,
-          conv_fraction: float, window: int, max_step: float, beta2pi: float,
-          tau_out: np.ndarray, amp_out: np.ndarray, count_out: np.ndarray,
-          sigma2_out: np.ndarray) -> None:
-    """CLEAN of every row with the schedule of :func:`sectormap.dsp.detect.detect_echoes`.
-
-    ``r``, ``h`` ``[S, 2, N]``: the data (re, im planes) at the taps and at the half-sample
-    delays, with the leakage model (``c1``, ``c2`` at ``anchor``) subtracted; ``r`` is
-    overwritten (the residual over the fit regions and the CIR tail), ``h`` is read only.
-    ``comp_delay``/``comp_gain`` ``[S, C]``: each row's leakage template as components
-    (delays in samples relative to the anchor, gains; gain 0 pads). Components go to
-    ``tau_out``/``amp_out`` ``[S, max_echoes]`` (``count_out`` per row, in the order
-    found), the re-fitted leakage to ``c1``/``c2``/``anchor`` (re-linearised when its shift
-    exceeds ``reanchor``), the final noise floor per row to ``sigma2_out``."""
+def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
+    """CLEAN of every row with the schedule of :func:`sectormap.dsp.detect.detect_echoes`
+    (the compiled kernel behind :func:`clean`, which checks its arguments; see there). The
+    records arrive as plain tuples of their fields in their own order and are rebuilt by
+    their classes here: numba types a NamedTuple argument in Python, field by field, but a
+    plain tuple in C."""
+    data = KernelData(*data_t)
+    leak = KernelLeakage(*leak_t)
+    out = KernelOutput(*out_t)
+    p = KernelParams(*p_t)
+    r, h = data.taps, data.half
+    c1, c2, anchor, tau0 = leak.c1, leak.c2, leak.anchor, leak.tau0
     s_rows, n = r.shape[0], r.shape[2]
+    window = p.fit_window_taps
+    max_step = p.max_newton_step_samples
     sn, cs, par = _tables_nb(n)
     even = n % 2 == 0
-    picks = np.empty(max_echoes)
+    picks = np.empty(p.max_echoes)
     r0 = r.copy()  # the data: the residual outside the fit region is rebuilt from it
     h0 = h  # the half-sample grid is never updated: rebuilt over the pick region per pick
     pr = np.empty((1, 2, n))
@@ -923,42 +1217,51 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
     dh = np.empty((1, 2, n))
     snap = np.empty(3, np.complex128)
     # the leakage model the data were taken with, and the model as it is re-fitted
-    lk = (comp_delay, comp_gain, anchor, c1, c2, anchor.copy(), c1.copy(), c2.copy())
+    lk = (leak.comp_delay, leak.comp_gain, anchor, c1, c2, anchor.copy(), c1.copy(),
+          c2.copy())
     for s in range(s_rows):
-        tau = tau_out[s]
-        amp = amp_out[s]
+        tau = out.tau[s]
+        amp = out.amp[s]
         count = _ZERO
-        active = leak_active[s]
+        active = leak.active[s]
         # the Gram matrix of the leakage bases over the fit region (set as it grows)
         gram = np.zeros((2, 2), np.complex128)
         gram_inv = np.zeros((2, 2), np.complex128)
-        reg_s = reg.copy()
+        # reg_s[:2]: the fit region, empty until the leakage or a pick needs it; reg_s[2:]:
+        # the pick region (the search region with the OS-CFAR reach around it)
+        reg_s = np.empty(4, np.int64)
         reg_s[0] = 0
-        reg_s[1] = 0  # the fit region: empty until the leakage or a pick needs it
+        reg_s[1] = 0
+        reg_s[2] = p.pick_start
+        reg_s[3] = p.pick_length
         ctx = (r0, count, lk, active, bases, gram, gram_inv)
         if active:
             lt = _leak_tau(s, c1, c2, anchor)
             _cover(r, r0, s, lt, lt, reg_s, tau, amp, count, lk, active, bases, gram,
                    gram_inv, window, sn, cs, par, even)
-            _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, reanchor, sn, cs, par, even)
+            _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
+                      par, even)
         snap[0] = math.nan
-        for it in range(max_echoes):
-            _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
-            _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs,
+        for it in range(p.max_echoes):
+            _refresh(dr, dh, snap, r0, h0, s, reg_s, p.tail_lo, p.tail_hi, lk, sn, cs, par,
+                     even)
+            _materialize(r, dr, s, p.tail_lo, p.tail_hi, reg_s, tau, amp, count, lk, sn, cs,
                          par, even, _ZERO)
-            sig2 = _tail_floor(r, s, tail_lo, tail_hi)
-            ok = alive[s] and sig2 > 0 and math.isfinite(sig2)
+            sig2 = _tail_floor(r, s, p.tail_lo, p.tail_hi)
+            ok = data.alive[s] and sig2 > 0 and math.isfinite(sig2)
             if not ok:
                 break
-            thr = global_alpha * sig2
-            conv = conv_fraction * sig2
+            thr = p.global_alpha * sig2
+            conv = p.converged_fraction * sig2
             guard = _leak_tau(s, c1, c2, anchor) if (it == 0 and active) else math.nan
             _rebuild(pr, dr, s, reg_s[2], reg_s[3], tau, amp, count, 0.0, lk, sn, cs, par,
                      even, _ZERO, _ZERO)
             _rebuild(ph, dh, s, reg_s[2], reg_s[3], tau, amp, count, 0.5, lk, sn, cs, par,
                      even, _ZERO, _ZERO)
-            npk = _pick(pr, ph, n, search, thr, max_echoes - count, guard, within, sep2,
-                        guard_taps, sidelobe, os_g, os_t, os_rank, os_alpha, picks, reg_s)
+            npk = _pick(pr, ph, n, data.search, thr, p.max_echoes - count, guard,
+                        p.pick_within_fraction, p.min_separation_cells, p.leak_guard_taps,
+                        p.sidelobe_margin, p.os_guard_cells, p.os_train_cells, p.os_rank,
+                        p.os_alpha, picks, reg_s)
             if npk == 0:
                 break
             new = np.arange(count, count + npk)
@@ -987,62 +1290,64 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
                 _move(r, s, p_amp[i], p_tau[i], amp[count + i], tau[count + i], sn, cs,
                       par, even, reg_s)
             moved = True
-            for _ in range(pick_passes - 1):
+            for _ in range(p.pick_passes - 1):
                 if npk < 2 or not moved:
                     break
                 moved = _refit(r, s, tau, amp, new, _YES, window, sn, cs, par, even,
-                               max_step, conv, beta2pi, reg_s, ctx)
+                               max_step, conv, p.two_pi_beta, reg_s, ctx)
             if active:
                 lt = _leak_tau(s, c1, c2, anchor)
                 nn = 0
                 near = np.empty(npk, np.int64)
                 for i in range(npk):
-                    if _circ_dist(tau[count + i], lt, n) < leak_coupling:
+                    if _circ_dist(tau[count + i], lt, n) < p.leak_coupling_taps:
                         near[nn] = count + i
                         nn += 1
                 if nn:
                     near = near[:nn]
-                    for _ in range(leak_alternations):
-                        _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+                    for _ in range(p.leak_alternations):
+                        _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples,
+                                  reg_s)
                         if not _refit(r, s, tau, amp, near, _YES, window, sn, cs, par,
-                                      even, max_step, conv, beta2pi, reg_s, ctx):
+                                      even, max_step, conv, p.two_pi_beta, reg_s, ctx):
                             break
-                    _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
-            # earlier components within refine_radius of a new one
+                    _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples,
+                              reg_s)
+            # earlier components within refine_radius_taps of a new one
             old = np.empty(count, np.int64)
             no = 0
             for j in range(count):
                 for i in range(npk):
-                    if _circ_dist(tau[j], tau[count + i], n) < refine_radius:
+                    if _circ_dist(tau[j], tau[count + i], n) < p.refine_radius_taps:
                         old[no] = j
                         no += 1
                         break
             count += npk
             if no:
                 old = old[:no]
-                for _ in range(local_passes):
+                for _ in range(p.local_passes):
                     m_old = _refit(r, s, tau, amp, old, _YES, window, sn, cs, par, even,
-                                   max_step, conv, beta2pi, reg_s, ctx)
+                                   max_step, conv, p.two_pi_beta, reg_s, ctx)
                     m_new = _refit(r, s, tau, amp, new, _YES, window, sn, cs, par, even,
-                                   max_step, conv, beta2pi, reg_s, ctx)
+                                   max_step, conv, p.two_pi_beta, reg_s, ctx)
                     if not (m_old or m_new):
                         break
-        conv = conv_fraction * sig2
+        conv = p.converged_fraction * sig2
         ctx = (r0, count, lk, active, bases, gram, gram_inv)
-        for _ in range(refine_passes):
+        for _ in range(p.refine_passes):
             if active:
-                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
+                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
             if count == 0:
                 continue
             coupled = np.zeros(count, np.bool_)
             for j in range(count):
                 for i in range(count):
-                    if i != j and _circ_dist(tau[j], tau[i], n) < refine_radius:
+                    if i != j and _circ_dist(tau[j], tau[i], n) < p.refine_radius_taps:
                         coupled[j] = True
                         break
             free = np.flatnonzero(~coupled)
             _refit(r, s, tau, amp, free, _YES, window, sn, cs, par, even, max_step,
-                   conv, beta2pi, reg_s, ctx)
+                   conv, p.two_pi_beta, reg_s, ctx)
             cpl = np.flatnonzero(coupled)
             if cpl.size:
                 mag = np.empty(cpl.size)
@@ -1050,18 +1355,18 @@ def clean(r: np.ndarray, h: np.ndarray, alive: np.ndarray, search: np.ndarray, t
                     mag[i] = -abs(amp[cpl[i]])
                 cpl = cpl[_order_desc(-mag)]
                 _refit(r, s, tau, amp, cpl, _NO, window, sn, cs, par, even, max_step,
-                       conv, beta2pi, reg_s, ctx)
+                       conv, p.two_pi_beta, reg_s, ctx)
         if active:
-            _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
-            if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, reanchor, sn, cs, par,
-                         even):
+            _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
+            if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
+                         par, even):
                 # the shift was fitted on the linear model: once more at the new anchor
-                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, max_drift, reg_s)
-        count_out[s] = count
-        _refresh(dr, dh, snap, r0, h0, s, reg_s, tail_lo, tail_hi, lk, sn, cs, par, even)
-        _materialize(r, dr, s, tail_lo, tail_hi, reg_s, tau, amp, count, lk, sn, cs, par,
+                _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
+        out.count[s] = count
+        _refresh(dr, dh, snap, r0, h0, s, reg_s, p.tail_lo, p.tail_hi, lk, sn, cs, par, even)
+        _materialize(r, dr, s, p.tail_lo, p.tail_hi, reg_s, tau, amp, count, lk, sn, cs, par,
                      even, _ZERO)
-        sigma2_out[s] = _tail_floor(r, s, tail_lo, tail_hi)
+        out.sigma2[s] = _tail_floor(r, s, p.tail_lo, p.tail_hi)
 
 
 @njit(cache=True, error_model="numpy")

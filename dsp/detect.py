@@ -38,6 +38,7 @@ import threading
 import time
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.fft as sfft
@@ -48,11 +49,14 @@ from sectormap.dsp.correlate import (
     _fused_sums,
     noise_power_from_tail,
 )
-from sectormap.dsp.fit import MAX_NEWTON_STEP, TWO_PI, newton_fit, rms_bandwidth
+from sectormap.dsp.fit import MAX_NEWTON_STEP, crb_delay, newton_fit, rms_bandwidth
 from sectormap.dsp.leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
 from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import BAD_CAPTURE_FLAGS, CaptureFlags, ConfigError
+
+if TYPE_CHECKING:  # numba is imported only when the compiled path runs
+    from sectormap.dsp.clean_flat import CleanParams
 
 _log = logging.getLogger(__name__)
 
@@ -248,8 +252,6 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     search[:max_tap] = True
     if cfg.negative_taps:
         search[n - cfg.negative_taps:] = True
-    search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
-    thr_global = cfg.global_alpha * sigma2  # [S]
     alive = (sigma2 > 0) & np.isfinite(sigma2)
 
     leak = leakage.copy() if leakage is not None else None
@@ -261,6 +263,9 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_tau, comp_amp, sigma2 = _clean_compiled(spec, alive, search, max_tap, leak,
                                                      cfg)
         return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
+
+    search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
+    thr_global = cfg.global_alpha * sigma2  # [S]
 
     # the residual in single precision: rounding stays ~30 dB under the thermal floor even
     # beside a leakage 110 dB above it (the leakage projections are done in double)
@@ -461,33 +466,51 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
         anchor = np.zeros(s_rows)
         tau0 = np.zeros(s_rows)
     slots = cfg.max_echoes
-    tau_out = np.zeros((s_rows, slots))
-    amp_out = np.zeros((s_rows, slots), np.complex128)
-    count = np.zeros(s_rows, np.int64)
-    sigma2_out = np.zeros(s_rows)
-    # picks look at the search region with the OS-CFAR reference cells and parabola
-    # neighbours around it (reg[2:]); reg[:2] is each row's fit region, set in the kernel
-    reach = cfg.os_guard + cfg.os_train + 2
-    neg = cfg.negative_taps
-    reg = np.array([0, 0, (-neg - reach) % n, min(n, max_tap + neg + 2 * reach)], np.int64)
-    w = min(cfg.fit_window_taps, (n - 1) // 2)
+    out = clean_flat.KernelOutput(tau=np.zeros((s_rows, slots)),
+                                  amp=np.zeros((s_rows, slots), np.complex128),
+                                  count=np.zeros(s_rows, np.int64), sigma2=np.zeros(s_rows))
     clean_flat.clean(
-        r, h, np.asarray(alive, np.bool_), np.asarray(search, np.bool_),
-        int(n * TAIL_START_FRACTION), int(n * TAIL_STOP_FRACTION), reg, active, comp_delay,
-        comp_gain, c1, c2, anchor, tau0, MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, slots,
-        cfg.global_alpha, 10.0 ** (-cfg.pick_within_db / 10.0), 2.0 * cfg.min_separation_taps,
-        cfg.leak_guard_taps, SIDELOBE_MARGIN, cfg.os_guard, cfg.os_train, cfg.os_rank,
-        cfg.os_alpha, cfg.pick_passes, cfg.leak_alternations, cfg.leak_coupling_taps,
-        cfg.refine_radius_taps, cfg.local_passes, cfg.refine_passes, CONVERGED_FRACTION, w,
-        MAX_NEWTON_STEP, 2.0 * math.pi * FLAT_RMS_BANDWIDTH, tau_out, amp_out, count,
-        sigma2_out)
+        clean_flat.KernelData(taps=r, half=h, alive=np.asarray(alive, np.bool_),
+                              search=np.asarray(search, np.bool_)),
+        clean_flat.KernelLeakage(active=active, comp_delay=comp_delay, comp_gain=comp_gain,
+                                 c1=c1, c2=c2, anchor=anchor, tau0=tau0),
+        out, _clean_params(cfg, n, max_tap))
     if leak is not None:
         moved = np.flatnonzero(active & (anchor != leak.anchor))
         if moved.size:  # the kernel re-linearised these rows: their bases follow
             leak.move_anchor(moved, anchor[moved], lazy=True)
-    taus = [tau_out[s, :count[s]].tolist() for s in range(s_rows)]
-    amps = [amp_out[s, :count[s]].tolist() for s in range(s_rows)]
-    return taus, amps, sigma2_out
+    counts = out.count.tolist()
+    tau_rows, amp_rows = out.tau.tolist(), out.amp.tolist()  # one conversion each
+    taus = [row[:c] for row, c in zip(tau_rows, counts, strict=True)]
+    amps = [row[:c] for row, c in zip(amp_rows, counts, strict=True)]
+    return taus, amps, out.sigma2
+
+
+@lru_cache(maxsize=32)
+def _clean_params(cfg: DetectorConfig, n: int, max_tap: int) -> CleanParams:
+    """The compiled CLEAN's settings for ``cfg`` on N = ``n`` taps searched up to tap
+    ``max_tap`` (built and validated once per configuration). The pick region is the search
+    region with the OS-CFAR reference cells and the parabola neighbours around it."""
+    from sectormap.dsp import clean_flat
+
+    reach = cfg.os_guard + cfg.os_train + 2
+    neg = cfg.negative_taps
+    return clean_flat.CleanParams(
+        n_taps=n, tail_lo=int(n * TAIL_START_FRACTION), tail_hi=int(n * TAIL_STOP_FRACTION),
+        pick_start=(-neg - reach) % n, pick_length=min(n, max_tap + neg + 2 * reach),
+        max_echoes=cfg.max_echoes, fit_window_taps=min(cfg.fit_window_taps, (n - 1) // 2),
+        os_guard_cells=cfg.os_guard, os_train_cells=cfg.os_train, os_rank=cfg.os_rank,
+        pick_passes=cfg.pick_passes, leak_alternations=cfg.leak_alternations,
+        local_passes=cfg.local_passes, refine_passes=cfg.refine_passes,
+        max_drift_samples=MAX_DRIFT_SAMPLES, reanchor_samples=REANCHOR_SAMPLES,
+        global_alpha=cfg.global_alpha, os_alpha=cfg.os_alpha,
+        pick_within_fraction=10.0 ** (-cfg.pick_within_db / 10.0),
+        min_separation_cells=2.0 * cfg.min_separation_taps,
+        leak_guard_taps=float(cfg.leak_guard_taps), sidelobe_margin=SIDELOBE_MARGIN,
+        leak_coupling_taps=float(cfg.leak_coupling_taps),
+        refine_radius_taps=float(cfg.refine_radius_taps),
+        converged_fraction=CONVERGED_FRACTION, max_newton_step_samples=MAX_NEWTON_STEP,
+        two_pi_beta=2.0 * math.pi * FLAT_RMS_BANDWIDTH)
 
 
 @lru_cache(maxsize=8)
@@ -852,7 +875,6 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
     k_max = np.argmax(p_tap, axis=-1).tolist()
     last_wins = (p_tap[:, -1] > p_tap[:, 0]).tolist()
     low_snr = 10.0 ** (cfg.low_snr_db / 10.0)
-    crb_scale = TWO_PI * beta
     out = []
     for s, (taus, amps) in enumerate(zip(comp_tau, comp_amp, strict=True)):
         cap_flags = int(cir.flags[s]) if s < len(cir.flags) else 0
@@ -878,9 +900,7 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
                         flags[i] |= _F_UNRES
                         break
         order = sorted(range(m), key=tau.__getitem__)
-        # the CRB of crb_delay_samples, per echo in plain arithmetic (same operations)
-        sig = [1.0 / (crb_scale * math.sqrt(2.0 * x)) / fs if x > 0 else math.inf
-               for x in snr]
+        sig = [crb_delay(x, beta) / fs for x in snr]  # the Cramér–Rao σ, seconds
         for i in order:
             if not flags[i] & _F_LOW and tau[i] >= -0.5:
                 flags[i] |= _F_FIRST

@@ -154,11 +154,26 @@ def rms_bandwidth(q: np.ndarray) -> float:
     return float(math.sqrt(np.sum(f * f * p) / np.sum(p)))
 
 
+def crb_delay(snr_linear: float, rms_bandwidth: float) -> float:
+    """Cramér–Rao bound on the delay of one path with unknown complex amplitude in white
+    complex Gaussian noise, for one value: ``σ_τ = 1 / (2π·β·√(2·SNR))``, in the reciprocal
+    unit of the RMS bandwidth β (samples for β in cycles per sample, seconds for β in Hz;
+    a flat band B has β = B/√12). SNR is the linear post-correlation energy SNR
+    ``|a|²·Σ_k|p[k]|² / σ²`` (for a flat spectrum, the peak-tap SNR); SNR ≤ 0 (or NaN)
+    gives ``inf``. This is the one home of the formula: :func:`crb_delay_samples` is its
+    array form (the same floating-point operations element by element); this plain-float
+    form is for per-echo loops (~0.1 µs a call, no numpy)."""
+    if snr_linear > 0.0:
+        return 1.0 / (TWO_PI * rms_bandwidth * math.sqrt(2.0 * snr_linear))
+    return math.inf
+
+
 def crb_delay_samples(snr_linear: np.ndarray | float, beta_cycles_per_sample: float
                       ) -> np.ndarray:
-    """Cramér–Rao bound on the delay of one path with unknown complex amplitude in white
-    complex Gaussian noise: ``σ_τ = 1 / (2π β √(2·SNR))`` samples, SNR the post-correlation
-    energy SNR ``|a|²·Σ_k|p[k]|² / σ²`` (for a flat spectrum, the peak-tap SNR)."""
+    """:func:`crb_delay` of every SNR of ``snr_linear`` (linear, any shape), β in cycles
+    per sample: float64 array of the same shape, in samples (``inf`` where SNR ≤ 0 or NaN).
+    The same floating-point operations as :func:`crb_delay`, so equal to it bit for bit."""
     snr = np.asarray(snr_linear, dtype=np.float64)
     with np.errstate(divide="ignore"):
-        return 1.0 / (TWO_PI * beta_cycles_per_sample * np.sqrt(2.0 * np.maximum(snr, 0.0)))
+        return 1.0 / (TWO_PI * beta_cycles_per_sample
+                      * np.sqrt(2.0 * np.where(snr > 0.0, snr, 0.0)))

@@ -26,6 +26,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from sectormap.dsp.fit import crb_delay
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 
 # Detection: report echoes this far above the per-tap noise power (dB) ...
@@ -50,9 +51,11 @@ def _band(n_fft: int, sample_rate_hz: float, bandwidth_hz: float) -> tuple[np.nd
 
 
 def _crb_sigma_s(snr_lin: float, bandwidth_hz: float) -> float:
-    """Cramér–Rao bound (s) on the delay of one pulse of a flat band at post-correlation
-    SNR ``snr_lin``: 1 / (2π B_rms sqrt(2 SNR)), B_rms = B / sqrt(12)."""
-    return math.sqrt(12.0) / (2.0 * math.pi * bandwidth_hz * math.sqrt(2.0 * max(snr_lin, 1e-3)))
+    """Cramér–Rao bound (s) on the delay of one pulse of a flat band of ``bandwidth_hz``
+    (Hz) at linear post-correlation SNR ``snr_lin`` (floored at 1e-3):
+    :func:`sectormap.dsp.fit.crb_delay`, 1 / (2π B_rms sqrt(2 SNR)), with B_rms = B / sqrt(12)
+    in Hz."""
+    return crb_delay(max(snr_lin, 1e-3), bandwidth_hz / math.sqrt(12.0))
 
 
 def clean_echoes(cir: np.ndarray, noise_power: float, *, node_id: int, sweep_id: int,

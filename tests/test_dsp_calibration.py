@@ -25,6 +25,8 @@ from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.paths import scene_from_paths
 
+pytestmark = pytest.mark.usefixtures("compiled_detector")
+
 RADIO = RadioConfig()
 N = RADIO.sequence_length
 DWELL = (RADIO.discard_periods + RADIO.periods) * N

@@ -20,6 +20,8 @@ from sectormap.dsp import (
 from sectormap.dsp.errors import CaptureFormatError
 from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S, Capture, CaptureFlags
 
+pytestmark = pytest.mark.usefixtures("compiled_detector")
+
 FS = 100e6
 FULL_SCALE = 32767.0
 

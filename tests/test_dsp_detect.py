@@ -17,7 +17,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from sectormap.dsp import CIR, DetectorConfig, EchoFlags, detect_echoes, os_cfar_alpha, paper_rule
+from sectormap.dsp import (
+    CIR,
+    DetectorConfig,
+    EchoFlags,
+    crb_delay,
+    crb_delay_samples,
+    detect_echoes,
+    os_cfar_alpha,
+    paper_rule,
+)
 from sectormap.dsp.detect import os_cfar_threshold
 from sectormap.firmware_iface.base import DEFAULT_MAX_ECHO_RANGE_M, CaptureFlags, ConfigError
 from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S as C
@@ -27,6 +36,8 @@ N = 1024
 FREQ = np.fft.fftfreq(N)  # cycles per sample
 FLAT = np.ones(N, complex)  # the pulse spectrum the detector is told about
 BETA = math.sqrt(np.mean(FREQ ** 2))  # RMS bandwidth of the flat spectrum, cycles/sample
+
+pytestmark = pytest.mark.usefixtures("compiled_detector")
 
 
 def pulse_taps(delay_samples: float, amp: complex) -> np.ndarray:
@@ -44,9 +55,11 @@ def noise(rng: np.random.Generator, sigma2: float, shape=(N,)) -> np.ndarray:
     return (rng.standard_normal(shape) + 1j * rng.standard_normal(shape)) * math.sqrt(sigma2 / 2)
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "spectral"])
 @pytest.mark.parametrize("snr_db", [15.0, 20.0, 30.0, 40.0])
-def test_isolated_echo_rtt_spread_within_1p5_crb_and_bias_under_1cm(snr_db):
+def test_isolated_echo_rtt_spread_within_1p5_crb_and_bias_under_1cm(snr_db, compiled):
     rng = np.random.default_rng(int(snr_db))
+    cfg = DetectorConfig(compiled=compiled)
     trials = 160
     sigma2 = 10 ** (-snr_db / 10)
     true_range_m = 4.321
@@ -59,7 +72,7 @@ def test_isolated_echo_rtt_spread_within_1p5_crb_and_bias_under_1cm(snr_db):
         rows.append(pulse_taps(true_delay, amp) + noise(rng, sigma2))
     # 8 rows per call, as a sweep of 8 sectors
     for lo in range(0, trials, 8):
-        found, _ = detect_echoes(make_cir(rows[lo:lo + 8], sigma2), FLAT)
+        found, _ = detect_echoes(make_cir(rows[lo:lo + 8], sigma2), FLAT, config=cfg)
         for se in found:
             near = [e for e in se.echoes if abs(e.range_m - true_range_m) < 0.75]
             if not near:
@@ -264,3 +277,28 @@ def test_reported_sigma_is_the_cramer_rao_bound_of_the_reported_snr():
         snr = 10 ** (e.snr_db / 10)
         crb_s = 1.0 / (2 * math.pi * BETA * math.sqrt(2 * snr)) / FS
         assert e.sigma_s == pytest.approx(crb_s, rel=1e-9)
+
+
+def test_the_crb_is_one_formula_for_one_echo_and_for_arrays():
+    # 1/(2π·β·√(2·SNR)) written out here; the per-echo (scalar) and the array forms are the
+    # same floating-point operations, so they agree bit for bit
+    snr = np.concatenate([np.logspace(-3, 12, 301), [0.0, -1.0, np.nan]])
+    arr = crb_delay_samples(snr, BETA)
+    one = np.array([crb_delay(float(x), BETA) for x in snr])
+    assert np.array_equal(arr, one)
+    ok = snr > 0
+    np.testing.assert_allclose(arr[ok], 1.0 / (2 * np.pi * BETA * np.sqrt(2 * snr[ok])),
+                               rtol=1e-15)
+    assert np.all(np.isinf(arr[~ok]))
+    # in seconds for a bandwidth in Hz: a flat 100 MHz band at 40 dB, 28.9 MHz RMS
+    assert crb_delay(1e4, 100e6 / math.sqrt(12)) == pytest.approx(
+        math.sqrt(12) / (2 * math.pi * 100e6 * math.sqrt(2e4)), rel=1e-15)
+
+
+def test_the_estimators_fast_path_states_the_same_crb():
+    from sectormap.estimator.cir_echoes import _crb_sigma_s
+    for snr in (10.0, 1e3, 1e6, 1e9):
+        want = 1.0 / (2 * math.pi * (100e6 / math.sqrt(12)) * math.sqrt(2 * snr))
+        assert _crb_sigma_s(snr, 100e6) == pytest.approx(want, rel=1e-15)
+    # its SNR floor (1e-3): a finite σ for an echo of no power
+    assert _crb_sigma_s(0.0, 100e6) == _crb_sigma_s(1e-3, 100e6)

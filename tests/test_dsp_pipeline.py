@@ -25,6 +25,8 @@ from sectormap.firmware_iface.sim.channel import ChannelSimulator
 from sectormap.firmware_iface.sim.paths import scene_from_paths
 from sectormap.firmware_iface.sim.scene import load_scene
 
+pytestmark = pytest.mark.usefixtures("compiled_detector")
+
 RADIO = RadioConfig()
 N = RADIO.sequence_length
 DWELL = (RADIO.discard_periods + RADIO.periods) * N

@@ -1,175 +1,247 @@
-"""The batched spectral detector (``DetectorConfig(compiled=False)``, the reference
-implementation of the CLEAN schedule) finds what the sequential one found: on paper-room
-sweeps (the bench's node and sweeps, the other node, two more placements) every sector has
-the same echoes as the reference table below, ranges within 0.5 mm (RTT within 1 mm of
-path) and SNR within 0.1 dB, and the same inputs give bit-identical echoes twice (with the
-default, compiled detector too). The compiled detector is held to the spectral one in
-``tests/test_dsp_compiled.py``.
+"""Both echo detectors against physical truth: the channel simulator's paths.
 
-The table was recorded with the sequential detector (commit 19fb7b0: each CLEAN stage of
-every sector fitted component by component in numpy calls over small row sets) through
-``process_sweep`` with the calibration measured on the free-space twin, sweeps 10 s after
-it (the bench's setup, ``tools/bench_dsp.py``). Format per sector: ``range_m/snr_db`` in
-RTT order. If the channel simulator changes its paper-room paths or noise, the table has
-to be re-recorded from that commit.
+The simulator (``firmware_iface/sim/channel.py``) synthesises every sector's samples from
+a list of propagation paths, each with a round-trip delay ``delay_s`` and a complex gain;
+it applies the TX antenna and the sector's RX pattern (``ChannelSimulator.path_gains``
+``[8, P]``: the path's complex amplitude relative to the TX amplitude as that sector
+receives it, carrier phase included), the leakage, the pipeline delay, thermal noise and
+the ADC. A calibration measured on its free-space twin (``without_room``: same radio and
+leakage, no paths) with the simulator's system gain makes ``|tap|²`` the path power gain
+relative to TX power and the delay axis the over-the-air round trip (``docs/dsp.md``). So a
+path should come out of either detector (compiled: ``DetectorConfig()``; spectral:
+``DetectorConfig(compiled=False)``) as an echo at ``rtt_s = delay_s`` with amplitude
+``path_gains[sector, path]``. Tolerances:
+
+* **RTT**: |error| ≤ 4σ + :data:`FIT_FLOOR_SAMPLES` + (room only) the companion bias
+  below, σ the echo's Cramér–Rao σ. 4σ: a Gaussian error beyond it has probability 6e-5.
+  :data:`FIT_FLOOR_SAMPLES` (1e-4 samples, 1 ps, 0.15 mm of range): the sub-sample fit's
+  convergence floor (one Newton step a pass), which is what limits an echo tens of dB
+  above the noise, and what limits the calibration's own loopback delay (checked here).
+* **Power**: the ML amplitude at the fitted delay has a complex Gaussian error of variance
+  σ²/E_p (E_p = 1 for the flat pulse), i.e. a relative 1/√(2·SNR) along the phasor: the
+  power must lie within ``20·log10(1 ± 4/√(2·SNR))`` dB of the path's, the phase within
+  4/√(2·SNR) rad (the system gain is the simulator's, exact).
+* **Room (companion bias)**: at 100 MHz (1.5 m of range a tap) a wall's echo merges with
+  its wall+floor and wall+ceiling companions (a few tens of centimetres longer) and with
+  whatever else lies within half a tap. For a pulse a₀ at τ₀ and weaker ones ε_c·a₀ at
+  τ₀ + Δ_c, the single-path fit moves to first order by Re(Σ ε_c Δ_c / (1 + Σ ε_c)), at
+  most ``B = Σ|ε_c||Δ_c| / (1 − Σ|ε_c|)``; with 25 % margin (the bound holds to within 10 %
+  for Δ up to a tap, checked numerically for up to three companions of total relative
+  amplitude ≤ 0.5 at random phases). Only walls whose cluster they dominate are checked
+  (Σ|ε| ≤ 0.5 within half a tap, nothing above 0.3 of the wall from ½ to 1½ taps away,
+  where CLEAN neither merges nor cleanly separates); the power bound widens by Σ|ε| of
+  amplitude.
+
+Scenes are chosen where the paths are resolvable, from each other and from the leakage
+(the TX→RX coupling at 0.3 ns, 35 dB below the TX and 40–60 dB above these walls): every
+checked path is at least 2.6 taps (4 m) from it. Nearer, its re-fitted residue pulls the
+wall (measured: 1.5 taps, 2.2 m: +2 cm, 70σ at 66 dB), and within a tap of zero delay that
+residue is itself reported as echoes of up to ~25 dB (the ghost check leaves that tap out).
+The two-wall scene keeps its strongest echoes under 50 dB: at 60 dB a strong echo with one
+20 dB weaker 4–6 taps away is off by 3–5σ in both detectors (the weaker one, found a CLEAN
+iteration later and farther than ``refine_radius_taps``, is not re-fitted against it; the
+misfit becomes a component of its own) — a limit of the schedule, not of the channel.
 """
 
 from __future__ import annotations
 
+import math
+
+import numpy as np
 import pytest
 
-from sectormap.dsp import DetectorConfig, SequenceSpec, measure_calibration, process_sweep
+from sectormap.dsp import (
+    DetectorConfig,
+    EchoFlags,
+    SequenceSpec,
+    measure_calibration,
+    process_sweep,
+)
 from sectormap.firmware_iface.base import ADC_FULL_SCALE_CODE, RadioConfig
+from sectormap.firmware_iface.base import SPEED_OF_LIGHT_M_S as C
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
-from sectormap.firmware_iface.sim.scene import load_scene
+from sectormap.firmware_iface.sim.paths import scene_from_paths
+from sectormap.firmware_iface.sim.scene import load_scene, scene_from_dict
+
+pytestmark = pytest.mark.usefixtures("compiled_detector")
 
 RADIO = RadioConfig()
 N = RADIO.sequence_length
+FS = RADIO.sample_rate_hz
 DWELL = (RADIO.discard_periods + RADIO.periods) * N
 SPEC = SequenceSpec("zc", N, 1)
 TX = SPEC.generate()
-RANGE_TOL_M = 0.5e-3  # 1 mm of round-trip path
-SPECTRAL = DetectorConfig(compiled=False, max_delay_s=None)
-# the calibration's own detector settings (measure_calibration), on the spectral path
-SPECTRAL_CALIBRATION = DetectorConfig(max_echoes=12, negative_taps=0, compiled=False,
-                                      max_delay_s=None)
-SNR_TOL_DB = 0.1
-
-# (pair, node, sweep index) → per sector "range_m/snr_db" of the sequential detector
-REFERENCE = {
-    (0, 1, 0): """
-0: 0.89921/57.841 1.86334/66.039 4.12719/79.925 5.57088/65.834 6.83392/58.333
-   7.95573/48.282 9.37059/58.182
-1: 1.14167/72.805 2.53776/58.110 4.20180/73.393 5.71391/61.457 6.81937/58.288
-   8.42565/59.959 9.41761/48.115
-2: 1.06789/94.898 2.21220/76.679 3.77278/71.967 5.07703/67.294 6.68582/72.903
-   8.32543/67.453 8.93338/57.431
-3: 0.98407/52.322 1.26028/85.930 1.92992/59.654 4.12176/59.554 5.17120/57.010
-   6.12419/64.116 6.79560/62.681 7.52984/48.840
-4: 1.13114/75.264 2.22983/58.400 5.05269/59.832 5.55200/56.123 7.61214/47.626
-5: 0.94243/62.940 2.12420/84.191 4.77144/59.330 6.61620/69.434 7.86539/67.007
-   8.79378/53.842
-6: 1.10936/61.523 2.17231/78.898 2.93343/48.409 4.44880/59.462 6.65064/74.629
-   7.72124/65.861 8.73095/50.652 13.74011/40.784
-7: 0.90080/53.591 1.87870/68.322 4.17829/65.850 5.41816/49.816 6.77104/66.819
-   7.60562/73.187 8.63652/54.588 9.60443/43.179
-""",
-    (0, 1, 1): """
-0: 0.89921/57.905 1.86336/66.102 4.12722/79.988 5.57088/65.896 6.83417/58.397
-   7.95561/48.344 9.37050/58.246
-1: 1.14174/72.851 2.53767/58.157 4.20171/73.440 5.71459/61.499 6.81975/58.333
-   8.42573/60.009 9.41779/48.159
-2: 1.06789/94.954 2.21220/76.736 3.77254/72.022 5.07712/67.351 6.68574/72.962
-   8.32535/67.509 8.93421/57.495
-3: 0.98441/52.457 1.26028/86.062 1.93053/59.795 4.11959/59.676 5.16934/57.151
-   6.12542/64.252 6.79628/62.806 7.52816/48.981
-4: 1.13113/75.236 2.22988/58.371 5.05262/59.802 5.55206/56.094 7.61221/47.595
-5: 0.94229/62.883 2.12421/84.134 4.77212/59.270 6.61599/69.378 7.86517/66.951
-   8.79357/53.788
-6: 1.10911/61.828 2.17235/79.198 2.93378/48.709 4.44905/59.764 6.65065/74.930
-   7.72123/66.163 8.73105/50.952 13.74191/41.099
-7: 0.90103/53.478 1.87868/68.211 4.17817/65.739 5.41862/49.706 6.77087/66.708
-   7.60553/73.075 8.63697/54.481 9.60494/43.082
-""",
-    (0, 2, 0): """
-0: -0.08341/57.966 2.67256/84.805 4.09946/50.648 4.79854/79.295 5.78407/64.618
-   7.29141/58.687 11.09216/46.296
-1: 1.72014/53.343 2.68043/82.284 3.22361/56.369 4.30667/83.999 6.50691/72.836
-   7.73368/72.119 8.74339/53.529 10.96386/57.235
-2: 2.69308/75.907 2.82647/48.071 4.02388/85.671 6.24259/59.981 7.30881/77.517
-   8.70015/56.066 10.93415/63.764 12.79835/38.451
-3: 0.02700/39.094 1.37913/51.679 2.37529/73.505 4.29804/70.959 5.86807/62.404
-   7.00385/62.963 8.23686/46.130 10.84443/46.226
-4: 1.10377/66.126 2.06228/87.617 2.95721/53.030 4.79369/78.887 5.96190/64.095
-   7.43035/57.834 11.34995/43.984
-5: 1.05880/56.212 2.32423/75.612 3.68779/59.174 4.32121/72.215 5.59064/60.280
-   7.19240/62.096 8.00881/40.580 10.95548/49.954
-6: 2.66129/71.699 3.49579/50.395 3.58509/82.831 4.89066/64.561 6.29717/50.982
-   6.67796/62.802 7.40294/73.019 10.80902/62.510
-7: 2.74535/68.081 4.23927/65.730 5.56440/52.382 7.50118/59.843 8.24205/47.149
-   10.96248/46.183
-""",
-    (1, 1, 0): """
-0: 1.04472/58.501 1.98312/71.444 3.92273/80.603 5.59632/69.419 8.04002/52.994
-   8.77772/49.972
-1: 1.59801/66.655 3.31173/57.992 4.73585/68.437 6.39663/63.737 8.01435/60.668
-   9.00488/48.899
-2: 1.34941/69.023 2.76420/59.253 3.97798/55.228 5.17007/68.517 7.38366/63.958
-   8.53937/55.054 9.63982/44.699 12.37344/45.581
-3: 1.47514/76.164 2.97344/56.610 4.72313/68.537 6.29804/54.702 8.08112/52.069
-4: 1.40911/84.190 2.82449/53.935 4.70340/73.403 4.77932/61.644 6.42178/53.746
-   7.80293/50.086
-5: 1.40856/81.139 2.27873/43.513 3.27204/65.253 4.82638/70.380 6.47929/58.206
-   7.92675/57.476 9.31985/44.611
-6: 1.34475/73.371 2.49908/75.214 3.30543/51.765 4.55558/67.058 6.03545/56.622
-   7.56788/69.079 9.45252/53.819 10.30937/49.058
-7: 1.46304/79.491 2.64011/61.698 4.41165/78.542 5.88843/72.013 7.93314/73.370
-   8.85841/52.135
-""",
-    (2, 2, 0): """
-0: 1.28379/88.345 1.93979/54.759 4.26270/60.370 5.77871/61.804 6.83159/48.475
-   7.98152/48.059
-1: 0.80617/67.760 1.33002/95.505 2.17301/77.624 3.52923/72.343 6.06314/65.934
-   7.20731/67.535
-2: 1.00151/89.341 2.16857/71.477 3.64422/67.037 7.51309/72.372 8.06801/65.581
-   8.95898/57.161
-3: 1.02598/80.616 2.36613/62.353 4.00386/73.029 6.14203/65.025 6.66821/64.931
-   6.75423/49.830 8.25212/58.593
-4: 1.32560/77.218 2.81414/62.936 3.58161/47.902 4.05428/84.842 4.96304/70.036
-   7.90200/51.588 9.26674/53.971
-5: 1.30612/80.418 2.51704/60.756 3.59351/51.514 4.35187/82.892 5.21387/68.286
-   7.30126/64.990 8.61919/51.030
-6: 1.30443/83.922 1.51327/55.997 1.91323/63.829 4.06167/72.529 4.98576/53.673
-   6.45197/80.324 7.49442/76.346 13.84357/54.488
-7: 1.25064/85.429 2.69945/57.386 4.12403/69.818 6.29642/69.656 7.56983/65.776
-   14.17852/41.082
-""",
-}
+FIT_FLOOR_SAMPLES = 1e-4  # the sub-sample fit's convergence floor (see the module doc)
+N_SIGMA = 4.0
+MIN_SNR_DB = 20.0  # paths checked: at least this far above the sector's noise floor
+BIAS_MARGIN = 1.25  # on the first-order companion bound (see the module doc)
+MERGE_TAPS = 0.5  # companions this close merge with the wall in one fit
+NEIGHBOUR_TAPS = 1.5  # ... and from here on CLEAN separates them
+DETECTORS = {"compiled": DetectorConfig(), "spectral": DetectorConfig(compiled=False)}
 
 
-def reference_echoes(key: tuple[int, int, int]) -> list[list[tuple[float, float]]]:
-    rows: dict[int, list[tuple[float, float]]] = {}
-    sector = -1
-    for line in REFERENCE[key].strip().splitlines():
-        head, _, rest = line.partition(": ")
-        if rest or head.strip().isdigit():
-            sector = int(head)
-            rows[sector] = []
-        else:
-            rest = line
-        for tok in rest.split():
-            r, s = tok.split("/")
-            rows[sector].append((float(r), float(s)))
-    return [rows[s] for s in range(8)]
+def external_scene(paths: list[tuple[float, complex, float]]):
+    """Node 1 alone with the given paths, each (one-way range m, complex isotropic gain,
+    azimuth deg); nothing else (no floor, no ceiling: the paths file replaces the model)."""
+    entries = [{"delay_s": 2.0 * r / C, "gain_re": g.real, "gain_im": g.imag,
+                "azimuth_deg": az, "elevation_deg": 0.0, "kind": "wall"} for r, g, az in paths]
+    return scene_from_paths({
+        "schema": "sectormap.paths/1", "name": "walls", "carrier_hz": RADIO.carrier_hz,
+        "room": {"width_m": 20.0, "length_m": 20.0, "height_m": 3.0},
+        "pairs": [{"nodes": [{"x_m": 10.0, "y_m": 10.0, "z_m": 1.5, "paths": entries},
+                             {"x_m": 11.0, "y_m": 10.0, "z_m": 1.5, "paths": []}]}]})
 
 
-def sweep(pair: int, node: int, k: int):
-    sim = ChannelSimulator(load_scene("paper-room"), radio=RADIO, pair=pair, node=node, seed=0)
+SINGLE_WALL = [(4.0, 3e-5 + 1e-5j, 0.0)]  # 4 m ahead of sector 0 (2.67 taps)
+# 4.5 m ahead of sector 0 and 10.5 m at 135° (sector 3): 40 ns apart, each resolvable
+TWO_WALLS = [(4.5, 2e-6 - 2e-6j, 0.0), (10.5, -4e-6j, 135.0)]
+
+
+# a bare 7 × 8 × 2.8 m room (concrete walls and floor, a ceiling-board ceiling), traced by
+# the built-in image-source model to third order: two placements that face two walls each
+# at 2.2–3.0 m, the other two 4–6 m away (their clusters are dense and not checked)
+ROOM = scene_from_dict({
+    "name": "test-room",
+    "room": {"width_m": 7.0, "length_m": 8.0, "height_m": 2.8,
+             "materials": {"left": "concrete", "right": "concrete", "bottom": "concrete",
+                           "top": "concrete", "floor": "concrete",
+                           "ceiling": "ceiling-board"}},
+    "pairs": {"explicit": [[{"x_m": 2.4, "y_m": 3.0}, {"x_m": 4.8, "y_m": 5.4}]]}})
+ROOM_WALLS = {0: "right", 2: "top", 4: "left", 6: "bottom"}  # sector facing each wall
+
+
+def calibrated_sweep(sim: ChannelSimulator, sweep_id: int = 7):
+    """A calibration on the free-space twin (two sweeps), and a sweep 2 s later."""
     twin = sim.without_room()
-    cal = measure_calibration([twin.sweep_captures(TX, i, i * 8 * DWELL)
-                               for i in range(2)], SPEC, device=f"sim:node={node}",
-                              system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE,
-                              detector=SPECTRAL_CALIBRATION)
-    caps = sim.sweep_captures(TX, 100 + k, 10 * int(RADIO.sample_rate_hz)
-                           + k * 8 * DWELL)
-    return caps, cal
+    cal = measure_calibration([twin.sweep_captures(TX, i, i * 8 * DWELL) for i in range(2)],
+                              SPEC, device=f"sim:node={sim.node_id}",
+                              system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE)
+    caps = sim.sweep_captures(TX, sweep_id, 2 * int(FS))
+    return cal, caps
 
 
-@pytest.mark.parametrize("key", sorted(REFERENCE))
-def test_paper_room_echoes_match_the_sequential_detector(key):
-    caps, cal = sweep(*key)
-    _, echoes = process_sweep(caps, SPEC, cal, detector=SPECTRAL)
-    ref = reference_echoes(key)
-    for s, (se, want) in enumerate(zip(echoes, ref, strict=True)):
-        got = [(e.range_m, e.snr_db) for e in se.echoes]
-        assert len(got) == len(want), f"sector {s}: {len(got)} echoes, reference {len(want)}"
-        for (r, snr), (r_ref, snr_ref) in zip(got, want, strict=True):
-            assert abs(r - r_ref) <= RANGE_TOL_M, f"sector {s}: {r:.5f} m vs {r_ref:.5f} m"
-            assert abs(snr - snr_ref) <= SNR_TOL_DB, f"sector {s}: {snr:.3f} vs {snr_ref:.3f}"
+def amplitude_tolerance(snr_db: float) -> float:
+    """4σ relative amplitude error of the ML amplitude at SNR ``snr_db``: 4/√(2·SNR)."""
+    return N_SIGMA / math.sqrt(2.0 * 10.0 ** (snr_db / 10.0))
+
+
+def check_path(se, delay_s: float, gain: complex, bias_samples: float = 0.0,
+               amp_slack: float = 0.0) -> None:
+    """The strongest echo of sector echoes ``se`` within one tap of ``delay_s`` is at the
+    path's delay (4σ + fit floor + ``bias_samples``) with its power and phase (4σ, widened
+    by ``amp_slack`` of relative amplitude)."""
+    near = [e for e in se.echoes if abs(e.rtt_s - delay_s) < 1.0 / FS]
+    assert near, f"sector {se.sector}: no echo within a tap of {delay_s * 1e9:.3f} ns"
+    e = max(near, key=lambda x: x.snr_db)
+    tol_s = N_SIGMA * e.sigma_s + (FIT_FLOOR_SAMPLES + bias_samples) / FS
+    err = e.rtt_s - delay_s
+    assert abs(err) <= tol_s, (f"sector {se.sector}: RTT off by {err * 1e12:.2f} ps "
+                               f"({err * C / 2 * 1e3:.3f} mm), tolerance {tol_s * 1e12:.2f} ps")
+    k = amplitude_tolerance(e.snr_db) + amp_slack
+    ratio = abs(e.amplitude) / abs(gain)
+    assert 1.0 - k <= ratio <= 1.0 + k, (
+        f"sector {se.sector}: power {20 * math.log10(ratio):+.3f} dB off the path's, "
+        f"tolerance {20 * math.log10(1 - k):+.3f} … {20 * math.log10(1 + k):+.3f} dB")
+    if amp_slack == 0.0:
+        dphi = abs(np.angle(e.amplitude / gain))
+        assert dphi <= k, f"sector {se.sector}: phase off by {dphi:.4f} rad, tolerance {k:.4f}"
+
+
+def check_no_ghost(se, delays_s: list[float]) -> None:
+    """Every echo above the LOW_SNR threshold, beyond the leakage's tap, is one of the paths
+    (within a tap): no sidelobe, misfit or noise is reported as an echo."""
+    for e in se.echoes:
+        if e.flags & EchoFlags.LOW_SNR or abs(e.rtt_s) < 1.0 / FS:
+            continue
+        assert min(abs(e.rtt_s - d) for d in delays_s) < 1.0 / FS, (
+            f"sector {se.sector}: echo at {e.rtt_s * 1e9:.3f} ns ({e.snr_db:.1f} dB) is "
+            "no path")
+
+
+def test_the_calibration_recovers_the_system_delay_to_the_fit_floor():
+    sim = ChannelSimulator(external_scene(SINGLE_WALL), radio=RADIO, seed=5)
+    cal, _ = calibrated_sweep(sim)
+    # the loopback delay of the calibration is the simulator's leakage path delay (0.3 ns)
+    assert abs(cal.system_delay_s - sim.system_delay_s) <= FIT_FLOOR_SAMPLES / FS
+
+
+@pytest.mark.parametrize("detector", sorted(DETECTORS))
+def test_a_single_wall_is_found_at_its_delay_and_power_in_every_sector(detector):
+    # every sector sees the wall through its pattern (boresight +10 dBi, 3 dB down at 45°,
+    # the -20 dB floor beyond): 47–68 dB above the noise
+    sim = ChannelSimulator(external_scene(SINGLE_WALL), radio=RADIO, seed=5)
+    cal, caps = calibrated_sweep(sim)
+    _, echoes = process_sweep(caps, SPEC, cal, detector=DETECTORS[detector])
+    (path,) = sim.paths
+    checked = 0
+    for k, se in enumerate(echoes):
+        gain = complex(sim.path_gains[k, 0])
+        snr_db = 20 * math.log10(abs(gain)) - se.noise_floor_db
+        if snr_db >= MIN_SNR_DB:
+            check_path(se, path.delay_s, gain)
+            checked += 1
+        check_no_ghost(se, [path.delay_s])
+    assert checked == 8
+
+
+@pytest.mark.parametrize("detector", sorted(DETECTORS))
+def test_two_walls_far_apart_are_each_found_at_their_delay_and_power(detector):
+    # every sector sees both, at gains set by its pattern: 26–50 dB above the noise
+    sim = ChannelSimulator(external_scene(TWO_WALLS), radio=RADIO, seed=11)
+    cal, caps = calibrated_sweep(sim)
+    _, echoes = process_sweep(caps, SPEC, cal, detector=DETECTORS[detector])
+    delays = [p.delay_s for p in sim.paths]
+    assert [round(d * C / 2, 6) for d in delays] == [4.5, 10.5]  # the premise
+    checked = 0
+    for k, se in enumerate(echoes):
+        for i, d in enumerate(delays):
+            gain = complex(sim.path_gains[k, i])
+            if 20 * math.log10(abs(gain)) - se.noise_floor_db >= MIN_SNR_DB:
+                check_path(se, d, gain)
+                checked += 1
+        check_no_ghost(se, delays)
+    assert checked == 16
+
+
+def dominated_walls(sim: ChannelSimulator) -> list[tuple[int, int, float, float]]:
+    """(sector, path index, companion bias bound B·margin in samples, Σ|ε|) of every wall
+    whose merged cluster it dominates, in the sector facing it (see the module doc)."""
+    delay = np.array([p.delay_s * FS for p in sim.paths])
+    out = []
+    for sector, wall in ROOM_WALLS.items():
+        p = next(i for i, q in enumerate(sim.paths) if q.label == wall)
+        rel = np.abs(sim.path_gains[sector]) / abs(sim.path_gains[sector, p])
+        dd = delay - delay[p]
+        merged = (np.abs(dd) < MERGE_TAPS) & (np.arange(delay.size) != p)
+        between = (np.abs(dd) >= MERGE_TAPS) & (np.abs(dd) < NEIGHBOUR_TAPS)
+        eps = float(rel[merged].sum())
+        if eps <= 0.5 and rel[between].max(initial=0.0) <= 0.3:
+            bias = BIAS_MARGIN * float((rel[merged] * np.abs(dd[merged])).sum()) / (1.0 - eps)
+            out.append((sector, p, bias, eps))
+    return out
+
+
+@pytest.mark.parametrize("detector", sorted(DETECTORS))
+@pytest.mark.parametrize("node", [1, 2])
+def test_room_walls_are_found_within_their_companion_bias(detector, node):
+    sim = ChannelSimulator(ROOM, radio=RADIO, node=node, seed=3)
+    walls = dominated_walls(sim)
+    assert len(walls) == 2  # each placement faces two near walls (the premise)
+    cal, caps = calibrated_sweep(sim)
+    _, echoes = process_sweep(caps, SPEC, cal, detector=DETECTORS[detector])
+    for sector, p, bias, eps in walls:
+        # the wall+floor and wall+ceiling companions are in the merged cluster
+        assert any(q.label in (f"{ROOM_WALLS[sector]}+floor", f"{ROOM_WALLS[sector]}+ceiling")
+                   and abs(q.delay_s - sim.paths[p].delay_s) * FS < MERGE_TAPS
+                   for q in sim.paths)
+        check_path(echoes[sector], sim.paths[p].delay_s, complex(sim.path_gains[sector, p]),
+                   bias_samples=bias, amp_slack=eps)
 
 
 def test_paper_room_sweep_gives_bit_identical_echoes_twice():
-    caps, cal = sweep(0, 1, 0)
+    # replay relies on it: the same captures and calibration give the same echoes
+    sim = ChannelSimulator(load_scene("paper-room"), radio=RADIO, pair=0, node=1, seed=0)
+    cal, caps = calibrated_sweep(sim)
     cir_a, a = process_sweep(caps, SPEC, cal)
     cir_b, b = process_sweep(caps, SPEC, cal)
     assert a == b
