@@ -18,6 +18,7 @@ import math
 import time
 import zlib
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -96,8 +97,18 @@ class RawCapture:
     flags: CaptureFlags
 
 
+TransferHook = Callable[[str, str, int], None]
+
+
 class Transceiver:
-    """An opened sectormap transceiver. Use :meth:`open`; close with :meth:`close`."""
+    """An opened sectormap transceiver. Use :meth:`open`; close with :meth:`close`.
+
+    Two attributes let a caller (a test) follow the driver by its events rather than by
+    time: ``on_transfer(kind, name, timeout_ms)``, when set, is called before every pyusb
+    transfer (``kind`` ``"control"`` with the request name, or ``"bulk"`` with
+    ``"capture"``) with the timeout handed to libusb; ``clock`` is the monotonic clock
+    (s) the capture and reconnect deadlines are kept on (:func:`time.monotonic`).
+    """
 
     def __init__(self, device: usb.core.Device, backend: object, args: str, *,
                  control_timeout_s: float = DEFAULT_CONTROL_TIMEOUT_S) -> None:
@@ -115,6 +126,8 @@ class Transceiver:
         self._next_seq: int | None = None
         self._next_capture_id = 1
         self._armed: tuple[int, int, str, int, int] | None = None
+        self.on_transfer: TransferHook | None = None
+        self.clock: Callable[[], float] = time.monotonic
         self.identity: DeviceIdentity
         self._attach(device)
 
@@ -244,6 +257,8 @@ class Transceiver:
             raise DeviceDisconnectedError(f"{self._name}: not open", device=self._name)
         req = p.REQUESTS[name]
         timeout = self._timeout_ms(timeout_s)
+        if self.on_transfer is not None:
+            self.on_transfer("control", name, timeout)
         try:
             if req.direction is p.Direction.IN:
                 ret = self._dev.ctrl_transfer(req.request_type, req.code, w_value, 0, req.size,
@@ -420,7 +435,7 @@ class Transceiver:
         bps = p.BYTES_PER_SAMPLE[fmt]
         if timeout_s is None:
             timeout_s = self.capture_timeout_s(periods, discard, fmt)
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock() + timeout_s
         samples = np.zeros((total, 2), dtype=p.SAMPLE_DTYPES[fmt])
         dst = samples.view(np.uint8).reshape(-1)
         flags = CaptureFlags.ACCUMULATED if fmt == "ci32" else CaptureFlags.NONE
@@ -432,11 +447,14 @@ class Transceiver:
         header_offset = -1  # from a frame whose header parsed but whose payload is bad
         done = False
         while not done:
-            left = deadline - time.monotonic()
+            left = deadline - self.clock()
             if left <= 0:
                 break
+            timeout = self._timeout_ms(left)
+            if self.on_transfer is not None:
+                self.on_transfer("bulk", "capture", timeout)
             try:
-                got = self._dev.read(p.EP_CAPTURE_IN, self._buf, timeout=self._timeout_ms(left))
+                got = self._dev.read(p.EP_CAPTURE_IN, self._buf, timeout=timeout)
             except usb.core.USBError as exc:
                 code = getattr(exc, "backend_error_code", None)
                 if isinstance(exc, usb.core.USBTimeoutError) or code == p.LIBUSB_ERROR_TIMEOUT:
@@ -563,7 +581,7 @@ class Transceiver:
         """
         serial = self.identity.serial
         self.close()
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock() + timeout_s
         while True:
             found = find_devices(self._backend, {"serial": serial})
             if found:
@@ -573,7 +591,7 @@ class Transceiver:
                 except (DeviceDisconnectedError, DeviceTimeoutError) as exc:
                     log.debug("%s: reattach failed, retrying: %s", serial, exc)
                     self.close()
-            if time.monotonic() >= deadline:
+            if self.clock() >= deadline:
                 raise DeviceDisconnectedError(f"{serial}: did not reappear within "
                                               f"{timeout_s:.2f} s", device=serial)
             time.sleep(RECONNECT_POLL_S)

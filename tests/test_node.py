@@ -18,7 +18,7 @@ from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.switch_device import PtySwitch
 from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
 
-TIME_BOUND_S = 15
+TIME_BOUND_S = 30  # a hang guard: no assertion below depends on how long anything takes
 N = 256
 M = 4
 D = 1
@@ -162,14 +162,18 @@ def test_unverified_switch_mode_never_yields_good_captures():
     assert not any(c.flags & BAD_CAPTURE_FLAGS for c in caps)
 
 
-def test_persistent_control_timeouts_end_in_a_timeout_error_within_the_bound():
+def test_persistent_control_timeouts_end_in_a_timeout_error_after_the_last_retry():
     sim, node = open_node(retries=2)
-    sim.faults.add("control_timeout", request="CAPTURE_TRIGGER", times=100)
-    t0 = time.monotonic()
+    fault = sim.faults.add("control_timeout", request="CAPTURE_TRIGGER", times=100)
+    triggers = []
+    node.transceiver.on_transfer = lambda kind, name, ms: (
+        triggers.append(ms) if name == "CAPTURE_TRIGGER" else None)
     with pytest.raises(DeviceTimeoutError):
         node.sweep()
-    assert time.monotonic() - t0 < 3 * (0.1 + 0.2) + 1.0
-    assert node.counters["timeouts"] == 3
+    # the first sector's trigger, tried 1 + retries times, each bounded by the node's
+    # control_timeout_s (0.1 s) as its libusb timeout: then the error, not another try
+    assert triggers == [100, 100, 100] and fault.fired == 3
+    assert node.counters["timeouts"] == 3 and node.counters["retries"] == 2
 
 
 def test_permanent_device_errno_is_raised_at_once():

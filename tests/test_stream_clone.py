@@ -1,21 +1,26 @@
 """Clone-pattern behaviour of the map stream between separate processes on 127.0.0.1.
 
 A publisher process (:class:`StreamServer`) runs a scripted plan; this process is the
-subscriber (:class:`StreamClient`). Every wait is bounded; the publisher is killed if it
-does not stop.
+subscriber (:class:`StreamClient`). Every wait is for an event — a report of the publisher,
+a message, the end of its stream — never for a span of time, so every assertion holds
+however slowly either side runs; the module's time bound is only a hang guard. The
+publisher is stopped (or killed) when the test ends.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import queue
+import threading
 import time
 
 import numpy as np
 import pytest
 
+pytestmark = pytest.mark.usefixtures("time_bound")
+TIME_BOUND_S = 180  # hang guard: a spawned interpreter imports numpy and zmq on a busy host
 EPHEMERAL = "tcp://127.0.0.1:*"
-START_TIMEOUT_S = 20.0  # a spawned interpreter imports numpy and zmq on a busy machine
+SYNC_TIMEOUT_S = 60.0  # StreamClient.sync's own bound, far above any wait it should see
 CTX = mp.get_context("spawn")
 
 
@@ -25,13 +30,15 @@ def _walls(k: int) -> tuple[float, float, float, float]:
 
 
 def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
-    """Run ``plan``: bind, report endpoints, then each phase publishes ``n`` maps."""
+    """Run ``plan``: bind, report endpoints, publish ``n`` maps per phase (reporting each
+    phase's end), then, with ``plan["end"]``, end the stream; serve until told to stop."""
     from sectormap.estimator.types import NodePose, RoomMap
     from sectormap.tools.stream import schema as s
     from sectormap.tools.stream.net import StreamServer
 
     srv = StreamServer(plan.get("pub", EPHEMERAL), plan.get("snapshot", EPHEMERAL),
-                       sndhwm=plan.get("sndhwm", 1000), heartbeat_interval_s=plan["hb_s"])
+                       sndhwm=plan.get("sndhwm", 1000), sndbuf_bytes=plan.get("sndbuf_bytes"),
+                       heartbeat_interval_s=plan["hb_s"])
     out.put({"pub": srv.pub_endpoint, "snapshot": srv.snapshot_endpoint,
              "publisher": srv.publisher_id})
     k = 0
@@ -45,7 +52,6 @@ def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
                     srv.poll(0.01)
             pad = np.zeros(phase.get("payload_bytes", 0), dtype=np.uint8)
             period = 1.0 / phase["rate_hz"] if phase.get("rate_hz") else 0.0
-            t0 = time.perf_counter()
             next_t = time.monotonic()
             for _ in range(phase["n"]):
                 k += 1
@@ -57,9 +63,13 @@ def publisher_main(plan: dict, out: mp.Queue, go, stop) -> None:
                 if period:
                     next_t += period
                     srv.poll(max(0.0, next_t - time.monotonic()))
-            out.put({"phase": i, "elapsed_s": time.perf_counter() - t0, "last": k})
-        t_end = time.monotonic() + plan.get("linger_s", 60.0)
-        while not stop.is_set() and time.monotonic() < t_end:
+            out.put({"phase": i, "last": k})
+        if plan.get("end"):
+            # one try first: did every subscriber take the end at once?
+            out.put({"end_acknowledged_at_once": srv.end(0.0)})
+            srv.end(None)  # then as long as it takes (the test's time bound guards it)
+            out.put({"ended": dict(srv.last_seq), "counters": dict(srv.counters)})
+        while not stop.is_set():
             srv.poll(0.02)
     finally:
         srv.close()
@@ -73,20 +83,31 @@ class Publisher:
         self.proc = CTX.Process(target=publisher_main, args=(plan, self.out, self.go,
                                                              self.stop), daemon=True)
         self.proc.start()
-        self.info = self.get(START_TIMEOUT_S)
+        self.info = self.get()
 
-    def get(self, timeout_s: float) -> dict:
+    def get(self) -> dict:
+        """The publisher's next report, however long it takes; fails if it exits first."""
+        while True:
+            try:
+                return self.out.get(timeout=0.1)
+            except queue.Empty:
+                if not self.proc.is_alive():
+                    raise AssertionError(f"publisher exited (code {self.proc.exitcode}) "
+                                         f"without its report") from None
+
+    def report(self) -> dict | None:
+        """The next report if one is queued, else ``None`` (no waiting)."""
         try:
-            return self.out.get(timeout=timeout_s)
+            return self.out.get_nowait()
         except queue.Empty:
-            raise AssertionError(f"publisher said nothing within {timeout_s} s") from None
+            return None
 
     def close(self) -> None:
         self.stop.set()
-        self.proc.join(5.0)
+        self.proc.join(10.0)
         if self.proc.is_alive():
             self.proc.kill()
-            self.proc.join(5.0)
+            self.proc.join(10.0)
 
 
 @pytest.fixture
@@ -102,112 +123,229 @@ def publisher():
         p.close()
 
 
+class Account:
+    """What a subscriber saw of one topic: sequence numbers received and reported missing."""
+
+    def __init__(self, topic: str) -> None:
+        self.topic = topic
+        self.received: list[int] = []
+        self.missing: list[int] = []
+        self.events: list = []
+        self.end = None
+
+    @property
+    def kinds(self) -> list[str]:
+        return [e.kind for e in self.events]
+
+    def take(self, ev, delay_s: float = 0.0) -> None:
+        if ev is None:
+            return
+        self.events.append(ev)
+        if ev.kind == "update" and ev.topic == self.topic:
+            self.received.append(ev.message.seq)
+            if delay_s:
+                time.sleep(delay_s)  # a slow reader: its pace is not what is checked
+        elif ev.kind == "gap" and ev.detail["topic"] == self.topic:
+            self.missing += range(ev.detail["first"], ev.detail["last"] + 1)
+        elif ev.kind == "end":
+            self.end = ev
+
+    def until_end(self, c, delay_s: float = 0.0) -> None:
+        """Read until the publisher's end of stream arrives (its event, after every event
+        queued before it)."""
+        while self.end is None:
+            self.take(c.recv(1.0), delay_s)
+
+
 def test_late_joiner_gets_snapshot_then_every_later_update_without_gap_or_duplicate(publisher):
     from sectormap.tools.stream import schema as s
     from sectormap.tools.stream.net import StreamClient
 
     n_maps = 800
-    pub = publisher({"hb_s": 0.2, "phases": [{"n": 200, "rate_hz": 500},
-                                             {"n": n_maps - 200, "rate_hz": 500}]})
-    assert pub.get(10.0)["last"] == 200  # join only once the publisher is well under way
+    pub = publisher({"hb_s": 0.2, "end": True,
+                     "phases": [{"n": 200}, {"n": n_maps - 200, "rate_hz": 500, "wait_go": 1}]})
+    assert pub.get()["last"] == 200  # join only once the publisher is well under way
     with StreamClient(pub.info["pub"], pub.info["snapshot"], topics=(s.TOPIC_MAP,)) as c:
-        snap = c.sync(5.0)
+        pub.go.value = 1  # it goes on publishing while we join
+        snap = c.sync(SYNC_TIMEOUT_S)
         assert [m.topic for m in snap] == [s.TOPIC_MAP]
         snap_seq = snap[0].seq
-        assert 200 <= snap_seq < n_maps
+        assert 200 <= snap_seq <= n_maps  # wherever the publisher was when we asked
         assert s.room_map_from_message(snap[0]).walls_m == _walls(snap_seq)
-        seqs, kinds = [], []
-        deadline = time.monotonic() + 15.0
-        while (not seqs or seqs[-1] < n_maps) and time.monotonic() < deadline:
-            ev = c.recv(0.5)
-            if ev is None:
-                continue
-            kinds.append(ev.kind)
-            if ev.kind == "update" and ev.topic == s.TOPIC_MAP:
-                seqs.append(ev.message.seq)
+        acc = Account(s.TOPIC_MAP)
+        while acc.end is None:
+            ev = c.recv(1.0)
+            acc.take(ev)
+            if ev is not None and ev.kind == "update":
                 assert s.room_map_from_message(ev.message).walls_m == _walls(ev.message.seq)
-        assert seqs == list(range(snap_seq + 1, n_maps + 1))
-        assert "gap" not in kinds and c.counters["missing"] == 0
-        assert c.counters["malformed"] == 0
+    # At most 600 maps and a few heartbeats are ever queued for us, below the 1000-message
+    # high-water marks, so nothing can be lost however slowly we read: every map after the
+    # snapshot arrives, once, in order, and the ones before it are never applied.
+    assert acc.received == list(range(snap_seq + 1, n_maps + 1))
+    assert "gap" not in acc.kinds and c.counters["missing"] == 0
+    assert acc.end.detail["last_seq"][s.TOPIC_MAP] == n_maps
+    assert c.counters["malformed"] == 0
 
 
-def _consume(c, topic: str, last: int, delay_s: float, timeout_s: float):
-    """Receive until ``topic`` is accounted up to ``last``; sleep ``delay_s`` per update.
-    Returns (received seqs, reported missing seqs)."""
-    received, missing = [], []
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        ev = c.recv(0.5)
-        if ev is None:
-            if c.last_seq.get(topic, 0) >= last:
-                break
-            continue
-        if ev.kind == "update" and ev.topic == topic:
-            received.append(ev.message.seq)
-            if delay_s:
-                time.sleep(delay_s)
-        elif ev.kind == "gap" and ev.detail["topic"] == topic:
-            missing += range(ev.detail["first"], ev.detail["last"] + 1)
-    return received, missing
-
-
-def test_slow_subscriber_does_not_slow_publisher_and_every_gap_is_exact(publisher):
+def test_slow_subscriber_never_holds_the_publisher_back_and_accounts_for_every_update(
+        publisher):
+    """received + reported missing = published, exactly, up to the publisher's end."""
     from sectormap.tools.stream import schema as s
     from sectormap.tools.stream.net import StreamClient
 
     n = 10_000
-    pub = publisher({"hb_s": 0.1, "sndhwm": 50, "phases": [
-        {"n": n, "payload_bytes": 4096, "wait_go": 1},  # read as fast as we can
-        {"n": n, "payload_bytes": 4096, "wait_go": 2}]})  # read at 1 ms an update
+    hwm, buf = 50, 16384
+    pub = publisher({"hb_s": 0.1, "sndhwm": hwm, "sndbuf_bytes": buf, "end": True, "phases": [
+        {"n": n, "payload_bytes": 4096, "wait_go": 1},  # read at 1 ms an update meanwhile
+        {"n": n, "payload_bytes": 4096, "wait_go": 2}]})  # not read at all meanwhile
     with StreamClient(pub.info["pub"], pub.info["snapshot"], topics=(s.TOPIC_MAP,),
-                      rcvhwm=50, rcvbuf_bytes=16384) as c:
-        c.sync(5.0)
+                      rcvhwm=hwm, rcvbuf_bytes=buf) as c:
+        assert c.sync(SYNC_TIMEOUT_S) == []  # nothing published yet: the account starts at 0
+        acc = Account(s.TOPIC_MAP)
+        # phase 1: a reader taking 1 ms an update while the publisher goes flat out
         pub.go.value = 1
-        fast_rx, fast_missing = _consume(c, s.TOPIC_MAP, n, 0.0, 30.0)
-        fast = pub.get(30.0)
+        while (report := pub.report()) is None:
+            acc.take(c.recv(0.05), delay_s=0.001)
+        assert report == {"phase": 0, "last": n}
+        # phase 2: the subscriber reads nothing until the publisher says it published all n
+        before = len(acc.received)
         pub.go.value = 2
-        slow_rx, slow_missing = _consume(c, s.TOPIC_MAP, 2 * n, 0.001, 40.0)
-        slow = pub.get(30.0)
-    for rx, missing, first in ((fast_rx, fast_missing, 1), (slow_rx, slow_missing, n + 1)):
-        assert rx == sorted(set(rx)), "duplicates or reordering"
-        assert sorted(rx + missing) == list(range(first, first + n)), \
-            "received and reported-missing do not partition the updates exactly"
-    assert len(slow_missing) > n / 2, "the slow subscriber never fell behind: nothing shown"
-    assert c.counters["missing_map"] == len(fast_missing) + len(slow_missing)
-    # Same sockets, same messages; only the reader's speed differs. A publisher paced by a
-    # 1 ms/update reader would need >= n x 1 ms = 10 s.
-    assert slow["elapsed_s"] < 1.5 * fast["elapsed_s"] + 0.25, (fast, slow)
+        assert pub.get() == {"phase": 1, "last": 2 * n}  # the publisher never waited for us
+        # its end found our queue full: we could not have acknowledged it yet
+        assert pub.get() == {"end_acknowledged_at_once": False}
+        acc.until_end(c, delay_s=0.001)  # the end reaches us however far behind we are
+        ended = pub.get()
+    assert acc.received == sorted(set(acc.received)), "duplicates or reordering"
+    assert sorted(acc.received + acc.missing) == list(range(1, 2 * n + 1)), \
+        "received and reported-missing do not partition the published updates exactly"
+    assert acc.end.detail["last_seq"][s.TOPIC_MAP] == ended["ended"][s.TOPIC_MAP] == 2 * n
+    assert ended["counters"]["sent_map"] == 2 * n
+    assert ended["counters"]["end_repeats"] >= 1  # our copy of the first end was dropped
+    assert c.counters["updates_map"] == len(acc.received)
+    assert c.counters["missing_map"] == len(acc.missing)
+    # While we did not read, at most what the queues hold can have waited for us: two
+    # ZeroMQ pipes of `hwm` messages and two 16 kB socket buffers (32 kB each once the
+    # kernel doubles them) of 4 kB messages, ~120 in all; 1000 leaves room for a host's
+    # buffer accounting. The rest of phase 2 must have been reported missing.
+    phase2 = [q for q in acc.received[before:] if q > n]
+    assert len(phase2) <= 1000, len(phase2)
+    assert len([q for q in acc.missing if q > n]) >= n - 1000
 
 
 def test_publisher_restart_and_missing_heartbeats_are_reported(publisher):
+    from sectormap.tools.stream import schema as s
     from sectormap.tools.stream.net import StreamClient
 
-    first = publisher({"hb_s": 0.1, "linger_s": 0.3, "phases": [{"n": 20, "rate_hz": 200}]})
+    first = publisher({"hb_s": 0.1, "phases": [{"n": 20, "wait_go": 1}]})
     with StreamClient(first.info["pub"], first.info["snapshot"]) as c:
-        c.sync(5.0)
-        events = []
-        deadline = time.monotonic() + 10.0
-        while "heartbeat_missing" not in [e.kind for e in events]:
-            assert time.monotonic() < deadline, [e.kind for e in events]
-            ev = c.recv(0.5)
-            if ev is not None:
-                events.append(ev)
-        first.proc.join(5.0)
+        c.sync(SYNC_TIMEOUT_S)
+        first.go.value = 1
+        assert first.get() == {"phase": 0, "last": 20}
+        before = Account(s.TOPIC_MAP)
+        while c.last_seq.get(s.TOPIC_MAP, 0) < 20:  # 20 maps: far below any high-water mark
+            before.take(c.recv(1.0))
+        first.proc.kill()  # gone without a word (no end of stream)
+        first.proc.join()
+        while "heartbeat_missing" not in before.kinds:
+            before.take(c.recv(1.0))
         second = publisher({"hb_s": 0.1, "pub": first.info["pub"],
-                            "snapshot": first.info["snapshot"],
+                            "snapshot": first.info["snapshot"], "end": True,
                             "phases": [{"n": 5, "wait_subscriber": True}]})
         assert second.info["publisher"] != first.info["publisher"]
-        after = []
-        deadline = time.monotonic() + 10.0
-        while len([e for e in after if e.kind == "update"]) < 5:
-            assert time.monotonic() < deadline, [e.kind for e in after]
-            ev = c.recv(0.5)
-            if ev is not None:
-                after.append(ev)
-    kinds = [e.kind for e in after]
-    restart = after[kinds.index("restart")]
+        after = Account(s.TOPIC_MAP)
+        after.until_end(c)
+    assert before.received == list(range(1, 21)) and "end" not in before.kinds
+    kinds = after.kinds
+    restart = after.events[kinds.index("restart")]
     assert restart.detail == {"old": first.info["publisher"], "new": second.info["publisher"]}
+    assert kinds.index("restart") < kinds.index("update")
     assert "heartbeat_resumed" in kinds
     assert "gap" not in kinds
-    assert [e.message.seq for e in after if e.kind == "update"] == [1, 2, 3, 4, 5]
+    assert after.received == [1, 2, 3, 4, 5]
+    assert after.end.detail["publisher"] == second.info["publisher"]
+    assert after.end.detail["last_seq"][s.TOPIC_MAP] == 5
     assert c.counters["restarts"] == 1 and c.counters["heartbeats_missing"] == 1
+
+
+def test_closing_publisher_ends_its_stream_and_an_ended_stream_is_not_reported_silent():
+    """In one process: ``StreamServer.close()`` sends the end and waits for the reading
+    subscriber's acknowledgement; after the end the client reports no silence."""
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import StreamClient, StreamServer
+
+    srv = StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1, end_timeout_s=60.0)
+    try:
+        with StreamClient(srv.pub_endpoint, srv.snapshot_endpoint, topics=(s.TOPIC_MAP,)) as c:
+            syncing = threading.Thread(target=c.sync, args=(SYNC_TIMEOUT_S,))
+            syncing.start()
+            while syncing.is_alive():
+                srv.poll(0.01)
+            for k in range(1, 11):
+                srv.publish(s.TOPIC_MAP, {"k": k})
+            closing = threading.Thread(target=srv.close)  # from here on only it uses srv
+            closing.start()
+            acc = Account(s.TOPIC_MAP)
+            acc.until_end(c)
+            closing.join()
+            # a second of silence after the end: three heartbeat intervals and more
+            quiet = c.recv(1.0)
+    finally:
+        srv.close()
+    assert acc.received == list(range(1, 11)) and acc.missing == []
+    assert acc.end.detail["last_seq"][s.TOPIC_MAP] == 10
+    assert srv.ended and srv.end_pending == 0  # the subscriber acknowledged it
+    assert quiet is None and c.counters["heartbeats_missing"] == 0
+    with pytest.raises(s.StreamError, match="ended"):
+        srv.publish(s.TOPIC_MAP, {"k": 11})
+
+
+def test_the_end_waits_for_every_subscriber_and_each_accounts_for_every_update():
+    """Two subscribers, one reading and one stalled behind a full queue: the first
+    acknowledges the end at once and leaves, the second only once it reads again; the
+    publisher waits for it all the same, and both account for all 2000 updates."""
+    from sectormap.tools.stream import schema as s
+    from sectormap.tools.stream.net import StreamClient, StreamServer
+
+    n, pad = 2000, np.zeros(4096, dtype=np.uint8)
+    srv = StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1, sndhwm=20,
+                       sndbuf_bytes=16384)
+    a = b = None
+    try:
+        a = StreamClient(srv.pub_endpoint, srv.snapshot_endpoint, topics=(s.TOPIC_MAP,))
+        b = StreamClient(srv.pub_endpoint, srv.snapshot_endpoint, topics=(s.TOPIC_MAP,),
+                         rcvhwm=20, rcvbuf_bytes=16384)
+        for c in (a, b):
+            syncing = threading.Thread(target=c.sync, args=(SYNC_TIMEOUT_S,))
+            syncing.start()
+            while syncing.is_alive():
+                srv.poll(0.01)
+        assert srv.subscribers == 2
+        for k in range(1, n + 1):
+            srv.publish(s.TOPIC_MAP, {"k": k}, {"pad": pad})
+        assert srv.end(0.0) is False  # nobody has read anything yet
+        acc_a, acc_b = Account(s.TOPIC_MAP), Account(s.TOPIC_MAP)
+        while acc_a.end is None:  # a reads; the publisher repeats its end meanwhile
+            srv.end(0.01)
+            for ev in [a.recv(0.01), *a.events()]:
+                acc_a.take(ev)
+        while srv.end_pending != 1:  # a's acknowledgement is in; b's cannot be
+            srv.end(0.01)
+        a.close()  # a leaves, and takes its subscription and its acknowledgement along
+        while srv.subscribers != 1:
+            srv.end(0.01)
+        assert srv.end_pending == 1 and srv.end(0.0) is False  # still waiting for b
+        while acc_b.end is None:  # now b reads too: a repeat gets through to it
+            srv.end(0.01)
+            for ev in [b.recv(0.01), *b.events()]:
+                acc_b.take(ev)
+        assert srv.end(None) is True and srv.end_pending == 0
+    finally:
+        for c in (a, b):
+            if c is not None:
+                c.close()
+        srv.close()
+    for acc, c in ((acc_a, a), (acc_b, b)):
+        assert sorted(acc.received + acc.missing) == list(range(1, n + 1))
+        assert acc.end.detail["last_seq"][s.TOPIC_MAP] == n
+        assert c.counters["updates_map"] + c.counters["missing_map"] == n
+    assert acc_b.missing  # the stalled one did fall behind

@@ -13,8 +13,10 @@ import pytest
 from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.stream.errors import StreamError
 
+pytestmark = pytest.mark.usefixtures("time_bound")
+TIME_BOUND_S = 120  # a hang guard: a spawned interpreter imports numpy and zmq on a busy host
 EPHEMERAL = "tcp://127.0.0.1:*"
-START_TIMEOUT_S = 20.0
+START_TIMEOUT_S = 100.0  # a hang guard too
 CTX = mp.get_context("spawn")
 
 
@@ -96,14 +98,13 @@ def test_authorised_client_receives_and_unauthorised_clients_receive_nothing(cur
             with pytest.raises(StreamError, match="not authorised"):
                 c.sync(1.5)
         with StreamClient(info["pub"], info["snapshot"], curve=ok) as good:
-            snap = good.sync(5.0)
+            snap = good.sync(60.0)  # a hang guard: the authorised client is answered
             assert [m.topic for m in snap] == [s.TOPIC_MAP]
             updates = 0
-            deadline = time.monotonic() + 5.0
-            while updates < 20 and time.monotonic() < deadline:
+            while updates < 20:  # however long twenty maps take to come
                 ev = good.recv(0.5)
                 updates += ev is not None and ev.kind == "update"
-            assert updates == 20
+            assert good.counters["malformed"] == 0
         # the intruders kept listening all along
         for c in (bad, plain):
             while (ev := c.recv(0.3)) is not None:

@@ -7,7 +7,6 @@ import json
 import multiprocessing as mp
 import queue
 import random
-import time
 
 import pytest
 import zmq
@@ -17,8 +16,9 @@ from hypothesis import strategies as st
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.net import StreamClient
 
+pytestmark = pytest.mark.usefixtures("time_bound")
+TIME_BOUND_S = 180  # a hang guard only: every wait below is for a message or a report
 CTX = mp.get_context("spawn")
-START_TIMEOUT_S = 20.0
 PUB_ID = "feedfacefeedfacefeedfacefeedface"
 
 
@@ -55,17 +55,17 @@ def _corrupt(frames: list[bytes], rng: random.Random) -> list[bytes]:
     return [frames[0], json.dumps(head).encode()]
 
 
-def hostile_publisher_main(n_valid: int, bad_per_valid: int, seed: int, out: mp.Queue) -> None:
-    """A raw XPUB that interleaves ``bad_per_valid`` corrupt messages after each valid one."""
+def hostile_publisher_main(n_valid: int, bad_per_valid: int, seed: int, out: mp.Queue,
+                           done) -> None:
+    """A raw XPUB that interleaves ``bad_per_valid`` corrupt messages after each valid one;
+    it starts once the subscription to ``map`` is in and stays until ``done``."""
     ctx = zmq.Context()
     pub = ctx.socket(zmq.XPUB)
-    pub.linger = 1000
+    pub.linger = 0
     pub.bind("tcp://127.0.0.1:*")
     out.put(pub.getsockopt_string(zmq.LAST_ENDPOINT))
-    if not pub.poll(int(START_TIMEOUT_S * 1000)):  # wait for the subscription
-        return
-    pub.recv()
-    time.sleep(0.05)
+    while pub.recv() != b"\x01" + s.TOPIC_MAP.encode():  # registered once it is read
+        pass
     rng = random.Random(seed)
     passing_filter = 0  # corrupt messages a SUB to "map" lets through
     for seq in range(1, n_valid + 1):
@@ -76,36 +76,46 @@ def hostile_publisher_main(n_valid: int, bad_per_valid: int, seed: int, out: mp.
             passing_filter += bad[0].startswith(b"map")
             pub.send_multipart(bad)
     out.put(passing_filter)
-    time.sleep(0.5)
-    ctx.destroy(linger=1000)
+    done.wait()
+    ctx.destroy(linger=0)
+
+
+def _get(out: mp.Queue, proc) -> object:
+    """The publisher's next report, however long it takes; fails if it exits first."""
+    while True:
+        try:
+            return out.get(timeout=0.1)
+        except queue.Empty:
+            if not proc.is_alive():
+                raise AssertionError(f"hostile publisher exited ({proc.exitcode})") from None
 
 
 def test_corrupt_messages_between_processes_are_counted_and_valid_ones_all_arrive():
     n_valid, bad = 100, 3
-    out = CTX.Queue()
-    proc = CTX.Process(target=hostile_publisher_main, args=(n_valid, bad, 7, out), daemon=True)
+    out, done = CTX.Queue(), CTX.Event()
+    proc = CTX.Process(target=hostile_publisher_main, args=(n_valid, bad, 7, out, done),
+                       daemon=True)
     proc.start()
     try:
-        endpoint = out.get(timeout=START_TIMEOUT_S)
+        endpoint = _get(out, proc)
         with StreamClient(endpoint, None, topics=(s.TOPIC_MAP,)) as c:
             seqs = []
-            deadline = time.monotonic() + 10.0
-            while len(seqs) < n_valid and time.monotonic() < deadline:
+            # 400 messages, below the 1000-message high-water marks: none can be lost
+            while len(seqs) < n_valid:
                 ev = c.recv(0.5)
                 if ev is not None and ev.kind == "update":
                     seqs.append(ev.message.seq)
                     assert ev.message.body["n"] == ev.message.seq
-            expected_bad = out.get(timeout=5.0)
+            expected_bad = _get(out, proc)
             assert expected_bad > 0.8 * n_valid * bad
-            deadline = time.monotonic() + 2.0
-            while c.counters["malformed"] < expected_bad and time.monotonic() < deadline:
+            while c.counters["malformed"] < expected_bad:  # the last valid one's followers
                 c.recv(0.1)
+            c.events()
             assert seqs == list(range(1, n_valid + 1))
             assert c.counters["malformed"] == expected_bad
             assert c.counters["gaps"] == 0
-    except queue.Empty:
-        raise AssertionError("hostile publisher did not start") from None
     finally:
+        done.set()
         proc.join(5.0)
         if proc.is_alive():
             proc.kill()
@@ -119,10 +129,8 @@ def socket_pair():
     pub.linger = 0
     pub.bind("tcp://127.0.0.1:*")
     client = StreamClient(pub.getsockopt_string(zmq.LAST_ENDPOINT), None)
-    deadline = time.monotonic() + 5.0
     seq = 0
     while client.counters["received"] == 0:  # wait until the subscription is live
-        assert time.monotonic() < deadline, "subscription never became live"
         seq += 1
         pub.send_multipart(_valid(seq))
         client.recv(0.05)
@@ -147,10 +155,8 @@ def test_fuzzed_frames_over_a_socket_never_crash_the_subscriber(socket_pair, top
     pub, client = socket_pair
     before = client.counters["malformed"] + client.counters["received"]
     pub.send_multipart([topic.encode() + suffix, header, *extra])
-    deadline = time.monotonic() + 2.0
     while client.counters["malformed"] + client.counters["received"] == before:
-        assert time.monotonic() < deadline, "message never arrived"
-        client.recv(0.02)
+        client.recv(0.02)  # it arrives: the subscription to every topic is live
     client.events()
     assert client.counters["malformed"] + client.counters["received"] == before + 1
 
@@ -168,10 +174,8 @@ def test_a_publisher_inventing_keys_cannot_grow_a_clients_state_without_bound():
             def send(seq: int) -> None:
                 pub.send_multipart(s.encode(s.TOPIC_ECHOES, publisher=PUB_ID, seq=seq,
                                             t_mono_s=0.0, t_wall_s=0.0, key=f"k{seq}"))
-            deadline = time.monotonic() + 5.0
             seq = 0
             while c.counters["received"] == 0:  # until the subscription is live
-                assert time.monotonic() < deadline
                 seq += 1
                 send(seq)
                 c.recv(0.05)
@@ -181,7 +185,6 @@ def test_a_publisher_inventing_keys_cannot_grow_a_clients_state_without_bound():
                 seq += 1
                 send(seq)
             while c.counters["received"] < seq - lost_before_live:
-                assert time.monotonic() < deadline
                 c.recv(0.05)
             c.events()
             received = c.counters["received"]

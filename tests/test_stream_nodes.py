@@ -23,6 +23,9 @@ from sectormap.tools.session.sources import (
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.net import StreamClient, StreamServer
 
+# the simulated node's DSP is compiled outside the time bounds; the bound is a hang guard
+pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")
+TIME_BOUND_S = 120
 EPHEMERAL = "tcp://127.0.0.1:*"
 C_M_S = 299_792_458.0
 
@@ -57,11 +60,20 @@ class FlakySource(SweepSource):
         return self.good.sweep(want_cir)
 
 
-def _wait(pred, timeout_s: float, step) -> None:
-    deadline = time.monotonic() + timeout_s
+def _wait(pred, step) -> None:
+    """Run ``step`` until ``pred()`` holds: a wait for an event (the time bound guards it)."""
     while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
         step()
+
+
+def _until_end(c: StreamClient) -> list:
+    """Every event of ``c`` up to and including its publisher's end of stream."""
+    events = []
+    while not events or events[-1].kind != "end":
+        ev = c.recv(1.0)
+        if ev is not None:
+            events.append(ev)
+    return events
 
 
 def test_fusion_skips_to_the_newest_sweep_of_each_node_instead_of_queueing():
@@ -75,7 +87,7 @@ def test_fusion_skips_to_the_newest_sweep_of_each_node_instead_of_queueing():
         clients = [StreamClient(a.pub_endpoint, None, topics=(s.TOPIC_ECHOES,))
                    for a in agents]
         # live once each agent's welcome heartbeat arrived
-        _wait(lambda: all(c.sub.poll(0) for c in clients), 5.0,
+        _wait(lambda: all(c.sub.poll(0) for c in clients),
               lambda: [a.poll(0.01) for a in agents])
         est = SlowEstimator(0.02)
         fusion = Fusion(clients, fusion_srv, est)
@@ -83,11 +95,11 @@ def test_fusion_skips_to_the_newest_sweep_of_each_node_instead_of_queueing():
             agent = NodeAgent(node, sources[node], agents[node - 1])
             for _ in range(5):
                 agent.step()
-        time.sleep(0.2)  # let all ten frames reach the fusion's sockets
-        maps = 0
-        deadline = time.monotonic() + 5.0
-        while len({n for n, _ in est.calls}) < 2 and time.monotonic() < deadline:
-            maps += fusion.step(0.1)
+        # all ten frames are at the fusion's inputs (read into their clients' queues, where
+        # its next step finds them), however long their way took
+        _wait(lambda: all(c.counters["updates_echoes"] == 5 for c in clients),
+              lambda: [c.sub.poll(100) and c.drain() for c in clients])
+        maps = fusion.step(0.0)
         assert sorted(est.calls) == [(1, 4), (2, 4)], est.calls
         assert fusion.counters["input_coalesced"] == 8
         assert maps == 1  # node 1 alone is not a map; node 1 + node 2 is
@@ -103,24 +115,22 @@ def test_agent_publishes_cirs_only_for_requested_sweeps_in_process():
         agent = NodeAgent(1, SyntheticSweepSource(1, sweep_rate_hz=200.0), srv)
         with StreamClient(srv.pub_endpoint, srv.snapshot_endpoint,
                           topics=(s.TOPIC_CIRS, s.TOPIC_ECHOES)) as c:
-            _wait(lambda: c.sub.poll(0), 5.0, lambda: agent.step())
+            _wait(lambda: c.sub.poll(0), lambda: agent.step())
             # the request is answered from the agent's loop; run it while we wait
             import threading
             result: dict = {}
-            t = threading.Thread(target=lambda: result.update(c.request("CIRS?",
-                                                                        {"sweeps": 2})))
+            t = threading.Thread(target=lambda: result.update(
+                c.request("CIRS?", {"sweeps": 2}, timeout_s=60.0)))
             t.start()
-            deadline = time.monotonic() + 5.0
-            while t.is_alive() and time.monotonic() < deadline:
+            while t.is_alive():
                 srv.poll(0.01)
-            t.join(1.0)
+            t.join()
             assert result == {"node_id": 1, "sweeps": 2, "pending": 2}
             for _ in range(6):
                 agent.step()
-            cirs = []
-            while (ev := c.recv(0.3)) is not None:
-                if ev.kind == "update" and ev.topic == s.TOPIC_CIRS:
-                    cirs.append(s.cir_from_message(ev.message))
+            srv.end(0.0)  # its last message: once it is in, so is everything before it
+            cirs = [s.cir_from_message(ev.message) for ev in _until_end(c)
+                    if ev.kind == "update" and ev.topic == s.TOPIC_CIRS]
     assert len(cirs) == 2
     assert agent.cir_sweeps_pending == 0
     # node 1 faces the right wall (x = 5.0 m) with sector 0: its echo at 2 x 5.0 m / c
@@ -147,20 +157,18 @@ def test_unknown_source_and_estimator_names_are_refused_by_name():
 
 
 def test_simulated_node_source_sends_driver_and_dsp_echoes_of_the_paper_room():
-    src = open_source("sim", 1, radio_thread=True)
+    # on the calling thread: the radio thread's lowered priority is test_stream_pacing's
+    # subject, and on a loaded host its synthesis could outlast the default capture bound
+    src = open_source("sim", 1)
     try:
         with StreamServer(EPHEMERAL, EPHEMERAL, heartbeat_interval_s=0.1) as srv:
             agent = NodeAgent(1, src, srv)
             with connect_agents([(srv.pub_endpoint, None)])[0] as c:
-                _wait(lambda: c.sub.poll(0), 10.0, lambda: agent.step())
-                frames = []
-                deadline = time.monotonic() + 10.0
-                while not frames:
-                    assert time.monotonic() < deadline, dict(agent.counters)
-                    agent.step()
-                    while (ev := c.recv(0.2)) is not None:
-                        if ev.kind == "update":
-                            frames.append(s.echo_frame_from_message(ev.message))
+                _wait(lambda: c.sub.poll(0), lambda: srv.poll(0.01))
+                _wait(lambda: agent.step(), lambda: None)  # one sweep through driver and DSP
+                srv.end(0.0)
+                frames = [s.echo_frame_from_message(ev.message) for ev in _until_end(c)
+                          if ev.kind == "update"]
     finally:
         src.close()
     f = frames[-1]
@@ -176,13 +184,11 @@ def test_agent_survives_failing_sweeps_and_reports_them_in_its_heartbeat():
     with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
         agent = NodeAgent(1, FlakySource(), srv)
         with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
-            _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
+            _wait(lambda: c.sub.poll(0), lambda: srv.poll(0.01))
             for _ in range(9):
                 agent.step()
-            srv.heartbeat()
-            updates = 0
-            while (ev := c.recv(0.3)) is not None:
-                updates += ev.kind == "update"
+            srv.end(0.0)  # the end of stream is a heartbeat too: it carries the counters
+            updates = sum(ev.kind == "update" for ev in _until_end(c))
             hb = c.last_heartbeat
     assert agent.counters["sweep_errors"] == 3 and agent.counters["sweeps"] == 6
     assert updates == 6
@@ -209,13 +215,11 @@ def test_agent_drops_non_finite_echoes_and_sends_an_unknown_noise_floor_as_null(
     with StreamServer(EPHEMERAL, None, heartbeat_interval_s=0.05) as srv:
         agent = NodeAgent(1, OneSweep(), srv)
         with StreamClient(srv.pub_endpoint, None, topics=(s.TOPIC_ECHOES,)) as c:
-            _wait(lambda: c.sub.poll(0), 5.0, lambda: srv.poll(0.01))
+            _wait(lambda: c.sub.poll(0), lambda: srv.poll(0.01))
             agent.step()
             ev = None
-            deadline = time.monotonic() + 5.0
             while ev is None or ev.kind != "update":
-                assert time.monotonic() < deadline
-                ev = c.recv(0.2)
+                ev = c.recv(1.0)
     frame = s.echo_frame_from_message(ev.message)
     assert ev.message.body["sectors"][0]["noise_floor_db"] is None
     assert math.isnan(frame.sectors[0].noise_floor_db)

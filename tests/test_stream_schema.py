@@ -172,6 +172,18 @@ def test_heartbeat_reports_last_sequence_numbers():
     assert last == {"map": 41, "echoes": 7} and interval == 0.5
 
 
+def test_end_of_stream_is_a_heartbeat_flag_absent_meaning_false():
+    plain = s.decode(_frames(s.TOPIC_HEARTBEAT, s.heartbeat_body({"map": 3}, 1.0, {})))
+    end = s.decode(_frames(s.TOPIC_HEARTBEAT, s.heartbeat_body({"map": 3}, 1.0, {},
+                                                                end=True)))
+    assert not s.heartbeat_is_end(plain) and "end" not in plain.body
+    assert s.heartbeat_is_end(end) and s.heartbeat_fields(end) == ({"map": 3}, 1.0)
+    bad = s.decode(_frames(s.TOPIC_HEARTBEAT, {**end.body, "end": "yes"}))
+    with pytest.raises(StreamError, match="end"):
+        s.heartbeat_is_end(bad)
+    assert s.SCHEMA_MINOR == 1 and end.minor == 1
+
+
 def test_echo_frame_with_sectors_claiming_more_echoes_than_sent_is_refused():
     sectors = (SectorEchoes(1, 0, 0, (Echo(0, 1e-8, 1e-10, 20.0, 1e-3),), -120.0),)
     body, arrays = s.echoes_message_parts(s.EchoFrame(1, 0, 1.0, sectors))
@@ -182,7 +194,7 @@ def test_echo_frame_with_sectors_claiming_more_echoes_than_sent_is_refused():
 
 # --- fuzzing: nothing but StreamError ever comes out of the decoders -----------------------
 _TYPED = (s.room_map_from_message, s.echo_frame_from_message, s.cir_from_message,
-          s.poses_from_message, s.heartbeat_fields, s.truth_from_body)
+          s.poses_from_message, s.heartbeat_fields, s.heartbeat_is_end, s.truth_from_body)
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),

@@ -24,7 +24,7 @@ from sectormap.firmware_iface.sim import testbed
 from sectormap.firmware_iface.sim.usb_device import PATTERN_SECTOR_STEP, PatternSynthesiser
 from sectormap.firmware_iface.transceiver import Transceiver
 
-TIME_BOUND_S = 10
+TIME_BOUND_S = 30  # a hang guard: no assertion below depends on how long anything takes
 N = 256  # short sequence: fast tests
 M = 8
 D = 1
@@ -38,6 +38,29 @@ def sequence(n: int = N) -> np.ndarray:
     k = np.arange(n)
     zc = 8000 * np.exp(-1j * np.pi * k * (k + 1) / n)
     return np.rint(np.stack([zc.real, zc.imag], axis=-1)).astype(np.int16)
+
+
+class Transfers:
+    """What the driver handed to pyusb, in order: ``(kind, name, timeout_ms)``
+    (``Transceiver.on_transfer``)."""
+
+    def __init__(self, trx: Transceiver) -> None:
+        self.log: list[tuple[str, str, int]] = []
+        trx.on_transfer = lambda kind, name, ms: self.log.append((kind, name, ms))
+
+    def timeouts_ms(self, kind: str, name: str | None = None) -> list[int]:
+        return [ms for k, n, ms in self.log if k == kind and (name is None or n == name)]
+
+
+class SteppedClock:
+    """The host's monotonic clock plus an offset a test can jump (``Transceiver.clock``):
+    "the host was busy past the deadline" as an event, not as a wait."""
+
+    def __init__(self) -> None:
+        self.offset_s = 0.0
+
+    def __call__(self) -> float:
+        return time.monotonic() + self.offset_s
 
 
 def make(serial="T0001", frame_max_samples=512, radio=None, **kwargs):
@@ -186,53 +209,83 @@ def test_complex_sequence_of_any_scale_is_uploaded_6_db_below_full_scale():
     assert abs(20 * np.log10(peak / 32767) - (-6.02)) < 0.01  # dBFS
 
 
-def test_control_timeout_is_a_timeout_error_within_its_bound():
+def test_control_timeout_is_a_timeout_error_after_one_request_with_its_bound():
     node, trx = make()
-    node.faults.add("control_timeout", request="CAPTURE_TRIGGER")
+    fault = node.faults.add("control_timeout", request="CAPTURE_TRIGGER")
     trx.arm(3, periods=M, discard=D)
-    t0 = time.monotonic()
+    transfers = Transfers(trx)
     with pytest.raises(DeviceTimeoutError) as err:
         trx.trigger()
-    elapsed = time.monotonic() - t0
     assert isinstance(err.value, TimeoutError)
     assert isinstance(err.value.__cause__, usb.core.USBTimeoutError)
-    assert 0.19 <= elapsed < 0.6  # control_timeout_s = 0.2
+    assert fault.fired == 1
+    # one request, given control_timeout_s = 0.2 s as its libusb timeout (the simulated
+    # device, like a real one, lets that expire), and not retried
+    assert transfers.log == [("control", "CAPTURE_TRIGGER", 200)]
     assert trx.counters["control_timeouts"] == 1
 
 
-def test_bulk_timeout_with_no_frame_raises_within_the_capture_timeout():
+def test_bulk_timeout_with_no_frame_raises_after_one_read_within_the_capture_timeout():
     node, trx = make(frame_max_samples=4096)  # one frame a capture
-    node.faults.add("bulk_timeout")
-    t0 = time.monotonic()
+    fault = node.faults.add("bulk_timeout")
+    transfers = Transfers(trx)
     with pytest.raises(DeviceTimeoutError, match="no frame"):
         trx.capture(3, periods=M, discard=D, timeout_s=0.1)
-    assert time.monotonic() - t0 < 0.5
+    assert fault.fired == 1
+    reads = transfers.timeouts_ms("bulk")
+    assert len(reads) == 1 and reads[0] <= 100  # the capture's 0.1 s, not more, not again
+    assert "CAPTURE_ABORT" in [n for k, n, _ in transfers.log if k == "control"]
     assert trx.counters["bulk_timeouts"] == 1
     good = trx.capture(3, periods=M, discard=D)  # the device was told to abort: clean again
     assert good.flags == CaptureFlags.NONE
 
 
-def test_timeout_shorter_than_the_air_time_is_honoured():
+def _long_capture_node():
+    """901 periods of 1024 samples at 1 Msps: 0.92 s on air."""
     long_n = 4 * N
     radio = RadioConfig(sample_rate_hz=1e6, bandwidth_hz=1e6, sequence_length=long_n,
                         periods=900)
     node, trx = make(radio=radio)
     trx.upload_sequence(sequence(long_n))
-    timeout_s = 0.02
-    slack_s = 0.2  # scheduling under load; timeout + slack stays far below the 0.92 s air time
-    t0 = time.monotonic()
-    with pytest.raises(DeviceTimeoutError):  # 901 periods of 1024 at 1 Msps: 0.92 s on air
-        trx.capture(3, periods=900, discard=1, fmt="ci32", timeout_s=timeout_s)
-    assert time.monotonic() - t0 < timeout_s + slack_s
-    # raw: the frames captured so far arrive once the simulator has synthesised the 0.9 M
-    # samples (~25 ms, ten times that or more under load), so this timeout is longer, still
-    # well below the 0.92 s air time
-    raw_timeout_s = 0.5
-    t0 = time.monotonic()
-    raw = trx.capture(3, periods=900, discard=1, fmt="ci16", timeout_s=raw_timeout_s)
-    assert time.monotonic() - t0 < raw_timeout_s + slack_s
+    return node, trx
+
+
+def test_timeout_shorter_than_the_air_time_is_honoured():
+    node, trx = _long_capture_node()
+    transfers = Transfers(trx)
+    with pytest.raises(DeviceTimeoutError):  # the accumulated frame comes after 0.92 s
+        trx.capture(3, periods=900, discard=1, fmt="ci32", timeout_s=0.02)
+    start_s, end_s, _, n_periods = node.firmware.capture_log[-1]
+    assert n_periods == 901 and end_s - start_s == pytest.approx(901 * 4 * N / 1e6)
+    # every read was bounded by the caller's 20 ms, not stretched to the air time
+    reads = transfers.timeouts_ms("bulk")
+    assert reads and all(ms <= 20 for ms in reads)
+    assert trx.counters["frames"] == 0
+
+
+def test_capture_whose_deadline_passes_mid_stream_returns_the_frames_so_far_flagged():
+    node, trx = _long_capture_node()
+    clock = SteppedClock()
+    trx.clock = clock
+    transfers = Transfers(trx)
+
+    def busy_after_five_frames(kind, name, ms):
+        transfers.log.append((kind, name, ms))
+        if len(transfers.timeouts_ms("bulk")) == 6:
+            clock.offset_s += 3600.0  # the host was busy: the capture's deadline has passed
+    trx.on_transfer = busy_after_five_frames
+    # 60 s only bounds the wait for the simulator's sample synthesis (a hang guard)
+    raw = trx.capture(3, periods=900, discard=1, fmt="ci16", timeout_s=60.0)
+    reads = transfers.timeouts_ms("bulk")
+    assert len(reads) == 6  # five frames, the sixth read under way, then no more
+    assert trx.counters["frames"] == 6
     assert raw.flags & CaptureFlags.SHORT_READ  # the frames captured so far, flagged
     assert trx.counters["incomplete_captures"] == 1
+    got = 6 * 512  # frame_max_samples
+    assert np.all(raw.samples[got:] == 0) and np.any(raw.samples[:got] != 0)
+    seq_i = sequence(4 * N)[:, 0]
+    np.testing.assert_array_equal(raw.samples[:got, 0], np.tile(seq_i, 3)[:got])
+    assert transfers.log[-1][:2] == ("control", "CAPTURE_ABORT")  # the device was told
 
 
 def test_stall_with_busy_errno_raises_command_failed_with_that_errno():
@@ -251,7 +304,7 @@ def test_stall_with_busy_errno_raises_command_failed_with_that_errno():
 def test_damaged_frame_is_flagged_and_counted_not_raised(kind, flag, counter):
     node, trx = make()
     fault = node.faults.add(kind, after=1)  # the second frame of the capture
-    raw = trx.capture(3, periods=M, discard=D, timeout_s=0.3)
+    raw = trx.capture(3, periods=M, discard=D, timeout_s=5.0)  # 5 s: a hang guard
     assert fault.fired == 1
     assert raw.flags & flag
     assert trx.counters[counter] == 1
@@ -278,7 +331,7 @@ def test_unplug_raises_disconnected_and_reconnect_restores_settings_and_sequence
     trx.arm(3, periods=M, discard=D)
     with pytest.raises(DeviceDisconnectedError):
         trx.trigger()
-    trx.reconnect(timeout_s=2.0)
+    trx.reconnect(timeout_s=20.0)  # it comes back after 0.05 s; 20 s is a hang guard
     assert node.firmware.address != old_address
     assert node.firmware.radio.carrier_hz == 2.4e9  # re-applied after the power cycle
     raw = trx.capture(3, periods=M, discard=D)
@@ -293,10 +346,16 @@ def test_reconnect_gives_up_with_disconnected_error_when_the_device_stays_away()
     trx.arm(3, periods=M, discard=D)
     with pytest.raises(DeviceDisconnectedError):
         trx.trigger()
-    t0 = time.monotonic()
-    with pytest.raises(DeviceDisconnectedError, match="did not reappear"):
-        trx.reconnect(timeout_s=0.2)
-    assert time.monotonic() - t0 < 0.6
+    clock = SteppedClock()
+
+    def hour_later():  # the deadline is set on the first reading; then an hour goes by
+        now = clock()
+        clock.offset_s = 3600.0
+        return now
+    trx.clock = hour_later
+    with pytest.raises(DeviceDisconnectedError, match="did not reappear within 5.00 s"):
+        trx.reconnect(timeout_s=5.0)
+    assert not node.firmware.plugged
 
 
 def test_status_reports_device_counters():

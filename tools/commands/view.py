@@ -19,8 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save", type=Path, default=None, metavar="FILE.png|FILE.gif",
                    help="write the map to a file instead of opening a window (headless)")
     p.add_argument("--duration", type=float, default=3.0, metavar="S",
-                   help="with --save: seconds of stream to draw (a .gif gets one frame per "
-                        "--frame-interval)")
+                   help="with --save: seconds of stream to draw (a .gif gets floor(S / "
+                        "--frame-interval) + 1 frames, at 0, 1, 2 … intervals, however slowly "
+                        "the host draws)")
     p.add_argument("--frame-interval", type=float, default=0.5, metavar="S",
                    help="seconds between drawn frames")
     p.set_defaults(func=cmd_view)
@@ -30,6 +31,8 @@ def cmd_view(args: argparse.Namespace) -> int:
 
     if args.save is not None:
         suffix = args.save.suffix.lower()
+        if suffix == ".gif":
+            stream_view.gif_frame_count(args.duration, args.frame_interval)  # refuses nonsense
         if suffix not in (".png", ".gif"):
             raise ConfigError(f"--save needs a .png or .gif file, got {args.save}",
                               key="save", value=str(args.save))

@@ -173,14 +173,21 @@ class SweepClock:
     agents run as separate processes (the grid is the shared wall clock). A node that
     falls behind by less than a period sweeps at once; by more, it skips to its next slot
     instead of sweeping in a burst.
+
+    ``now`` and ``sleep``: the clock read (s since epoch) and the way to wait (s), by
+    default :func:`time.time` and :func:`time.sleep`; a test passes a virtual clock.
     """
 
-    def __init__(self, period_s: float, node_id: int, slots: int = SWEEP_SLOTS) -> None:
+    def __init__(self, period_s: float, node_id: int, slots: int = SWEEP_SLOTS, *,
+                 now: Callable[[], float] = time.time,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
         if not (math.isfinite(period_s) and period_s > 0):
             raise ConfigError(f"sweep period must be > 0 s, got {period_s!r}",
                               key="period_s", value=period_s)
         self.period_s = float(period_s)
         self.offset_s = ((node_id - 1) % slots) / slots * self.period_s
+        self._now = now
+        self._sleep = sleep
         self._slot: int | None = None
 
     def _slot_time(self, slot: int) -> float:
@@ -188,7 +195,7 @@ class SweepClock:
 
     def wait(self) -> float:
         """Sleep until this node's next slot; return its wall-clock time (s since epoch)."""
-        now = time.time()
+        now = self._now()
         first = math.ceil((now - self.offset_s) / self.period_s)
         if self._slot is None or self._slot_time(self._slot + 1) < now - self.period_s:
             self._slot = first
@@ -196,7 +203,7 @@ class SweepClock:
             self._slot += 1
         left = self._slot_time(self._slot) - now
         if left > 0:
-            time.sleep(min(left, self.period_s))  # bounded: a wall-clock step never stalls
+            self._sleep(min(left, self.period_s))  # bounded: a wall-clock step never stalls
         return self._slot_time(self._slot)
 
 

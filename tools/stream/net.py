@@ -6,11 +6,16 @@ message of every (topic, key) followed by the last sequence number of every topi
 the ZeroMQ Guide's Clone pattern. A slow subscriber never slows the publisher: XPUB drops
 for that subscriber at its high-water mark and the subscriber sees the gap in the sequence
 numbers. Heartbeats carry the last sequence number of every topic, so trailing losses are
-seen too. CURVE encryption and authentication are optional (:class:`CurveServerKeys`).
+seen too; the publisher's last message, the end-of-stream heartbeat (:meth:`StreamServer.end`),
+is repeated until every subscriber has acknowledged it, so a subscriber can account for every
+update up to the very end. CURVE encryption and authentication are optional
+(:class:`CurveServerKeys`).
 
 Client side (:class:`StreamClient`): subscribe first, wait until the subscription is live,
 ask for a snapshot, then apply only updates newer than it; report gaps, publisher restarts
-(new publisher id), missing heartbeats and malformed messages as :class:`StreamEvent`.
+(new publisher id), missing heartbeats, the end of the stream and malformed messages as
+:class:`StreamEvent`. Every update from the snapshot on is either received (an ``update``)
+or reported missing (a ``gap``) once a heartbeat or the end of the stream announces it.
 """
 
 from __future__ import annotations
@@ -44,6 +49,16 @@ REP_OK = b"OK"
 REP_ERROR = b"ERROR"
 MAX_REQUEST_BYTES = 64 * 1024
 MAX_STATE_ENTRIES = 1024  # (topic, key) pairs a client keeps; keys come from the network
+END_REPEAT_S = 0.01  # the end-of-stream heartbeat is repeated this often until acknowledged
+END_LINGER_MS = 100  # a closing publisher whose end was not acknowledged by every subscriber
+END_ACK_PREFIX = "ended/"  # + publisher id: the subscription that acknowledges the end
+_HEARTBEAT_TOPIC = s.TOPIC_HEARTBEAT.encode("ascii")
+
+
+def end_ack_topic(publisher: str) -> bytes:
+    """The subscription a client makes (and may drop at once) to acknowledge ``publisher``'s
+    end of stream. No topic starts with it, so it delivers nothing."""
+    return (END_ACK_PREFIX + publisher).encode("ascii")
 
 
 def new_publisher_id() -> str:
@@ -131,6 +146,9 @@ class StreamServer:
     runs without a snapshot server. ``sndhwm``: messages queued per subscriber before the
     socket drops for that subscriber. ``heartbeat_interval_s``: time between heartbeats.
     ``request_handler(name, payload) -> reply`` answers requests other than snapshots.
+    ``sndbuf_bytes``: the kernel send buffer of each subscriber connection (``None``: the
+    system's). ``end_timeout_s``: how long :meth:`close` waits for the end-of-stream
+    message (see :meth:`end`).
 
     Not thread-safe: call :meth:`publish` and :meth:`poll` from one thread.
     """
@@ -142,15 +160,27 @@ class StreamServer:
                  curve: CurveServerKeys | None = None,
                  request_handler: RequestHandler | None = None,
                  snapshot_topics: Iterable[str] = (s.TOPIC_MAP, s.TOPIC_POSES, s.TOPIC_ECHOES,
-                                                   s.TOPIC_CIRS)) -> None:
+                                                   s.TOPIC_CIRS),
+                 sndbuf_bytes: int | None = None,
+                 end_timeout_s: float = s.DEFAULT_END_TIMEOUT_S) -> None:
         if not heartbeat_interval_s > 0:
             raise ConfigError(f"heartbeat_interval_s must be > 0, got {heartbeat_interval_s!r}",
                               key="heartbeat_interval_s", value=heartbeat_interval_s)
         if not (isinstance(sndhwm, int) and sndhwm >= 1):
             raise ConfigError(f"sndhwm must be an integer >= 1, got {sndhwm!r}", key="sndhwm",
                               value=sndhwm)
+        if not end_timeout_s >= 0:
+            raise ConfigError(f"end_timeout_s must be >= 0, got {end_timeout_s!r}",
+                              key="end_timeout_s", value=end_timeout_s)
         self.publisher_id = new_publisher_id()
         self.heartbeat_interval_s = float(heartbeat_interval_s)
+        self.end_timeout_s = float(end_timeout_s)
+        self.ended = False  # the end-of-stream message went out: nothing more is published
+        self._end_frames: list[bytes] = []
+        self._end_ack_topic = end_ack_topic(self.publisher_id)
+        self._end_acks = 0  # subscribers (still connected) that acknowledged the end
+        self._heartbeat_subscribers = 0  # subscriptions to heartbeat less unsubscriptions
+        self._closed = False
         self.request_handler = request_handler
         self.snapshot_topics = frozenset(snapshot_topics)
         self.last_seq: dict[str, int] = {t: 0 for t in s.TOPICS}
@@ -165,7 +195,9 @@ class StreamServer:
             self.xpub = self._ctx.socket(zmq.XPUB)
             self.xpub.linger = 0
             self.xpub.sndhwm = sndhwm
-            self.xpub.setsockopt(zmq.XPUB_VERBOSE, 1)
+            if sndbuf_bytes is not None:
+                self.xpub.setsockopt(zmq.SNDBUF, sndbuf_bytes)
+            self.xpub.setsockopt(zmq.XPUB_VERBOSER, 1)
             self.router = None
             if snapshot_endpoint is not None:
                 self.router = self._ctx.socket(zmq.ROUTER)
@@ -205,8 +237,11 @@ class StreamServer:
 
         Never blocks: a subscriber whose queue is full misses the message (it sees the gap);
         a send the socket refuses outright is counted in ``counters["send_dropped"]``.
+        Raises :class:`StreamError` after :meth:`end`.
         """
         s._check_topic(topic)
+        if self.ended:
+            raise StreamError(f"stream {self.publisher_id} has ended: nothing more is published")
         seq = self.last_seq[topic] + 1
         frames = s.encode(topic, publisher=self.publisher_id, seq=seq,
                           t_mono_s=time.monotonic(), t_wall_s=time.time(), body=body,
@@ -226,15 +261,67 @@ class StreamServer:
         except zmq.Again:
             self.counters["send_dropped"] += 1
 
-    def heartbeat(self) -> int:
-        """Send a heartbeat now (it carries every topic's last sequence number)."""
-        self._next_heartbeat = time.monotonic() + self.heartbeat_interval_s
+    def _heartbeat_body(self, end: bool = False) -> dict:
         last = dict(self.last_seq)
         last[s.TOPIC_HEARTBEAT] += 1  # the heartbeat's own number
         counters = {"stream": dict(self.counters),
                     **{name: dict(c) for name, c in self.counter_groups.items()}}
-        body = s.heartbeat_body(last, self.heartbeat_interval_s, counters)
-        return self.publish(s.TOPIC_HEARTBEAT, body)
+        return s.heartbeat_body(last, self.heartbeat_interval_s, counters, end=end)
+
+    def heartbeat(self) -> int:
+        """Send a heartbeat now (it carries every topic's last sequence number)."""
+        self._next_heartbeat = time.monotonic() + self.heartbeat_interval_s
+        return self.publish(s.TOPIC_HEARTBEAT, self._heartbeat_body())
+
+    def end(self, timeout_s: float | None = None) -> bool:
+        """End the stream with the end-of-stream heartbeat (``body.end`` true, the final
+        ``last_seq`` of every topic) and make sure every subscriber gets it.
+
+        The first call sends it; from then on :meth:`publish` refuses and no heartbeat is
+        sent. A subscriber whose queue is full misses it like any message, so it is
+        repeated (every :data:`END_REPEAT_S`) until every subscriber of ``heartbeat`` has
+        acknowledged it (subscribed to ``ended/<publisher>``, as :class:`StreamClient` does
+        on receipt) or left, for up to ``timeout_s`` seconds (``None``: as long as it
+        takes), serving subscriptions and snapshot requests meanwhile. Returns ``True``
+        when every one has; ``False`` when some had not by then (call again to wait
+        longer). The publisher never waits for a subscriber before its end.
+        """
+        if timeout_s is not None and not timeout_s >= 0:
+            raise ConfigError(f"end timeout must be >= 0 s, got {timeout_s!r}", key="timeout_s",
+                              value=timeout_s)
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        if not self.ended:
+            self._end_frames = s.encode(
+                s.TOPIC_HEARTBEAT, publisher=self.publisher_id,
+                seq=self.last_seq[s.TOPIC_HEARTBEAT] + 1, t_mono_s=time.monotonic(),
+                t_wall_s=time.time(), body=self._heartbeat_body(end=True))
+            self.ended = True
+            self.last_seq[s.TOPIC_HEARTBEAT] += 1
+            self.counters["sent_heartbeat"] += 1
+            self._send(self._end_frames)
+            log.info("stream publisher %s ended at %s", self.publisher_id, self.last_seq)
+        while True:
+            self._drain_subscriptions()
+            if self._end_acks >= self._heartbeat_subscribers:
+                return True
+            if deadline is not None and time.monotonic() >= deadline:
+                return False
+            self._serve(END_REPEAT_S)
+            self.counters["end_repeats"] += 1
+            self._send(self._end_frames)
+
+    @property
+    def subscribers(self) -> int:
+        """Subscribers connected now, as their subscriptions to ``heartbeat`` count them
+        (as of the last time the subscriptions were read: :meth:`poll`, :meth:`end`)."""
+        return self._heartbeat_subscribers
+
+    @property
+    def end_pending(self) -> int:
+        """Subscribers of ``heartbeat`` that have not acknowledged the end (0 before it)."""
+        if not self.ended:
+            return 0
+        return max(0, self._heartbeat_subscribers - self._end_acks)
 
     # -- serving --
     def sockets(self) -> list[zmq.Socket]:
@@ -243,16 +330,18 @@ class StreamServer:
 
     def poll(self, timeout_s: float = 0.0) -> None:
         """Serve snapshot requests and subscriptions, waiting up to ``timeout_s`` seconds;
-        send a heartbeat when one is due."""
+        send a heartbeat when one is due (none after :meth:`end`)."""
         now = time.monotonic()
-        wait = max(0.0, min(timeout_s, self._next_heartbeat - now))
+        wait = timeout_s if self.ended else max(0.0, min(timeout_s, self._next_heartbeat - now))
+        self._serve(wait)
+        if not self.ended and time.monotonic() >= self._next_heartbeat:
+            self.heartbeat()
+
+    def _serve(self, wait_s: float) -> None:
         poller = zmq.Poller()
         for sock in self.sockets():
             poller.register(sock, zmq.POLLIN)
-        ready = dict(poller.poll(int(wait * 1000)))
-        self.handle_ready(ready)
-        if time.monotonic() >= self._next_heartbeat:
-            self.heartbeat()
+        self.handle_ready(dict(poller.poll(int(wait_s * 1000))))
 
     def handle_ready(self, ready: dict) -> None:
         """Service the sockets a caller's poller reported readable."""
@@ -273,10 +362,18 @@ class StreamServer:
                 sub = self.xpub.recv(zmq.NOBLOCK)
             except zmq.Again:
                 break
-            if sub[:1] == b"\x01":
+            # XPUB_VERBOSER: every (un)subscription of every subscriber, also the ones a
+            # leaving subscriber's connection drops, so these counts are exact
+            if sub[1:] == self._end_ack_topic:  # kept by the subscriber while it stays
+                self._end_acks += 1 if sub[:1] == b"\x01" else -1
+            elif sub[:1] == b"\x01":
                 self.counters["subscriptions"] += 1
                 joined = True
-        if joined:
+                if sub[1:] == _HEARTBEAT_TOPIC:
+                    self._heartbeat_subscribers += 1
+            elif sub == b"\x00" + _HEARTBEAT_TOPIC:
+                self._heartbeat_subscribers -= 1
+        if joined and not self.ended:
             # A new subscriber: a heartbeat at once tells it its subscription is live and
             # gives it the last sequence numbers.
             self.heartbeat()
@@ -329,11 +426,33 @@ class StreamServer:
             self.counters["reply_dropped"] += 1
 
     def close(self) -> None:
-        """Close the sockets, stop the authenticator and terminate the context."""
-        if self._auth is not None:
-            self._auth.stop()
-            self._auth = None
-        self._ctx.destroy(linger=0)
+        """End the stream (:meth:`end` with ``end_timeout_s``), close the sockets (giving
+        a subscriber that did not acknowledge the end :data:`END_LINGER_MS` more to take
+        it), stop the authenticator and terminate the context. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        xpub = getattr(self, "xpub", None)
+        bound = getattr(self, "pub_endpoint", None) is not None
+        acked = False
+        try:
+            if xpub is not None and bound:
+                acked = self.end(self.end_timeout_s)
+                if not acked:
+                    log.info("stream publisher %s: %d subscriber(s) did not acknowledge its end "
+                             "within %.1f s", self.publisher_id, self.end_pending,
+                             self.end_timeout_s)
+        finally:
+            router = getattr(self, "router", None)
+            if router is not None:
+                router.close(linger=0)
+            if xpub is not None:
+                # every subscriber has the end: nothing left to deliver; else a last chance
+                xpub.close(linger=0 if acked or not bound else END_LINGER_MS)
+            if self._auth is not None:
+                self._auth.stop()
+                self._auth = None
+            self._ctx.term()  # returns once the queued messages left or the linger passed
 
     def __enter__(self) -> StreamServer:
         return self
@@ -356,9 +475,12 @@ class StreamEvent:
     """Something a client saw.
 
     ``kind``: ``"snapshot"`` (a message from the snapshot), ``"update"`` (a new message in
-    sequence), ``"heartbeat"`` (only when asked for), ``"gap"`` (``detail``: topic, first, last, count of missing sequence
-    numbers), ``"restart"`` (new publisher id; ``detail``: old, new), ``"heartbeat_missing"``
-    (``detail``: silent_s), ``"heartbeat_resumed"``, ``"malformed"`` (``detail``: error).
+    sequence), ``"heartbeat"`` (only when asked for), ``"gap"`` (``detail``: topic, first,
+    last, count of missing sequence numbers), ``"end"`` (the publisher ended its stream; the
+    end-of-stream heartbeat, ``detail``: publisher, last_seq; any tail it announced was
+    reported as a gap just before), ``"restart"`` (new publisher id; ``detail``: old, new),
+    ``"heartbeat_missing"`` (``detail``: silent_s), ``"heartbeat_resumed"``, ``"malformed"``
+    (``detail``: error).
     """
 
     kind: str
@@ -381,7 +503,11 @@ class StreamClient:
     a ``"heartbeat"`` event (they are always used for liveness and loss accounting, and the
     last one is in :attr:`last_heartbeat`). Call :meth:`sync` once (snapshot), then
     :meth:`recv`.
-    ``state`` holds the latest message of every (topic, key) seen.
+    ``state`` holds the latest message of every (topic, key) seen. ``ended`` is true once
+    the publisher ended its stream (an ``"end"`` event); from then on, for every subscribed
+    topic, the updates received after the snapshot (``counters["updates_<topic>"]``) plus
+    those reported missing (``counters["missing_<topic>"]``) are exactly the updates it
+    published after the snapshot.
     """
 
     def __init__(self, pub_endpoint: str = s.DEFAULT_MAP_ENDPOINT,
@@ -405,6 +531,8 @@ class StreamClient:
         self.last_heartbeat: s.Message | None = None  # its body has the publisher's counters
         self._last_heartbeat = time.monotonic()
         self._heartbeat_missing = False
+        self.ended = False
+        self._acked: bytes | None = None  # the end acknowledgement subscribed to
         self._events: collections.deque[StreamEvent] = collections.deque()
         self._synced = snapshot_endpoint is None
         self._curve = curve
@@ -568,6 +696,7 @@ class StreamClient:
         if not self._sequence(msg.topic, msg.seq):
             return
         self._store(msg)
+        self.counters[f"updates_{msg.topic}"] += 1
         self._events.append(StreamEvent("update", msg))
 
     def _store(self, msg: s.Message) -> None:
@@ -599,9 +728,15 @@ class StreamClient:
     def _on_heartbeat(self, msg: s.Message) -> None:
         try:
             last, interval = s.heartbeat_fields(msg)
+            end = s.heartbeat_is_end(msg)
         except StreamError as exc:
             self.counters["malformed"] += 1
             self._events.append(StreamEvent("malformed", detail={"error": str(exc)}))
+            return
+        if end and self.ended:
+            # a repeat: acknowledged once already (the publisher counts acknowledgements
+            # against subscriptions, so one each)
+            self.counters["end_repeats"] += 1
             return
         # heartbeats are not data: a lost one is not a gap (silence is reported instead)
         self.last_seq[s.TOPIC_HEARTBEAT] = max(msg.seq, self.last_seq.get(s.TOPIC_HEARTBEAT, 0))
@@ -614,17 +749,44 @@ class StreamClient:
         if self._heartbeat_missing:
             self._heartbeat_missing = False
             self._events.append(StreamEvent("heartbeat_resumed", msg))
-        if not self._synced:
-            return  # the snapshot's sequence numbers will set the baseline
-        for topic in self.topics:
-            if topic == s.TOPIC_HEARTBEAT or topic not in last:
-                continue
-            mine = self.last_seq.get(topic)
-            if mine is None:
-                self.last_seq[topic] = last[topic]  # joined late: earlier ones are not gaps
-            elif last[topic] > mine:
-                self._gap(topic, mine + 1, last[topic])  # lost at the tail, seen only now
-                self.last_seq[topic] = last[topic]
+        if self._synced:  # (else the snapshot's sequence numbers will set the baseline)
+            for topic in self.topics:
+                if topic == s.TOPIC_HEARTBEAT or topic not in last:
+                    continue
+                mine = self.last_seq.get(topic)
+                if mine is None:
+                    self.last_seq[topic] = last[topic]  # joined late: earlier ones are not gaps
+                elif last[topic] > mine:
+                    self._gap(topic, mine + 1, last[topic])  # lost at the tail, seen only now
+                    self.last_seq[topic] = last[topic]
+        if end:
+            # the publisher's last message: every update it sent is accounted for now
+            self.ended = True
+            self.counters["ends"] += 1
+            self._ack_end(msg.publisher)
+            self._events.append(StreamEvent("end", msg, detail={"publisher": msg.publisher,
+                                                                "last_seq": dict(last)}))
+
+    def _ack_end(self, publisher: str) -> None:
+        """Tell the publisher its end arrived: subscribe to its ``ended/<id>`` topic, which
+        it sees (no topic starts with it: it delivers nothing). The subscription stays until
+        the next publisher: the publisher counts the acknowledgements of the subscribers
+        still connected against their subscriptions to ``heartbeat``."""
+        self._unack_end()
+        self._acked = end_ack_topic(publisher)
+        try:
+            self.sub.setsockopt(zmq.SUBSCRIBE, self._acked)
+        except zmq.ZMQError as exc:
+            log.debug("cannot acknowledge the end of %s: %s", publisher, exc)
+
+    def _unack_end(self) -> None:
+        if self._acked is None:
+            return
+        try:
+            self.sub.setsockopt(zmq.UNSUBSCRIBE, self._acked)
+        except zmq.ZMQError as exc:
+            log.debug("cannot drop the acknowledgement %r: %s", self._acked, exc)
+        self._acked = None
 
     def _restart(self, new: str) -> None:
         old = self.publisher
@@ -634,9 +796,13 @@ class StreamClient:
         # that we did not see is a gap
         self.last_seq = {t: 0 for t in self.topics}
         self.state.clear()
+        self.ended = False
+        self._unack_end()  # the old publisher's: nothing for the new one to count
         self._events.append(StreamEvent("restart", detail={"old": old, "new": new}))
 
     def _check_heartbeat(self) -> None:
+        if self.ended:
+            return  # an ended stream is silent by design
         silent_s = time.monotonic() - self._last_heartbeat
         if (not self._heartbeat_missing
                 and silent_s > s.HEARTBEAT_MISSING_FACTOR * self.heartbeat_interval_s):

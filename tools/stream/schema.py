@@ -33,7 +33,7 @@ from sectormap.tools.stream.errors import StreamError
 # --- schema identity and limits (the one home of the stream's numbers) -------------------
 SCHEMA_NAME = "sectormap.stream"
 SCHEMA_MAJOR = 1  # incompatible changes bump this; decoders refuse other majors
-SCHEMA_MINOR = 0  # compatible additions (new optional fields) bump this
+SCHEMA_MINOR = 1  # compatible additions (new optional fields) bump this; 1: heartbeat "end"
 
 TOPIC_MAP = "map"
 TOPIC_POSES = "poses"
@@ -568,11 +568,16 @@ def cir_from_message(msg: Message) -> CIR:
                noise_power=noise, flags=tuple(int(f) for f in flags))
 
 
-def heartbeat_body(last_seq: dict[str, int], interval_s: float, counters: dict) -> dict:
+def heartbeat_body(last_seq: dict[str, int], interval_s: float, counters: dict, *,
+                   end: bool = False) -> dict:
     """Body of a ``heartbeat`` message: the last ``seq`` sent on every topic, the interval
-    to the next heartbeat (s) and the publisher's counters."""
-    return {"last_seq": {t: int(s) for t, s in last_seq.items()},
+    to the next heartbeat (s) and the publisher's counters. ``end``: this is the
+    publisher's last message (end of stream, minor 1): its ``last_seq`` is final."""
+    body = {"last_seq": {t: int(s) for t, s in last_seq.items()},
             "interval_s": float(interval_s), "counters": _jsonable(counters)}
+    if end:
+        body["end"] = True
+    return body
 
 
 def heartbeat_fields(msg: Message) -> tuple[dict[str, int], float]:
@@ -590,6 +595,17 @@ def heartbeat_fields(msg: Message) -> tuple[dict[str, int], float]:
     if interval <= 0:
         raise StreamError(f"heartbeat interval_s must be > 0, got {interval}")
     return last, interval
+
+
+def heartbeat_is_end(msg: Message) -> bool:
+    """Whether a ``heartbeat`` message ends its publisher's stream (``body.end``, minor 1;
+    absent means ``false``)."""
+    if msg.topic != TOPIC_HEARTBEAT:
+        raise StreamError(f"expected a {TOPIC_HEARTBEAT} message, got {msg.topic}")
+    end = msg.body.get("end", False)
+    if not isinstance(end, bool):
+        raise StreamError(f"heartbeat body.end must be true or false, got {end!r:.60}")
+    return end
 
 
 def _jsonable(obj: Any) -> Any:
@@ -622,6 +638,9 @@ DEFAULT_RCVHWM = 1000
 DEFAULT_HEARTBEAT_INTERVAL_S = 1.0
 HEARTBEAT_MISSING_FACTOR = 3.0  # heartbeat reported missing after this many intervals
 DEFAULT_SNAPSHOT_TIMEOUT_S = 5.0
+# how long a closing publisher waits for every subscriber to have room for its end-of-stream
+# message, and then for the queued messages to leave (each bound; see StreamServer.end)
+DEFAULT_END_TIMEOUT_S = 1.0
 
 
 def agent_endpoints(node_id: int, host: str = "127.0.0.1",

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 
 from sectormap.estimator.evaluate import map_errors
 from sectormap.firmware_iface import base as k
+from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
 
@@ -144,45 +145,101 @@ def draw_state(fig: Figure, state: dict) -> dict:
     return out
 
 
+def gif_frame_count(duration_s: float, frame_interval_s: float) -> int:
+    """Frames of a ``--save FILE.gif`` run: one at the start and one at the end of every
+    full interval, ``floor(duration / interval) + 1`` (frame ``k`` shows the stream at
+    ``k × interval``)."""
+    if not (math.isfinite(duration_s) and duration_s >= 0):
+        raise ConfigError(f"--duration must be >= 0 s, got {duration_s!r}", key="duration",
+                          value=duration_s)
+    if not (math.isfinite(frame_interval_s) and frame_interval_s > 0):
+        raise ConfigError(f"--frame-interval must be > 0 s, got {frame_interval_s!r}",
+                          key="frame_interval", value=frame_interval_s)
+    # a duration that is a whole number of intervals ends on a frame despite float rounding
+    return math.floor(duration_s / frame_interval_s + 1e-9) + 1
+
+
+def _catch_up(client: StreamClient) -> None:
+    """Apply everything already queued to ``client.state`` (the events are not needed)."""
+    client.drain()
+    client.events()
+
+
+def _label(fig: Figure, t_s: float) -> None:
+    fig.text(0.99, 0.01, f"t = {t_s:.2f} s", ha="right", va="bottom", fontsize=8,
+             color="0.3")
+
+
 def run_view(client: StreamClient, *, save: Path | None, duration_s: float, frame_interval_s: float,
              stop: Callable[[], bool]) -> int:
-    """Draw ``client``'s stream: live in a window, or into ``save`` (.png: the state after
-    ``duration_s``; .gif: one frame every ``frame_interval_s``)."""
+    """Draw ``client``'s stream: live in a window (a frame every ``frame_interval_s``), or
+    into ``save``: a .png of the state after ``duration_s``; a .gif of exactly
+    :func:`gif_frame_count` frames, frame ``k`` due ``k × frame_interval_s`` after the
+    start, labelled with that time and showing the state when it is drawn. A host that
+    draws slower than the interval draws the frames it owes as soon as it can (each from
+    the state it has then), so the count does not depend on how fast the host is; the run
+    ends with the last frame (or at ``stop()``)."""
     import matplotlib.pyplot as plt
+    is_gif = save is not None and save.suffix.lower() == ".gif"
+    n_frames = gif_frame_count(duration_s, frame_interval_s) if is_gif else 0
     fig = plt.figure(figsize=(8, 6.5))
     gif = None
-    if save is not None and save.suffix.lower() == ".gif":
+    if is_gif:
         from matplotlib.animation import PillowWriter
-        gif = PillowWriter(fps=max(1, round(1.0 / frame_interval_s)))
+        gif = PillowWriter(fps=1.0 / frame_interval_s)  # plays at the stream's pace
         gif.setup(fig, str(save), dpi=90)
     interactive = save is None
     if interactive:
         plt.ion()
         fig.show()
-    t_end = time.monotonic() + duration_s
-    next_frame = time.monotonic()
+    t0 = time.monotonic()
     drawn: dict = {}
+    frames = late = 0
     try:
-        while not stop() and (interactive or time.monotonic() < t_end):
-            client.recv(min(0.05, frame_interval_s))
-            client.events()
-            if time.monotonic() >= next_frame:
-                next_frame += frame_interval_s
-                drawn = draw_state(fig, client.state)
-                if gif is not None:
-                    gif.grab_frame()
-                if interactive:
-                    plt.pause(0.001)
-                    if not plt.fignum_exists(fig.number):
-                        break
-        drawn = draw_state(fig, client.state)
+        while not stop():
+            if is_gif:
+                if frames >= n_frames:
+                    break
+                due = t0 + frames * frame_interval_s
+            elif interactive:
+                due = t0 + frames * frame_interval_s
+            else:
+                due = t0 + duration_s
+            left = due - time.monotonic()
+            if left > 0:
+                client.recv(min(0.05, left))
+                client.events()
+                continue
+            _catch_up(client)
+            if interactive and left < -frame_interval_s:  # a window shows now, not the past
+                frames = math.floor((time.monotonic() - t0) / frame_interval_s)
+            if is_gif and left < -frame_interval_s:
+                late += 1
+            drawn = draw_state(fig, client.state)
+            if gif is not None:
+                _label(fig, frames * frame_interval_s)
+                gif.grab_frame()
+            elif interactive:
+                plt.pause(0.001)
+                if not plt.fignum_exists(fig.number):
+                    break
+            else:  # .png: the state after the duration
+                break
+            frames += 1
         if gif is not None:
-            gif.grab_frame()
+            if frames == 0:  # stopped before the first frame: a GIF needs one
+                drawn = draw_state(fig, client.state)
+                _label(fig, 0.0)
+                gif.grab_frame()
             gif.finish()
         elif save is not None:
+            if not drawn:  # stopped early
+                drawn = draw_state(fig, client.state)
             fig.savefig(save, dpi=110, bbox_inches="tight")
     finally:
         plt.close(fig)
+    if late:
+        log.info("%d of %d frames drawn more than an interval late (host busy)", late, frames)
     if save is not None and drawn.get("map_seq") is None:
         log.warning("no map arrived within %.1f s; %s shows what did", duration_s, save)
     return 0
