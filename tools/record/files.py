@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -95,3 +96,19 @@ def next_free_path(path: str | os.PathLike) -> Path:
         if not candidate.exists():
             return candidate
         n += 1
+
+
+def read_json(path: Path) -> object:
+    """The JSON document in ``path``; :class:`RecordingError` naming the file when it cannot
+    be read, is not UTF-8 or is not JSON (with the line of the error)."""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise RecordingError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    except UnicodeDecodeError as exc:
+        raise RecordingError(f"{path} is not UTF-8 text (byte {exc.start})") from exc
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise RecordingError(f"{path} is not valid JSON (line {exc.lineno}: "
+                             f"{exc.msg})") from exc

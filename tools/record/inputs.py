@@ -38,7 +38,7 @@ from sectormap.tools.record.derived import (
     load_derived,
 )
 from sectormap.tools.record.errors import RecordingError
-from sectormap.tools.record.files import atomic_write_text, create_recording_dir
+from sectormap.tools.record.files import atomic_write_text, create_recording_dir, read_json
 
 INPUTS_SCHEMA = "sectormap.estimator-inputs"
 INPUTS_SCHEMA_VERSION = "1.0"
@@ -131,12 +131,7 @@ def read_inputs(path: str | os.PathLike) -> InputRecording:
     and field of anything wrong (an entry without its pose time, an unknown schema)."""
     p = Path(path)
     mpath = p / MANIFEST_NAME
-    try:
-        manifest = json.loads(mpath.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise RecordingError(f"cannot read {mpath}: {exc.strerror or exc}") from exc
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RecordingError(f"{mpath} is not valid JSON: {exc}") from exc
+    manifest = read_json(mpath)
     if not isinstance(manifest, dict) or manifest.get("schema") != INPUTS_SCHEMA:
         raise RecordingError(f"{mpath}: not an estimator-input recording (schema "
                              f"{manifest.get('schema') if isinstance(manifest, dict) else None!r}"

@@ -6,7 +6,6 @@ See ``docs/formats.md`` for the layout; :mod:`.writer` for how a recording is co
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -19,6 +18,7 @@ from sigmf.error import SigMFError
 from sectormap.firmware_iface.base import Capture, CaptureFlags, RadioConfig
 from sectormap.tools.record.derived import derived_summary
 from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.files import read_json
 from sectormap.tools.record.format import (
     DATATYPE_TO_DTYPE,
     NOT_GOOD_FLAGS,
@@ -102,15 +102,7 @@ class RecordingReader:
 
     # -- validation --------------------------------------------------------------------
     def _read_segment(self, meta_path: Path) -> SegmentInfo:
-        try:
-            text = meta_path.read_text(encoding="utf-8")
-        except OSError as exc:
-            raise RecordingError(f"cannot read {meta_path}: {exc.strerror or exc}") from exc
-        try:
-            meta = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise RecordingError(f"{meta_path} is not valid JSON (line {exc.lineno}: "
-                                 f"{exc.msg})") from exc
+        meta = read_json(meta_path)
         if not isinstance(meta, dict) or not isinstance(meta.get("global"), dict):
             raise RecordingError(f"{meta_path}: no 'global' object in the metadata")
         g = meta["global"]
