@@ -20,6 +20,7 @@ from collections.abc import Callable
 from sectormap.dsp.types import SectorEchoes
 from sectormap.firmware_iface.base import SectormapError
 from sectormap.tools.session.pipeline import PROCESSING_ERRORS, SessionPipeline, SweepProcessor
+from sectormap.tools.session.publish import truth_json
 from sectormap.tools.session.setup import measure_node_calibration
 from sectormap.tools.session.sources import NodeSweepSource, SweepSource
 from sectormap.tools.stream import schema as s
@@ -56,6 +57,7 @@ class NodeAgent:
         self.node_id = node_id
         self.source = source
         self.pipeline = SessionPipeline(processor or agent_processor(source), None, {})
+        self.truth = truth_json(source.truth)  # the stream's truth object, made once
         self.server = server
         self.server.request_handler = self._on_request
         self.cir_sweeps_pending = 0
@@ -110,7 +112,7 @@ class NodeAgent:
         sectors = tuple(self._finite_echoes(se) for se in result.sector_echoes)
         frame = s.EchoFrame(node_id=result.node_id, sweep_id=result.sweep_id,
                             sweep_end_wall_s=result.sweep_end_s, sectors=sectors,
-                            pose=self.source.pose, truth=_truth(self.source))
+                            pose=self.source.pose, truth=self.truth)
         try:
             body, arrays = s.echoes_message_parts(frame)
             self.server.publish(s.TOPIC_ECHOES, body, arrays, key=s.node_key(self.node_id))
@@ -138,11 +140,6 @@ class NodeAgent:
                 self.step()
         finally:
             self.source.close()
-
-
-def _truth(source: SweepSource) -> dict | None:
-    t = source.truth
-    return None if t is None else s.truth_body(t.walls_m, list(t.poses))
 
 
 def freeze_startup_objects() -> None:

@@ -106,12 +106,6 @@ def open_real_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNode
         accumulate=config.accumulate), sorted(by_id)))
 
 
-def open_session_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes:
-    """The simulated pair or the real nodes, as the configuration says."""
-    return open_sim_nodes(config, spec) if is_simulated(config) else \
-        open_real_nodes(config, spec)
-
-
 def measure_node_calibration(source: NodeSweepSource, spec: SequenceSpec, *,
                              sweeps: int = CALIBRATION_SWEEPS) -> Calibration:
     """Measure a node's leakage and system-delay calibration from ``sweeps`` sweeps, taken
