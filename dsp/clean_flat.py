@@ -61,39 +61,6 @@ _NO = np.bool_(False)
 # NamedTuples :class:`KernelData`, :class:`KernelLeakage`, :class:`KernelOutput`, built by
 # name. :func:`clean` checks the arrays against the parameters and runs the kernel.
 
-class KernelParams(NamedTuple):
-    """The scalars of the compiled CLEAN, as the kernel reads them (``p.max_echoes``).
-    Built only by :meth:`CleanParams.kernel`; fields, units and ranges documented there."""
-
-    n_taps: int
-    tail_lo: int
-    tail_hi: int
-    pick_start: int
-    pick_length: int
-    max_echoes: int
-    fit_window_taps: int
-    os_guard_cells: int
-    os_train_cells: int
-    os_rank: int
-    pick_passes: int
-    leak_alternations: int
-    local_passes: int
-    refine_passes: int
-    max_drift_samples: float
-    reanchor_samples: float
-    global_alpha: float
-    os_alpha: float
-    pick_within_fraction: float
-    min_separation_cells: float
-    leak_guard_taps: float
-    sidelobe_margin: float
-    leak_coupling_taps: float
-    refine_radius_taps: float
-    converged_fraction: float
-    max_newton_step_samples: float
-    two_pi_beta: float
-
-
 MAX_PASSES = 100  # a schedule's pass counts: more than this is a mistake, not a setting
 MAX_SLOTS = 256  # echoes per row at most
 MAX_DRIFT_BOUND_SAMPLES = 0.05  # 500 ps at 100 Msps: 10× the design bound of a board path
@@ -264,8 +231,11 @@ def _is_int(f: Field) -> bool:
     return f.type in ("int", int)
 
 
-if set(KernelParams._fields) != {f.name for f in fields(CleanParams)}:  # pragma: no cover
-    raise ImportError("KernelParams and CleanParams must have the same fields")
+# The scalars of the compiled CLEAN as the kernel reads them (``p.max_echoes``): the fields
+# of CleanParams in their order, each a plain int or float (one numba type whatever the
+# caller passed). Built only by CleanParams.kernel; fields, units and ranges documented there.
+KernelParams = NamedTuple("KernelParams", [(f.name, int if _is_int(f) else float)
+                                           for f in fields(CleanParams)])
 
 
 class KernelData(NamedTuple):
