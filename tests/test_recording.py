@@ -255,10 +255,13 @@ def rec_dir(tmp_path) -> Path:
 
 
 def _edit_meta(rec_dir: Path, fn) -> None:
+    """Edit node 1's metadata as an older or another writer could have written it; the
+    session's collection, whose hash of that file would now differ, goes."""
     p = rec_dir / "node1-000.sigmf-meta"
     meta = json.loads(p.read_text())
     fn(meta)
     p.write_text(json.dumps(meta))
+    (rec_dir / "session.sigmf-collection").unlink(missing_ok=True)
 
 
 def test_truncated_data_is_reported_with_sizes(rec_dir):
@@ -326,8 +329,12 @@ def test_modified_data_fails_checksum_verification(rec_dir):
     raw[10] ^= 0xFF
     data.write_bytes(bytes(raw))
     reader = RecordingReader(rec_dir)  # sizes are fine …
+    with pytest.raises(RecordingError, match="node 1 sweep 0 sector 0 fails its CRC-32"):
+        reader.verify_checksums()  # … the content is not: the dwell's CRC names it
+    # a recording of schema 1.0 has no CRC per dwell: the file's SHA-512 still catches it
+    _edit_meta(rec_dir, lambda m: [a.pop("sectormap:crc32") for a in m["annotations"]])
     with pytest.raises(RecordingError, match="core:sha512"):
-        reader.verify_checksums()  # … the content is not
+        RecordingReader(rec_dir).verify_checksums()
 
 
 def test_bytes_after_the_last_committed_sweep_are_ignored_and_reported(rec_dir):
@@ -361,18 +368,24 @@ def test_info_command_prints_summary_and_json(rec_dir, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
-def test_damaged_recordings_give_one_line_errors_through_the_cli(rec_dir, capsys):
+def test_damaged_recordings_are_named_by_info_in_one_line_each(rec_dir, capsys):
     from sectormap.tools.cli import main
     data = rec_dir / "node1-000.sigmf-data"
     os.truncate(data, data.stat().st_size - 8)
-    for command in (["info", str(rec_dir)], ["replay", str(rec_dir)]):
-        assert main(command) == 1
-        err = capsys.readouterr().err
-        assert "truncated" in err and "Traceback" not in err
+    assert main(["info", str(rec_dir)]) == 4  # damaged, the damage named
+    out = capsys.readouterr()
+    assert "DAMAGED" in out.out and "Traceback" not in out.err
+    (line,) = [ln for ln in out.out.splitlines() if "damaged:" in ln]
+    assert "node1-000.sigmf-data" in line and "truncated" in line and "1 of its 2 sweeps" in line
     (rec_dir / "node2-000.sigmf-data").unlink()
     os.truncate(data, data.stat().st_size + 8)  # back to its size (zeros, sizes only)
-    assert main(["info", str(rec_dir)]) == 1
-    assert "node2-000.sigmf-data is missing" in capsys.readouterr().err
+    assert main(["info", str(rec_dir), "--quick"]) == 4
+    out = capsys.readouterr().out
+    assert "node2-000.sigmf-data is missing" in out
+    for name in ("node1-000", "node2-000"):
+        (rec_dir / f"{name}.sigmf-data").unlink(missing_ok=True)
+    assert main(["info", str(rec_dir)]) == 1  # nothing readable is an error, not damage
+    assert "no readable segment" in capsys.readouterr().err
 
 
 def test_new_recording_path_is_checked_before_a_session_starts(tmp_path):

@@ -45,9 +45,10 @@ def main(argv: list[str] | None = None) -> int:
         sys.stderr.write(f"sectormap {args.command}: error: {exc}\n")
         return 1
     except BrokenPipeError:
-        # output piped into a command that stopped reading (e.g. `| head`): not an error
+        # output piped into a command that stopped reading (e.g. `| head`): not an error in
+        # itself; a command that had decided its result (replay: 3, records differ) says so
         sys.stderr.close()
-        return 0
+        return int(getattr(args, "exit_status", 0))
     except OSError as exc:
         log.debug("command failed", exc_info=True)
         where = f" {exc.filename}" if exc.filename else ""

@@ -26,6 +26,7 @@ from sectormap.tools.session.sources import Sweep, Truth
 from sectormap.tools.stream.net import StreamServer
 
 EXIT_DIFFERENT = 3  # replayed results differ from the recorded ones
+EXIT_DAMAGED = 4  # the recording is damaged: what is intact was replayed
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -51,7 +52,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_replay(args: argparse.Namespace) -> int:
     if is_input_recording(args.recording):
         return _replay_inputs(args)
-    reader = RecordingReader(args.recording)
+    reader = RecordingReader(args.recording, salvage=True)
     pipeline = replay_pipeline(reader)
     publisher = None
     if args.stream:
@@ -79,6 +80,8 @@ def _replay_inputs(args: argparse.Namespace) -> int:
            "estimator_counters": r.estimator_counters,
            "replayed_with": software_version(), "elapsed_s": time.monotonic() - t0,
            "map": r.final_map.to_dict() if r.final_map is not None else None}
+    rc = 0 if r.identical == r.entries else EXIT_DIFFERENT
+    args.exit_status = rc  # the result even if the reader of stdout has gone (cli.main)
     if args.json:
         print_json(out)
     else:
@@ -86,15 +89,17 @@ def _replay_inputs(args: argparse.Namespace) -> int:
               f"{r.identical}/{r.entries} maps reproduced bit for bit")
         if r.final_map is not None:
             print(f"final map: {format_walls(r.final_map)}")  # noqa: T201
-    return 0 if r.identical == r.entries else EXIT_DIFFERENT
+    return rc
 
 
 def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
                  pipeline: SessionPipeline,
                  publisher: MapPublisher | None) -> int:
     code_digest = processing_code_sha256()
-    recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived")}
-    total = sum(s.sweeps for s in reader.segments)
+    recorded = {e.session_seq: e for e in load_derived(Path(reader.path) / "derived",
+                                                       reader.damage)}
+    total = sum(s.described_sweeps for s in reader.segments)
+    replayed = 0
     t0 = time.monotonic()
     first_ts = None
     compared = identical = 0
@@ -109,6 +114,7 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
             wait = (ts - first_ts) - (time.monotonic() - t0)
             if wait > 0:
                 time.sleep(wait)
+        replayed += 1
         result = safe_step(pipeline, Sweep.of_captures(sweep.captures), errors)
         if result is None:
             continue
@@ -137,7 +143,11 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
             sys.stderr.flush()
     if not args.json:
         sys.stderr.write("\n")
-    out = {"recording": str(reader.path), "sweeps": total, "compared": compared,
+    reader.verify_checksums(dwells=False)  # the files whose dwells carry no CRC (schema 1.0)
+    damage = reader.damage
+    out = {"recording": str(reader.path), "sweeps": total, "replayed": replayed,
+           "skipped_sweeps": total - replayed, "damage": [d.to_dict() for d in damage],
+           "compared": compared,
            "recorded_entries": len(recorded),
            "identical": identical, "mismatched_session_seq": mismatches[:20],
            "processing_errors": errors["processing_errors"],
@@ -148,18 +158,27 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
                "sectormap:processing_code_sha256") not in (None, code_digest),
            "elapsed_s": time.monotonic() - t0,
            "map": room_map.to_dict() if room_map is not None else None}
+    rc = (EXIT_DAMAGED if damage else
+          0 if identical == compared == len(recorded) else EXIT_DIFFERENT)
+    args.exit_status = rc  # the result even if the reader of stdout has gone (cli.main)
     if args.json:
         print_json(out)
     else:
-        print(f"replayed {total} sweeps of {reader.path} in {out['elapsed_s']:.1f} s; "  # noqa: T201
-              f"{identical}/{compared} recorded entries reproduced bit for bit" +
-              (f" (differing: {differing})" if differing else ""))
+        print(f"replayed {replayed} of {total} sweeps of {reader.path} in "  # noqa: T201
+              f"{out['elapsed_s']:.1f} s; {identical}/{compared} recorded entries reproduced "
+              f"bit for bit" + (f" (differing: {differing})" if differing else ""))
+        for d in damage:
+            print(f"damaged: {d}")  # noqa: T201
+        if damage:
+            print(f"{total - replayed} sweeps skipped (and those of any missing segment); "  # noqa: T201
+                  f"every intact sweep was replayed (results after a skipped sweep may "
+                  f"differ from the live ones)")
         if out["processing_code_changed"]:
             print("note: the DSP/estimator code differs from the code that made the "  # noqa: T201
                   "recording (sectormap:processing_code_sha256), so results may differ")
         if room_map is not None:
             print(f"final map: {format_walls(room_map)}")  # noqa: T201
-    return 0 if identical == compared == len(recorded) else EXIT_DIFFERENT
+    return rc
 
 
 # --------------------------------------------------------------------------------------

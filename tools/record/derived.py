@@ -46,7 +46,7 @@ import numpy as np
 
 from sectormap.dsp.types import CIR, Echo, SectorEchoes
 from sectormap.estimator.types import MapQuality, NodePose, RoomMap
-from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.errors import Damage, RecordingError
 from sectormap.tools.record.files import atomic_write
 
 log = logging.getLogger(__name__)
@@ -308,17 +308,29 @@ def chunk_paths(directory: str | os.PathLike) -> list[Path]:
     return sorted(p for p in d.iterdir() if _CHUNK_RE.match(p.name))
 
 
-def load_derived(directory: str | os.PathLike) -> list[DerivedEntry]:
-    """Every derived entry under ``directory``, in processing order (session sequence)."""
+def load_derived(directory: str | os.PathLike, damage: list[Damage] | None = None
+                 ) -> list[DerivedEntry]:
+    """Every derived entry under ``directory``, in processing order (session sequence).
+
+    A chunk that cannot be read raises :class:`RecordingError`, or, given a ``damage``
+    list, is noted there and skipped (derived data is recomputable from the raw
+    recording)."""
     entries: list[DerivedEntry] = []
     for path in chunk_paths(directory):
-        entries.extend(_read_chunk(path))
+        try:
+            entries.extend(list(_read_chunk(path)))
+        except RecordingError as exc:
+            if damage is None:
+                raise
+            damage.append(Damage(path, str(exc), "its derived entries (recomputed by replay, "
+                                 "not compared)"))
     entries.sort(key=lambda e: e.session_seq)
     return entries
 
 
-def derived_summary(directory: str | os.PathLike) -> dict:
-    """Chunk count, entry count and size of the derived data (without decoding arrays)."""
+def derived_summary(directory: str | os.PathLike, damage: list[Damage] | None = None) -> dict:
+    """Chunk count, entry count and size of the derived data (without decoding arrays); an
+    unreadable chunk raises, or with a ``damage`` list is noted there."""
     paths = chunk_paths(directory)
     n_entries = 0
     for p in paths:
@@ -326,7 +338,10 @@ def derived_summary(directory: str | os.PathLike) -> dict:
             with zipfile.ZipFile(p) as zf:
                 n_entries += len(json.loads(zf.read("manifest.json")).get("entries", []))
         except (OSError, KeyError, ValueError, zipfile.BadZipFile) as exc:
-            raise RecordingError(f"cannot read derived chunk {p}: {exc}") from exc
+            err = RecordingError(f"cannot read derived chunk {p}: {exc}")
+            if damage is None:
+                raise err from exc
+            damage.append(Damage(p, str(err), "its derived entries (recomputable)"))
     return {"chunks": len(paths), "entries": n_entries,
             "bytes": sum(p.stat().st_size for p in paths)}
 

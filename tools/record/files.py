@@ -68,9 +68,9 @@ def create_recording_dir(path: str | os.PathLike) -> Path:
 
 
 def check_new_recording_path(path: str | os.PathLike) -> Path:
-    """Raise :class:`RecordingError` now if ``path`` exists or its parent is not a
-    directory, before a session spends time opening devices (the recorder repeats the
-    check atomically when it creates the directory)."""
+    """Raise :class:`RecordingError` now if ``path`` exists, or its nearest existing
+    ancestor is not a writable directory, before a session spends time opening devices and
+    calibrating (the recorder repeats the check atomically when it creates the directory)."""
     p = Path(path)
     if p.exists():
         raise RecordingError(
@@ -82,6 +82,9 @@ def check_new_recording_path(path: str | os.PathLike) -> Path:
     if not parent.is_dir():
         raise RecordingError(f"cannot create recording directory {p}: {parent} is not a "
                              f"directory")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise RecordingError(f"cannot create recording directory {p}: {parent} is not "
+                             f"writable")
     return p
 
 

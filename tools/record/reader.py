@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,9 +18,10 @@ from sigmf.error import SigMFError
 
 from sectormap.firmware_iface.base import Capture, CaptureFlags, RadioConfig
 from sectormap.tools.record.derived import derived_summary
-from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.errors import Damage, RecordingError
 from sectormap.tools.record.files import read_json
 from sectormap.tools.record.format import (
+    COLLECTION_NAME,
     DATATYPE_TO_DTYPE,
     NOT_GOOD_FLAGS,
     RECORDING_SCHEMA,
@@ -51,6 +53,7 @@ class SegmentInfo:
     data_bytes: int
     uncommitted_bytes: int
     complete: bool
+    described_sweeps: int  # the sweeps its metadata describes (``sweeps``: those readable)
     global_info: dict = field(repr=False)
     annotations: tuple[dict, ...] = field(repr=False)
 
@@ -68,14 +71,24 @@ class RecordedSweep:
 class RecordingReader:
     """Validates a session directory (or one ``.sigmf-meta``) and yields its captures.
 
-    Every problem raises :class:`RecordingError` naming the file and the field: a missing
-    or unreadable data file, data shorter than the metadata says (truncated), a field of
-    the wrong type or value, or a schema major version this software does not read.
-    Bytes after the last committed sweep (left by an interrupted session) are ignored and
-    reported in :attr:`SegmentInfo.uncommitted_bytes`.
+    By default every problem raises :class:`RecordingError` naming the file and the field:
+    a missing or unreadable data file, data shorter than the metadata says (truncated), a
+    field of the wrong type or value, a schema major version this software does not read, a
+    stream the session's collection names but that is missing, a segment missing between
+    two others, a dwell whose CRC-32 does not match its samples. Bytes after the last
+    committed sweep (left by an interrupted session) are ignored and reported in
+    :attr:`SegmentInfo.uncommitted_bytes`.
+
+    With ``salvage`` the reader keeps what is intact instead: a segment that cannot be read
+    is left out, a truncated data file is read up to its last whole sweep, a corrupt dwell
+    drops its sweep, and each problem is added to :attr:`damage` (a :class:`Damage`:
+    file, problem, what it costs) — ``sectormap info`` and ``replay`` read this way.
+    :attr:`leftovers` lists temporary files an interrupted write left behind.
     """
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, *, salvage: bool = False) -> None:
+        self.salvage = salvage
+        self.damage: list[Damage] = []
         p = Path(path)
         if p.is_dir():
             self.path = p
@@ -93,14 +106,73 @@ class RecordingReader:
         else:
             raise RecordingError(f"recording {p} does not exist or is not a session "
                                  f"directory or .sigmf-meta file")
+        segments = []
+        for m in metas:
+            try:
+                segments.append(self._read_segment(m))
+            except RecordingError as exc:
+                self._damaged(exc, m, "segment skipped: none of its sweeps is read")
+        if not segments:
+            raise RecordingError(f"{self.path}: no readable segment: " +
+                                 "; ".join(str(d) for d in self.damage))
         self.segments: tuple[SegmentInfo, ...] = tuple(
-            sorted((self._read_segment(m) for m in metas), key=lambda s: (s.node_id, s.index)))
+            sorted(segments, key=lambda s: (s.node_id, s.index)))
+        self.leftovers: tuple[Path, ...] = tuple(sorted(self.path.glob(".*.tmp")))
+        if len(metas) > 1 or p.is_dir():
+            self._check_streams()
         ids = {s.global_info.get("sectormap:session_id") for s in self.segments}
         if len(ids) > 1:
             raise RecordingError(f"{self.path} mixes segments of different sessions: "
                                  f"{sorted(str(i) for i in ids)}")
 
     # -- validation --------------------------------------------------------------------
+    def _damaged(self, exc: RecordingError, path: Path, lost: str) -> None:
+        """Raise ``exc`` (strict) or note it as damage (salvage)."""
+        if not self.salvage:
+            raise exc
+        problem = str(exc)
+        for prefix in (f"{path}: ", f"data file {path} "):  # the path is said once
+            if problem.startswith(prefix):
+                problem = problem[len(prefix):]
+        self.damage.append(Damage(path, problem, lost))
+
+    def _check_streams(self) -> None:
+        """Every stream of the session is here: those the finalised collection names (with
+        its metadata unchanged since, by the collection's hash), and no segment missing
+        between two of one node."""
+        coll_path = self.path / f"{COLLECTION_NAME}.sigmf-collection"
+        if coll_path.exists():
+            try:
+                coll = read_json(coll_path)
+                streams = coll["collection"]["core:streams"]
+                named = {str(st["name"]): str(st["hash"]) for st in streams}
+            except (RecordingError, KeyError, TypeError) as exc:
+                self._damaged(RecordingError(f"{coll_path}: collection unreadable: {exc}"),
+                              coll_path, "the list of the session's streams")
+                named = {}
+            read = {seg.meta_path.name[:-len(".sigmf-meta")]: seg for seg in self.segments}
+            for name, digest in sorted(named.items()):
+                meta = self.path / f"{name}.sigmf-meta"
+                if not meta.exists():
+                    self._damaged(RecordingError(
+                        f"{meta}: missing, though the session's collection names it"), meta,
+                        "every sweep of that segment")
+                elif name in read and hashlib.sha512(meta.read_bytes()).hexdigest() != digest:
+                    self._damaged(RecordingError(
+                        f"{meta}: changed since the session was finalised (its SHA-512 "
+                        f"differs from the collection's)"), meta,
+                        "its metadata cannot be trusted")
+        by_node: dict[int, list[int]] = {}
+        for seg in self.segments:
+            by_node.setdefault(seg.node_id, []).append(seg.index)
+        for node, indices in sorted(by_node.items()):
+            for gap in sorted(set(range(max(indices) + 1)) - set(indices)):
+                meta = self.path / f"node{node}-{gap:03d}.sigmf-meta"
+                if not any(d.path == meta for d in self.damage):
+                    self._damaged(RecordingError(
+                        f"{meta}: missing between the node's segments {sorted(indices)}"),
+                        meta, "every sweep of that segment")
+
     def _read_segment(self, meta_path: Path) -> SegmentInfo:
         meta = read_json(meta_path)
         if not isinstance(meta, dict) or not isinstance(meta.get("global"), dict):
@@ -184,25 +256,35 @@ class RecordingReader:
                                  f"refers to it)") from exc
         except OSError as exc:
             raise RecordingError(f"cannot read {data_path}: {exc.strerror or exc}") from exc
-        if size < committed["bytes"]:
-            raise RecordingError(
-                f"data file {data_path} is truncated: {size} bytes, the metadata describes "
-                f"{committed['bytes']} bytes ({committed['sweeps']} sweeps)")
-        complete = bool(g.get("sectormap:complete", False))
-        if complete and size != committed["bytes"]:
-            raise RecordingError(f"data file {data_path} is {size} bytes but the finalised "
-                                 f"metadata describes {committed['bytes']} bytes")
         sweeps = len({(a["sectormap:sweep_id"], a["sectormap:session_seq"]) for a in annotations})
         if sweeps != committed["sweeps"]:
             raise RecordingError(f"{meta_path}: sectormap:committed says {committed['sweeps']} "
                                  f"sweeps but the annotations hold {sweeps}")
+        complete = bool(g.get("sectormap:complete", False))
+        data_bytes = committed["bytes"]
+        if size < committed["bytes"]:
+            exc = RecordingError(
+                f"data file {data_path} is truncated: {size} bytes, the metadata describes "
+                f"{committed['bytes']} bytes ({committed['sweeps']} sweeps)")
+            annotations = _whole_sweeps(annotations, size // sample_size)
+            kept = len({a["sectormap:session_seq"] for a in annotations})
+            self._damaged(exc, data_path, f"{committed['sweeps'] - kept} of its "
+                          f"{committed['sweeps']} sweeps, those after the last whole one")
+            sweeps, complete = kept, False
+            data_bytes = size = sum(a["core:sample_count"] for a in annotations) * sample_size
+        elif complete and size != committed["bytes"]:
+            self._damaged(RecordingError(
+                f"data file {data_path} is {size} bytes but the finalised metadata describes "
+                f"{committed['bytes']} bytes"), data_path, "nothing: the bytes after the "
+                "described ones are ignored")
         m = SEGMENT_RE.match(meta_path.name)
         index = int(m.group(2)) if m else int(g.get("sectormap:segment", 0))
         return SegmentInfo(node_id=g["sectormap:node_id"], index=index, meta_path=meta_path,
                            data_path=data_path, datatype=datatype, sample_rate_hz=rate,
-                           sweeps=committed["sweeps"], samples=committed["samples"],
-                           data_bytes=committed["bytes"],
-                           uncommitted_bytes=size - committed["bytes"], complete=complete,
+                           sweeps=sweeps, samples=data_bytes // sample_size,
+                           data_bytes=data_bytes,
+                           uncommitted_bytes=max(0, size - data_bytes), complete=complete,
+                           described_sweeps=committed["sweeps"],
                            global_info=g, annotations=tuple(annotations))
 
     @staticmethod
@@ -237,8 +319,9 @@ class RecordingReader:
 
     @property
     def complete(self) -> bool:
-        """True when the session was finalised (closed normally)."""
-        return all(s.complete for s in self.segments)
+        """True when the session was finalised (closed normally) and nothing of it is
+        missing or damaged."""
+        return all(s.complete for s in self.segments) and not self.damage
 
     def radio(self) -> RadioConfig:
         """The session's radio settings (validated when the recording was opened)."""
@@ -256,7 +339,12 @@ class RecordingReader:
             items.extend((seq, seg, annots) for seq, annots in groups.items())
         items.sort(key=lambda t: t[0])
         for seq, seg, annots in items:
-            caps = tuple(self._capture(seg, a) for a in annots)
+            try:
+                caps = tuple(self._capture(seg, a) for a in annots)
+            except RecordingError as exc:
+                self._damaged(exc, seg.data_path,
+                              f"sweep {annots[0]['sectormap:sweep_id']} of node {seg.node_id}")
+                continue
             yield RecordedSweep(node_id=seg.node_id, sweep_id=caps[0].sweep_id,
                                 session_seq=seq, captures=caps)
 
@@ -278,6 +366,12 @@ class RecordingReader:
         if len(raw) != count * 2 * dtype.itemsize:
             raise RecordingError(f"data file {seg.data_path} is truncated at sample "
                                  f"{a['core:sample_start']} (changed while reading?)")
+        crc = a.get("sectormap:crc32")
+        if crc is not None and zlib.crc32(raw) != crc:
+            raise RecordingError(
+                f"{seg.data_path}: the dwell of node {a['sectormap:node_id']} sweep "
+                f"{a['sectormap:sweep_id']} sector {a['sectormap:sector']} (samples "
+                f"{a['core:sample_start']}…) fails its CRC-32: the data is corrupt")
         samples = np.frombuffer(raw, dtype=dtype).astype(dtype.newbyteorder("="))
         samples = samples.reshape(count, 2)
         fmt = "ci16" if seg.datatype == "ci16_le" else "ci32"
@@ -297,19 +391,41 @@ class RecordingReader:
                        full_scale=float(a["sectormap:full_scale"]), samples=samples,
                        flags=flags)
 
-    def verify_checksums(self) -> None:
-        """Recompute the SHA-512 of every finalised data file against ``core:sha512``."""
+    def verify_checksums(self, *, dwells: bool = True) -> None:
+        """Check every dwell against its ``sectormap:crc32`` (schema 1.1), which names the
+        corrupt sweep and sector, and every finalised data file against its
+        ``core:sha512``. A mismatch raises :class:`RecordingError` (strict) or is added to
+        :attr:`damage` (salvage). ``dwells=False`` skips the per-dwell check (done anyway
+        as :meth:`sweeps` reads them) and hashes only the files whose dwells carry no CRC
+        (recordings of schema 1.0)."""
         for seg in self.segments:
+            sample_size = 2 * DATATYPE_TO_DTYPE[seg.datatype].itemsize
+            has_crc = all("sectormap:crc32" in a for a in seg.annotations)
+            bad_dwell = False
+            with _open_data(seg) as fp:
+                for a in seg.annotations if dwells else ():
+                    crc = a.get("sectormap:crc32")
+                    if crc is None:
+                        continue
+                    fp.seek(a["core:sample_start"] * sample_size)
+                    if zlib.crc32(fp.read(a["core:sample_count"] * sample_size)) != crc:
+                        bad_dwell = True
+                        self._damaged(RecordingError(
+                            f"{seg.data_path}: the dwell of node {a['sectormap:node_id']} "
+                            f"sweep {a['sectormap:sweep_id']} sector {a['sectormap:sector']} "
+                            f"fails its CRC-32: the data is corrupt"), seg.data_path,
+                            f"sweep {a['sectormap:sweep_id']} of node {seg.node_id}")
             want = seg.global_info.get("core:sha512")
-            if want is None:
+            if want is None or not seg.complete or bad_dwell or (has_crc and not dwells):
                 continue
             h = hashlib.sha512()
-            with open(seg.data_path, "rb") as fp:
+            with _open_data(seg) as fp:
                 for chunk in iter(lambda fp=fp: fp.read(1 << 20), b""):
                     h.update(chunk)
             if h.hexdigest() != want:
-                raise RecordingError(f"data file {seg.data_path} does not match its "
-                                     f"core:sha512 (modified or corrupted)")
+                self._damaged(RecordingError(f"data file {seg.data_path} does not match its "
+                                             f"core:sha512 (modified or corrupted)"),
+                              seg.data_path, "its samples cannot be trusted")
 
     def info(self) -> dict:
         """A JSON-ready summary: nodes, sweeps, duration, sizes, radio, completeness."""
@@ -353,7 +469,10 @@ class RecordingReader:
             "radio": g.get("sectormap:radio"),
             "sequence": g.get("sectormap:sequence"),
             "calibration": _calibration_summary(g.get("sectormap:calibration")),
-            "derived": derived_summary(self.path / "derived"),
+            "derived": derived_summary(self.path / "derived",
+                                       self.damage if self.salvage else None),
+            "damage": [d.to_dict() for d in self.damage],
+            "leftover_files": [str(q) for q in self.leftovers],
         }
 
 
@@ -373,3 +492,22 @@ def _calibration_summary(ref: object) -> object:
             "system_delay_method": cal.get("system_delay_method"),
             "gain_calibrated": cal.get("gain_calibrated")}.items() if v is not None}
     return out
+
+
+def _open_data(seg: SegmentInfo):  # noqa: ANN202 - a binary file object
+    """Open a segment's data file; :class:`RecordingError` naming it when that fails."""
+    try:
+        return open(seg.data_path, "rb")  # noqa: SIM115 - the caller's with closes it
+    except OSError as exc:
+        raise RecordingError(f"cannot read {seg.data_path}: {exc.strerror or exc}") from exc
+
+
+def _whole_sweeps(annotations: list[dict], samples: int) -> list[dict]:
+    """The leading annotations of the sweeps that lie wholly within the first ``samples``
+    samples of a data file (a sweep's dwells are contiguous and in order)."""
+    end_of: dict[int, int] = {}
+    for a in annotations:
+        seq = a["sectormap:session_seq"]
+        end_of[seq] = max(end_of.get(seq, 0), a["core:sample_start"] + a["core:sample_count"])
+    whole = {seq for seq, end in end_of.items() if end <= samples}
+    return [a for a in annotations if a["sectormap:session_seq"] in whole]

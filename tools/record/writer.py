@@ -35,6 +35,7 @@ import json
 import logging
 import os
 import uuid
+import zlib
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -352,6 +353,7 @@ class SessionRecorder:
                 "sectormap:full_scale": float(c.full_scale),
                 "sectormap:flags": int(c.flags),
                 "sectormap:flag_names": flag_names(int(c.flags)),
+                "sectormap:crc32": zlib.crc32(blob),
                 "sectormap:azimuth_room_deg": (azimuth + heading) % 360.0,
             }))
             sample_start += n_samples
