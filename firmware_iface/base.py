@@ -42,6 +42,14 @@ INT16_MIN = -32768
 INT16_MAX = 32767
 ADC_FULL_SCALE_CODE = INT16_MAX  # int16 full scale
 
+# Physically plausible settings of any radio (a device checks its own, narrower limits when
+# configured): outside these a value is a typing error, not a setting (e.g. 1e6 dBm).
+TX_POWER_RANGE_DBM = (-100.0, 60.0)
+RX_GAIN_RANGE_DB = (-50.0, 120.0)
+NOISE_FIGURE_RANGE_DB = (0.0, 50.0)
+MAX_CARRIER_HZ = 1e12
+MAX_SAMPLE_RATE_HZ = 1e11
+
 # --- sounding defaults -------------------------------------------------------------------
 DEFAULT_SEQUENCE_LENGTH = 1024
 DEFAULT_ZC_ROOT = 1
@@ -116,11 +124,18 @@ class RadioConfig:
             raise ConfigError(f"radio.discard_periods must be an integer >= 0, got "
                               f"{self.discard_periods!r}", key="discard_periods",
                               value=self.discard_periods)
-        for name in ("tx_power_dbm", "rx_gain_db", "noise_figure_db"):
+        for name, (lo, hi) in (("tx_power_dbm", TX_POWER_RANGE_DBM),
+                               ("rx_gain_db", RX_GAIN_RANGE_DB),
+                               ("noise_figure_db", NOISE_FIGURE_RANGE_DB)):
             value = getattr(self, name)
-            if not (isinstance(value, int | float) and math.isfinite(value)):
-                raise ConfigError(f"radio.{name} must be a finite number, got {value!r}",
-                                  key=name, value=value)
+            if not (isinstance(value, int | float) and not isinstance(value, bool)
+                    and math.isfinite(value) and lo <= value <= hi):
+                raise ConfigError(f"radio.{name} must be a number in [{lo:g}, {hi:g}], got "
+                                  f"{value!r}", key=name, value=value)
+        for name, hi in (("carrier_hz", MAX_CARRIER_HZ), ("sample_rate_hz", MAX_SAMPLE_RATE_HZ)):
+            if getattr(self, name) > hi:
+                raise ConfigError(f"radio.{name} must be at most {hi:g} Hz, got "
+                                  f"{getattr(self, name)!r}", key=name, value=getattr(self, name))
 
     @property
     def dwell_samples(self) -> int:

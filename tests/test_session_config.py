@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import tomllib
 
 import pytest
@@ -21,9 +20,19 @@ def test_written_default_loads_to_the_documented_defaults(tmp_path):
     assert cfg.radio.periods == k.DEFAULT_PERIODS
     assert cfg.radio.discard_periods == k.DEFAULT_DISCARD_PERIODS
     assert cfg.sequence == {"kind": "zc", "root": k.DEFAULT_ZC_ROOT}
-    assert [n.id for n in cfg.nodes] == [1, 2]
-    assert dataclasses.replace(cfg, nodes=()) == sc.SessionConfig()
+    assert cfg.nodes == ()  # as written, the file runs on the simulated pair
+    assert cfg == sc.SessionConfig()
     assert "#" in path.read_text()  # commented
+
+
+def test_the_default_files_real_node_example_is_a_valid_session_when_uncommented(tmp_path):
+    text = sc.DEFAULT_TOML
+    example = text[text.index("# [[nodes]]"):]
+    uncommented = "\n".join(line[2:] if line.startswith("# ") else line.lstrip("#")
+                             for line in example.splitlines())
+    cfg = sc.from_dict(tomllib.loads(text[:text.index("# [[nodes]]")] + uncommented))
+    assert [(n.id, n.pose) for n in cfg.nodes] == [(1, (0.0, 0.0, 0.0)), (2, (1.5, -3.0, 0.0))]
+    assert all(n.radio.startswith("usb:serial=") and n.switch for n in cfg.nodes)
 
 
 def test_write_default_refuses_to_overwrite(tmp_path):
@@ -111,7 +120,7 @@ def test_parse_override_reads_toml_values(text, key, value):
 
 def test_default_file_is_valid_toml_with_every_section():
     data = tomllib.loads(sc.DEFAULT_TOML)
-    assert set(data) == set(sc.TOP_KEYS)
+    assert set(data) == set(sc.TOP_KEYS) - {"nodes"}  # [[nodes]]: the commented example
 
 
 def test_survey_write_config_and_bad_config_through_the_cli(tmp_path, capsys):

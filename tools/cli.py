@@ -2,6 +2,11 @@
 
 Each sub-command is a module of :mod:`sectormap.tools.commands` with
 ``register(subparsers)``, which adds its parser and sets ``func(args) -> int``.
+
+This module imports nothing at its top but the standard library: loading the commands
+(numpy, scipy, pyzmq, … — seconds on a busy machine) happens inside :func:`main`, so that a
+Ctrl-C at any moment of start-up ends the program with a message and exit status 130, not
+a traceback.
 """
 
 from __future__ import annotations
@@ -10,14 +15,15 @@ import argparse
 import logging
 import sys
 
-from sectormap.firmware_iface.base import SectormapError
-from sectormap.tools import software_version
-from sectormap.tools.commands import COMMANDS
-
 log = logging.getLogger("sectormap")
+EXIT_INTERRUPTED = 130  # 128 + SIGINT, as a shell reports a Ctrl-C
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``sectormap`` argument parser with every command registered."""
+    from sectormap.tools import software_version
+    from sectormap.tools.commands import COMMANDS  # the whole stack: see the module doc
+
     parser = argparse.ArgumentParser(
         prog="sectormap",
         description="Room mapping and self-positioning with two full-duplex sectorized radios.")
@@ -31,7 +37,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    """Run one command; returns its exit status (1 for any error it reports)."""
+    try:
+        from sectormap.firmware_iface.base import SectormapError
+        parser = build_parser()
+    except KeyboardInterrupt:
+        sys.stderr.write("sectormap: interrupted while starting\n")
+        return EXIT_INTERRUPTED
     args = parser.parse_args(argv)
     level = logging.WARNING - 10 * min(args.verbose, 2)
     logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -56,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except KeyboardInterrupt:
         sys.stderr.write(f"sectormap {args.command}: interrupted\n")
-        return 130
+        return EXIT_INTERRUPTED
 
 
 if __name__ == "__main__":

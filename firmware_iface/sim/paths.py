@@ -29,7 +29,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path as FilePath
 
-from sectormap.firmware_iface.base import DEFAULT_NODE_HEIGHT_M
+from sectormap.firmware_iface.base import DEFAULT_NODE_HEIGHT_M, SPEED_OF_LIGHT_M_S
 from sectormap.firmware_iface.sim.errors import SceneError
 from sectormap.firmware_iface.sim.materials import builtin_materials
 from sectormap.firmware_iface.sim.propagation import Path
@@ -65,6 +65,10 @@ class PathsFile:
         if not (isinstance(pair, int) and 0 <= pair < len(self.pairs)):
             raise SceneError(f"{self.name}: pair {pair!r} out of range 0..{len(self.pairs) - 1}",
                              key="pair", value=pair)
+
+
+# a round trip beyond this (3 km one way) is no indoor path but a unit error
+MAX_PATH_DELAY_S = 20e-6
 
 
 def _finite(entry: dict, key: str, where: str, source: str, default: float | None = None,
@@ -123,20 +127,34 @@ def parse_paths(data: dict, source: str = "paths") -> tuple[PathsFile, Room]:
                     raise SceneError(f"{source}: {pw} must be an object", key=pw, value=p)
                 az = _finite(p, "azimuth_deg", pw, source)
                 el = _finite(p, "elevation_deg", pw, source)
-                if not -90.0 <= el <= 90.0:
-                    raise SceneError(f"{source}: {pw}.elevation_deg must be in [-90, 90], got {el}",
-                                     key=f"{pw}.elevation_deg", value=el)
+                dep_az = _finite(p, "departure_azimuth_deg", pw, source, default=az)
+                dep_el = _finite(p, "departure_elevation_deg", pw, source, default=el)
+                for key, v, bound in (("azimuth_deg", az, 360.0), ("elevation_deg", el, 90.0),
+                                      ("departure_azimuth_deg", dep_az, 360.0),
+                                      ("departure_elevation_deg", dep_el, 90.0)):
+                    if not -bound <= v <= bound:
+                        raise SceneError(f"{source}: {pw}.{key} must be in [-{bound:g}, "
+                                         f"{bound:g}] degrees, got {v}", key=f"{pw}.{key}",
+                                         value=v)
+                delay = _finite(p, "delay_s", pw, source, positive=True)
+                if delay > MAX_PATH_DELAY_S:
+                    raise SceneError(f"{source}: {pw}.delay_s {delay!r} s is a round trip of "
+                                     f"{delay * SPEED_OF_LIGHT_M_S / 2e3:.4g} km: beyond any indoor "
+                                     f"path (at most {MAX_PATH_DELAY_S:g} s; a delay in ns?)",
+                                     key=f"{pw}.delay_s", value=delay)
+                gain = complex(_finite(p, "gain_re", pw, source),
+                               _finite(p, "gain_im", pw, source))
+                if abs(gain) > 1.0:
+                    raise SceneError(f"{source}: {pw} gain |{gain}| = {abs(gain):.4g} exceeds 1: "
+                                     f"a passive path cannot return more than the TX amplitude",
+                                     key=f"{pw}.gain", value=gain)
                 order = p.get("order", 1)
                 if not (isinstance(order, int) and order >= 0):
                     raise SceneError(f"{source}: {pw}.order must be an integer >= 0, got "
                                      f"{order!r}", key=f"{pw}.order", value=order)
-                paths.append(Path(
-                    _finite(p, "delay_s", pw, source, positive=True),
-                    complex(_finite(p, "gain_re", pw, source), _finite(p, "gain_im", pw, source)),
-                    az, el,
-                    _finite(p, "departure_azimuth_deg", pw, source, default=az),
-                    _finite(p, "departure_elevation_deg", pw, source, default=el),
-                    order, str(p.get("kind", "external")), str(p.get("label", p.get("kind", "")))))
+                paths.append(Path(delay, gain, az, el, dep_az, dep_el, order,
+                                  str(p.get("kind", "external")),
+                                  str(p.get("label", p.get("kind", "")))))
             paths.sort(key=lambda q: q.delay_s)
             out_nodes.append((placement, tuple(paths)))
         pairs.append(tuple(out_nodes))

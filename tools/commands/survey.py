@@ -45,7 +45,7 @@ from sectormap.tools.stream.net import StreamServer
 
 log = logging.getLogger(__name__)
 
-SIM_DEFAULT_SWEEPS = 10  # sweeps per node of `survey --sim` when no limit is given
+SIM_DEFAULT_SWEEPS = sc.SIM_DEFAULT_SWEEPS
 
 
 def _status_printer(stream: Any = sys.stderr) -> Callable[[dict], None]:
@@ -94,6 +94,10 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
         except ValueError as exc:
             raise ConfigError(f"--calibration must be FILE or NODE=FILE, got {item!r}",
                               key="--calibration", value=item) from exc
+        if nid not in SESSION_NODE_IDS:
+            raise ConfigError(f"--calibration {item!r}: there is no node {nid} (a session "
+                              f"has nodes {SESSION_NODE_IDS[0]} and {SESSION_NODE_IDS[1]})",
+                              key="--calibration", value=item)
         entry = next((d for d in nodes if d.get("id") == nid), None)
         if entry is None:
             entry = {"id": nid}
@@ -105,7 +109,7 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
 
 
 NODE_ARG_KEYS = ("radio", "switch", "pose", "calibration")  # keys of --node ID key=value,…
-SESSION_NODE_IDS = (1, 2)  # a session has node 1 (the map's frame) and node 2
+SESSION_NODE_IDS = sc.SESSION_NODE_IDS
 
 
 def _parse_node_arg(text: str) -> dict:
@@ -193,10 +197,11 @@ def cmd_survey(args: argparse.Namespace) -> int:
     simulated = bool(args.sim) or is_simulated(config)
     if simulated:
         nodes = open_sim_nodes(config, spec)
-        max_sweeps = config.sweeps or (0 if config.duration_s else SIM_DEFAULT_SWEEPS)
+        max_sweeps = config.sweeps if config.sweeps is not None else \
+            (0 if config.duration_s else SIM_DEFAULT_SWEEPS)
     else:
         nodes = open_real_nodes(config, spec)
-        max_sweeps = config.sweeps
+        max_sweeps = config.sweeps or 0
     recorder = publisher = None
     status = None if args.json or args.quiet else _status_printer()
     try:

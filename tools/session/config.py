@@ -28,6 +28,8 @@ from sectormap.tools.stream.schema import DEFAULT_MAP_SNAPSHOT_ENDPOINT as DEFAU
 
 DEFAULT_SCENARIO = "paper-room"
 SEQUENCE_KINDS = ("zc", "mls", "golay")  # as sectormap.dsp.sequences
+SESSION_NODE_IDS = (1, 2)  # a session has node 1 (the map's frame) and node 2
+SIM_DEFAULT_SWEEPS = 10  # sweeps per node of a simulated session that sets no limit
 ESTIMATOR_METHODS = METHODS  # the session file's session.method
 
 
@@ -53,7 +55,8 @@ class SessionConfig:
     radio: RadioConfig = field(default_factory=RadioConfig)
     sequence: dict = field(default_factory=lambda: {"kind": "zc", "root": k.DEFAULT_ZC_ROOT})
     nodes: tuple[NodeConfig, ...] = ()
-    sweeps: int = 0  # 0 = until --duration or Ctrl-C
+    sweeps: int | None = None  # 0 = until --duration or Ctrl-C; None: not set (the
+    #   simulated radio then runs SIM_DEFAULT_SWEEPS, real nodes until stopped)
     duration_s: float = 0.0  # 0 = no time limit
     method: str = "robust"
     accumulate: bool = False  # on-device accumulation (ci32 captures)
@@ -75,8 +78,9 @@ class SessionConfig:
         return {
             "radio": dataclasses.asdict(self.radio),
             "sequence": dict(self.sequence),
-            "session": {"sweeps": self.sweeps, "duration_s": self.duration_s,
-                        "method": self.method, "accumulate": self.accumulate},
+            "session": {**({"sweeps": self.sweeps} if self.sweeps is not None else {}),
+                        "duration_s": self.duration_s, "method": self.method,
+                        "accumulate": self.accumulate},
             "calibration": {"path": self.calibration_path, "run": self.calibration_run},
             "recording": {"path": self.recording_path, "durable": self.recording_durable,
                           "sweeps_per_segment": self.recording_sweeps_per_segment,
@@ -233,6 +237,9 @@ def _nodes(v: Any) -> tuple[NodeConfig, ...]:
             raise _bad(f"nodes[{i}]", n, "a table")
         _no_unknown(n, ("id", "radio", "switch", "pose", "calibration"), prefix)
         node_id = _int(n, "id", prefix, i + 1, minimum=1)
+        if node_id not in SESSION_NODE_IDS:
+            raise _bad(f"{prefix}id", node_id, "1 or 2 (a session has node 1, whose frame "
+                       "the map is in, and node 2)")
         if any(o.id == node_id for o in out):
             raise _bad(f"{prefix}id", node_id, "unique among the nodes")
         out.append(NodeConfig(id=node_id, radio=_str(n, "radio", prefix, ""),
@@ -262,7 +269,7 @@ def from_dict(d: dict) -> SessionConfig:
         radio=_radio(_table(d, "radio")),
         sequence=_sequence(_table(d, "sequence")),
         nodes=_nodes(d.get("nodes", [])),
-        sweeps=_int(session, "sweeps", "session.", 0),
+        sweeps=_int(session, "sweeps", "session.", 0) if "sweeps" in session else None,
         duration_s=_float(session, "duration_s", "session.", 0.0, minimum=0.0),
         method=_str(session, "method", "session.", "robust", ESTIMATOR_METHODS),
         accumulate=_bool(session, "accumulate", "session.", False),
@@ -300,6 +307,9 @@ def load(path: str | os.PathLike) -> SessionConfig:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"session config {p} is not valid TOML: {exc}", key="config",
                           value=str(p)) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"session config {p} is not UTF-8 text (byte {exc.start}); TOML "
+                          f"files are UTF-8", key="config", value=str(p)) from exc
     try:
         return from_dict(data)
     except ConfigError as exc:
@@ -367,7 +377,8 @@ kind = "zc"                    # zc (Zadoff-Chu) | mls | golay; length = radio.s
 root = {k.DEFAULT_ZC_ROOT}                       # Zadoff-Chu root (zc only; mls: taps = [..], golay: member = "a")
 
 [session]
-sweeps = 0                     # sweeps per node; 0 = until duration_s or Ctrl-C
+# sweeps = 0                   # sweeps per node; 0 = until duration_s or Ctrl-C; unset:
+                               # {SIM_DEFAULT_SWEEPS} on the simulated radio, until stopped on real
 duration_s = 0.0               # session length (s); 0 = no limit
 method = "robust"              # estimator: robust | paper
 accumulate = false             # on-device accumulation (ci32 captures, 1/M of the USB traffic)
@@ -393,19 +404,20 @@ scenario = "{DEFAULT_SCENARIO}"         # simulated scenario name or scene file
 pair = 0                       # node-pair placement of the scenario
 seed = 0                       # noise seed
 
-# Nodes. With no [[nodes]] tables both nodes are simulated. A real node:
-#   radio = "usb:serial=ABC123", switch = "/dev/ttyUSB0", pose = [x_m, y_m, heading_deg],
-#   calibration = "node1-cal.json"
-# (pose in node 1's frame; simulated nodes take their pose from the scenario).
-[[nodes]]
-id = 1
-radio = "sim:node=1"
-switch = ""
-
-[[nodes]]
-id = 2
-radio = "sim:node=2"
-switch = ""
+# Nodes. With no [[nodes]] tables both nodes are the simulated pair of [sim] (as written
+# here: the file runs on the simulated radio). For real nodes, one table each, e.g.:
+# [[nodes]]
+# id = 1                                # node 1: the map is in its frame
+# radio = "usb:serial=ABC123"           # transceiver args (`sectormap probe` lists them)
+# switch = "/dev/ttyUSB0"               # SP8T switch: a serial port or pyserial URL
+# pose = [0.0, 0.0, 0.0]                # [x_m, y_m, heading_deg] in node 1's frame
+# calibration = "node1-cal.json"        # optional (`sectormap calibrate`)
+#
+# [[nodes]]
+# id = 2
+# radio = "usb:serial=DEF456"
+# switch = "/dev/ttyUSB1"
+# pose = [1.5, -3.0, 0.0]
 """
 
 
