@@ -125,7 +125,8 @@ def test_agent_publishes_cirs_only_for_requested_sweeps_in_process():
             while t.is_alive():
                 srv.poll(0.01)
             t.join()
-            assert result == {"node_id": 1, "sweeps": 2, "pending": 2}
+            assert result == {"node_id": 1, "sweeps": 2, "granted": 2, "pending": 2,
+                              "pending_total": 2, "cap": 1000}
             for _ in range(6):
                 agent.step()
             srv.end(0.0)  # its last message: once it is in, so is everything before it

@@ -74,18 +74,26 @@ def add_client_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds to wait for the stream to answer")
 
 
-def add_server_arguments(p: argparse.ArgumentParser, default: tuple[str, str] | None) -> None:
-    """Options of a command that publishes a stream (``default``: its endpoints)."""
+def add_server_arguments(p: argparse.ArgumentParser, default: tuple[str, str] | None, *,
+                         default_help: tuple[str, str] = ("per node", "per node"),
+                         duration: bool = True) -> None:
+    """Options of a command that publishes a stream (``default``: its endpoints; ``None``:
+    the command's own, described by ``default_help``). ``duration``: add ``--duration`` (a
+    command that has its own says no)."""
+    pub_help, snapshot_help = default or default_help
     p.add_argument("--pub", default=None,
-                   help="publisher bind endpoint" + (f" (default {default[0]})" if default
-                                                     else " (default per node)"))
+                   help=f"publisher bind endpoint (default {pub_help})")
     p.add_argument("--snapshot", default=None,
-                   help="snapshot/request bind endpoint, or 'none'")
+                   help=f"snapshot/request bind endpoint, or 'none' (default {snapshot_help})")
     p.add_argument("--hwm", type=int, default=s.DEFAULT_SNDHWM,
-                   help="messages queued per subscriber before dropping for it")
-    p.add_argument("--heartbeat-s", type=float, default=s.DEFAULT_HEARTBEAT_INTERVAL_S)
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="stop after S seconds (default: until interrupted)")
+                   help="messages queued per subscriber before dropping for it (the kernel's "
+                        "TCP buffers hold more on top: see docs/stream.md)")
+    p.add_argument("--heartbeat-s", type=float, default=s.DEFAULT_HEARTBEAT_INTERVAL_S,
+                   help="seconds between heartbeats "
+                        f"(default {s.DEFAULT_HEARTBEAT_INTERVAL_S:g})")
+    if duration:
+        p.add_argument("--duration", type=float, default=None, metavar="S",
+                       help="stop after S seconds (default: until interrupted)")
     p.add_argument("--curve-secret", type=Path, default=None,
                    help="server secret certificate; enables CURVE")
     p.add_argument("--curve-authorized", type=Path, default=None,

@@ -17,7 +17,7 @@ from sectormap.dsp.detect import warm_up
 from sectormap.estimator.evaluate import map_errors
 from sectormap.estimator.types import WALL_NAMES
 from sectormap.firmware_iface.base import ConfigError
-from sectormap.tools.commands.common import print_json
+from sectormap.tools.commands.common import add_server_arguments, open_server, print_json
 from sectormap.tools.record.errors import RecordingError
 from sectormap.tools.record.files import check_new_recording_path
 from sectormap.tools.record.writer import SessionRecorder
@@ -41,7 +41,6 @@ from sectormap.tools.session.setup import (
     session_calibrations,
 )
 from sectormap.tools.stream.errors import StreamError
-from sectormap.tools.stream.net import StreamServer
 
 log = logging.getLogger(__name__)
 
@@ -210,8 +209,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
         pipeline = SessionPipeline(SweepProcessor(spec, calibrations), estimator, nodes.poses)
         if config.stream_enabled:
             try:
-                publisher = MapPublisher(StreamServer(config.stream_map_endpoint,
-                                                      config.stream_snapshot_endpoint),
+                publisher = MapPublisher(open_server(args, config.stream_map_endpoint,
+                                                     config.stream_snapshot_endpoint),
                                          truth=nodes.truth, poses=nodes.poses)
                 if status is not None:
                     sys.stderr.write(f"map stream on {publisher.server.pub_endpoint} "
@@ -345,6 +344,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
                    help="publish the map stream on stream.map_endpoint (default: on; "
                    "--no-stream to disable)")
+    add_server_arguments(p, None, default_help=("the session file's stream.map_endpoint",
+                                                 "the session file's stream.snapshot_endpoint"),
+                         duration=False)
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override any session-file setting (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no live status line")

@@ -29,7 +29,12 @@ from sectormap.tools.stream.net import StreamServer
 
 log = logging.getLogger(__name__)
 
-MAX_CIR_REQUEST_SWEEPS = 1000
+MAX_CIR_REQUEST_SWEEPS = 1000  # one CIRS? request asks for at most this many sweeps
+# CIRs pending: a client's are the next sweeps it asked for (its requests add up, to this cap);
+# every CIR goes to every subscriber, so the agent publishes the CIRs of the next
+# max(client's pending) sweeps, never more than this cap, however many clients ask
+MAX_CIR_PENDING = 1000  # 50 s at 20 sweeps/s
+MAX_CIR_CLIENTS = 32  # clients whose pending CIRs are tracked; one more shares what is pending
 FAULT_BACKOFF_S = 0.1  # an agent whose sweep failed waits this long before the next
 REQ_CIRS = "CIRS?"
 
@@ -48,8 +53,11 @@ class NodeAgent:
     """Publishes one node's sweeps: echoes every sweep, CIRs for sweeps clients asked for.
 
     ``server`` is the agent's :class:`StreamServer`; its ``CIRS?`` requests (payload
-    ``{"sweeps": n}``) are answered here. ``processor``: the node's DSP stage (default:
-    :func:`agent_processor`).
+    ``{"sweeps": n}``) are answered here: a client's requests add up to at most
+    :data:`MAX_CIR_PENDING` sweeps pending, and as every CIR goes to every subscriber the
+    agent publishes CIRs for the largest number any client has pending
+    (:attr:`cir_sweeps_pending`), so never more than that cap. ``processor``: the node's DSP
+    stage (default: :func:`agent_processor`).
     """
 
     def __init__(self, node_id: int, source: SweepSource, server: StreamServer,
@@ -60,11 +68,17 @@ class NodeAgent:
         self.truth = truth_json(source.truth)  # the stream's truth object, made once
         self.server = server
         self.server.request_handler = self._on_request
-        self.cir_sweeps_pending = 0
+        self._cir_pending: dict[bytes, int] = {}  # client -> the next sweeps it asked for
         self.counters: collections.Counter[str] = collections.Counter()
         server.counter_groups["agent"] = self.counters
 
-    def _on_request(self, name: str, payload: dict) -> dict:
+    @property
+    def cir_sweeps_pending(self) -> int:
+        """The next sweeps whose CIRs the agent publishes (what the most demanding client
+        has pending; at most :data:`MAX_CIR_PENDING`)."""
+        return max(self._cir_pending.values(), default=0)
+
+    def _on_request(self, name: str, payload: dict, client: bytes = b"") -> dict:
         if name != REQ_CIRS:
             raise StreamError(f"unknown request {name!r} (agents answer {REQ_CIRS})")
         n = payload.get("sweeps", 1)
@@ -72,8 +86,31 @@ class NodeAgent:
                 and 1 <= n <= MAX_CIR_REQUEST_SWEEPS):
             raise StreamError(f"CIRS? sweeps must be an integer in 1..{MAX_CIR_REQUEST_SWEEPS}"
                               f", got {n!r}")
-        self.cir_sweeps_pending += n
-        return {"node_id": self.node_id, "sweeps": n, "pending": self.cir_sweeps_pending}
+        total = self.cir_sweeps_pending
+        mine = self._cir_pending.get(client)
+        if mine is None and len(self._cir_pending) >= MAX_CIR_CLIENTS:
+            # no room to track one more client: it shares the CIRs already coming (>= 1, as
+            # every tracked client has some pending)
+            granted = pending = min(n, total)
+        else:
+            mine = mine or 0
+            pending = min(mine + n, MAX_CIR_PENDING)
+            granted = pending - mine
+            if granted:
+                self._cir_pending[client] = pending
+        self.counters["cir_sweeps_granted"] += granted
+        if granted < n:
+            self.counters["cir_sweeps_refused"] += n - granted
+        if granted == 0:
+            self.counters["cir_requests_refused"] += 1
+            raise StreamError(f"{REQ_CIRS} refused: granted 0 of {n}; this client has "
+                              f"{pending} sweeps pending, the cap is {MAX_CIR_PENDING}")
+        return {"node_id": self.node_id, "sweeps": n, "granted": granted, "pending": pending,
+                "pending_total": self.cir_sweeps_pending, "cap": MAX_CIR_PENDING}
+
+    def _cir_published(self) -> None:
+        """One sweep's CIRs went out: one sweep less pending for every client."""
+        self._cir_pending = {c: k - 1 for c, k in self._cir_pending.items() if k > 1}
 
     def _finite_echoes(self, se: SectorEchoes) -> SectorEchoes:
         """``se`` without echoes that have a non-finite value (not measurements), counted."""
@@ -120,7 +157,7 @@ class NodeAgent:
             if want_cir and result.cir is not None:
                 cbody, carrays = s.cir_message_parts(result.cir)
                 self.server.publish(s.TOPIC_CIRS, cbody, carrays, key=s.node_key(self.node_id))
-                self.cir_sweeps_pending -= 1
+                self._cir_published()
         except StreamError as exc:
             self.counters["unpublishable_sweeps"] += 1
             log.warning("node %d sweep %d not published: %s", self.node_id, result.sweep_id,

@@ -47,12 +47,32 @@ REP_SNAPSHOT_ITEM = b"SNAP"
 REP_SNAPSHOT_END = b"END"
 REP_OK = b"OK"
 REP_ERROR = b"ERROR"
-MAX_REQUEST_BYTES = 64 * 1024
+MAX_REQUEST_BYTES = 64 * 1024  # a request (its frames together); a longer one is refused
+# What a socket reads from a peer. libzmq checks ZMQ_MAXMSGSIZE against every frame before it
+# allocates the frame, and drops the connection of a peer that sends a longer one (the frame is
+# never read, so it cannot be answered or counted).
+# XPUB: the longest real subscription is 39 bytes (flag + "ended/" + 32 hex); the limit also
+# applies to the handshake's frames (a CURVE INITIATE is about 300 bytes)
+MAX_SUBSCRIPTION_BYTES = 1024
+# XPUB: subscriptions queued per connection while the socket is not in use (libzmq stops
+# reading the connection then; whenever the socket is used it moves them to its own queue)
+SUBSCRIPTION_RCVHWM = 16
+MAX_REQUEST_FRAME_BYTES = 1024 * 1024  # ROUTER: up to here a request is read and refused
+REQUEST_RCVHWM = 8  # ROUTER: requests queued per connection before libzmq stops reading
+MAX_REPLY_FRAME_BYTES = max(s.MAX_FRAME_BYTES, s.MAX_HEADER_BYTES)  # SUB, DEALER: the schema's
+MAX_SUBSCRIPTIONS_PER_POLL = 1000  # (un)subscriptions read per poll; the rest wait for the next
+MAX_REQUESTS_PER_POLL = 100
 MAX_STATE_ENTRIES = 1024  # (topic, key) pairs a client keeps; keys come from the network
 END_REPEAT_S = 0.01  # the end-of-stream heartbeat is repeated this often until acknowledged
 END_LINGER_MS = 100  # a closing publisher whose end was not acknowledged by every subscriber
 END_ACK_PREFIX = "ended/"  # + publisher id: the subscription that acknowledges the end
 _HEARTBEAT_TOPIC = s.TOPIC_HEARTBEAT.encode("ascii")
+_TOPIC_BYTES = tuple(t.encode("ascii") for t in s.TOPICS)
+
+
+def subscription_delivers(prefix: bytes, topic: bytes | None = None) -> bool:
+    """Whether a subscription to ``prefix`` delivers ``topic`` (``None``: any topic)."""
+    return any(t.startswith(prefix) for t in (_TOPIC_BYTES if topic is None else (topic,)))
 
 
 def end_ack_topic(publisher: str) -> bytes:
@@ -135,7 +155,7 @@ def _apply_client_curve(sock: zmq.Socket, curve: CurveClientKeys | None) -> None
 
 
 # --- server --------------------------------------------------------------------------------
-RequestHandler = Callable[[str, dict], dict]
+RequestHandler = Callable[[str, dict, bytes], dict]
 
 
 class StreamServer:
@@ -144,8 +164,11 @@ class StreamServer:
     ``pub_endpoint`` / ``snapshot_endpoint``: ZeroMQ endpoints to bind (``tcp://127.0.0.1:*``
     picks a free port; read :attr:`pub_endpoint` afterwards). ``snapshot_endpoint=None``
     runs without a snapshot server. ``sndhwm``: messages queued per subscriber before the
-    socket drops for that subscriber. ``heartbeat_interval_s``: time between heartbeats.
-    ``request_handler(name, payload) -> reply`` answers requests other than snapshots.
+    socket drops for that subscriber. ``heartbeat_interval_s``: time between heartbeats (one
+    per interval; see :meth:`poll`). ``request_handler(name, payload, client) -> reply``
+    answers requests other than snapshots; ``client`` is the requesting connection's
+    routing id (opaque bytes, new for every connection); it raises :class:`StreamError`,
+    :class:`ConfigError` or :class:`ValueError` to refuse a request.
     ``sndbuf_bytes``: the kernel send buffer of each subscriber connection (``None``: the
     system's). ``end_timeout_s``: how long :meth:`close` waits for the end-of-stream
     message (see :meth:`end`).
@@ -188,7 +211,9 @@ class StreamServer:
         # further counters the heartbeat reports, by group (the agent's, the fusion's)
         self.counter_groups: dict[str, collections.Counter[str]] = {}
         self._latest: dict[tuple[str, str], list[bytes]] = {}
-        self._next_heartbeat = 0.0
+        self._next_heartbeat = 0.0  # when the next heartbeat is due (a grid of the interval)
+        self._heartbeat_ahead = False  # the heartbeat due then went out early (a welcome)
+        self._welcome_wanted = False  # a new subscription waits for a heartbeat
         self._ctx = zmq.Context()
         self._auth: ThreadAuthenticator | None = None
         try:
@@ -198,12 +223,16 @@ class StreamServer:
             if sndbuf_bytes is not None:
                 self.xpub.setsockopt(zmq.SNDBUF, sndbuf_bytes)
             self.xpub.setsockopt(zmq.XPUB_VERBOSER, 1)
+            # a subscription is a topic prefix: a longer one is a peer's attack on memory
+            # (libzmq keeps every subscription, a few dozen bytes for each byte of it)
+            self.xpub.setsockopt(zmq.MAXMSGSIZE, MAX_SUBSCRIPTION_BYTES)
+            self.xpub.rcvhwm = SUBSCRIPTION_RCVHWM
             self.router = None
             if snapshot_endpoint is not None:
                 self.router = self._ctx.socket(zmq.ROUTER)
                 self.router.linger = 0
-                self.router.rcvhwm = 100
-                self.router.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+                self.router.rcvhwm = REQUEST_RCVHWM
+                self.router.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_FRAME_BYTES)
             if curve is not None:
                 self._start_curve(curve)
             self.pub_endpoint = _bind(self.xpub, pub_endpoint)
@@ -251,8 +280,8 @@ class StreamServer:
         self.counters[f"sent_{topic}"] += 1
         if topic in self.snapshot_topics:
             self._latest[(topic, key)] = frames
-        if topic != s.TOPIC_HEARTBEAT and time.monotonic() >= self._next_heartbeat:
-            self.heartbeat()
+        if topic != s.TOPIC_HEARTBEAT:
+            self._heartbeat_if_due()
         return seq
 
     def _send(self, frames: list[bytes]) -> None:
@@ -269,9 +298,47 @@ class StreamServer:
         return s.heartbeat_body(last, self.heartbeat_interval_s, counters, end=end)
 
     def heartbeat(self) -> int:
-        """Send a heartbeat now (it carries every topic's last sequence number)."""
+        """Send a heartbeat now (it carries every topic's last sequence number); the next
+        one is due an interval later."""
         self._next_heartbeat = time.monotonic() + self.heartbeat_interval_s
+        self._heartbeat_ahead = self._welcome_wanted = False
         return self.publish(s.TOPIC_HEARTBEAT, self._heartbeat_body())
+
+    def _heartbeat_if_due(self) -> None:
+        """The periodic heartbeat: due every ``heartbeat_interval_s`` on a fixed grid (a late
+        one does not delay the next; missed ones are skipped, never sent in a burst). When
+        the one due now already went out early for a new subscriber, it is not sent again,
+        unless another subscriber waits for one: then it goes out now, early for the next."""
+        now = time.monotonic()
+        if self.ended or now < self._next_heartbeat:
+            return
+        self._next_heartbeat += self.heartbeat_interval_s
+        if self._next_heartbeat <= now:
+            self._next_heartbeat = now + self.heartbeat_interval_s
+        if self._heartbeat_ahead:
+            self._heartbeat_ahead = False
+            if not self._welcome_wanted:
+                return
+            self._heartbeat_ahead = True
+            self.counters["heartbeats_early"] += 1
+        self._welcome_wanted = False
+        self.publish(s.TOPIC_HEARTBEAT, self._heartbeat_body())
+
+    def _welcome(self) -> None:
+        """A new subscription to heartbeats wants one at once (its arrival proves the
+        subscription live). It gets the next interval's heartbeat early, unless that went out
+        early already: then it waits for the one after, which is sent when it is due. So
+        subscription churn never raises the rate above one heartbeat per interval (plus
+        the one sent early)."""
+        if self.ended:
+            return
+        if self._heartbeat_ahead:
+            self._welcome_wanted = True
+            return
+        self._heartbeat_ahead = True
+        self._welcome_wanted = False
+        self.counters["heartbeats_early"] += 1
+        self.publish(s.TOPIC_HEARTBEAT, self._heartbeat_body())
 
     def end(self, timeout_s: float | None = None) -> bool:
         """End the stream with the end-of-stream heartbeat (``body.end`` true, the final
@@ -330,12 +397,17 @@ class StreamServer:
 
     def poll(self, timeout_s: float = 0.0) -> None:
         """Serve snapshot requests and subscriptions, waiting up to ``timeout_s`` seconds;
-        send a heartbeat when one is due (none after :meth:`end`)."""
+        send a heartbeat when one is due (none after :meth:`end`).
+
+        Heartbeats are due every ``heartbeat_interval_s``. A new subscription that delivers
+        heartbeats (``heartbeat`` or a prefix of it) gets one at once, in place of the next
+        one due; when that one went out early already, the subscriber gets the next due. At
+        most one heartbeat per interval goes out however subscribers come and go (plus
+        one sent early), and two are at most two intervals apart."""
         now = time.monotonic()
         wait = timeout_s if self.ended else max(0.0, min(timeout_s, self._next_heartbeat - now))
         self._serve(wait)
-        if not self.ended and time.monotonic() >= self._next_heartbeat:
-            self.heartbeat()
+        self._heartbeat_if_due()
 
     def _serve(self, wait_s: float) -> None:
         poller = zmq.Poller()
@@ -348,7 +420,7 @@ class StreamServer:
         if self.xpub in ready:
             self._drain_subscriptions()
         if self.router is not None and self.router in ready:
-            for _ in range(100):
+            for _ in range(MAX_REQUESTS_PER_POLL):
                 try:
                     msg = self.router.recv_multipart(zmq.NOBLOCK)
                 except zmq.Again:
@@ -356,33 +428,48 @@ class StreamServer:
                 self._handle_request(msg)
 
     def _drain_subscriptions(self) -> None:
-        joined = False
-        for _ in range(1000):
+        welcome = False
+        for _ in range(MAX_SUBSCRIPTIONS_PER_POLL):
             try:
                 sub = self.xpub.recv(zmq.NOBLOCK)
             except zmq.Again:
                 break
             # XPUB_VERBOSER: every (un)subscription of every subscriber, also the ones a
-            # leaving subscriber's connection drops, so these counts are exact
-            if sub[1:] == self._end_ack_topic:  # kept by the subscriber while it stays
-                self._end_acks += 1 if sub[:1] == b"\x01" else -1
-            elif sub[:1] == b"\x01":
+            # leaving subscriber's connection drops, so these counts are exact for clients
+            # that subscribe to a topic once (as StreamClient does)
+            flag, topic = sub[:1], sub[1:]
+            if flag not in (b"\x00", b"\x01"):  # a message, not a subscription
+                self.counters["subscriptions_ignored"] += 1
+            elif topic == self._end_ack_topic:  # kept by the subscriber while it stays
+                self._end_acks = max(0, self._end_acks + (1 if flag == b"\x01" else -1))
+            elif not subscription_delivers(topic):  # no topic starts with it
+                self.counters["subscriptions_ignored"] += 1
+            elif flag == b"\x01":
                 self.counters["subscriptions"] += 1
-                joined = True
-                if sub[1:] == _HEARTBEAT_TOPIC:
+                if topic == _HEARTBEAT_TOPIC:
                     self._heartbeat_subscribers += 1
-            elif sub == b"\x00" + _HEARTBEAT_TOPIC:
-                self._heartbeat_subscribers -= 1
-        if joined and not self.ended:
-            # A new subscriber: a heartbeat at once tells it its subscription is live and
-            # gives it the last sequence numbers.
-            self.heartbeat()
+                # only a subscriber that receives heartbeats can use one
+                welcome = welcome or subscription_delivers(topic, _HEARTBEAT_TOPIC)
+            elif topic == _HEARTBEAT_TOPIC:
+                self._heartbeat_subscribers = max(0, self._heartbeat_subscribers - 1)
+        if welcome:
+            # A new subscriber: a heartbeat tells it its subscription is live and gives it
+            # the last sequence numbers (at once, or at the next interval: see poll).
+            self._welcome()
 
     def _handle_request(self, msg: list[bytes]) -> None:
         if len(msg) < 2:
             self.counters["bad_requests"] += 1
             return
         ident, name = msg[0], msg[1]
+        size = sum(len(f) for f in msg[1:])
+        if size > MAX_REQUEST_BYTES:
+            self.counters["bad_requests"] += 1
+            self.counters["oversized_requests"] += 1
+            self._reply(ident, REP_ERROR, {"error": f"request of {size} bytes exceeds the "
+                                                    f"limit of {MAX_REQUEST_BYTES} bytes",
+                                           "limit": MAX_REQUEST_BYTES})
+            return
         if name == REQ_SNAPSHOT:
             topics = None
             if len(msg) > 2 and msg[2]:
@@ -396,7 +483,7 @@ class StreamServer:
                 raise ValueError("request payload must be a JSON object")
             if self.request_handler is None:
                 raise StreamError(f"unknown request {name[:40]!r}")
-            reply = self.request_handler(name.decode("ascii"), payload)
+            reply = self.request_handler(name.decode("ascii"), payload, ident)
             self._reply(ident, REP_OK, reply)
             self.counters["requests"] += 1
         except (ValueError, RecursionError, StreamError, ConfigError) as exc:
@@ -544,7 +631,7 @@ class StreamClient:
             self.sub.rcvhwm = rcvhwm
             if rcvbuf_bytes is not None:
                 self.sub.setsockopt(zmq.RCVBUF, rcvbuf_bytes)
-            self.sub.setsockopt(zmq.MAXMSGSIZE, s.MAX_FRAME_BYTES + s.MAX_HEADER_BYTES)
+            self.sub.setsockopt(zmq.MAXMSGSIZE, MAX_REPLY_FRAME_BYTES)
             _apply_client_curve(self.sub, curve)
             for t in self.topics:
                 self.sub.setsockopt(zmq.SUBSCRIBE, t.encode("ascii"))
@@ -553,6 +640,7 @@ class StreamClient:
             if snapshot_endpoint is not None:
                 self.dealer = self._ctx.socket(zmq.DEALER)
                 self.dealer.linger = 0
+                self.dealer.setsockopt(zmq.MAXMSGSIZE, MAX_REPLY_FRAME_BYTES)
                 _apply_client_curve(self.dealer, curve)
                 self.dealer.connect(snapshot_endpoint)
         except zmq.ZMQError as exc:
