@@ -353,7 +353,7 @@ def _offset(t: float, n: int) -> tuple[int, float, float, float, float, float]:
             math.cos(u * delta), math.sin(u * delta))
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _run(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
          par: np.ndarray, m: int, length: int, sd: float, cu: float, su: float, cr: float,
          ci: float, even: bool) -> None:
@@ -422,7 +422,7 @@ def _add_pulse(r: np.ndarray, row: int, coef: complex, tau: float, sn: np.ndarra
     _accumulate(r, row, reg[0], reg[1], coef, tau, sn, cs, par, even)
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _wsum_run(r: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
               par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float,
               su: float, n: int, even: bool, deriv: bool
@@ -653,7 +653,7 @@ def _tail_floor(r: np.ndarray, row: int, lo: int, hi: int) -> float:
     return 0.5 * (lower + upper) / math.log(2.0)
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _run2(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
           par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float, su: float,
           n: int, coef: complex, coef_d: complex, even: bool) -> None:
@@ -769,7 +769,7 @@ def _leak_basis(bases: np.ndarray, s: int, reg: np.ndarray, lk: tuple, sn: np.nd
         _accumulate2(bases, _ONE, reg[0], reg[1], 0j, -g, t, sn, cs, par, even)
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _roi_gram(bases: np.ndarray, reg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gram matrix of the leakage bases over the fit region, and its inverse (complex
     ``[2, 2]``)."""
@@ -793,7 +793,7 @@ def _roi_gram(bases: np.ndarray, reg: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return g, inv
 
 
-@njit(cache=True, fastmath=True, error_model="numpy")
+@njit(cache=True, error_model="numpy")
 def _leak_fit(r: np.ndarray, s: int, lk: tuple, tau0: np.ndarray, bases: np.ndarray,
               gram: np.ndarray, gram_inv: np.ndarray, max_drift: float, reg: np.ndarray
               ) -> None:

@@ -9,7 +9,13 @@ from pathlib import Path
 
 from sectormap.tools import software_version
 from sectormap.tools.commands.common import print_json
-from sectormap.tools.record.derived import entry_digest, load_derived
+from sectormap.tools.record.derived import (
+    REPLAY_ATOL,
+    REPLAY_RTOL,
+    entry_digest,
+    entry_parts_close,
+    load_derived,
+)
 from sectormap.tools.record.inputs import is_input_recording
 from sectormap.tools.record.reader import RecordingReader
 from sectormap.tools.session import config as sc
@@ -102,7 +108,7 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
     replayed = 0
     t0 = time.monotonic()
     first_ts = None
-    compared = identical = 0
+    compared = identical = close = 0  # close: within the replay tolerance, not bit for bit
     mismatches: list[int] = []
     errors: dict[str, int] = {"processing_errors": 0}
     differing: dict[str, int] = {}
@@ -124,17 +130,17 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
         live = recorded.get(sweep.session_seq)
         if live is not None:
             compared += 1
-            if entry_digest(live.cir, live.sector_echoes, live.room_map) == \
-                    entry_digest(result.cir, result.sector_echoes, result.room_map):
+            a = (live.cir, live.sector_echoes, live.room_map)
+            b = (result.cir, result.sector_echoes, result.room_map)
+            if entry_digest(*a) == entry_digest(*b):
                 identical += 1
             else:
-                mismatches.append(sweep.session_seq)
-                for part, a, b in (("cir", (live.cir, None, None), (result.cir, None, None)),
-                                   ("echoes", (None, live.sector_echoes, None),
-                                    (None, result.sector_echoes, None)),
-                                   ("map", (None, None, live.room_map),
-                                    (None, None, result.room_map))):
-                    if entry_digest(*a) != entry_digest(*b):
+                parts = entry_parts_close(a, b)
+                if not parts:
+                    close += 1
+                else:
+                    mismatches.append(sweep.session_seq)
+                    for part in parts:
                         differing[part] = differing.get(part, 0) + 1
         if not args.json and (i + 1) % max(1, total // 20) == 0:
             el = time.monotonic() - t0
@@ -149,7 +155,9 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
            "skipped_sweeps": total - replayed, "damage": [d.to_dict() for d in damage],
            "compared": compared,
            "recorded_entries": len(recorded),
-           "identical": identical, "mismatched_session_seq": mismatches[:20],
+           "identical": identical, "within_tolerance": close,
+           "tolerance": {"rtol": REPLAY_RTOL, "atol": REPLAY_ATOL},
+           "mismatched_session_seq": mismatches[:20],
            "processing_errors": errors["processing_errors"],
            "mismatched_parts": differing,
            "recorded_with": reader.global_info.get("sectormap:software_version"),
@@ -159,14 +167,16 @@ def _replay_loop(args: argparse.Namespace, reader: RecordingReader,
            "elapsed_s": time.monotonic() - t0,
            "map": room_map.to_dict() if room_map is not None else None}
     rc = (EXIT_DAMAGED if damage else
-          0 if identical == compared == len(recorded) else EXIT_DIFFERENT)
+          0 if identical + close == compared == len(recorded) else EXIT_DIFFERENT)
     args.exit_status = rc  # the result even if the reader of stdout has gone (cli.main)
     if args.json:
         print_json(out)
     else:
         print(f"replayed {replayed} of {total} sweeps of {reader.path} in "  # noqa: T201
               f"{out['elapsed_s']:.1f} s; {identical}/{compared} recorded entries reproduced "
-              f"bit for bit" + (f" (differing: {differing})" if differing else ""))
+              f"bit for bit" + (f", {close} more within the tolerance (relative "
+                                f"{REPLAY_RTOL:g})" if close else "")
+              + (f" (differing: {differing})" if differing else ""))
         for d in damage:
             print(f"damaged: {d}")  # noqa: T201
         if damage:

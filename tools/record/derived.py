@@ -364,3 +364,67 @@ def entry_digest(cir: Any, sector_echoes: Any, room_map: Any) -> str:
         h.update(f"{name}:{arr.dtype.str}:{arr.shape}".encode())
         h.update(arr.tobytes())
     return h.hexdigest()
+
+
+# Replay's tolerance for results that are not bit for bit (another machine: other SIMD widths
+# in the FFT and the libm, another LLVM target). On one machine the processing is
+# deterministic and replay expects the same bits; across machines a number (SI units: s, m,
+# linear gain) may differ by REPLAY_RTOL of its magnitude plus REPLAY_ATOL, an array by
+# REPLAY_RTOL of its peak plus REPLAY_ATOL. 1e-9 relative is 10^6 times the last bit and far
+# below any physical resolution; REPLAY_ATOL (1 fs, 1 fm, a gain of -300 dB) only lets two
+# values that both round to zero agree.
+REPLAY_RTOL = 1e-9
+REPLAY_ATOL = 1e-15
+
+
+def _close(a: Any, b: Any, arrays_a: dict[str, np.ndarray], arrays_b: dict[str, np.ndarray]
+           ) -> bool:
+    """Whether two encoded values (:func:`_encode_value`) agree within the replay tolerance:
+    the same structure, the same strings, integers and flags, numbers and arrays close."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return False
+        if set(a) == {"__array__"}:
+            x, y = arrays_a[a["__array__"]], arrays_b[b["__array__"]]
+            if x.shape != y.shape or x.dtype != y.dtype:
+                return False
+            if x.dtype.kind not in "fc":
+                return bool(np.array_equal(x, y))
+            if not np.array_equal(np.isfinite(x), np.isfinite(y)):
+                return False
+            fin = np.isfinite(x)
+            if not np.array_equal(x[~fin], y[~fin]):
+                return False
+            xf = x[fin].astype(np.complex128)
+            yf = y[fin].astype(np.complex128)
+            peak = float(np.max(np.abs(xf), initial=0.0))
+            return bool(np.all(np.abs(xf - yf) <= REPLAY_RTOL * peak + REPLAY_ATOL))
+        return all(_close(a[k], b[k], arrays_a, arrays_b) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_close(x, y, arrays_a, arrays_b)
+                                        for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float | int) and not isinstance(b, bool):
+        return abs(a - b) <= REPLAY_RTOL * max(abs(a), abs(b)) + REPLAY_ATOL
+    if isinstance(b, float) and isinstance(a, int) and not isinstance(a, bool):
+        return _close(b, a, arrays_b, arrays_a)
+    return type(a) is type(b) and a == b
+
+
+def entry_parts_close(a: tuple[Any, Any, Any], b: tuple[Any, Any, Any]) -> list[str]:
+    """The parts (``"cir"``, ``"echoes"``, ``"map"``) of two entries ``(cir, sector_echoes,
+    room_map)`` that differ by more than the replay tolerance (:data:`REPLAY_RTOL`,
+    :data:`REPLAY_ATOL`); empty when they agree within it. A different number of echoes,
+    another flag or quality is a difference however small the numbers' are."""
+    out = []
+    for part, x, y in (("cir", a[0], b[0]), ("echoes", a[1], b[1]), ("map", a[2], b[2])):
+        arrays_x: dict[str, np.ndarray] = {}
+        arrays_y: dict[str, np.ndarray] = {}
+        if part == "map":
+            ex = None if x is None else _map_to_json(x)
+            ey = None if y is None else _map_to_json(y)
+        else:
+            ex = None if x is None else _encode_value(x, part, arrays_x)
+            ey = None if y is None else _encode_value(y, part, arrays_y)
+        if not _close(ex, ey, arrays_x, arrays_y):
+            out.append(part)
+    return out
