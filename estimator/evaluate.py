@@ -12,14 +12,26 @@ honest about failures.
 
 Chains (``chain``):
 
-* ``"cir"`` (default, fast): the simulator's noise-free band-limited CIR per sector
+* ``"full"`` (default: what a survey runs): simulated dwells (int16 ADC samples with
+  leakage, system delay, switch transient) → :func:`sectormap.dsp.process_sweep` →
+  estimator.
+* ``"cir"`` (fast): the simulator's noise-free band-limited CIR per sector
   (``ChannelSimulator.ideal_cir``) plus complex Gaussian noise at the post-correlation level
   of the configured radio (thermal kT·F·B at the RX over the TX power, divided by the
   processing gain N·M), then :mod:`.cir_echoes`. Leakage and its calibration residue and the
   ADC are not modelled on this path.
-* ``"full"``: simulated dwells (int16 ADC samples with leakage, system delay, switch
-  transient) → :func:`sectormap.dsp.process_sweep` → estimator, when the DSP package
-  provides it.
+
+Scenarios besides the scene files: ``random-rooms`` and ``random-furnished`` (a new room
+per pair from :mod:`sectormap.firmware_iface.sim.generate`), ``empty-room``. Seeds: pair
+``i`` of an evaluation with seed ``K`` uses noise seed ``K + i`` and, for
+``random-furnished``, room seed ``K + i``; the seed sets (:data:`SEED_SETS`: ``tune`` =
+seeds 0–999, ``heldout`` = from 1 000 000 on) keep tuning and reporting apart.
+
+Besides the paper's statistics the summary has ``near_wall_error_m`` (node-to-wall errors
+of the walls 0.3–0.7 m from their node, from each pair's truth) and the wall errors of the
+maps the estimator did not flag (``unflagged_wall_error_m``: the requirement is that no
+wall of an unflagged map is off by more than :data:`UNFLAGGED_WALL_LIMIT_M`) and of those
+it flagged (``flagged_wall_error_m``).
 
 ``rtt_binning="floor"`` reproduces the paper's data: each path's delay is binned *down*
 into its 1/f_s tap (as the WHERE2 ray tracer's CIRs are) instead of band-limited, so the
@@ -53,26 +65,33 @@ from sectormap.estimator.types import WALL_NAMES, NodePose, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
 from sectormap.firmware_iface.sim.channel import pair_simulators
+from sectormap.firmware_iface.sim.generate import (  # noqa: F401  (random_room: re-exported)
+    NEAR_WALL_M,
+    RANDOM_FURNITURE_MATERIALS,
+    RANDOM_HEIGHT_M,
+    RANDOM_LENGTH_M,
+    RANDOM_WALL_MATERIALS,
+    RANDOM_WIDTH_M,
+    SEED_SETS,
+    furnished_room,
+    random_room,
+)
 from sectormap.firmware_iface.sim.scene import load_scene, scene_from_dict
 
 log = logging.getLogger(__name__)
 
 RTT_BINNINGS = ("none", "floor")
 CHAINS = ("cir", "full")
-EXTRA_SCENARIOS = ("random-rooms", "empty-room")
+DEFAULT_CHAIN = "full"  # the live chain: simulated ADC dwells → DSP → estimator
+EXTRA_SCENARIOS = ("random-rooms", "random-furnished", "empty-room")
 DETECTORS = ("builtin", "dsp")
 DSP_MAX_ECHOES = 16
 DEFAULT_N_TAPS = 96  # 144 m of one-way range: every room path and its pulse tail
 # The paper's reference points (Figs. 5 and 6).
 PAPER_REL_DIM = {"p50": 0.07, "p85": 0.15}
 PAPER_WALL_ERROR_M = {"p70": 0.6, "p75": 0.7, "p95": 1.2, "max": 1.8}
-
-# Random rooms: ranges of the generated rooms (m) and furniture.
-RANDOM_WIDTH_M = (3.5, 9.0)
-RANDOM_LENGTH_M = (4.0, 12.0)
-RANDOM_HEIGHT_M = (2.4, 3.4)
-RANDOM_WALL_MATERIALS = ("concrete", "brick", "plasterboard", "glass")
-RANDOM_FURNITURE_MATERIALS = ("wood", "chipboard", "metal")
+# No wall of a map the estimator did not flag may be off by more than this (m).
+UNFLAGGED_WALL_LIMIT_M = 1.5
 
 
 @dataclass
@@ -88,18 +107,27 @@ class PairResult:
     quality: int
     error: str = ""
     extras: dict = field(default_factory=dict)
+    # true node-to-wall distances (m), in the order of wall_errors_m (node 1's left, right,
+    # bottom, top, then node 2's); empty when the truth is unknown
+    truth_wall_distances_m: list[float] = field(default_factory=list)
 
 
 def _scene_for(scenario: str, pair: int, seed: int, paths_file: str | None):
-    """The scene and pair index inside it for evaluation pair ``pair``."""
+    """The scene, the pair index inside it and what the generator says about the pair
+    (``random-furnished``: placement rule and trap node) for evaluation pair ``pair``."""
     if paths_file:
-        return _cached_scene(paths_file), pair
+        return _cached_scene(paths_file), pair, {}
     if scenario == "random-rooms":
-        return scene_from_dict(random_room(seed * 100_003 + pair), f"random-room-{pair}"), 0
+        return (scene_from_dict(random_room(seed * 100_003 + pair), f"random-room-{pair}"), 0,
+                {})
+    if scenario == "random-furnished":
+        room = furnished_room(seed + pair)
+        return room.to_scene(), 0, {"room_seed": seed + pair, "placement": room.placement,
+                                    "trap_node": room.trap_node}
     if scenario == "empty-room":
         base = _cached_scene("paper-room")
-        return replace(base, furniture=(), name="empty-room", _generated=[]), pair
-    return _cached_scene(scenario), pair
+        return replace(base, furniture=(), name="empty-room", _generated=[]), pair, {}
+    return _cached_scene(scenario), pair, {}
 
 
 _SCENES: dict = {}
@@ -111,49 +139,43 @@ def _cached_scene(name: str):
     return _SCENES[name]
 
 
-def random_room(seed: int) -> dict:
-    """A random furnished rectangular room with one generated node pair (scene dict)."""
-    rng = np.random.default_rng(seed)
-    w = float(rng.uniform(*RANDOM_WIDTH_M))
-    length = float(rng.uniform(*RANDOM_LENGTH_M))
-    h = float(rng.uniform(*RANDOM_HEIGHT_M))
-    walls = {s: str(rng.choice(RANDOM_WALL_MATERIALS)) for s in ("left", "right", "bottom", "top")}
-    furniture = []
-    for i in range(int(rng.integers(0, 5))):
-        mat = str(rng.choice(RANDOM_FURNITURE_MATERIALS))
-        if rng.random() < 0.5:  # against a wall: a cabinet or bookcase
-            depth = float(rng.uniform(0.3, 0.6))
-            span = float(rng.uniform(0.8, 2.5))
-            height = float(rng.uniform(0.8, 2.2))
-            side = int(rng.integers(4))
-            if side in (0, 1):
-                y0 = float(rng.uniform(0, max(length - span, 0.01)))
-                x0 = 0.0 if side == 0 else w - depth
-                box = (x0, y0, 0.0, depth, min(span, length - y0), height)
-            else:
-                x0 = float(rng.uniform(0, max(w - span, 0.01)))
-                y0 = 0.0 if side == 2 else length - depth
-                box = (x0, y0, 0.0, min(span, w - x0), depth, height)
-        else:  # a table top in the room
-            sx, sy = float(rng.uniform(0.8, 1.8)), float(rng.uniform(0.6, 1.0))
-            x0 = float(rng.uniform(0.3, max(w - sx - 0.3, 0.31)))
-            y0 = float(rng.uniform(0.3, max(length - sy - 0.3, 0.31)))
-            box = (x0, y0, 0.72, min(sx, w - x0), min(sy, length - y0), 0.04)
-        furniture.append({"name": f"f{i}", "material": mat, "x_m": box[0], "y_m": box[1],
-                          "z_m": box[2], "size_x_m": box[3], "size_y_m": box[4],
-                          "size_z_m": box[5]})
-    return {"schema": "sectormap.scene/1", "name": f"random-{seed}",
-            "room": {"width_m": w, "length_m": length, "height_m": h,
-                     "materials": {**walls, "floor": "concrete", "ceiling": "ceiling-board"}},
-            "furniture": furniture,
-            "pairs": {"generator": {"count": 1, "seed": int(seed % (2**31))}}}
+def truth_wall_distances(scenario: str, pair: int, seed: int = 0,
+                         paths_file: str | None = None) -> list[float]:
+    """The true node-to-wall distances (m) of evaluation pair ``pair``: node 1's left,
+    right, bottom, top, then node 2's (the order of :attr:`PairResult.wall_errors_m`)."""
+    scene, index, _ = _scene_for(scenario, pair, seed, paths_file)
+    nodes = (scene.external_paths.placements(index) if scene.external_paths is not None
+             else scene.pair(index))
+    return [float(d) for node in nodes for d in scene.room.wall_distances(node.x_m, node.y_m)]
+
+
+def seed_range(seed_set: str, pairs: int) -> range:
+    """The seeds (noise, and room seeds of ``random-furnished``) of ``pairs`` pairs of a
+    seed set; :class:`ConfigError` when the set is unknown or has fewer seeds."""
+    if seed_set not in SEED_SETS:
+        raise ConfigError(f"seed_set must be one of {tuple(SEED_SETS)}, got {seed_set!r}",
+                          key="seed_set", value=seed_set)
+    seeds = SEED_SETS[seed_set]
+    if pairs > len(seeds):
+        raise ConfigError(f"seed set {seed_set!r} has {len(seeds)} seeds "
+                          f"({seeds.start}..{seeds.stop - 1}), {pairs} pairs asked",
+                          key="pairs", value=pairs)
+    return range(seeds.start, seeds.start + pairs)
+
+
+def seed_set_of(seeds: range) -> str:
+    """The seed set holding every seed of ``seeds``, else ``"custom"``."""
+    for name, r in SEED_SETS.items():
+        if seeds.start >= r.start and seeds.stop <= r.stop:
+            return name
+    return "custom"
 
 
 def scenario_pair_count(scenario: str, paths_file: str | None = None) -> int | None:
     """Pairs available in a scenario (None: unlimited, generated)."""
     if paths_file:
         return _cached_scene(paths_file).pair_count
-    if scenario == "random-rooms":
+    if scenario in ("random-rooms", "random-furnished"):
         return None
     if scenario == "empty-room":
         return _cached_scene("paper-room").pair_count
@@ -266,11 +288,11 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
 
 
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
-                  seed: int = 0, paths_file: str | None = None, chain: str = "cir",
+                  seed: int = 0, paths_file: str | None = None, chain: str = DEFAULT_CHAIN,
                   radio: RadioConfig | None = None, detector: str = "dsp") -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth."""
     radio = radio or RadioConfig()
-    scene, index = _scene_for(scenario, pair, seed, paths_file)
+    scene, index, info = _scene_for(scenario, pair, seed, paths_file)
     sims = pair_simulators(scene, radio, index, seed=seed + pair)
     truth = sims[0].truth
     poses = [NodePose(nid, x, y, h) for nid, x, y, h in truth.poses]
@@ -283,12 +305,13 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
             echoes += node_echoes_cir(sim, method, rtt_binning, radio, rng, detector=detector)
     tw = truth.walls_node1_m
     true_dims = (tw[1] - tw[0], tw[3] - tw[2])
+    true_distances = [float(d) for sim in sims for d in sim.truth.wall_distances_m]
     try:
         m = estimate(echoes, poses, method, carrier_hz=radio.carrier_hz,
                      bandwidth_hz=radio.bandwidth_hz)
     except EstimatorError as exc:
         return PairResult(pair, tw, (math.nan,) * 4, (math.nan,) * 4, (math.inf, math.inf),
-                          [math.inf] * 8, -1, str(exc))
+                          [math.inf] * 8, -1, str(exc), dict(info), true_distances)
     dims = (m.width_m, m.length_m)
     rel = tuple(abs(d - t) / t if math.isfinite(d) else math.inf
                 for d, t in zip(dims, true_dims, strict=True))
@@ -298,7 +321,8 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
         for e, t in zip(est, sim.truth.wall_distances_m, strict=True):
             errs.append(abs(e - t) if math.isfinite(e) else math.inf)
     return PairResult(pair, tw, m.walls_m, m.sigma_m, rel, errs, int(m.quality),
-                      extras={"notes": m.extras.get("notes", [])})
+                      extras={"notes": m.extras.get("notes", []), **info},
+                      truth_wall_distances_m=true_distances)
 
 
 def map_errors(room_map: RoomMap, truth_walls_m: Sequence[float]) -> dict:
@@ -335,8 +359,34 @@ def percentiles(values: list[float], qs: dict[str, float]) -> dict[str, float]:
 _FAILED = 1e300  # stands for a failed (infinite) error while percentiles are interpolated
 
 
+def near_wall_errors(results: list[PairResult],
+                     near_m: tuple[float, float] = NEAR_WALL_M) -> list[float]:
+    """The node-to-wall errors (m) of the walls whose true distance to their node is within
+    ``near_m`` (inclusive), over every pair whose truth is known."""
+    lo, hi = near_m
+    return [e for r in results
+            for e, d in zip(r.wall_errors_m, r.truth_wall_distances_m, strict=False)
+            if lo <= d <= hi]
+
+
+def _error_stats(values: list[float]) -> dict:
+    """Median, p95 and max of errors (inf for failures) and their count."""
+    return {**percentiles(values, {"median": 50, "p95": 95, "max": 100}), "count": len(values)}
+
+
+def _map_group_stats(group: list[PairResult], limit_m: float) -> dict:
+    """Wall errors of a group of maps: their statistics, and walls / maps over ``limit_m``."""
+    walls = [e for r in group for e in r.wall_errors_m]
+    stats = _error_stats(walls)
+    stats["walls"] = stats.pop("count")
+    return {"pairs": len(group), **stats, "limit_m": limit_m,
+            "walls_over_limit": sum(1 for e in walls if e > limit_m),
+            "pairs_over_limit": sum(1 for r in group if max(r.wall_errors_m) > limit_m)}
+
+
 def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning: str,
-              seed: int, chain: str, detector: str = "dsp") -> dict:
+              seed: int, chain: str, detector: str = "dsp", seed_set: str | None = None
+              ) -> dict:
     """The statistics object printed by ``sectormap evaluate --json``."""
     rel_h = [r.rel_dim_error[0] for r in results]
     rel_v = [r.rel_dim_error[1] for r in results]
@@ -351,13 +401,23 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
     za = np.asarray(z)
     qrel = {"p50": 50, "p85": 85}
     qwall = {"p50": 50, "p70": 70, "p75": 75, "p95": 95, "max": 100}
-    return {
+    # maps: unflagged (quality 0, no failure), flagged (any MapQuality flag); failed pairs
+    # (no map at all) are in neither and counted in failed_pairs
+    unflagged = [r for r in results if not r.error and r.quality == 0]
+    flagged = [r for r in results if not r.error and r.quality > 0]
+    out = {
         "method": method, "scenario": scenario, "pairs": len(results),
         "rtt_binning": rtt_binning, "seed": seed, "chain": chain, "detector": detector,
+        "seed_set": seed_set or seed_set_of(range(seed, seed + len(results))),
+        "seeds": [seed, seed + len(results) - 1],
         "rel_dim_error": percentiles(rel, qrel),
         "rel_dim_error_horizontal": percentiles(rel_h, qrel),
         "rel_dim_error_vertical": percentiles(rel_v, qrel),
         "wall_error_m": percentiles(wall, qwall),
+        "near_wall_error_m": {**_error_stats(near_wall_errors(results)),
+                              "range_m": list(NEAR_WALL_M)},
+        "unflagged_wall_error_m": _map_group_stats(unflagged, UNFLAGGED_WALL_LIMIT_M),
+        "flagged_wall_error_m": _map_group_stats(flagged, UNFLAGGED_WALL_LIMIT_M),
         "failed_pairs": sum(1 for r in results if r.error),
         "flagged_pairs": sum(1 for r in results if r.quality > 0),
         "unobserved_walls": sum(1 for r in results for w in r.walls_m if not math.isfinite(w)),
@@ -365,14 +425,33 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
                            "within_2sigma": float(np.mean(za <= 2)) if za.size else math.nan},
         "paper_reference": {"rel_dim_error": PAPER_REL_DIM, "wall_error_m": PAPER_WALL_ERROR_M},
     }
+    placements = sorted({r.extras["placement"] for r in results if "placement" in r.extras})
+    if placements:  # generated rooms: the errors per placement rule
+        out["by_placement"] = {}
+        for name in placements:
+            group = [r for r in results if r.extras.get("placement") == name]
+            out["by_placement"][name] = {
+                "pairs": len(group),
+                "wall_error_m": percentiles([e for r in group for e in r.wall_errors_m],
+                                            {"p50": 50, "p95": 95, "max": 100}),
+                "near_wall_error_m": _error_stats(near_wall_errors(group)),
+                "unflagged_pairs_over_limit": sum(
+                    1 for r in group if not r.error and r.quality == 0
+                    and max(r.wall_errors_m) > UNFLAGGED_WALL_LIMIT_M)}
+    return out
 
 
 def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
-                   seed: int = 0, paths_file: str | None = None, chain: str = "cir",
-                   radio: RadioConfig | None = None, detector: str = "dsp",
+                   seed: int = 0, seed_set: str | None = None, paths_file: str | None = None,
+                   chain: str = DEFAULT_CHAIN, radio: RadioConfig | None = None,
+                   detector: str = "dsp",
                    progress: Callable[[int, int, float], None] | None = None
                    ) -> tuple[dict, list[PairResult]]:
-    """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results)."""
+    """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results).
+
+    Pair ``i`` uses seed ``seed + i`` (noise; the room of ``random-furnished``). With
+    ``seed_set`` (``"tune"`` or ``"heldout"``, :data:`SEED_SETS`) the seeds are the first
+    ``pairs`` of that set instead, and ``seed`` must stay 0."""
     if method not in METHODS:
         raise ConfigError(f"method must be one of {METHODS}, got {method!r}", key="method",
                           value=method)
@@ -392,6 +471,17 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     if not (isinstance(pairs, int) and pairs >= 1):
         raise ConfigError(f"pairs must be an integer >= 1, got {pairs!r}", key="pairs",
                           value=pairs)
+    if seed_set is not None:
+        if seed != 0:
+            raise ConfigError(f"give a seed or a seed set, not both (seed {seed}, seed set "
+                              f"{seed_set!r})", key="seed", value=seed)
+        seed = seed_range(seed_set, pairs).start
+    elif not (isinstance(seed, int) and seed >= 0):
+        raise ConfigError(f"seed must be an integer >= 0, got {seed!r}", key="seed", value=seed)
+    elif seed_set_of(range(seed, seed + pairs)) == "custom" and any(
+            seed < r.stop and r.start < seed + pairs for r in SEED_SETS.values()):
+        log.warning("seeds %d..%d straddle the seed sets %s", seed, seed + pairs - 1,
+                    {k: f"{r.start}..{r.stop - 1}" for k, r in SEED_SETS.items()})
     available = scenario_pair_count(scenario, paths_file)
     if available is not None and pairs > available:
         raise ConfigError(f"scenario {paths_file or scenario!r} has {available} pairs, "
@@ -409,13 +499,19 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
             # a pair the chain cannot process is counted as a failure (infinite errors),
             # and the evaluation goes on
             log.warning("pair %d failed: %s: %s", i, type(exc).__name__, exc)
+            try:
+                distances = truth_wall_distances(scenario, i, seed, paths_file)
+            except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError):
+                distances = []
             results.append(PairResult(i, (math.nan,) * 4, (math.nan,) * 4, (math.nan,) * 4,
                                       (math.inf, math.inf), [math.inf] * 8, -1,
-                                      f"{type(exc).__name__}: {exc}"))
+                                      f"{type(exc).__name__}: {exc}",
+                                      truth_wall_distances_m=distances))
         if progress:
             progress(i + 1, pairs, time.monotonic() - t0)
     summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
-                        detector if method == "robust" and rtt_binning == "none" else "builtin")
+                        detector if method == "robust" and rtt_binning == "none" else "builtin",
+                        seed_set)
     summary["elapsed_s"] = time.monotonic() - t0
     return summary, results
 

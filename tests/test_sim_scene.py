@@ -31,11 +31,17 @@ def with_changes(**changes) -> dict:
     return doc
 
 
+# share of pairs with a node within 1 m of two walls: about the generator's 0.2 in the
+# large rooms; the 3 x 3.4 m store room puts many more nodes near a corner by its size alone
+CORNER_SHARE = {"storeroom": (0.2, 0.7)}
+NEAR_WALL_SCENES = ("storeroom", "furnished-hall")  # near_wall_fraction = 0.3
+
+
 @pytest.mark.parametrize("name", SCENARIO_NAMES)
 def test_shipped_scenarios_offer_at_least_200_valid_pairs(name):
     scene = load_scene(name)
     assert scene.pair_count >= 200
-    corner = 0
+    corner = near_wall = 0
     for i in range(scene.pair_count):
         a, b = scene.pair(i)
         for node in (a, b):
@@ -44,12 +50,68 @@ def test_shipped_scenarios_offer_at_least_200_valid_pairs(name):
                            for box in scene.furniture)
         if i > 0:  # the explicit pair 0 is hand-placed; the generator's pairs obey 1-4 m
             assert 1.0 - 1e-9 <= math.hypot(a.x_m - b.x_m, a.y_m - b.y_m) <= 4.0 + 1e-9
-        for node in (a, b):
-            d = sorted(scene.room.wall_distances(node.x_m, node.y_m))
-            if d[1] <= 1.0:
-                corner += 1
-                break
-    assert 0.15 <= corner / scene.pair_count <= 0.4
+        dists = [sorted(scene.room.wall_distances(n.x_m, n.y_m)) for n in (a, b)]
+        corner += any(d[1] <= 1.0 for d in dists)
+        near_wall += any(d[0] <= 0.7 for d in dists)
+    lo, hi = CORNER_SHARE.get(name, (0.15, 0.4))
+    assert lo <= corner / scene.pair_count <= hi
+    if name in NEAR_WALL_SCENES:
+        assert near_wall / scene.pair_count >= 0.3
+
+
+@pytest.mark.parametrize(("name", "pair150"), [
+    ("paper-room", (3.7369412656379737, 4.44864244877228, 0.7615590989006304, 5.406350235121559)),
+    ("office", (4.702468529650278, 1.0655653287497602, 3.2146498144372098, 3.520589856058015)),
+    ("skewed-room", (2.3594741955991902, 4.001561990269187, 4.519629008929475,
+                     0.9521823290880411)),
+    ("concrete-room", (2.4192395671960867, 3.183464686764534, 2.2329214352249633,
+                       1.201571715947043)),
+])
+def test_the_original_scenarios_keep_their_generated_pairs(name, pair150):
+    # placements drawn before near_wall_fraction existed: the setting draws nothing at 0
+    a, b = load_scene(name).pair(150)
+    assert (a.x_m, a.y_m, b.x_m, b.y_m) == pytest.approx(pair150, abs=1e-12)
+
+
+def _near_wall_pairs(fraction: float) -> int:
+    doc = with_changes(pairs={"generator": {"count": 200, "seed": 3, "corner_fraction": 0.0,
+                                            "near_wall_fraction": fraction}})
+    doc["room"].update(width_m=8.0, length_m=10.0)
+    scene = scene_from_dict(doc, "test-scene")
+    return sum(any(min(scene.room.wall_distances(n.x_m, n.y_m)) <= 0.7 for n in scene.pair(i))
+               for i in range(1, scene.pair_count))
+
+
+def test_near_wall_fraction_puts_that_share_of_pairs_next_to_one_wall():
+    by_chance, with_half = _near_wall_pairs(0.0), _near_wall_pairs(0.5)
+    # in an 8 x 10 m room a pair has a node 0.3-0.7 m from a wall by chance about a
+    # quarter of the time (the 0.4 m strip along the walls is ~19 % of the free floor, per
+    # node); half the pairs placed there give 100 + ~25 of 199
+    assert 0.15 <= by_chance / 199 <= 0.35
+    assert with_half >= 100
+    assert with_half <= 100 + 0.35 * 99 + 15  # the other 99 at most at the chance share, +3 sd
+
+
+@pytest.mark.parametrize(("name", "node", "sector", "face"), [
+    ("storeroom", 1, 2, "shelving.y-"), ("furnished-hall", 1, 2, "cabinet-1.y-")])
+def test_trap_scenes_put_an_end_face_in_line_with_the_corner_node(name, node, sector, face):
+    scene = load_scene(name)
+    sim = ChannelSimulator(scene, pair=0, node=node, noise=False)
+    strongest = sim.paths[int(np.argmax(np.abs(sim.path_gains[sector])))]
+    assert strongest.label == face
+
+
+@pytest.mark.parametrize("name", ["storeroom", "furnished-hall"])
+def test_trap_scenes_stand_their_wall_furniture_2_to_5_cm_off_the_wall(name):
+    scene = load_scene(name)
+    w, length = scene.room.width_m, scene.room.length_m
+    metal_flush = 0
+    for box in scene.furniture:
+        gaps = (box.lo[0], w - box.hi[0], box.lo[1], length - box.hi[1])
+        near = [g for g in gaps if g < 0.3]
+        assert all(0.02 - 1e-9 <= g <= 0.05 + 1e-9 for g in near), (box.name, gaps)
+        metal_flush += bool(near) and box.material.name == "metal"
+    assert metal_flush >= 2
 
 
 def test_pair_generation_is_seeded_and_repeatable():
@@ -95,6 +157,12 @@ def test_paper_pair_has_one_node_near_the_upper_left_corner_and_one_near_the_cen
      "pairs.generator.max_separation_m"),
     ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
                "generator": {"count": -2}}}, "pairs.generator.count"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": 5, "corner_fraction": 0.6, "near_wall_fraction": 0.6}}},
+     "pairs.generator.near_wall_fraction"),
+    ({"pairs": {"explicit": [[{"x_m": 1.0, "y_m": 1.0}, {"x_m": 2.0, "y_m": 3.0}]],
+               "generator": {"count": 5, "near_wall_fraction": 0.3, "min_wall_m": 0.8}}},
+     "pairs.generator.min_wall_m"),
 ])
 def test_invalid_scene_names_the_field_and_value(changes, key):
     with pytest.raises(SceneError) as info:

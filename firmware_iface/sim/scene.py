@@ -25,7 +25,8 @@ from sectormap.firmware_iface.sim.materials import Material, material_table
 SCENE_SCHEMA = "sectormap.scene/1"
 WALLS = ("left", "right", "bottom", "top")
 SURFACES = WALLS + ("floor", "ceiling")
-SCENARIO_NAMES = ("paper-room", "concrete-room", "office", "skewed-room")
+SCENARIO_NAMES = ("paper-room", "concrete-room", "office", "skewed-room", "storeroom",
+                  "furnished-hall")
 
 # Pair generator defaults (issue: both nodes >= 0.3 m from walls, outside furniture, 1–4 m
 # apart, about a fifth with one node near a corner)
@@ -35,6 +36,8 @@ PAIR_MAX_SEPARATION_M = 4.0
 PAIR_CORNER_FRACTION = 0.2
 PAIR_CORNER_MAX_M = 1.0  # "near a corner": within this of both corner walls
 PAIR_FURNITURE_CLEARANCE_M = 0.15
+PAIR_NEAR_WALL_FRACTION = 0.0  # share of pairs with one node close to one wall (opt-in)
+PAIR_NEAR_WALL_MAX_M = 0.7  # "close to a wall": min_wall_m .. this from it
 
 
 @dataclass(frozen=True)
@@ -391,8 +394,8 @@ def _validate_generator(gen: dict, source: str) -> None:
     """Type- and range-check the pair generator's settings (they are used lazily)."""
     prefix = "pairs.generator."
     for key in gen:
-        if key not in ("count", "seed", "corner_fraction", "min_wall_m", "min_separation_m",
-                       "max_separation_m"):
+        if key not in ("count", "seed", "corner_fraction", "near_wall_fraction", "min_wall_m",
+                       "min_separation_m", "max_separation_m"):
             raise SceneError(f"{source}: {prefix}{key} is not a generator setting",
                              key=prefix + key, value=gen[key])
     for key in ("count", "seed"):
@@ -405,7 +408,16 @@ def _validate_generator(gen: dict, source: str) -> None:
     if fraction > 1.0:
         raise SceneError(f"{source}: {prefix}corner_fraction must be in [0, 1], got {fraction}",
                          key=prefix + "corner_fraction", value=fraction)
-    _num(gen, "min_wall_m", prefix, source, default=PAIR_MIN_WALL_M, minimum=0.0)
+    near = _num(gen, "near_wall_fraction", prefix, source, default=PAIR_NEAR_WALL_FRACTION,
+                minimum=0.0)
+    if near + fraction > 1.0:
+        raise SceneError(f"{source}: {prefix}near_wall_fraction + corner_fraction must be <= 1, "
+                         f"got {near} + {fraction}", key=prefix + "near_wall_fraction", value=near)
+    min_wall = _num(gen, "min_wall_m", prefix, source, default=PAIR_MIN_WALL_M, minimum=0.0)
+    if near > 0 and min_wall >= PAIR_NEAR_WALL_MAX_M:
+        raise SceneError(f"{source}: {prefix}min_wall_m ({min_wall}) leaves no room for "
+                         f"near-wall nodes ({PAIR_NEAR_WALL_MAX_M} m from a wall)",
+                         key=prefix + "min_wall_m", value=min_wall)
     lo = _num(gen, "min_separation_m", prefix, source, default=PAIR_MIN_SEPARATION_M,
               minimum=0.0)
     hi = _num(gen, "max_separation_m", prefix, source, default=PAIR_MAX_SEPARATION_M,
@@ -418,7 +430,10 @@ def _validate_generator(gen: dict, source: str) -> None:
 def generate_pairs(scene: Scene) -> list[tuple[NodePlacement, NodePlacement]]:
     """The seeded pair generator: nodes >= ``min_wall_m`` from walls and clear of
     furniture, ``min_separation_m``..``max_separation_m`` apart, a ``corner_fraction`` of
-    pairs with one node within :data:`PAIR_CORNER_MAX_M` of two walls."""
+    pairs with one node within :data:`PAIR_CORNER_MAX_M` of two walls, and (opt-in) a
+    ``near_wall_fraction`` with one node ``min_wall_m``..:data:`PAIR_NEAR_WALL_MAX_M` from
+    one wall. With ``near_wall_fraction`` = 0 (the default) the generator draws exactly what
+    it drew before the setting existed."""
     gen = scene.generator
     count = int(gen.get("count", 0))
     rng = np.random.default_rng(int(gen.get("seed", 0)))
@@ -426,6 +441,7 @@ def generate_pairs(scene: Scene) -> list[tuple[NodePlacement, NodePlacement]]:
     min_sep = float(gen.get("min_separation_m", PAIR_MIN_SEPARATION_M))
     max_sep = float(gen.get("max_separation_m", PAIR_MAX_SEPARATION_M))
     corner_fraction = float(gen.get("corner_fraction", PAIR_CORNER_FRACTION))
+    near_fraction = float(gen.get("near_wall_fraction", PAIR_NEAR_WALL_FRACTION))
     room = scene.room
     fp = room.footprint
     xmin, ymin = fp.min(axis=0)
@@ -447,16 +463,36 @@ def generate_pairs(scene: Scene) -> list[tuple[NodePlacement, NodePlacement]]:
         return (float(cx + sx * rng.uniform(min_wall, PAIR_CORNER_MAX_M)),
                 float(cy + sy * rng.uniform(min_wall, PAIR_CORNER_MAX_M)))
 
+    def near_wall_point() -> tuple[float, float]:
+        # a point min_wall .. PAIR_NEAR_WALL_MAX_M in front of a wall (along its own line,
+        # so a wall off square is followed)
+        wall = WALLS[int(rng.integers(4))]
+        p, d = room.wall_line(wall)
+        normal = np.array([-d[1], d[0]])
+        if np.dot(np.array([room.width_m / 2, room.length_m / 2]) - p, normal) < 0:
+            normal = -normal
+        span = room.length_m if wall in ("left", "right") else room.width_m
+        along = rng.uniform(-span / 2 + min_wall, span / 2 - min_wall)
+        q = p + along * d + rng.uniform(min_wall, PAIR_NEAR_WALL_MAX_M) * normal
+        return float(q[0]), float(q[1])
+
     pairs = []
     n_corner = round(count * corner_fraction)
     corner_slots = set(rng.choice(count, size=n_corner, replace=False).tolist()) if count else set()
+    near_slots: set[int] = set()
+    n_near = round(count * near_fraction)
+    if n_near:
+        rest = np.array(sorted(set(range(count)) - corner_slots))
+        near_slots = set(rng.choice(rest, size=min(n_near, len(rest)), replace=False).tolist())
     attempts = 0
     while len(pairs) < count:
         attempts += 1
         if attempts > 200_000:
             raise SceneError(f"{scene.source}: the pair generator cannot place {count} pairs "
                              "with these constraints", key="pairs.generator", value=gen)
-        a = corner_point() if len(pairs) in corner_slots else random_point()
+        slot = len(pairs)
+        a = (corner_point() if slot in corner_slots else
+             near_wall_point() if slot in near_slots else random_point())
         if not free(*a):
             continue
         angle = rng.uniform(0, 2 * math.pi)

@@ -1,22 +1,29 @@
 """``sectormap evaluate``: simulator → echoes → estimator over many node pairs, with the
 paper's statistics (relative room-dimension error p50/p85, node-to-wall error
-p70/p75/p95/max) and optional CDF plots like the paper's Figs. 5 and 6."""
+p70/p75/p95/max), the errors of walls 0.3–0.7 m from their node, the wall errors of
+unflagged and flagged maps, and optional CDF plots like the paper's Figs. 5 and 6.
+
+By default the live chain runs: simulated ADC dwells → DSP → estimator (--chain full)."""
 
 from __future__ import annotations
 
 import argparse
 import json
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
 
 from sectormap.estimator.evaluate import (
     CHAINS,
+    DEFAULT_CHAIN,
     DETECTORS,
     EXTRA_SCENARIOS,
     METHODS,
     RTT_BINNINGS,
+    SEED_SETS,
+    near_wall_errors,
     run_evaluation,
     stderr_progress,
 )
@@ -24,29 +31,54 @@ from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES
 from sectormap.tools.commands.common import print_json
 
+_EPILOG = "\n".join([
+    textwrap.fill("scenarios: " + ", ".join(SCENARIO_NAMES + EXTRA_SCENARIOS)
+                  + " (or --paths FILE for externally ray-traced paths)", 86,
+                  subsequent_indent="  ", break_on_hyphens=False),
+    "",
+    "seeds: pair i of a run with --seed K uses seed K + i for its noise and, with",
+    "  random-furnished, for its room. Seed sets keep tuning and reporting apart:",
+    *(f"  --seed-set {name}: seeds {r.start}..{r.stop - 1}" for name, r in SEED_SETS.items()),
+    "  Choose parameters on the tune set only; run the heldout set once, to report.",
+    "",
+    "JSON: wall_error_m (all walls), near_wall_error_m (walls 0.3-0.7 m from their node),",
+    "  unflagged_wall_error_m / flagged_wall_error_m (maps without / with a MapQuality",
+    "  flag; no unflagged wall may be off by more than 1.5 m), sigma_coverage, and for",
+    "  random-furnished by_placement (errors per pair-placement rule).",
+])
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate", help="evaluate an estimator over simulated node pairs",
         description=__doc__,
-        epilog="scenarios: " + ", ".join(SCENARIO_NAMES + EXTRA_SCENARIOS)
-        + " (or --paths FILE for externally ray-traced paths)")
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        epilog=_EPILOG)
     p.add_argument("--scenario", default="paper-room",
-                   help="shipped scenario, random-rooms, empty-room, or a scene file "
-                        "(default: paper-room)")
+                   help="shipped scenario, random-rooms, random-furnished, empty-room, or a "
+                        "scene file (default: paper-room)")
     p.add_argument("--pairs", type=int, default=200, help="node pairs to evaluate (default 200)")
     p.add_argument("--method", choices=METHODS, default="robust",
                    help="estimator (default: robust)")
     p.add_argument("--rtt-binning", choices=RTT_BINNINGS, default="none",
                    help="'floor': bin path delays down into 1/B taps, as the paper's ray "
                         "tracer did (default: none, band-limited receiver)")
-    p.add_argument("--chain", choices=CHAINS, default="cir",
-                   help="'cir': simulator CIR + post-correlation noise (fast, default); "
-                        "'full': simulated ADC dwells through the DSP")
+    p.add_argument("--chain", choices=CHAINS, default=None,
+                   help=f"'full': simulated ADC dwells through the DSP, what a survey runs "
+                        f"(default: {DEFAULT_CHAIN}, or cir with --rtt-binning floor); "
+                        "'cir': simulator CIR + post-correlation noise (fast)")
     p.add_argument("--detector", choices=DETECTORS, default="dsp",
                    help="echo detector for the robust method on the 'cir' chain: the DSP "
                         "package's (default) or the estimator's built-in CLEAN")
-    p.add_argument("--seed", type=int, default=0, help="noise / random-room seed (default 0)")
+    seeds = p.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=int, default=0,
+                       help="first seed: pair i uses seed K + i for its noise and, with "
+                            "random-furnished, its room (default 0)")
+    seeds.add_argument("--seed-set", choices=tuple(SEED_SETS), default=None,
+                       help="the first --pairs seeds of a seed set: "
+                            + ", ".join(f"{n} {r.start}..{r.stop - 1}"
+                                        for n, r in SEED_SETS.items())
+                            + " (tune parameters on tune; report held-out figures once)")
     p.add_argument("--paths", metavar="FILE", default=None,
                    help="evaluate on an external paths file (sectormap.paths/1)")
     p.add_argument("--periods", type=int, default=None,
@@ -62,17 +94,21 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     radio = RadioConfig() if args.periods is None else RadioConfig(periods=args.periods)
+    chain = args.chain or ("cir" if args.rtt_binning != "none" else DEFAULT_CHAIN)
     summary, results = run_evaluation(
         args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
-        paths_file=args.paths, chain=args.chain, radio=radio, detector=args.detector,
-        progress=None if args.quiet else stderr_progress)
+        seed_set=args.seed_set, paths_file=args.paths, chain=chain, radio=radio,
+        detector=args.detector, progress=None if args.quiet else stderr_progress)
     if args.per_pair:
         with open(args.per_pair, "w") as fh:
             for r in results:
                 fh.write(json.dumps(_jsonable({
                     "pair": r.pair, "truth_walls_m": r.truth_walls_m, "walls_m": r.walls_m,
                     "sigma_m": r.sigma_m, "rel_dim_error": r.rel_dim_error,
-                    "wall_errors_m": r.wall_errors_m, "quality": r.quality, "error": r.error})) + "\n")
+                    "wall_errors_m": r.wall_errors_m,
+                    "truth_wall_distances_m": r.truth_wall_distances_m, "quality": r.quality,
+                    "error": r.error,
+                    **{k: v for k, v in r.extras.items() if k != "notes"}})) + "\n")
     if args.plot:
         summary["plots"] = plot_cdfs(results, summary, Path(args.plot))
     if args.json:
@@ -102,8 +138,15 @@ def _print_table(s: dict) -> None:
           f"p85 {100 * rel['p85']:.1f} %   (paper: 7 %, 15 %)")
     print(f"node-to-wall error: p70 {wall['p70']:.2f} m  p75 {wall['p75']:.2f} m  "  # noqa: T201
           f"p95 {wall['p95']:.2f} m  max {wall['max']:.2f} m   (paper: 0.6, 0.7, 1.2, 1.8 m)")
+    near, ok = s["near_wall_error_m"], s["unflagged_wall_error_m"]
+    print(f"walls {near['range_m'][0]}-{near['range_m'][1]} m from their node: "  # noqa: T201
+          f"{near['count']}, error median {near['median']:.2f} m  p95 {near['p95']:.2f} m  "
+          f"max {near['max']:.2f} m")
+    print(f"unflagged maps {ok['pairs']}: wall error max {ok['max']:.2f} m, "  # noqa: T201
+          f"{ok['pairs_over_limit']} maps with a wall off by more than {ok['limit_m']} m")
     print(f"failed pairs {s['failed_pairs']}  flagged pairs {s['flagged_pairs']}  "  # noqa: T201
-          f"unobserved walls {s['unobserved_walls']}  elapsed {s['elapsed_s']:.1f} s")
+          f"unobserved walls {s['unobserved_walls']}  elapsed {s['elapsed_s']:.1f} s  "
+          f"seeds {s['seeds'][0]}..{s['seeds'][1]} ({s['seed_set']})")
     for name in s.get("plots", []):
         print(f"plot: {name}")  # noqa: T201
 
@@ -115,6 +158,8 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
     import matplotlib.pyplot as plt
     out_dir.mkdir(parents=True, exist_ok=True)
     tag = f"{summary['scenario']}-{summary['method']}-{summary['rtt_binning']}"
+    if summary.get("seed_set") in SEED_SETS:
+        tag += f"-{summary['seed_set']}"
     files = []
 
     def cdf(ax, values, label):
@@ -145,7 +190,8 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
                   ([100 * r.rel_dim_error[1] for r in results], "vertical")],
          ([7, 15], [0.5, 0.85]), "paper: 7 % @ 50 %, 15 % @ 85 %",
          "relative room-dimension error [%]", 40, "room dimensions")
-    save("fig6", [([e for r in results for e in r.wall_errors_m], "node-to-wall")],
+    save("fig6", [([e for r in results for e in r.wall_errors_m], "node-to-wall"),
+                  (near_wall_errors(results), "walls 0.3-0.7 m from the node")],
          ([0.6, 0.7, 1.2], [0.70, 0.75, 0.95]),
          "paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %",
          "absolute node-to-wall error [m]", 3, "node-to-wall distance")
