@@ -21,7 +21,12 @@ import usb.util
 
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import ConfigError
-from sectormap.firmware_iface.errors import DeviceError, DeviceNotFoundError
+from sectormap.firmware_iface.errors import (
+    UDEV_HINT,
+    DeviceError,
+    DeviceNotFoundError,
+    DevicePermissionError,
+)
 
 log = logging.getLogger(__name__)
 
@@ -99,8 +104,13 @@ def backend_for(dargs: DeviceArgs) -> tuple[object, dict[str, str]]:
     return BACKENDS[dargs.kind][0](dargs.params)
 
 
-def find_devices(backend, match: dict[str, str] | None = None) -> list[usb.core.Device]:
-    """Sectormap transceivers on ``backend`` matching serial/bus/address."""
+def find_devices(backend, match: dict[str, str] | None = None,
+                 unreadable: list[usb.core.Device] | None = None) -> list[usb.core.Device]:
+    """Sectormap transceivers on ``backend`` matching serial/bus/address.
+
+    A transceiver whose serial must be read to match it but cannot be (pyusb's "no langid":
+    this user may not open it, usually for want of the udev rules) does not match; it is
+    appended to ``unreadable`` when given."""
     match = match or {}
 
     def matches(dev: usb.core.Device) -> bool:
@@ -112,6 +122,8 @@ def find_devices(backend, match: dict[str, str] | None = None) -> list[usb.core.
             try:
                 return dev.serial_number == match["serial"]
             except (usb.core.USBError, ValueError):
+                if unreadable is not None:
+                    unreadable.append(dev)
                 return False
         return True
 
@@ -124,15 +136,23 @@ def find_devices(backend, match: dict[str, str] | None = None) -> list[usb.core.
 
 
 def find_one(args: str) -> tuple[usb.core.Device, object, DeviceArgs]:
-    """The one device ``args`` names; :class:`DeviceNotFoundError` when there is none."""
+    """The one device ``args`` names; :class:`DeviceNotFoundError` when there is none,
+    :class:`DevicePermissionError` when the only candidates cannot be opened by this user."""
     dargs = parse_args(args)
     backend, match = backend_for(dargs)
-    devices = find_devices(backend, match)
+    unreadable: list[usb.core.Device] = []
+    devices = find_devices(backend, match, unreadable)
+    if not devices and unreadable:
+        where = ", ".join(f"bus {d.bus} address {d.address}" for d in unreadable)
+        raise DevicePermissionError(
+            f"permission denied: {len(unreadable)} sectormap transceiver(s) ({where}) cannot "
+            f"be opened by this user, so none could be checked for {args!r}; {UDEV_HINT}",
+            device=args)
     if not devices:
         raise DeviceNotFoundError(
             f"no sectormap transceiver matches {args!r} (VID:PID "
-            f"{p.USB_VENDOR_ID:04x}:{p.USB_PRODUCT_ID:04x}); check the cable, `sectormap "
-            f"probe`, and the udev rules (docs/protocol.md section 4)", device=args)
+            f"{p.USB_VENDOR_ID:04x}:{p.USB_PRODUCT_ID:04x}); check the cable and `sectormap "
+            f"probe`", device=args)
     return devices[0], backend, dargs
 
 
@@ -177,7 +197,9 @@ def _describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
     error = None
     try:
         serial = dev.serial_number
-    except (usb.core.USBError, ValueError) as exc:
+    except ValueError as exc:  # pyusb's "no langid": the device could not be opened
+        serial, error = None, f"permission denied ({exc}); {UDEV_HINT}"
+    except usb.core.USBError as exc:
         serial, error = None, f"serial unreadable: {exc}"
     bcd = int(dev.bcdDevice)
     compatible = True
@@ -187,7 +209,7 @@ def _describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
         compatible, error = False, str(exc)
     firmware = None
     caps: tuple[str, ...] = ()
-    if compatible:
+    if compatible and serial is not None:
         req = p.REQUESTS["GET_INFO"]
         try:
             data = bytes(dev.ctrl_transfer(req.request_type, req.code, 0, 0, req.size,
@@ -198,7 +220,7 @@ def _describe(dev: usb.core.Device, kind: str) -> DeviceInfo:
         except (usb.core.USBError, DeviceError) as exc:
             error = f"GET_INFO failed: {exc}"
     args = f"usb:serial={serial}" if serial else f"usb:bus={dev.bus},address={dev.address}"
-    if kind == "sim":
+    if kind == "sim" and serial:
         from sectormap.firmware_iface.sim import testbed
         sim_node = testbed.get_node(serial) if serial else None
         args = sim_node.radio_args if sim_node else f"sim:serial={serial}"
@@ -221,6 +243,38 @@ def probe(*, sim: bool = False) -> list[DeviceInfo]:
     else:
         backend, kind = libusb_backend(), "usb"
     return [describe(dev, kind) for dev in find_devices(backend)]
+
+
+@dataclass(frozen=True)
+class SwitchInfo:
+    """What ``probe`` reports about one sector switch: how to address it and where it is."""
+
+    url: str
+    kind: str  # "sim" (the simulated bench's), "mcl-usb" (a Mini-Circuits USB device)
+    serial: str | None = None
+    bus: int | None = None
+    address: int | None = None
+    product_id: int | None = None
+
+    def as_dict(self) -> dict[str, object]:
+        return dict(self.__dict__)
+
+
+def probe_switches(*, sim: bool = False) -> list[SwitchInfo]:
+    """Sector switches attached: with ``sim`` the simulated bench's (their ``sp8tsim://``
+    URLs), else the Mini-Circuits USB devices on the real bus (VID 0x20CE), found by their
+    descriptors alone (nothing is opened). Serial-line and Ethernet switches cannot be
+    discovered: they are addressed by their port or host."""
+    if sim:
+        return [SwitchInfo(url, "sim", serial=serial) for serial, url in iter_sim_switch_urls()]
+    try:
+        found = list(usb.core.find(find_all=True, backend=libusb_backend(),
+                                   idVendor=p.MINICIRCUITS_USB_VENDOR_ID))
+    except (usb.core.USBError, usb.core.NoBackendError, DeviceError) as exc:
+        log.debug("USB enumeration for switches failed: %s", exc)
+        return []
+    return [SwitchInfo(f"mcl-usb:bus={d.bus},address={d.address}", "mcl-usb", bus=d.bus,
+                       address=d.address, product_id=int(d.idProduct)) for d in found]
 
 
 def iter_sim_switch_urls() -> Iterator[tuple[str, str]]:

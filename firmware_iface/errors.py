@@ -24,6 +24,14 @@ class DeviceNotFoundError(DeviceError):
     """No device matches the given args string or URL."""
 
 
+# what a user without the udev rules must do (the rules and how to install them)
+UDEV_HINT = "install the udev rules (docs/protocol.md section 4)"
+
+
+class DevicePermissionError(DeviceError, PermissionError):
+    """The device is there but this user may not open it (no udev rules, no group)."""
+
+
 class DeviceBusyError(DeviceError):
     """The device is claimed by another process."""
 

@@ -23,6 +23,7 @@ from sectormap.firmware_iface.errors import (
 # --- identity and versions ---------------------------------------------------------------
 USB_VENDOR_ID = 0x1209  # pid.codes open-hardware vendor id
 USB_PRODUCT_ID = 0x5EC7  # sectormap transceiver
+MINICIRCUITS_USB_VENDOR_ID = 0x20CE  # Mini-Circuits' USB devices (HID switches among them)
 MANUFACTURER = "sectormap"
 PRODUCT = "sectormap transceiver"
 API_VERSION = 0x0100  # bcdDevice of firmware implementing this module: API 1.0

@@ -30,10 +30,12 @@ from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import CaptureFlags, ConfigError, RadioConfig
 from sectormap.firmware_iface.devices import find_devices, find_one
 from sectormap.firmware_iface.errors import (
+    UDEV_HINT,
     CommandFailedError,
     DeviceBusyError,
     DeviceDisconnectedError,
     DeviceError,
+    DevicePermissionError,
     DeviceTimeoutError,
     ProtocolError,
 )
@@ -224,12 +226,22 @@ class Transceiver:
             frame_max_samples=info["frame_max_samples"], max_periods=info["max_periods"])
         self._buf = array.array("B", bytes(p.read_buffer_bytes(info["frame_max_samples"])))
         self.reset()
+        # the device's count of frames it dropped, so that a loss is attributed to the
+        # capture it happened in (see _frames_lost)
+        self._frames_dropped_seen: int | None = int(self.status()["frames_dropped"])
 
     # --- error translation ----------------------------------------------------------------
-    def _translate(self, exc: usb.core.USBError, what: str) -> DeviceError:
+    def _translate(self, exc: usb.core.USBError | ValueError, what: str) -> DeviceError:
+        """The typed error of a pyusb failure. pyusb reports a device whose string
+        descriptors it cannot read, which is what LIBUSB_ERROR_ACCESS on opening it becomes,
+        as a ``ValueError`` ("no langid"): that is a permission problem too."""
+        name = self._name
+        if isinstance(exc, ValueError):
+            return DevicePermissionError(
+                f"{name}: permission denied while {what} (pyusb: {exc}); {UDEV_HINT}",
+                device=name)
         code = getattr(exc, "backend_error_code", None)
         err = exc.errno
-        name = self._name
         if isinstance(exc, usb.core.USBTimeoutError) or code == p.LIBUSB_ERROR_TIMEOUT \
                 or err == errno_mod.ETIMEDOUT:
             return DeviceTimeoutError(f"{name}: {what} timed out", device=name)
@@ -241,8 +253,8 @@ class Transceiver:
             return DeviceBusyError(f"{name}: busy while {what}: claimed by another process?",
                                    device=name)
         if code == p.LIBUSB_ERROR_ACCESS or err == errno_mod.EACCES:
-            return DeviceError(f"{name}: access denied while {what}; install the udev rules "
-                               f"(docs/protocol.md section 4)", device=name)
+            return DevicePermissionError(f"{name}: permission denied while {what}; {UDEV_HINT}",
+                                         device=name)
         return DeviceError(f"{name}: USB error while {what}: {exc}", device=name)
 
     # --- control requests ------------------------------------------------------------------
@@ -445,6 +457,7 @@ class Transceiver:
         expected_frames = -(-total // self.identity.frame_max_samples)
         sample_offset = -1  # unknown until a frame of this capture arrives
         header_offset = -1  # from a frame whose header parsed but whose payload is bad
+        gaps_before = self.counters["seq_gaps"]
         done = False
         while not done:
             left = deadline - self.clock()
@@ -487,11 +500,20 @@ class Transceiver:
             done = (bool(hdr.flags & p.FrameFlags.LAST) or covered >= total
                     or ours >= expected_frames)
         self.counters["frames"] += frames
-        if covered == 0 and frames == 0:
-            self.abort_quietly()
-            raise DeviceTimeoutError(f"{self._name}: no frame of capture {capture_id} within "
-                                     f"{timeout_s:.3f} s", device=self._name)
         if covered < total:
+            # frames the device lost (its last ones cannot show as a gap in this capture);
+            # the frame sequence is resynchronised by the next capture's first frame, so a
+            # retry is not flagged for this capture's losses
+            lost = self._frames_lost(self.counters["seq_gaps"] - gaps_before)
+            self._next_seq = None
+            if lost:
+                flags |= CaptureFlags.SEQUENCE_GAP
+            if covered == 0 and frames == 0:
+                self.abort_quietly()
+                why = (f": the device dropped {lost} frame(s) (a sequence gap)" if lost else
+                       "")
+                raise DeviceTimeoutError(f"{self._name}: no frame of capture {capture_id} "
+                                         f"within {timeout_s:.3f} s{why}", device=self._name)
             flags |= CaptureFlags.SHORT_READ
             self.counters["incomplete_captures"] += 1
             self.abort_quietly()
@@ -504,6 +526,20 @@ class Transceiver:
         return RawCapture(capture_id, sector, fmt, periods, discard, n, sample_offset,
                           radio.sample_rate_hz, float(self.identity.full_scale), time.time(),
                           samples, flags)
+
+    def _frames_lost(self, seen_as_gaps: int) -> int:
+        """Frames the device reports it dropped since the last look (GET_STATUS
+        ``frames_dropped``) beyond the ``seen_as_gaps`` this capture's frame sequence showed
+        already, counted in ``seq_gaps``; 0 when the status cannot be read."""
+        try:
+            dropped = int(self.status()["frames_dropped"])
+        except (DeviceError, KeyError) as exc:
+            log.debug("%s: status after an incomplete capture failed: %s", self._name, exc)
+            return 0
+        seen, self._frames_dropped_seen = self._frames_dropped_seen, dropped
+        lost = max(0, dropped - seen - seen_as_gaps) if seen is not None else 0
+        self.counters["seq_gaps"] += lost
+        return lost
 
     def abort_quietly(self) -> None:
         """CAPTURE_ABORT when the state of the device is in doubt; failures only logged."""

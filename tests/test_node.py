@@ -284,3 +284,16 @@ def test_node_open_with_a_bad_option_releases_transceiver_and_switch():
     assert sim.firmware.open_handles == 0
     node = Node.open(1, sim.radio_args, sim.switch_url)  # claimable again: not leaked
     node.close()
+
+
+@pytest.mark.parametrize("frame", [0, 1, 2])  # a capture is 3 frames: first, middle, last
+def test_one_lost_frame_costs_one_retry_wherever_it_falls_in_the_capture(frame):
+    sim, node = open_node()
+    assert -(-(M + D) * N // 512) == 3
+    fault = sim.faults.add("sequence_gap", after=frame)
+    caps = node.sweep()
+    assert fault.fired == 1
+    assert_sweep_truthful(caps, 0)
+    assert node.counters["retries"] == 1  # the retry is not blamed for the lost frame
+    assert node.transceiver.counters["seq_gaps"] == 1  # counted once, where it happened
+    assert [c.flags for c in caps if c.flags] == [CaptureFlags.RETRIED]

@@ -11,6 +11,7 @@ import usb.core
 
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import CaptureFlags, ConfigError, RadioConfig
+from sectormap.firmware_iface.devices import find_devices
 from sectormap.firmware_iface.errors import (
     CommandFailedError,
     DeviceBusyError,
@@ -459,3 +460,44 @@ def test_failed_claim_leaves_no_open_handle():
     assert sim.firmware.open_handles == 1  # the first one's
     first.close()
     assert sim.firmware.open_handles == 0
+
+
+def test_a_lost_only_frame_times_out_naming_the_gap_and_the_next_capture_is_clean():
+    node, trx = make(frame_max_samples=4096)  # one frame a capture
+    node.faults.add("sequence_gap")
+    with pytest.raises(DeviceTimeoutError, match=r"dropped 1 frame\(s\) \(a sequence gap\)"):
+        trx.capture(3, periods=M, discard=D, timeout_s=0.1)
+    assert trx.counters["seq_gaps"] == 1
+    # the frame sequence resynchronises: the next capture is not blamed for the lost one
+    assert trx.capture(3, periods=M, discard=D).flags == CaptureFlags.NONE
+
+
+def test_a_device_this_user_may_not_open_gives_the_udev_hint_not_a_crash():
+    from sectormap.firmware_iface.errors import DevicePermissionError
+    node = testbed.create_node(serial="T0009", name="T0009", synthesiser=PatternSynthesiser())
+    node.firmware.access_denied = True  # opening it fails with LIBUSB_ERROR_ACCESS
+    # by serial: the serial cannot be read, so the search says why nothing matched
+    with pytest.raises(DevicePermissionError, match=r"permission denied.*udev rules"):
+        Transceiver.open("sim:serial=T0009")
+    # a device found without its serial (usb: or usb:bus=…,address=…): opening it names the
+    # same remedy (pyusb's "no langid" ValueError is translated, not crashed on)
+    backend = testbed.usb_backend()
+    (dev,) = find_devices(backend)
+    with pytest.raises(DevicePermissionError, match=r"permission denied.*udev rules"):
+        Transceiver(dev, backend, f"usb:bus={dev.bus},address={dev.address}")
+    node.firmware.access_denied = False
+    with Transceiver.open("sim:serial=T0009") as trx:
+        assert trx.serial == "T0009"
+
+
+def test_simulated_devices_have_distinct_addresses_and_a_replug_takes_a_new_one():
+    a = testbed.create_node(serial="T0011", name="T0011")
+    b = testbed.create_node(serial="T0012", name="T0012")
+    devs = list(usb.core.find(find_all=True, backend=testbed.usb_backend(),
+                              idVendor=p.USB_VENDOR_ID))
+    where = {(d.bus, d.address) for d in devs}
+    assert len(where) == len(devs) == 2
+    before = a.firmware.address
+    a.firmware.unplug()
+    a.firmware.replug()
+    assert a.firmware.address not in (before, b.firmware.address)

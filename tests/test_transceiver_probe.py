@@ -63,3 +63,39 @@ def test_probe_command_runs_as_a_program_with_text_output():
                          capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
     assert run.returncode == 0
     assert "serial=SIM0001" in run.stdout and f"api={p.api_version_str(p.API_VERSION)}" in run.stdout
+
+
+def test_probe_exits_1_when_no_transceiver_is_found_and_0_when_one_is(capsys):
+    # the simulated bench with every node removed: nothing to find (like hackrf_info)
+    from sectormap.firmware_iface.devices import find_devices
+    testbed.reset()
+    assert find_devices(testbed.usb_backend()) == []
+    assert main(["probe", "--sim", "--json"]) == 0  # --sim creates the default pair first
+    out = json.loads(capsys.readouterr().out)
+    assert [s["url"] for s in out["switches"]] == ["sp8tsim://node1", "sp8tsim://node2"]
+    run = subprocess.run([sys.executable, "-m", "sectormap.tools.cli", "probe", "--json"],
+                         capture_output=True, text=True, timeout=SUBPROCESS_TIMEOUT_S)
+    # this machine's real USB bus has no sectormap transceiver
+    assert json.loads(run.stdout)["devices"] == []
+    assert run.returncode == 1
+
+
+def test_probe_lists_a_device_this_user_may_not_open_with_the_udev_hint():
+    node = testbed.create_node(serial="DENY1", name="deny1", scenario="noise")
+    node.firmware.access_denied = True
+    infos = [i for i in probe(sim=True) if i.serial is None]
+    assert len(infos) == 1 and "udev rules" in infos[0].error
+
+
+def test_the_udev_rules_take_effect_before_systemds_seat_rules_and_cover_the_switch():
+    from importlib.resources import files
+    rules = [f for f in files("sectormap.firmware_iface").joinpath("udev").iterdir()
+             if f.name.endswith(".rules")]
+    assert len(rules) == 1
+    # udev reads rules files in lexical order; 73-seat-late.rules turns uaccess into an ACL
+    assert rules[0].name < "73-seat-late.rules"
+    lines = [ln for ln in rules[0].read_text().splitlines() if ln and not ln.startswith("#")]
+    assert all('TAG+="uaccess"' in ln for ln in lines)
+    assert not any("GROUP=" in ln for ln in lines)  # no group that a distribution may lack
+    vendors = {ln.split('idVendor}=="')[1][:4] for ln in lines}
+    assert vendors == {f"{p.USB_VENDOR_ID:04x}", f"{p.MINICIRCUITS_USB_VENDOR_ID:04x}"}

@@ -21,6 +21,7 @@ request table of :mod:`sectormap.firmware_iface.protocol`:
 from __future__ import annotations
 
 import errno as errno_mod
+import itertools
 import logging
 import random
 import threading
@@ -52,6 +53,7 @@ MAX_PERIODS = 65535
 FIRMWARE_VERSION = (1, 0, 0)
 USB3_BULK_RATE_BYTES_S = 350e6  # sustained SuperSpeed bulk payload rate
 BUS_SLEEP_QUANTUM_S = 300e-6  # bus time owed below this is carried, not slept (timer slack)
+USB_MAX_ADDRESS = 127  # device addresses of one bus are 1..127
 SWITCH_OFF_NOISE_CODES = 4.0  # rms ADC codes seen with all switch ports off
 PATTERN_SECTOR_STEP = 1000  # Q code step between sectors in the test pattern
 CAPTURE_LOG_LENGTH = 4096  # captures kept for inspection
@@ -61,6 +63,20 @@ STATE_IDLE, STATE_ARMED, STATE_CAPTURING = 0, 1, 2
 
 # (radio, tx_period [N] complex, sector or None, n_periods, start_sample) -> (iq, clipped)
 Synthesiser = Callable[[RadioConfig, np.ndarray, int | None, int, int], tuple[np.ndarray, bool]]
+
+
+_addresses = itertools.count()
+
+
+def _next_address() -> int:
+    """The next USB device address of the simulated bus (1..127, as a host assigns them on
+    enumeration: a new one for every device and every replug)."""
+    return 1 + next(_addresses) % USB_MAX_ADDRESS
+
+
+def _access_denied() -> USBError:
+    return USBError("Access denied (insufficient permissions)", p.LIBUSB_ERROR_ACCESS,
+                    errno_mod.EACCES)
 
 
 def _no_device() -> USBError:
@@ -165,7 +181,10 @@ class SimTransceiverFirmware:
         self._lock = threading.RLock()
         self.plugged = True
         self.generation = 0
-        self.address = 1
+        self.address = _next_address()
+        # the host user may not open the device (as without the udev rules): opening it fails
+        # with LIBUSB_ERROR_ACCESS, though it enumerates
+        self.access_denied = False
         self.claimed_by: object | None = None
         self.open_handles = 0  # host handles opened and not closed (leak checks in tests)
         # (capture start, end of air time, RF sector, periods) of recent captures, monotonic s
@@ -206,7 +225,7 @@ class SimTransceiverFirmware:
     def replug(self) -> None:
         with self._lock:
             self.power_on()
-            self.address += 1
+            self.address = _next_address()
             self.plugged = True
         log.debug("sim %s replugged at address %d", self.serial, self.address)
 
@@ -619,6 +638,8 @@ class SimUsbBackend(usb.backend.IBackend):
         fw = dev.firmware
         if not fw.plugged or fw.generation != dev.generation:
             raise _no_device()
+        if fw.access_denied:
+            raise _access_denied()
         with fw._lock:
             fw.open_handles += 1
         return _Handle(fw, dev.generation)
