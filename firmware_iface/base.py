@@ -167,6 +167,7 @@ class CaptureFlags(enum.IntFlag):
     SECTOR_MISMATCH = 1 << 6  # switch read back another sector than tagged
     ACCUMULATED = 1 << 7  # on-device accumulation (ci32), not raw periods
     RETRIED = 1 << 8  # recovered after a fault; see the node's counters
+    CLOCK_RESTART = 1 << 9  # the device's sample counter restarted before this capture
 
 
 BAD_CAPTURE_FLAGS = (CaptureFlags.OVERFLOW | CaptureFlags.SEQUENCE_GAP | CaptureFlags.SHORT_READ
@@ -189,8 +190,12 @@ class Capture:
     sector: int
     sweep_id: int
     capture_id: int
-    sample_offset: int  # device sample counter at the first sample; -1 when unknown
-    timestamp_s: float  # host wall-clock time (s since epoch) the capture completed
+    # device sample counter at the first sample, continued across counter restarts so that
+    # it never goes backwards (CLOCK_RESTART marks the first capture after one); -1 unknown
+    sample_offset: int
+    # wall-clock time (s since epoch) of the capture's last sample, on the device's sample
+    # clock tied to the host's wall clock (the host's time of reading when unknown)
+    timestamp_s: float
     sample_rate_hz: float
     format: str
     period_length: int

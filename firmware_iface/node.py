@@ -36,12 +36,9 @@ from sectormap.firmware_iface.errors import (
     SwitchStateError,
 )
 from sectormap.firmware_iface.protocol import is_transient
+from sectormap.firmware_iface.radio import Radio, RawCapture, open_radio
 from sectormap.firmware_iface.switch import SectorSwitch
-from sectormap.firmware_iface.transceiver import (
-    DEFAULT_RECONNECT_TIMEOUT_S,
-    RawCapture,
-    Transceiver,
-)
+from sectormap.firmware_iface.transceiver import DEFAULT_RECONNECT_TIMEOUT_S
 
 log = logging.getLogger(__name__)
 
@@ -81,7 +78,7 @@ class Node:
     ``calibration`` is an opaque object for the DSP, carried along.
     """
 
-    def __init__(self, node_id: int, transceiver: Transceiver, switch: SectorSwitch, *,
+    def __init__(self, node_id: int, transceiver: Radio, switch: SectorSwitch, *,
                  calibration: object | None = None, fmt: str = "ci16",
                  retries: int = DEFAULT_CAPTURE_RETRIES, verify: str = "during",
                  pipeline: bool = True,
@@ -113,7 +110,8 @@ class Node:
 
     @classmethod
     def open(cls, node_id: int, radio_args: str, switch_url: str, **kwargs) -> Node:
-        """Open the transceiver (args string) and the switch (pyserial URL) of a node."""
+        """Open the radio (args string: any registered kind, :func:`~.radio.open_radio`) and
+        the switch (pyserial URL) of a node."""
         switch_kwargs = {key: kwargs.pop(key) for key in ("baudrate", "switch_timeout_s",
                                                           "switch_retries") if key in kwargs}
         if "switch_timeout_s" in switch_kwargs:
@@ -121,8 +119,8 @@ class Node:
         if "switch_retries" in switch_kwargs:
             switch_kwargs["retries"] = switch_kwargs.pop("switch_retries")
         control_timeout = kwargs.pop("control_timeout_s", None)
-        trx = (Transceiver.open(radio_args) if control_timeout is None
-               else Transceiver.open(radio_args, control_timeout_s=control_timeout))
+        trx = (open_radio(radio_args) if control_timeout is None
+               else open_radio(radio_args, control_timeout_s=control_timeout))
         try:
             sw = SectorSwitch.open(switch_url, **switch_kwargs)
         except BaseException:
@@ -147,6 +145,8 @@ class Node:
 
     @property
     def radio(self) -> RadioConfig | None:
+        """The settings the radio applied (its actual values; ``None`` before
+        :meth:`configure`)."""
         return self._radio
 
     def configure(self, radio: RadioConfig, sequence: np.ndarray) -> None:
@@ -157,7 +157,8 @@ class Node:
                               value=len(sequence))
         self.transceiver.configure(radio)
         self.transceiver.upload_sequence(sequence)
-        self._radio = radio
+        # the settings the radio really applied (a coerced carrier, gain or rate)
+        self._radio = self.transceiver.radio
 
     def all_counters(self) -> dict[str, int]:
         """Node, transceiver and switch counters in one flat dict (prefixed)."""

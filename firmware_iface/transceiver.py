@@ -39,6 +39,7 @@ from sectormap.firmware_iface.errors import (
     DeviceTimeoutError,
     ProtocolError,
 )
+from sectormap.firmware_iface.radio import Radio, RawCapture
 
 log = logging.getLogger(__name__)
 
@@ -48,13 +49,24 @@ CAPTURE_TIMEOUT_MARGIN_S = 0.25  # added to a capture's air time and bus time
 MIN_BUS_RATE_BYTES_S = 40e6  # slowest bus the default capture timeout allows for
 DEFAULT_RECONNECT_TIMEOUT_S = 5.0  # wait for an unplugged device to come back
 RECONNECT_POLL_S = 0.02
-SETTING_TOLERANCE = 1e-9  # relative; GET_SETTINGS must echo what was set
+# How far a radio may coerce a setting (GET_SETTINGS after SET) before the request counts as
+# refused: (absolute, relative) per field, the larger applies. Within it the actual value
+# is what the session uses and records (as SoapySDR and UHD users expect); beyond it
+# configure() raises a ConfigError naming requested and actual values.
+COERCION_TOLERANCES = {
+    "carrier_hz": (1e3, 1e-6),  # a synthesiser's step: 1 kHz (≪ the 100 MHz band)
+    "sample_rate_hz": (0.0, 1e-3),  # a clock divider; the actual rate is used for ranging
+    "bandwidth_hz": (0.0, 0.25),  # analog filters come in steps
+    "tx_power_dbm": (1.0, 0.0),  # gain steps, dB
+    "rx_gain_db": (1.0, 0.0),
+}
 SEQUENCE_PEAK_CODE = 16384  # complex sequences are uploaded 6 dB below DAC full scale
 
 
 COUNTER_NAMES = ("captures", "frames", "bytes", "control_timeouts", "bulk_timeouts", "stalls",
                  "short_reads", "crc_errors", "bad_frames", "seq_gaps", "stale_frames",
-                 "overflows", "clipped", "incomplete_captures", "disconnects", "reconnects")
+                 "overflows", "clipped", "incomplete_captures", "disconnects", "reconnects",
+                 "clock_restarts")
 
 
 @dataclass(frozen=True)
@@ -75,34 +87,10 @@ class DeviceIdentity:
         return bool(self.capabilities & p.CAPABILITY_ACCUMULATE)
 
 
-@dataclass(frozen=True)
-class RawCapture:
-    """One capture as read from the device, before the node tags it.
-
-    ``samples``: int16 ``[(discard + periods) * period_length, 2]`` for ``ci16``, int32
-    ``[period_length, 2]`` for ``ci32``; missing samples are zero and flagged.
-    ``sample_offset`` is the device sample counter at the first sample, from the frame
-    headers; ``-1`` when no frame header of the capture arrived (the capture is flagged).
-    """
-
-    capture_id: int
-    sector: int
-    format: str
-    periods: int
-    discard_periods: int
-    period_length: int
-    sample_offset: int
-    sample_rate_hz: float
-    full_scale: float
-    timestamp_s: float
-    samples: np.ndarray
-    flags: CaptureFlags
-
-
 TransferHook = Callable[[str, str, int], None]
 
 
-class Transceiver:
+class Transceiver(Radio):
     """An opened sectormap transceiver. Use :meth:`open`; close with :meth:`close`.
 
     Two attributes let a caller (a test) follow the driver by its events rather than by
@@ -129,6 +117,13 @@ class Transceiver:
         self._next_capture_id = 1
         self._armed: tuple[int, int, str, int, int] | None = None
         self.on_transfer: TransferHook | None = None
+        # time base: (wall time, device counter) anchor; restarts of the counter continued
+        self._clock_anchor: tuple[float, int] | None = None
+        self._frames_dropped_seen: int | None = None
+        self._last_counter_end: int | None = None  # device counter after the last capture
+        self._last_index_end = 0  # sample index after the last capture (monotonic)
+        self._index_base = 0  # index - device counter since the last restart
+        self._restart_pending = False  # a restart seen by configure(): mark the next capture
         self.clock: Callable[[], float] = time.monotonic
         self.identity: DeviceIdentity
         self._attach(device)
@@ -226,9 +221,53 @@ class Transceiver:
             frame_max_samples=info["frame_max_samples"], max_periods=info["max_periods"])
         self._buf = array.array("B", bytes(p.read_buffer_bytes(info["frame_max_samples"])))
         self.reset()
-        # the device's count of frames it dropped, so that a loss is attributed to the
-        # capture it happened in (see _frames_lost)
-        self._frames_dropped_seen: int | None = int(self.status()["frames_dropped"])
+        self._anchor_clock()
+
+    # --- the device's time base -----------------------------------------------------------
+    def _anchor_clock(self) -> None:
+        """Tie the device's sample counter to the host's wall clock: one GET_STATUS, its
+        counter taken at the middle of the request's round trip. Also reads the device's
+        count of dropped frames, so a loss is attributed to the capture it happened in
+        (:meth:`_frames_lost`)."""
+        t0 = time.time()
+        st = self.status()
+        t1 = time.time()
+        self._clock_anchor = (0.5 * (t0 + t1), int(st["sample_counter"]))
+        self._frames_dropped_seen = int(st["frames_dropped"])
+
+    def _device_time(self, sample: int, rate_hz: float) -> float | None:
+        """Wall-clock time (s since epoch) of device sample ``sample`` (None: no anchor)."""
+        if self._clock_anchor is None or sample < 0:
+            return None
+        wall, counter = self._clock_anchor
+        return wall + (sample - counter) / rate_hz
+
+    def _continue_index(self, offset: int, n_samples: int) -> tuple[int, bool]:
+        """The device counter ``offset`` of a capture as a sample index that never goes
+        backwards (``sample_offset`` of the capture), and whether the counter restarted
+        before it (power cycle, replug, firmware reset: it started again from 0).
+
+        After a restart the index continues from the end of the last capture before it, so
+        a recording's ``core:global_index`` stays monotonic per stream; the clock anchor is
+        taken again (the counter's epoch changed)."""
+        if offset < 0:
+            return offset, False
+        restarted = self._restart_pending
+        self._restart_pending = False
+        if self._last_counter_end is not None and offset < self._last_counter_end:
+            restarted = True
+            self.counters["clock_restarts"] += 1
+            self._index_base = self._last_index_end - offset
+            try:
+                self._anchor_clock()
+            except DeviceError as exc:
+                log.debug("%s: re-anchoring the clock after a restart failed: %s",
+                          self._name, exc)
+                self._clock_anchor = None
+        self._last_counter_end = offset + n_samples
+        index = offset + self._index_base
+        self._last_index_end = index + n_samples
+        return index, restarted
 
     # --- error translation ----------------------------------------------------------------
     def _translate(self, exc: usb.core.USBError | ValueError, what: str) -> DeviceError:
@@ -328,12 +367,36 @@ class Transceiver:
                     raise
                 raise self._out_of_range(field_name, value) from exc
         applied = self._control("GET_SETTINGS")
+        actual: dict[str, float] = {}
         for field_name, value in applied.items():
             want = float(getattr(radio, field_name))
-            if abs(value - want) > SETTING_TOLERANCE * max(1.0, abs(want)):
-                raise ProtocolError(f"{self._name}: {field_name} read back {value!r} after "
-                                    f"setting {want!r}", device=self._name)
-        self._radio = radio
+            absolute, relative = COERCION_TOLERANCES[field_name]
+            allowed = max(absolute, relative * abs(want))
+            if not abs(value - want) <= allowed:
+                raise ConfigError(f"{self._name}: {field_name} {want!r} was coerced to "
+                                  f"{value!r} by the device, more than the {allowed:g} "
+                                  f"allowed (transceiver.COERCION_TOLERANCES)",
+                                  key=field_name, value=want)
+            if value != want:
+                log.info("%s: %s %r coerced to %r by the device", self._name, field_name,
+                         want, value)
+            actual[field_name] = float(value)
+        # what the radio really does is what the session uses and records
+        same_rate = self._radio is not None and \
+            self._radio.sample_rate_hz == actual["sample_rate_hz"]
+        self._radio = replace(radio, **actual)
+        # anchor the sample counter again (it may count at another rate now). At the same
+        # rate a counter below the last capture's end restarted (a reconnect re-applies the
+        # settings after a power cycle): the next capture is marked. The sample index stays
+        # monotonic either way.
+        self._anchor_clock()
+        counter = self._clock_anchor[1] if self._clock_anchor is not None else 0
+        if same_rate and self._last_counter_end is not None and \
+                counter < self._last_counter_end:
+            self.counters["clock_restarts"] += 1
+            self._restart_pending = True
+        self._last_counter_end = None
+        self._index_base = max(self._index_base, self._last_index_end - counter)
 
     def limits(self) -> dict[str, float] | None:
         """GET_LIMITS: the device's setting ranges, or ``None`` when the firmware does not
@@ -523,8 +586,17 @@ class Transceiver:
             sample_offset = header_offset
         self.counters["captures"] += 1
         radio = self._radio or RadioConfig()
+        span = (periods + discard) * n  # samples on air, also for an accumulated capture
+        sample_offset, restarted = self._continue_index(sample_offset, span)
+        if restarted:
+            flags |= CaptureFlags.CLOCK_RESTART
+        # the capture's end on the device clock (tied to the wall clock): when the samples
+        # were taken, not when the host finished reading them
+        device_end = self._device_time(sample_offset - self._index_base + span,
+                                       radio.sample_rate_hz)
+        timestamp = time.time() if device_end is None else device_end
         return RawCapture(capture_id, sector, fmt, periods, discard, n, sample_offset,
-                          radio.sample_rate_hz, float(self.identity.full_scale), time.time(),
+                          radio.sample_rate_hz, float(self.identity.full_scale), timestamp,
                           samples, flags)
 
     def _frames_lost(self, seen_as_gaps: int) -> int:

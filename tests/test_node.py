@@ -297,3 +297,20 @@ def test_one_lost_frame_costs_one_retry_wherever_it_falls_in_the_capture(frame):
     assert node.counters["retries"] == 1  # the retry is not blamed for the lost frame
     assert node.transceiver.counters["seq_gaps"] == 1  # counted once, where it happened
     assert [c.flags for c in caps if c.flags] == [CaptureFlags.RETRIED]
+
+
+def test_a_recording_keeps_the_settings_the_radio_applied(tmp_path):
+    from sectormap.tools.record.reader import RecordingReader
+    from sectormap.tools.record.writer import SessionRecorder
+    sim = testbed.create_node(serial="N0001", name="n1", synthesiser=PatternSynthesiser(),
+                              frame_max_samples=512)
+    sim.firmware.lo_step_hz = 11.0  # the carrier is coerced 2 Hz low
+    node = Node.open(1, sim.radio_args, sim.switch_url, capture_timeout_s=0.2,
+                     control_timeout_s=0.1, switch_timeout_s=0.05)
+    node.configure(RADIO, sequence())
+    assert node.radio.carrier_hz == sim.firmware.radio.carrier_hz != RADIO.carrier_hz
+    with SessionRecorder(tmp_path / "rec", radio=RADIO, node_radios={1: node.radio}) as rec:
+        rec.write_sweep(node.sweep())
+    reader = RecordingReader(tmp_path / "rec")
+    assert reader.global_info["sectormap:radio"]["carrier_hz"] == node.radio.carrier_hz
+    node.close()

@@ -501,3 +501,49 @@ def test_simulated_devices_have_distinct_addresses_and_a_replug_takes_a_new_one(
     a.firmware.unplug()
     a.firmware.replug()
     assert a.firmware.address not in (before, b.firmware.address)
+
+
+def test_capture_times_come_from_the_device_sample_clock():
+    node, trx = make()
+    a = trx.capture(3, periods=M, discard=D)
+    time.sleep(0.01)  # the host is busy between captures: the device clock runs on
+    b = trx.capture(3, periods=M, discard=D)
+    assert b.sample_offset > a.sample_offset >= 0
+    # timestamps differ exactly as the device counter does (a host's time of reading would
+    # add its own latencies, milliseconds); 1 µs: the resolution of an epoch float
+    assert b.timestamp_s - a.timestamp_s == pytest.approx(
+        (b.sample_offset - a.sample_offset) / a.sample_rate_hz, abs=1e-6)
+    # tied to the wall clock: the capture ended before the host finished reading it
+    assert b.timestamp_s <= time.time()
+
+
+def test_a_sample_counter_restart_is_marked_and_the_sample_index_stays_monotonic():
+    node, trx = make()
+    before = trx.capture(3, periods=M, discard=D)
+    node.firmware.unplug()
+    node.firmware.replug()  # power cycle: the device's sample counter starts again from 0
+    trx.reconnect(timeout_s=20.0)  # 20 s: a hang guard
+    assert node.firmware.sample_counter() < before.sample_offset
+    after = trx.capture(3, periods=M, discard=D)
+    assert after.flags & CaptureFlags.CLOCK_RESTART
+    assert trx.counters["clock_restarts"] == 1
+    assert after.sample_offset >= before.sample_offset + (M + D) * N  # no index reused
+    assert after.timestamp_s > before.timestamp_s
+    again = trx.capture(3, periods=M, discard=D)
+    assert not again.flags & CaptureFlags.CLOCK_RESTART
+    assert again.sample_offset > after.sample_offset
+
+
+def test_settings_the_radio_coerces_are_accepted_within_tolerance_and_used():
+    node = testbed.create_node(serial="T0021", name="T0021", synthesiser=PatternSynthesiser())
+    node.firmware.lo_step_hz = 11.0  # 3.5 GHz lands 2 Hz low, as a synthesiser's step would
+    node.firmware.gain_step_db = 3.0  # 10 dB lands on 9 dB
+    trx = Transceiver.open(node.radio_args, control_timeout_s=0.2)
+    asked = RadioConfig(sequence_length=N, periods=M, discard_periods=D)
+    trx.configure(asked)
+    assert trx.radio.carrier_hz == node.firmware.radio.carrier_hz != asked.carrier_hz
+    assert abs(trx.radio.carrier_hz - asked.carrier_hz) < 11.0
+    assert trx.radio.rx_gain_db == 9.0 and trx.radio.tx_power_dbm == 9.0
+    node.firmware.gain_step_db = 4.0  # 10 dB lands on 8 dB: 2 dB off, past the 1 dB allowed
+    with pytest.raises(ConfigError, match=r"tx_power_dbm 10\.0 was coerced to 8\.0"):
+        trx.configure(asked)

@@ -53,6 +53,11 @@ class ChannelSynthesiser:
         self._scene = load_scene(scenario)
         self._scene.pair(pair)
         self._sims: dict[tuple, object] = {}
+        self._lock = threading.Lock()
+        # the channel of the power-up settings is built with the node (a second or so): a
+        # capture never waits for it, as a radio's first dwell does not wait for its
+        # synthesiser; other settings are built when a sequence is loaded (prepare)
+        self.simulator(RadioConfig())
 
     @property
     def scene(self):
@@ -64,12 +69,19 @@ class ChannelSynthesiser:
         from sectormap.firmware_iface.sim.channel import ChannelSimulator
         key = (radio.carrier_hz, radio.sample_rate_hz, radio.bandwidth_hz, radio.tx_power_dbm,
                radio.rx_gain_db, radio.sequence_length)
-        sim = self._sims.get(key)
-        if sim is None:
-            sim = ChannelSimulator(self.scene, radio=radio, pair=self.pair, node=self.node,
-                                   seed=self.seed)
-            self._sims = {key: sim}
+        with self._lock:
+            sim = self._sims.get(key)
+            if sim is None:
+                sim = ChannelSimulator(self.scene, radio=radio, pair=self.pair,
+                                       node=self.node, seed=self.seed)
+                self._sims = {key: sim}
         return sim
+
+    def prepare(self, radio: RadioConfig) -> None:
+        """Build the channel of ``radio`` in the background (the firmware calls this when
+        a sequence is loaded, so the first capture of new settings does not pay for it)."""
+        threading.Thread(target=self.simulator, args=(radio,), daemon=True,
+                         name=f"sim-channel-{self.node}").start()
 
     def __call__(self, radio: RadioConfig, tx_period: np.ndarray, sector: int | None,
                  n_periods: int, start_sample: int) -> tuple[np.ndarray, bool]:

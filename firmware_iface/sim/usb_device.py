@@ -185,6 +185,10 @@ class SimTransceiverFirmware:
         # the host user may not open the device (as without the udev rules): opening it fails
         # with LIBUSB_ERROR_ACCESS, though it enumerates
         self.access_denied = False
+        # settings the hardware can only approximate, as a real radio coerces them: the
+        # carrier to the synthesiser's step, the gains to their steps (None: exact)
+        self.lo_step_hz: float | None = None
+        self.gain_step_db: float | None = None
         self.claimed_by: object | None = None
         self.open_handles = 0  # host handles opened and not closed (leak checks in tests)
         # (capture start, end of air time, RF sector, periods) of recent captures, monotonic s
@@ -306,8 +310,13 @@ class SimTransceiverFirmware:
             raise _Stall(p.ERRNO_BY_NAME["EBUSY"])
         return value
 
+    @staticmethod
+    def _coerce(value: float, step: float | None) -> float:
+        return value if step is None else round(value / step) * step
+
     def _req_set_carrier(self, req, w_value, data):
-        self.radio = replace(self.radio, carrier_hz=self._set(data, req, *CARRIER_RANGE_HZ))
+        carrier = self._coerce(self._set(data, req, *CARRIER_RANGE_HZ), self.lo_step_hz)
+        self.radio = replace(self.radio, carrier_hz=carrier)
 
     def _req_set_sample_rate(self, req, w_value, data):
         rate = self._set(data, req, *SAMPLE_RATE_RANGE_HZ)
@@ -319,10 +328,12 @@ class SimTransceiverFirmware:
         self.radio = replace(self.radio, bandwidth_hz=bw)
 
     def _req_set_tx_power(self, req, w_value, data):
-        self.radio = replace(self.radio, tx_power_dbm=self._set(data, req, *TX_POWER_RANGE_DBM))
+        power = self._coerce(self._set(data, req, *TX_POWER_RANGE_DBM), self.gain_step_db)
+        self.radio = replace(self.radio, tx_power_dbm=power)
 
     def _req_set_rx_gain(self, req, w_value, data):
-        self.radio = replace(self.radio, rx_gain_db=self._set(data, req, *RX_GAIN_RANGE_DB))
+        gain = self._coerce(self._set(data, req, *RX_GAIN_RANGE_DB), self.gain_step_db)
+        self.radio = replace(self.radio, rx_gain_db=gain)
 
     def _req_get_settings(self, req, w_value, data):
         r = self.radio
@@ -354,6 +365,9 @@ class SimTransceiverFirmware:
             raise _Stall(p.ERRNO_BY_NAME["EBADMSG"])
         iq = np.frombuffer(bytes(self._seq_buf), dtype="<i2").reshape(-1, 2).astype(np.float64)
         self.tx_period = iq[:, 0] + 1j * iq[:, 1]
+        prepare = getattr(self.synthesiser, "prepare", None)
+        if prepare is not None:  # a synthesiser that can get ready for these settings
+            prepare(self.radio)
         self.radio = replace(self.radio, sequence_length=length)
         self._capture = None
         self._armed = None

@@ -205,7 +205,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
     status = None if args.json or args.quiet else _status_printer()
     try:
         calibrations, cal_ref = session_calibrations(config, nodes, spec, simulated=simulated)
-        estimator = session_estimator(config.method, config.radio, nodes.poses)
+        estimator = session_estimator(config.method, nodes.estimator_radio(config.radio),
+                                      nodes.poses)
         pipeline = SessionPipeline(SweepProcessor(spec, calibrations), estimator, nodes.poses)
         if config.stream_enabled:
             try:
@@ -221,7 +222,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 log.warning("map stream not published: %s", exc)
         if config.recording_path:
             recorder = SessionRecorder(
-                config.recording_path, radio=config.radio, sequence=spec.to_dict(),
+                config.recording_path, radio=config.radio, node_radios=nodes.radios,
+                sequence=spec.to_dict(),
                 poses=nodes.poses, calibration=cal_ref,
                 session_config={**config.to_dict(), "truth": nodes.truth_info or None},
                 durable=config.recording_durable,

@@ -110,6 +110,9 @@ class SessionRecorder:
 
     * ``path``: the recording directory, created here; an existing one is refused.
     * ``radio``: the :class:`RadioConfig` of the session (frequency, rate, bandwidth, gains).
+    * ``node_radios``: ``{node_id: RadioConfig}``, the settings each node's radio really
+      applied (a radio coerces its carrier, gains or rate within its tolerances); a node's
+      files carry its own as ``sectormap:radio`` (default: ``radio``).
     * ``sequence``: the sounding-sequence definition (a JSON-ready dict from the DSP layer).
     * ``poses``: node poses in node 1's frame, ``{node_id: NodePose-like}``.
     * ``calibration``: a reference to the calibration in use (path, digest, …) or ``None``.
@@ -133,7 +136,8 @@ class SessionRecorder:
                  sweeps_per_segment: int = DEFAULT_SWEEPS_PER_SEGMENT,
                  derived_flush_entries: int | None = None,
                  extra_global: Mapping[str, object] | None = None,
-                 antenna: Mapping[str, float] | None = None) -> None:
+                 antenna: Mapping[str, float] | None = None,
+                 node_radios: Mapping[int, RadioConfig] | None = None) -> None:
 
         for key in extra_global or {}:
             if not key.startswith("sectormap:"):
@@ -144,6 +148,9 @@ class SessionRecorder:
                                  f"{sweeps_per_segment!r}")
         self.path = create_recording_dir(path)
         self.radio = radio
+        # a node's own settings, as its radio applied them (coerced carrier, gain, rate):
+        # its files' sectormap:radio, and what its captures are checked against
+        self.node_radios = dict(node_radios or {})
         self.durable = durable
         self.sweeps_per_segment = sweeps_per_segment
         self.session_id = uuid.uuid4().hex
@@ -204,7 +211,8 @@ class SessionRecorder:
             raise RecordingError(f"recording {self.path} stopped after an earlier error: "
                                  f"{self._failed}")
         caps = list(captures)
-        _check_sweep(caps, self.radio)
+        _check_sweep(caps, self.node_radios.get(caps[0].node_id if caps and isinstance(
+            caps[0], Capture) else -1, self.radio))
         node_id = caps[0].node_id
         stream = self._streams.setdefault(node_id, _NodeStream(self, node_id))
         datatype = FORMAT_TO_DATATYPE[caps[0].format]
@@ -285,6 +293,8 @@ class SessionRecorder:
             "core:sample_rate": rate,
             "sectormap:node_id": stream.node_id,
             "sectormap:node_pose": pose,
+            "sectormap:radio": dataclasses.asdict(self.node_radios.get(stream.node_id,
+                                                                        self.radio)),
             "sectormap:segment": index,
             "sectormap:complete": False,
         })

@@ -18,7 +18,7 @@ from typing import Any
 from sectormap.dsp.calibration import Calibration, load_calibration, measure_calibration
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.estimator.types import NodePose
-from sectormap.firmware_iface.base import ConfigError
+from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.session import config as sc
 from sectormap.tools.session.sources import (
     SIM_NODE_IDS,
@@ -44,6 +44,18 @@ class SessionNodes:
     @property
     def poses(self) -> dict[int, NodePose]:
         return {s.node_id: s.pose for s in self.sources if s.pose is not None}
+
+    @property
+    def radios(self) -> dict[int, RadioConfig]:
+        """The settings each node's radio applied (its actual, possibly coerced values)."""
+        return {s.node_id: s.node.radio for s in self.sources if s.node.radio is not None}
+
+    def estimator_radio(self, requested: RadioConfig) -> RadioConfig:
+        """The settings the session's estimator works with: those the lowest-numbered
+        node's radio applied (what a recording's first segment holds, so that replay
+        builds the same estimator), or ``requested`` before any node is configured."""
+        radios = self.radios
+        return radios[min(radios)] if radios else requested
 
     def close(self) -> None:
         for s in self.sources:
