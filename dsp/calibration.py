@@ -20,10 +20,16 @@ amplitude, of a path of power gain 1 (0 dB) relative to the TX power. With it, `
 is the power gain relative to TX power. Without it (``gain_calibrated: false``, gain 1)
 taps stay in full-scale units.
 
-File format (JSON, UTF-8; ``schema`` ``"sectormap.dsp.calibration"``, ``version`` 1)::
+(d) **Radio settings.** The RX gain (dB) and TX power (dBm) the calibration was measured
+at. The leakage templates and the system gain are amplitudes at those settings: at another
+gain or power every sweep's leakage fit leaves the template's gain ratio limits and every
+echo is flagged, so a session at other settings is refused.
 
-    {"schema": "sectormap.dsp.calibration", "version": 1, "created_utc": "…",
+File format (JSON, UTF-8; ``schema`` ``"sectormap.dsp.calibration"``, ``version`` 2)::
+
+    {"schema": "sectormap.dsp.calibration", "version": 2, "created_utc": "…",
      "device": "<serial or args string>", "sample_rate_hz": 1e8,
+     "rx_gain_db": 10.0, "tx_power_dbm": 10.0,
      "sequence": {<SequenceSpec.to_dict()>}, "taper": "none",
      "system_delay_s": 4.73e-08, "system_delay_method": "loopback",
      "loopback_delay_s": 3e-10,
@@ -32,9 +38,12 @@ File format (JSON, UTF-8; ``schema`` ``"sectormap.dsp.calibration"``, ``version`
                  …]}
 
 ``delay_s`` of a component is its delay after the system delay is removed; its
-``re``/``im`` the complex amplitude in the calibrated tap units at calibration time. A
-file of a newer version, or made for another sample rate, sequence, taper or device, is
-refused with a :class:`CalibrationError` naming both values.
+``re``/``im`` the complex amplitude in the calibrated tap units at calibration time.
+``rx_gain_db`` / ``tx_power_dbm`` are ``null`` when the radio settings were not known to
+the measurement. A file of a newer version, or made for another sample rate, sequence,
+taper, device, RX gain or TX power, is refused with a :class:`CalibrationError` naming both
+values. A version-1 file (written before the radio settings were recorded) is read with
+both unknown; a session accepts it with a logged warning that they cannot be checked.
 """
 
 from __future__ import annotations
@@ -69,12 +78,13 @@ from sectormap.firmware_iface.base import Capture, ConfigError
 log = logging.getLogger(__name__)
 
 CALIBRATION_SCHEMA = "sectormap.dsp.calibration"
-CALIBRATION_VERSION = 1
+CALIBRATION_VERSION = 2  # 2: rx_gain_db and tx_power_dbm recorded (1: not recorded)
 LEAKAGE_WINDOW_S = 2e-9  # leakage components: within this of the strongest peak (cm paths)
 # A sweep's re-fitted leakage gain outside this ratio of the template's says the capture
 # does not carry the calibrated sequence (or the RF path changed): the sector is flagged.
 LEAKAGE_GAIN_RATIO_LIMITS = (0.25, 4.0)
 RATE_TOLERANCE = 1e-9  # relative: sample rates must match to this
+RADIO_DB_TOLERANCE = 1e-6  # dB: RX gain and TX power must match to this
 
 
 @dataclass(frozen=True)
@@ -102,6 +112,8 @@ class Calibration:
     system_gain: complex = 1.0
     gain_calibrated: bool = False
     leakage: tuple[LeakageTemplate, ...] = ()
+    rx_gain_db: float | None = None  # RX gain at calibration time (None: unknown)
+    tx_power_dbm: float | None = None  # TX power at calibration time (None: unknown)
     created_utc: str = ""
     version: int = CALIBRATION_VERSION
     _cache: dict = field(default_factory=dict, repr=False, compare=False, hash=False)
@@ -109,8 +121,11 @@ class Calibration:
     # --- checks --------------------------------------------------------------------------
     def check(self, *, sample_rate_hz: float | None = None,
               sequence: SequenceSpec | None = None, device: str | None = None,
-              taper: str | None = None) -> None:
-        """Raise :class:`CalibrationError` if this calibration was made for other settings."""
+              taper: str | None = None, rx_gain_db: float | None = None,
+              tx_power_dbm: float | None = None) -> None:
+        """Raise :class:`CalibrationError` if this calibration was made for other settings
+        (each given setting is checked; an RX gain or TX power the calibration does not
+        record is accepted with a logged warning)."""
         if sample_rate_hz is not None and abs(sample_rate_hz - self.sample_rate_hz) > \
                 RATE_TOLERANCE * self.sample_rate_hz:
             raise CalibrationError(f"calibration was made at sample rate {self.sample_rate_hz:g}"
@@ -125,6 +140,17 @@ class Calibration:
         if taper is not None and taper != self.taper:
             raise CalibrationError(f"calibration was made with taper {self.taper!r}, not "
                                    f"{taper!r}")
+        for what, unit, made, used in (("RX gain", "dB", self.rx_gain_db, rx_gain_db),
+                                       ("TX power", "dBm", self.tx_power_dbm, tx_power_dbm)):
+            if used is None:
+                continue
+            if made is None:
+                log.warning("calibration of device %r does not record the %s it was made at "
+                            "(version %d file): it cannot be checked against the session's "
+                            "%g %s", self.device, what, self.version, used, unit)
+            elif abs(float(used) - made) > RADIO_DB_TOLERANCE:
+                raise CalibrationError(f"calibration was made at {what} {made:g} {unit}, the "
+                                       f"session uses {float(used):g} {unit}")
 
     # --- use -----------------------------------------------------------------------------
     def correlator(self) -> Correlator:
@@ -183,7 +209,9 @@ class Calibration:
         return {
             "schema": CALIBRATION_SCHEMA, "version": self.version,
             "created_utc": self.created_utc, "device": self.device,
-            "sample_rate_hz": self.sample_rate_hz, "sequence": self.sequence.to_dict(),
+            "sample_rate_hz": self.sample_rate_hz,
+            "rx_gain_db": self.rx_gain_db, "tx_power_dbm": self.tx_power_dbm,
+            "sequence": self.sequence.to_dict(),
             "taper": self.taper, "system_delay_s": self.system_delay_s,
             "system_delay_method": self.system_delay_method,
             "loopback_delay_s": self.loopback_delay_s,
@@ -217,13 +245,17 @@ class Calibration:
                                 tuple(complex(float(c["re"]), float(c["im"]))
                                       for c in t["components"]))
                 for t in d.get("leakage", []))
+            # version 1 predates the radio settings: unknown; version 2 names them (or null)
+            radio = {name: (None if version < 2 or d[name] is None else float(d[name]))
+                     for name in ("rx_gain_db", "tx_power_dbm")}
             cal = cls(device=str(d.get("device", "")), sample_rate_hz=float(d["sample_rate_hz"]),
                       sequence=seq, taper=str(d.get("taper", "none")),
                       system_delay_s=float(d["system_delay_s"]),
                       system_delay_method=str(d.get("system_delay_method", "given")),
                       loopback_delay_s=float(d.get("loopback_delay_s", 0.0)),
                       system_gain=gain, gain_calibrated=bool(d.get("gain_calibrated", False)),
-                      leakage=leak, created_utc=str(d.get("created_utc", "")), version=version)
+                      leakage=leak, created_utc=str(d.get("created_utc", "")), version=version,
+                      **radio)
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"calibration field missing or invalid: {exc!r}") from exc
         cal._validate()
@@ -234,6 +266,7 @@ class Calibration:
                 self.system_gain.imag]
         vals += [x for t in self.leakage for x in t.delays_s]
         vals += [v for t in self.leakage for g in t.gains for v in (g.real, g.imag)]
+        vals += [v for v in (self.rx_gain_db, self.tx_power_dbm) if v is not None]
         if not all(math.isfinite(v) for v in vals):
             raise CalibrationError("calibration holds a non-finite number")
         if self.sample_rate_hz <= 0 or abs(self.system_gain) == 0:
@@ -310,6 +343,7 @@ def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceS
                         reflector: tuple[int, float] | None = None,
                         system_delay_s: float | None = None,
                         system_gain: complex | None = None,
+                        rx_gain_db: float | None = None, tx_power_dbm: float | None = None,
                         detector: DetectorConfig | None = None) -> Calibration:
     """Measure a calibration from one or more calibration sweeps (lists of captures, each
     sector at most once per sweep; every sweep's dwell of a sector is averaged).
@@ -318,6 +352,8 @@ def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceS
     (sector, true RTT in s): the strongest non-leakage echo of that sector), or by loopback
     (default: the leakage path itself has delay ``loopback_delay_s``). ``system_gain``:
     complex amplitude in ADC full-scale units of a 0 dB path (None: uncalibrated, 1).
+    ``rx_gain_db`` / ``tx_power_dbm``: the radio's settings during the sweeps (recorded and
+    checked against a session; None: unknown).
     """
     if not sweeps or not all(sweeps):
         raise CalibrationError("calibration needs at least one sweep of captures")
@@ -390,4 +426,6 @@ def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceS
                        system_delay_s=sys_delay, system_delay_method=method,
                        loopback_delay_s=float(loopback_delay_s or 0.0), system_gain=gain,
                        gain_calibrated=system_gain is not None, leakage=templates,
+                       rx_gain_db=None if rx_gain_db is None else float(rx_gain_db),
+                       tx_power_dbm=None if tx_power_dbm is None else float(tx_power_dbm),
                        created_utc=_dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"))

@@ -124,7 +124,7 @@ def test_calibration_file_round_trips_and_processes_identically(calibration, lat
     path = tmp_path / "node1.cal.json"
     calibration.save(path)
     doc = json.loads(path.read_text())
-    assert doc["schema"] == "sectormap.dsp.calibration" and doc["version"] == 1
+    assert doc["schema"] == "sectormap.dsp.calibration" and doc["version"] == 2
     assert doc["sequence"] == SPEC.to_dict() and doc["gain_calibrated"] is True
     loaded = load_calibration(path)
     assert loaded.to_dict() == calibration.to_dict()
@@ -147,7 +147,7 @@ def test_calibration_for_another_rate_sequence_or_device_is_refused(calibration,
 
 
 @pytest.mark.parametrize("edit, match", [
-    (lambda d: d.update(version=2), "version 2"),
+    (lambda d: d.update(version=3), "version 3"),
     (lambda d: d.update(schema="other"), "schema"),
     (lambda d: d.pop("system_delay_s"), "system_delay_s"),
     (lambda d: d.update(system_delay_s=float("nan")), "non-finite"),

@@ -124,7 +124,10 @@ def measure_node_calibration(source: NodeSweepSource, spec: SequenceSpec, *,
     at once on the calling thread (not paced, not on the source's radio thread)."""
     data = [list(source.node.sweep()) for _ in range(sweeps)]
     device = source.serial or f"node{source.node_id}"
-    return measure_calibration(data, spec, device=device, system_gain=source.system_gain)
+    radio = source.node.radio
+    return measure_calibration(data, spec, device=device, system_gain=source.system_gain,
+                               rx_gain_db=radio.rx_gain_db if radio else None,
+                               tx_power_dbm=radio.tx_power_dbm if radio else None)
 
 
 def _sha256(path: str) -> str:
@@ -153,7 +156,8 @@ def session_calibrations(config: sc.SessionConfig, nodes: SessionNodes, spec: Se
         if path and not config.calibration_run:
             cal = load_calibration(path)
             cal.check(sample_rate_hz=config.radio.sample_rate_hz, sequence=spec,
-                      device=source.serial)
+                      device=source.serial, rx_gain_db=config.radio.rx_gain_db,
+                      tx_power_dbm=config.radio.tx_power_dbm)
             ref[str(source.node_id)] = {"source": "file", "path": str(Path(path).resolve()),
                                         "sha256": _sha256(path), "calibration": cal.to_dict()}
         elif simulated or config.calibration_run:
