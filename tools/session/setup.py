@@ -155,9 +155,11 @@ def session_calibrations(config: sc.SessionConfig, nodes: SessionNodes, spec: Se
         cal: Calibration | None
         if path and not config.calibration_run:
             cal = load_calibration(path)
-            cal.check(sample_rate_hz=config.radio.sample_rate_hz, sequence=spec,
-                      device=source.serial, rx_gain_db=config.radio.rx_gain_db,
-                      tx_power_dbm=config.radio.tx_power_dbm)
+            # against the settings this node's radio applied (as the calibration was made)
+            applied = source.node.radio or config.radio
+            cal.check(sample_rate_hz=applied.sample_rate_hz, sequence=spec,
+                      device=source.serial, rx_gain_db=applied.rx_gain_db,
+                      tx_power_dbm=applied.tx_power_dbm)
             ref[str(source.node_id)] = {"source": "file", "path": str(Path(path).resolve()),
                                         "sha256": _sha256(path), "calibration": cal.to_dict()}
         elif simulated or config.calibration_run:
