@@ -41,6 +41,7 @@ from sectormap.tools.session.setup import (
     session_calibrations,
 )
 from sectormap.tools.stream.errors import StreamError
+from sectormap.tools.stream.gnuradio import GnuRadioCirPublisher, parse_endpoints
 
 log = logging.getLogger(__name__)
 
@@ -201,7 +202,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     else:
         nodes = open_real_nodes(config, spec)
         max_sweeps = config.sweeps or 0
-    recorder = publisher = None
+    recorder = publisher = gr_cirs = None
     status = None if args.json or args.quiet else _status_printer()
     try:
         calibrations, cal_ref = session_calibrations(config, nodes, spec, simulated=simulated)
@@ -220,6 +221,18 @@ def cmd_survey(args: argparse.Namespace) -> int:
                                      "`sectormap view`\n")
             except StreamError as exc:  # e.g. the port is taken: map still printed, recorded
                 log.warning("map stream not published: %s", exc)
+        gr_endpoints = parse_endpoints(args.gr_cirs)
+        unknown = sorted(set(gr_endpoints) - {s.node_id for s in nodes.sources})
+        if unknown:
+            raise ConfigError(f"--gr-cirs names node(s) {unknown} that the session does not "
+                              f"have", key="gr_cirs", value=unknown)
+        if gr_endpoints:
+            gr_cirs = GnuRadioCirPublisher(gr_endpoints)
+            for nid, where in gr_cirs.endpoints.items():
+                log.info("node %d CIRs for GNU Radio on %s", nid, where)
+                if status is not None:
+                    sys.stderr.write(f"node {nid} CIRs for GNU Radio (ZMQ SUB Source, complex, "
+                                     f"vector length {spec.length}) on {where}\n")
         if config.recording_path:
             recorder = SessionRecorder(
                 config.recording_path, radio=config.radio, node_radios=nodes.radios,
@@ -231,14 +244,21 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 derived_flush_entries=config.recording_derived_flush_sweeps,
                 antenna=nodes.antenna,
                 extra_global={"sectormap:processing_code_sha256": processing_code_sha256()})
+        sinks = [s for s in (publisher, gr_cirs) if s is not None]
         with StopFlag() as stop:
             summary = run_session(nodes.sources, pipeline, recorder=recorder,
                                   max_sweeps=max_sweeps, duration_s=config.duration_s,
-                                  status=status, stop=stop, publish=publisher)
+                                  status=status, stop=stop,
+                                  publish=_fan_out(sinks) if sinks else None)
+        if gr_cirs is not None:
+            summary["gr_cirs"] = {"sent": dict(gr_cirs.sent), "dropped": dict(gr_cirs.dropped)}
         summary["estimator_counters"] = estimator.counters
     except BaseException:
         _close_session(status, recorder, publisher, nodes, failing=True)
         raise
+    finally:
+        if gr_cirs is not None:
+            gr_cirs.close()
     _close_session(status, recorder, publisher, nodes, failing=False)
     room_map = summary.pop("map")
     out: dict[str, Any] = {"summary": summary, "map": room_map.to_dict() if room_map else None,
@@ -251,6 +271,14 @@ def cmd_survey(args: argparse.Namespace) -> int:
     else:
         _print_map(out)
     return 0
+
+
+def _fan_out(sinks: list) -> Any:
+    """One publish callback that hands each step result to every sink in turn."""
+    def publish(result: Any) -> None:
+        for sink in sinks:
+            sink(result)
+    return publish
 
 
 def _close_session(status: Any, recorder: SessionRecorder | None,
@@ -346,6 +374,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stream", action=argparse.BooleanOptionalAction, default=None,
                    help="publish the map stream on stream.map_endpoint (default: on; "
                    "--no-stream to disable)")
+    p.add_argument("--gr-cirs", action="append", metavar="NODE=ENDPOINT",
+                   help="publish node NODE's CIRs for a GNU Radio 'ZMQ SUB Source' (complex, "
+                        "vector length = sequence length, no tags) on ENDPOINT or a port of "
+                        "127.0.0.1 (repeatable; docs/gnuradio.md)")
     add_server_arguments(p, None, default_help=("the session file's stream.map_endpoint",
                                                  "the session file's stream.snapshot_endpoint"),
                          duration=False)
