@@ -7,7 +7,9 @@ device errno) is retried, an unplugged transceiver is reconnected, and everythin
 counted in :attr:`Node.counters`; a capture that is still bad after the last retry is
 delivered with its flags, never dropped and never marked good. A sector the switch cannot
 reach (read back as another one on every attempt) raises :class:`SwitchStateError` rather
-than being passed on under a wrong tag.
+than being passed on under a wrong tag. A vanished switch port or connection is reopened
+like the transceiver; switch faults are capped per sweep (``switch_fault_limit`` failed
+switch windows, then the switch's typed error).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from sectormap.firmware_iface.errors import (
     SwitchStateError,
 )
 from sectormap.firmware_iface.protocol import is_transient
-from sectormap.firmware_iface.switch import SectorSwitch
+from sectormap.firmware_iface.switch import DEFAULT_SWITCH_RETRIES, SectorSwitch
 from sectormap.firmware_iface.transceiver import (
     DEFAULT_RECONNECT_TIMEOUT_S,
     RawCapture,
@@ -50,11 +52,14 @@ VERIFY_MODES = ("during", "before", "none")
 # the next sector's set command waits for the capture's air time plus one period (the
 # capture starts within one period of the trigger acknowledgement) plus this margin
 PIPELINE_MARGIN_S = 50e-6
+# failed switch windows (a reply or a resynchronisation that did not come) a sweep survives;
+# the last one raises the switch's typed error (docs/protocol.md section 2.3)
+DEFAULT_SWITCH_FAULT_LIMIT = DEFAULT_SWITCH_RETRIES + 1
 NOT_GOOD_FLAGS = BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED
 
 COUNTER_NAMES = ("sweeps", "captures", "retries", "bad_captures", "delivered_bad",
                  "timeouts", "device_errors", "disconnects", "reconnects", "sector_mismatches",
-                 "pipeline_fallbacks")
+                 "pipeline_fallbacks", "switch_reconnects")
 
 
 @dataclass(frozen=True)
@@ -79,6 +84,8 @@ class Node:
     acknowledgement before the next trigger, so the switch round trip overlaps the USB
     transfer; any fault falls back to a plain acknowledged set.
     ``calibration`` is an opaque object for the DSP, carried along.
+    ``switch_fault_limit`` caps the failed switch windows of one sweep (see
+    :attr:`SectorSwitch.fault_budget`): the one that reaches it raises.
     """
 
     def __init__(self, node_id: int, transceiver: Transceiver, switch: SectorSwitch, *,
@@ -86,7 +93,8 @@ class Node:
                  retries: int = DEFAULT_CAPTURE_RETRIES, verify: str = "during",
                  pipeline: bool = True,
                  capture_timeout_s: float | None = None,
-                 reconnect_timeout_s: float = DEFAULT_RECONNECT_TIMEOUT_S) -> None:
+                 reconnect_timeout_s: float = DEFAULT_RECONNECT_TIMEOUT_S,
+                 switch_fault_limit: int = DEFAULT_SWITCH_FAULT_LIMIT) -> None:
         if fmt not in ("ci16", "ci32"):
             raise ConfigError(f"node format must be ci16 or ci32, got {fmt!r}", key="format",
                               value=fmt)
@@ -106,6 +114,11 @@ class Node:
         self.pipeline = pipeline
         self.capture_timeout_s = capture_timeout_s
         self.reconnect_timeout_s = reconnect_timeout_s
+        if not (isinstance(switch_fault_limit, int) and switch_fault_limit >= 1):
+            raise ConfigError(f"node switch_fault_limit must be an integer >= 1, got "
+                              f"{switch_fault_limit!r}", key="switch_fault_limit",
+                              value=switch_fault_limit)
+        self.switch_fault_limit = switch_fault_limit
         self.counters: Counter[str] = Counter({name: 0 for name in COUNTER_NAMES})
         self.last_timing: SweepTiming | None = None
         self._sweep_id = 0
@@ -177,6 +190,7 @@ class Node:
         started = time.time()
         t0 = time.perf_counter()
         order = list(sectors)
+        self.switch.fault_budget = self.switch_fault_limit
         try:
             captures = tuple(
                 self._capture_sector(sector, sweep_id,
@@ -187,6 +201,7 @@ class Node:
                 self.switch.abandon_set()  # a sweep never leaves an acknowledgement unread
             except DeviceError as exc:  # the sweep's own outcome matters more
                 log.debug("node %d: collecting the last set failed: %s", self.node_id, exc)
+            self.switch.fault_budget = None
         self.last_timing = SweepTiming(started, time.perf_counter() - t0)
         self.counters["sweeps"] += 1
         return captures
@@ -202,9 +217,13 @@ class Node:
             try:
                 raw, flags = self._dwell(sector, radio, next_sector)
             except DeviceDisconnectedError as exc:
-                if exc.device == self.switch.url:
-                    raise
                 last_exc = exc
+                raw = None
+                if exc.device == self.switch.url:  # its port or connection vanished
+                    self.transceiver.abort_quietly()
+                    self.switch.reconnect(self.reconnect_timeout_s)
+                    self.counters["switch_reconnects"] += 1
+                    continue
                 self.counters["disconnects"] += 1
                 self.transceiver.reconnect(self.reconnect_timeout_s)
                 self.counters["reconnects"] += 1
@@ -256,7 +275,8 @@ class Node:
             try:
                 sw.end_set()
                 return
-            except (DeviceTimeoutError, ProtocolError, SwitchStateError):
+            except (DeviceTimeoutError, ProtocolError, SwitchStateError) as exc:
+                self._check_switch_faults(exc)
                 self.counters["pipeline_fallbacks"] += 1
         sw.set_sector(sector, verify=self.verify == "before")  # drops a set in flight
 
@@ -290,7 +310,8 @@ class Node:
         if self.verify == "during":
             try:
                 seen = sw.end_readback()
-            except (DeviceTimeoutError, ProtocolError):
+            except (DeviceTimeoutError, ProtocolError) as exc:
+                self._check_switch_faults(exc)
                 flags |= CaptureFlags.SECTOR_UNVERIFIED
             else:
                 if seen != sector:
@@ -304,5 +325,11 @@ class Node:
         """Collect the pending read-back reply so it cannot answer the next command."""
         try:
             self.switch.end_readback()
-        except (DeviceTimeoutError, ProtocolError):
-            pass
+        except (DeviceTimeoutError, ProtocolError) as exc:
+            self._check_switch_faults(exc)
+
+    def _check_switch_faults(self, exc: Exception) -> None:
+        """Raise a switch error the node survived once the sweep's fault limit is reached."""
+        if self.switch.budget_exhausted:
+            raise type(exc)(f"{exc} (the sweep's limit of {self.switch_fault_limit} failed "
+                            f"switch windows is reached)", device=self.switch.url) from exc

@@ -315,6 +315,23 @@ SWITCH_SERIAL_QUERY = "SN?"
 SWITCH_ACK = "1"
 SWITCH_NAK = "0"
 SWITCH_MAX_REPLY_BYTES = 64
+# The switch's transports (docs/protocol.md section 2.1): Mini-Circuits USB models are HID
+# devices carrying the ASCII commands in 64-byte interrupt reports; the Ethernet (RC) models
+# answer HTTP GET and Telnet.
+MCL_VENDOR_ID = 0x20CE  # Mini-Circuits
+MCL_SWITCH_PRODUCT_ID = 0x0022  # their USB RF switches
+HID_REPORT_BYTES = 64
+HID_INTERFACE = 0
+HID_EP_OUT = 0x01  # interrupt OUT
+HID_EP_IN = 0x81  # interrupt IN
+HID_CODE_SCPI = 42  # byte 0 of a report carrying an ASCII command / its reply ('*')
+HID_CODE_MODEL = 40  # "get device model name" (binary interrupt code)
+HID_CODE_SERIAL = 41  # "get device serial number" (binary interrupt code)
+TELNET_PORT = 23
+TELNET_EOL = b"\r\n"  # after each command
+TELNET_REPLY_START = b"\r\n"  # a Telnet reply is framed CR LF <reply> LF CR
+TELNET_REPLY_END = b"\n\r"
+HTTP_PORT = 80
 
 
 def sector_to_port(sector: int) -> int:

@@ -15,6 +15,7 @@ Example::
     plan.add("unplug", request="CAPTURE_TRIGGER", after=2, replug_after_s=0.05)
     plan.add("switch_wrong_state", command="set", after=1, times=2)
     plan.add("switch_late_reply", command="query", delay_s=0.3)  # after the host's timeout
+    plan.add("switch_unplug", command="set", replug_after_s=0.2)  # the switch vanishes
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ FAULT_SITES = {
     "switch_garbage": "switch",  # the switch answers with noise bytes instead
     "switch_wrong_state": "switch",  # acknowledges a set but lands on another port
     "switch_late_reply": "switch",  # answers delay_s late (param delay_s, default 0.5)
+    "switch_unplug": "switch",  # port/connection vanishes with the command (replug_after_s)
 }
 
 

@@ -53,6 +53,9 @@ class Serial(SerialBase):
         if self._port is None:
             raise SerialException("Port must be configured before it can be used.")
         self._model = self._lookup(self.portstr)
+        if not self._model.plugged:
+            raise SerialException(f"sp8tsim: {self.portstr} is unplugged")
+        self._generation = self._model.generation
         self.is_open = True
         self.reset_input_buffer()
 
@@ -82,6 +85,13 @@ class Serial(SerialBase):
             raise ValueError(f"invalid baudrate: {self._baudrate!r}")
 
     # --- data ---------------------------------------------------------------------------
+    def _check_plugged(self) -> None:
+        """A port whose switch was unplugged fails like a vanished USB-serial adapter."""
+        if not self.is_open:
+            raise PortNotOpenError()
+        if self._model.generation != self._generation or not self._model.plugged:
+            raise SerialException(f"sp8tsim: {self.portstr}: device disconnected")
+
     def _wire_time_s(self, n_bytes: int) -> float:
         return 10.0 * n_bytes / self._baudrate if self._line_model else 0.0
 
@@ -93,15 +103,13 @@ class Serial(SerialBase):
 
     @property
     def in_waiting(self) -> int:
-        if not self.is_open:
-            raise PortNotOpenError()
+        self._check_plugged()
         with self._cond:
             self._promote(time.monotonic())
             return len(self._rx)
 
     def read(self, size: int = 1) -> bytes:
-        if not self.is_open:
-            raise PortNotOpenError()
+        self._check_plugged()
         deadline = None if self._timeout is None else time.monotonic() + self._timeout
         with self._cond:
             while True:
@@ -109,6 +117,8 @@ class Serial(SerialBase):
                 next_arrival = self._promote(now)
                 if len(self._rx) >= size or not self.is_open:
                     break
+                if self._model.generation != self._generation:
+                    raise SerialException(f"sp8tsim: {self.portstr}: device disconnected")
                 if deadline is not None and now >= deadline:
                     break
                 waits = [t - now for t in (deadline, next_arrival) if t is not None]
@@ -121,8 +131,7 @@ class Serial(SerialBase):
         """Queue ``data`` on the modelled TX line; each complete command line reaches the
         switch when its last byte has been sent (after everything written before it), and
         its reply follows on the RX line after the replies before it."""
-        if not self.is_open:
-            raise PortNotOpenError()
+        self._check_plugged()
         data = bytes(data)
         now = time.monotonic()
         tx_start = max(now, self._tx_free_at)
@@ -157,8 +166,7 @@ class Serial(SerialBase):
             time.sleep(wait_s)
 
     def reset_input_buffer(self) -> None:
-        if not self.is_open:
-            raise PortNotOpenError()
+        self._check_plugged()
         with self._cond:
             self._promote(time.monotonic())
             self._rx.clear()

@@ -33,6 +33,7 @@ GARBAGE_REPLY = b"\x8f?\xfe#~"  # what a disturbed line looks like to the host
 PTY_POLL_S = 0.05  # how often the pty thread looks at its stop flag
 HISTORY_LENGTH = 4096  # switch events kept for inspection (monotonic time, port)
 DEFAULT_LATE_REPLY_S = 0.5  # switch_late_reply fault: reply this much late (> host timeout)
+DEFAULT_REPLUG_S = 0.2  # switch_unplug fault: back after this long (None: stays away)
 
 
 class SwitchModel:
@@ -57,6 +58,35 @@ class SwitchModel:
         self.commands = 0
         self.switches = 0
         self.history: deque[tuple[float, int]] = deque(maxlen=HISTORY_LENGTH)  # (t, port)
+        #: every transport serving this model drops its port or connection when this
+        #: changes (an unplug) and serves again while ``plugged``
+        self.generation = 0
+        self.plugged = True
+        self._plug_changed = threading.Condition(self._lock)
+
+    # --- unplug / replug ----------------------------------------------------------------
+    def unplug(self, replug_after_s: float | None = DEFAULT_REPLUG_S) -> None:
+        """Vanish (every port and connection to it fails); back after ``replug_after_s``."""
+        with self._lock:
+            self.plugged = False
+            self.generation += 1
+            self._plug_changed.notify_all()
+        log.debug("switch %s unplugged (back after %s s)", self.serial, replug_after_s)
+        if replug_after_s is not None:
+            timer = threading.Timer(replug_after_s, self.replug)
+            timer.daemon = True
+            timer.start()
+
+    def replug(self) -> None:
+        with self._lock:
+            self.plugged = True
+            self._plug_changed.notify_all()
+        log.debug("switch %s replugged", self.serial)
+
+    def wait_plugged(self, timeout_s: float) -> bool:
+        """Wait until the switch is plugged in (``True``) or ``timeout_s`` has passed."""
+        with self._lock:
+            return self._plug_changed.wait_for(lambda: self.plugged, timeout_s)
 
     @property
     def port(self) -> int:
@@ -96,8 +126,13 @@ class SwitchModel:
         text = line.decode("ascii", errors="replace").strip()
         if not text:
             return None, 0.0  # a bare EOL (the host's resynchronisation) is ignored
+        if not self.plugged:
+            return None, 0.0
         kind = self._command_kind(text)
         fault = self.faults.check("switch", command=kind)
+        if fault is not None and fault.kind == "switch_unplug":
+            self.unplug(fault.params.get("replug_after_s", DEFAULT_REPLUG_S))
+            return None, 0.0
         with self._lock:
             now = time.monotonic()
             at = now if at_s is None else max(at_s, now)
@@ -114,8 +149,15 @@ class SwitchModel:
         return reply.encode("ascii") + p.SWITCH_EOL, delay_s
 
     @staticmethod
-    def _command_kind(text: str) -> str | None:
+    def _normal(text: str) -> str:
+        """Upper case; ``:MN?``/``:SN?`` are ``MN?``/``SN?`` (SCPI's optional root colon)."""
         upper = text.upper()
+        return upper[1:] if upper in (":" + p.SWITCH_MODEL_QUERY,
+                                      ":" + p.SWITCH_SERIAL_QUERY) else upper
+
+    @classmethod
+    def _command_kind(cls, text: str) -> str | None:
+        upper = cls._normal(text)
         if upper.startswith(":SP8T:STATE:"):
             return "set"
         if upper == p.SWITCH_QUERY:
@@ -133,7 +175,7 @@ class SwitchModel:
         return port
 
     def _execute(self, text: str, fault, at: float) -> str:
-        upper = text.upper()
+        upper = self._normal(text)
         if upper.startswith(":SP8T:STATE:"):
             try:
                 port = int(upper.rsplit(":", 1)[1])
@@ -163,18 +205,47 @@ class SwitchModel:
 class PtySwitch:
     """A :class:`SwitchModel` served on a real pseudo-terminal by a background thread.
 
-    Use as a context manager or call :meth:`close`; ``port`` is the path to open.
+    Use as a context manager or call :meth:`close`; ``port`` is the path to open. With
+    ``link`` (a path for a symbolic link, like udev's ``/dev/serial/by-id/…``) ``port`` is
+    that link: an unplugged switch closes its pty (the host's port fails), and on replug a
+    new pty appears and the link points at it, so the host reopens the same path.
     """
 
-    def __init__(self, model: SwitchModel) -> None:
+    def __init__(self, model: SwitchModel, *, link: str | None = None) -> None:
         self.model = model
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)  # no echo, no line discipline: bytes as on a real UART
-        self.port = os.ttyname(self._slave)
+        self.link = link
+        self._master = self._slave = -1
+        self.pty_path = ""
+        self._open_pty()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._serve, name=f"pty-switch-{model.serial}",
                                         daemon=True)
         self._thread.start()
+
+    @property
+    def port(self) -> str:
+        return self.link or self.pty_path
+
+    def _open_pty(self) -> None:
+        self._generation = self.model.generation
+        self._master, self._slave = os.openpty()
+        tty.setraw(self._slave)  # no echo, no line discipline: bytes as on a real UART
+        self.pty_path = os.ttyname(self._slave)
+        if self.link:
+            tmp = f"{self.link}.new"
+            if os.path.lexists(tmp):
+                os.unlink(tmp)
+            os.symlink(self.pty_path, tmp)
+            os.replace(tmp, self.link)
+
+    def _close_pty(self) -> None:
+        for fd in (self._master, self._slave):
+            if fd >= 0:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = -1
 
     def __enter__(self) -> PtySwitch:
         return self
@@ -186,21 +257,30 @@ class PtySwitch:
         """Stop the thread (joined within ``timeout_s``) and close both pty ends."""
         self._stop.set()
         self._thread.join(timeout_s)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        self._close_pty()
+        if self.link and os.path.lexists(self.link):
+            os.unlink(self.link)
 
     def _serve(self) -> None:
         pending = b""
         while not self._stop.is_set():
+            if self.model.generation != self._generation:  # unplugged: the pty goes away
+                self._close_pty()
+                pending = b""
+                while not self._stop.is_set() and not self.model.wait_plugged(PTY_POLL_S):
+                    pass
+                if self._stop.is_set():
+                    return
+                self._open_pty()
+                continue
             try:
                 ready, _, _ = select.select([self._master], [], [], PTY_POLL_S)
                 if not ready:
                     continue
                 chunk = os.read(self._master, 4096)
             except OSError:
+                if self.model.generation != self._generation:
+                    continue
                 return  # closed under us
             if not chunk:
                 return
@@ -220,7 +300,7 @@ class PtySwitch:
         wait_s = reply_at - time.monotonic()
         if wait_s > 0:
             time.sleep(wait_s)
-        if reply:
+        if reply and self.model.generation == self._generation:
             try:
                 os.write(self._master, reply)
             except OSError:

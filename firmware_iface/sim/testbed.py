@@ -5,7 +5,11 @@ A :class:`SimNode` couples a :class:`.usb_device.SimTransceiverFirmware` and a
 physical state: the transceiver synthesises the antenna the switch has selected. All
 simulated transceivers of the process sit on one :class:`.usb_device.SimUsbBackend`
 (:func:`usb_backend`), which the host driver searches like a libusb bus; the switches are
-found by the ``sp8tsim://<name>`` URL handler (:func:`find_switch`).
+found by the ``sp8tsim://<name>`` URL handler (:func:`find_switch`). Every switch is also on
+the simulated USB bus of Mini-Circuits HID switches (:func:`hid_backend`, addressed
+``mcl-sim:serial=<serial>``), and :meth:`SimNode.switch_address` serves it on any other
+transport on demand (a pty, an HTTP or a Telnet server on 127.0.0.1), each kept until the
+node is removed.
 
 The device args string ``sim:scenario=paper-room,pair=0,node=1,serial=SIM0001`` creates
 (or reuses) the node with those parameters; see :func:`node_from_args`.
@@ -22,6 +26,7 @@ import numpy as np
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.firmware_iface.sim.faults import FaultPlan
+from sectormap.firmware_iface.sim.hid_device import SimHidBackend, SimHidSwitch
 from sectormap.firmware_iface.sim.switch_device import SwitchModel
 from sectormap.firmware_iface.sim.usb_device import (
     NoiseSynthesiser,
@@ -38,7 +43,10 @@ SIM_ARG_KEYS = ("scenario", "pair", "node", "serial", "name", "seed", "api", "re
 
 _lock = threading.RLock()
 _backend: SimUsbBackend | None = None
+_hid_backend: SimHidBackend | None = None
 _nodes: dict[str, SimNode] = {}
+_servers: dict[tuple[str, str], object] = {}  # (node name, transport) -> running server
+SWITCH_TRANSPORTS = ("sp8tsim", "pty", "hid", "http", "telnet")
 
 
 class ChannelSynthesiser:
@@ -103,6 +111,11 @@ class SimNode:
         """The pyserial URL of this node's switch."""
         return f"sp8tsim://{self.name}"
 
+    def switch_address(self, transport: str = "sp8tsim") -> str:
+        """The address of this node's switch on ``transport`` (one of
+        :data:`SWITCH_TRANSPORTS`), serving it there first if needed."""
+        return serve_switch(self.name, transport)
+
 
 def usb_backend() -> SimUsbBackend:
     """The process-wide simulated USB bus."""
@@ -111,6 +124,43 @@ def usb_backend() -> SimUsbBackend:
         if _backend is None:
             _backend = SimUsbBackend()
         return _backend
+
+
+def hid_backend() -> SimHidBackend:
+    """The process-wide simulated USB bus of Mini-Circuits HID switches."""
+    global _hid_backend
+    with _lock:
+        if _hid_backend is None:
+            _hid_backend = SimHidBackend()
+        return _hid_backend
+
+
+def serve_switch(key: str, transport: str) -> str:
+    """Serve node ``key``'s switch on ``transport`` (once) and return its address."""
+    with _lock:
+        sim_node = get_node(key)
+        if sim_node is None:
+            raise ConfigError(f"no simulated node {key!r}", key="node", value=key)
+        if transport == "sp8tsim":
+            return sim_node.switch_url
+        if transport == "hid":
+            return f"mcl-sim:serial={sim_node.serial}"
+        server = _servers.get((sim_node.name, transport))
+        if server is None:
+            if transport == "pty":
+                import tempfile
+
+                from sectormap.firmware_iface.sim.switch_device import PtySwitch
+                link = f"{tempfile.mkdtemp(prefix='sectormap-pty-')}/switch-{sim_node.serial}"
+                server = PtySwitch(sim_node.switch, link=link)
+            elif transport in ("http", "telnet"):
+                from sectormap.firmware_iface.sim.switch_net import SERVERS
+                server = SERVERS[transport](sim_node.switch)
+            else:
+                raise ConfigError(f"switch transport must be one of {SWITCH_TRANSPORTS}, got "
+                                  f"{transport!r}", key="transport", value=transport)
+            _servers[(sim_node.name, transport)] = server
+        return server.port if transport == "pty" else server.url  # type: ignore[attr-defined]
 
 
 def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 1,
@@ -153,6 +203,7 @@ def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 
         sim_node = SimNode(name, serial, scenario, pair, node, seed, fw, switch, faults)
         _nodes[name] = sim_node
         usb_backend().attach(fw)
+        hid_backend().attach(SimHidSwitch(switch))
         return sim_node
 
 
@@ -184,6 +235,15 @@ def remove_node(key: str) -> None:
             return
         del _nodes[sim_node.name]
         usb_backend().detach(sim_node.firmware)
+        hid = hid_backend().find(sim_node.switch)
+        if hid is not None:
+            hid_backend().detach(hid)
+        for (name, transport) in [k for k in _servers if k[0] == sim_node.name]:
+            server = _servers.pop((name, transport))
+            try:
+                server.close()  # type: ignore[attr-defined]
+            except OSError as exc:
+                log.debug("closing the %s switch of %s failed: %s", transport, name, exc)
 
 
 def reset() -> None:
