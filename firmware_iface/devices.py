@@ -269,7 +269,7 @@ def probe_switches(*, sim: bool = False) -> list[SwitchInfo]:
         return [SwitchInfo(url, "sim", serial=serial) for serial, url in iter_sim_switch_urls()]
     try:
         found = list(usb.core.find(find_all=True, backend=libusb_backend(),
-                                   idVendor=p.MINICIRCUITS_USB_VENDOR_ID))
+                                   idVendor=p.MCL_VENDOR_ID))
     except (usb.core.USBError, usb.core.NoBackendError, DeviceError) as exc:
         log.debug("USB enumeration for switches failed: %s", exc)
         return []

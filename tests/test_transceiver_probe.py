@@ -98,4 +98,4 @@ def test_the_udev_rules_take_effect_before_systemds_seat_rules_and_cover_the_swi
     assert all('TAG+="uaccess"' in ln for ln in lines)
     assert not any("GROUP=" in ln for ln in lines)  # no group that a distribution may lack
     vendors = {ln.split('idVendor}=="')[1][:4] for ln in lines}
-    assert vendors == {f"{p.USB_VENDOR_ID:04x}", f"{p.MINICIRCUITS_USB_VENDOR_ID:04x}"}
+    assert vendors == {f"{p.USB_VENDOR_ID:04x}", f"{p.MCL_VENDOR_ID:04x}"}
