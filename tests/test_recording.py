@@ -21,6 +21,7 @@ import sigmf
 from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface.base import Capture, CaptureFlags, RadioConfig
 from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.format import DEFAULT_ANTENNA_MODEL
 from sectormap.tools.record.reader import RecordingReader
 from sectormap.tools.record.writer import SessionRecorder
 
@@ -104,7 +105,9 @@ def test_sigmf_reader_sees_one_segment_and_annotation_per_dwell(tmp_path):
         start_s = c.timestamp_s - (D + M) * N / 100e6  # first sample of the dwell
         assert abs(t.replace(tzinfo=dt.UTC).timestamp() - start_s) < 2e-6
         a = annots[i]
-        assert a["antenna:azimuth_angle"] == 45.0 * c.sector
+        # node-frame boresight under a sectormap name: the extension's azimuth is from North
+        assert a["sectormap:sector_azimuth_deg"] == 45.0 * c.sector
+        assert "antenna:azimuth_angle" not in a
         assert a["sectormap:azimuth_room_deg"] == (45.0 * c.sector + 90.0) % 360.0
         assert (a["sectormap:node_id"], a["sectormap:sweep_id"], a["sectormap:sector"]) == \
             (2, c.sweep_id, c.sector)
@@ -444,5 +447,18 @@ def test_antenna_fields_describe_the_antennas_in_use(tmp_path):
     assert meta.get_global_field("antenna:gain") == 7.5
     assert meta.get_global_field("antenna:horizontal_beam_width") == 60.0
     assert meta.get_global_field("antenna:vertical_beam_width") == 60.0  # design default
+    # the antenna extension's one required field
+    assert meta.get_global_field("antenna:model") == DEFAULT_ANTENNA_MODEL
     with pytest.raises(RecordingError, match="unknown field.*'colour'"):
         SessionRecorder(tmp_path / "rec2", radio=RADIO, antenna={"colour": 1.0})
+
+
+def test_a_named_antenna_model_is_recorded_and_an_empty_one_refused(tmp_path):
+    with SessionRecorder(tmp_path / "rec", radio=RADIO,
+                         antenna={"model": "ACME SA-8 sector panel"}) as rec:
+        rec.write_sweep(make_sweep(1, 0))
+    meta = sigmf.fromfile(str(tmp_path / "rec" / "node1-000.sigmf-meta"))
+    assert meta.get_global_field("antenna:model") == "ACME SA-8 sector panel"
+    meta.validate()  # the SigMF schema of the installed sigmf package
+    with pytest.raises(RecordingError, match="antenna.model"):
+        SessionRecorder(tmp_path / "rec2", radio=RADIO, antenna={"model": ""})

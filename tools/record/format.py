@@ -21,7 +21,8 @@ from sectormap.tools.record.errors import RecordingError
 # Schema of the sectormap fields inside the SigMF metadata. Readers accept the same major
 # version and refuse any other; bump the minor version for additive changes only.
 RECORDING_SCHEMA = "sectormap.recording"
-RECORDING_SCHEMA_VERSION = "1.1"  # 1.1: sectormap:crc32 of every dwell
+RECORDING_SCHEMA_VERSION = "1.2"  # 1.1: sectormap:crc32 of every dwell; 1.2: antenna:model,
+#                                   sectormap:sector_azimuth_deg (no antenna:azimuth_angle)
 SECTORMAP_EXTENSION = {"name": "sectormap", "version": "1.0.0", "optional": True}
 ANTENNA_EXTENSION = {"name": "antenna", "version": "1.0.0", "optional": True}
 DEFAULT_SWEEPS_PER_SEGMENT = 256  # ~13 s of one node at 20 sweeps/s; bounds meta rewrites
@@ -52,14 +53,24 @@ _ANTENNA_KEYS = {  # SessionRecorder(antenna=...) key -> (SigMF antenna field, d
 }
 
 
-def antenna_fields(antenna: Mapping[str, float] | None) -> dict[str, float]:
-    """The global ``antenna:*`` gain and beam widths of the sector antennas in use."""
+# the antenna extension's one required global field; a session may name its antennas
+# (SessionRecorder(antenna={"model": …}))
+DEFAULT_ANTENNA_MODEL = "sectormap sector array: 8 x 45-degree sectors behind an SP8T switch"
+ANTENNA_ELEVATION_DEG = 0.0  # the sectors' main beams are horizontal
+
+
+def antenna_fields(antenna: Mapping[str, float | str] | None) -> dict[str, float | str]:
+    """The global ``antenna:*`` fields of the sector antennas in use: ``antenna:model``
+    (required by the SigMF antenna extension), gain and beam widths."""
     given = dict(antenna or {})
+    model = given.pop("model", DEFAULT_ANTENNA_MODEL)
+    if not isinstance(model, str) or not model.strip():
+        raise RecordingError(f"antenna.model must be a non-empty string, got {model!r}")
     unknown = sorted(set(given) - set(_ANTENNA_KEYS))
     if unknown:
         raise RecordingError(f"antenna has unknown field(s) {unknown}; known: "
-                             f"{sorted(_ANTENNA_KEYS)}")
-    out = {}
+                             f"{sorted(_ANTENNA_KEYS) + ['model']}")
+    out: dict[str, float | str] = {"antenna:model": model}
     for key, (field_name, default) in _ANTENNA_KEYS.items():
         value = given.get(key, default)
         if isinstance(value, bool) or not isinstance(value, int | float) or value != value:

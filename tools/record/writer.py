@@ -49,6 +49,7 @@ from sectormap.tools.record.derived import DEFAULT_FLUSH_ENTRIES, DerivedWriter
 from sectormap.tools.record.errors import RecordingError
 from sectormap.tools.record.files import atomic_write_text, create_recording_dir
 from sectormap.tools.record.format import (
+    ANTENNA_ELEVATION_DEG,
     ANTENNA_EXTENSION,
     COLLECTION_NAME,
     DATATYPE_TO_DTYPE,
@@ -348,8 +349,10 @@ class SessionRecorder:
                 "core:freq_lower_edge": carrier - half_bw,
                 "core:freq_upper_edge": carrier + half_bw,
                 "core:label": f"node{c.node_id} sweep{c.sweep_id} sector{c.sector}",
-                "antenna:azimuth_angle": azimuth,
-                "antenna:elevation_angle": 0.0,
+                # the antenna extension's azimuth is from North, which a node does not
+                # know: the sector's boresight is given in the node frame instead
+                "sectormap:sector_azimuth_deg": azimuth,
+                "antenna:elevation_angle": ANTENNA_ELEVATION_DEG,
                 "sectormap:node_id": int(c.node_id),
                 "sectormap:sweep_id": int(c.sweep_id),
                 "sectormap:sector": int(c.sector),
