@@ -462,3 +462,22 @@ def test_a_named_antenna_model_is_recorded_and_an_empty_one_refused(tmp_path):
     meta.validate()  # the SigMF schema of the installed sigmf package
     with pytest.raises(RecordingError, match="antenna.model"):
         SessionRecorder(tmp_path / "rec2", radio=RADIO, antenna={"model": ""})
+
+
+def test_a_recordings_sectormap_fields_validate_against_the_published_schema(tmp_path):
+    import jsonschema
+    schema = json.loads((Path(__file__).parents[1] / "docs" /
+                         "sigmf-sectormap.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    record(tmp_path / "rec", sweeps=2)
+    metas = sorted((tmp_path / "rec").glob("*.sigmf-meta"))
+    assert metas
+    for meta_path in metas:
+        meta = json.loads(meta_path.read_text())
+        jsonschema.validate(meta["global"], {**schema, "$ref": "#/$defs/global"})
+        for a in meta["annotations"]:
+            jsonschema.validate(a, {**schema, "$ref": "#/$defs/annotation"})
+    # and it is not vacuous: a dwell of sector 9 is refused
+    bad = dict(meta["annotations"][0], **{"sectormap:sector": 9})
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(bad, {**schema, "$ref": "#/$defs/annotation"})
