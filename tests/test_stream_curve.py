@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import queue
-import shutil
 import time
 
 import pytest
@@ -39,16 +38,6 @@ def curve_publisher_main(secret_file: str, authorized_dir: str, out: mp.Queue, s
             srv.poll(0.01)
         out.put(dict(srv.counters))
 
-
-@pytest.fixture
-def keys(tmp_path):
-    from sectormap.tools.cli import main
-    key_dir = tmp_path / "keys"
-    assert main(["keys", str(key_dir), "server", "viewer", "intruder"]) == 0
-    authorized = tmp_path / "authorized"
-    authorized.mkdir()
-    shutil.copy(key_dir / "viewer.key", authorized / "viewer.key")
-    return key_dir, authorized
 
 
 @pytest.fixture

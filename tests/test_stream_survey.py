@@ -7,7 +7,6 @@ process (the time bound is a hang guard)."""
 from __future__ import annotations
 
 import re
-import shutil
 import signal
 import subprocess
 import sys
@@ -53,16 +52,6 @@ def _next_map(c: StreamClient) -> s.Message:
         if ev is not None and ev.kind in ("update", "snapshot") and ev.topic == s.TOPIC_MAP:
             return ev.message
 
-
-@pytest.fixture
-def keys(tmp_path):
-    from sectormap.tools.cli import main
-    key_dir = tmp_path / "keys"
-    assert main(["keys", str(key_dir), "server", "viewer", "intruder"]) == 0
-    authorized = tmp_path / "authorized"
-    authorized.mkdir()
-    shutil.copy(key_dir / "viewer.key", authorized / "viewer.key")
-    return key_dir, authorized
 
 
 def test_survey_takes_the_fusions_stream_options_curve_included(keys):
