@@ -130,8 +130,12 @@ def _run(*argv: str) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def cal_file(tmp_path_factory):
     """``sectormap calibrate`` of simulated node 1 at the default radio settings."""
-    path = tmp_path_factory.mktemp("cal") / "node1.json"
-    run = _run("calibrate", "--out", str(path), "--node", "1", "--sweeps", "1")
+    folder = tmp_path_factory.mktemp("cal")
+    path = folder / "node1.json"
+    config = folder / "session.toml"  # the survey's short dwells (FAST): a light process
+    config.write_text("[radio]\nperiods = 8\n", encoding="utf-8")
+    run = _run("calibrate", "--out", str(path), "--node", "1", "--sweeps", "1",
+               "--config", str(config))
     assert run.returncode == 0, run.stderr[-2000:]
     doc = json.loads(path.read_text())
     assert (doc["rx_gain_db"], doc["tx_power_dbm"]) == (10.0, 10.0)
