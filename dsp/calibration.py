@@ -3,7 +3,9 @@
 (a) **Leakage.** Each sector's TX→RX coupling is measured in a calibration capture as a
 short template: the CLEAN components of the calibration CIR within
 :data:`LEAKAGE_WINDOW_S` of its strongest peak (the capture must be taken with no
-reflector stronger than the leakage). Every sweep, the template's complex gain ``a`` and
+reflector stronger than the leakage), fitted to convergence on the calibration spectrum
+(:func:`_polish_template`: the detector's CLEAN stops at the noise, a 110 dB leakage's delay
+10–20× its Cramér–Rao bound off). Every sweep, the template's complex gain ``a`` and
 fractional delay shift ``δ`` are re-fitted to follow drift, and ``a·Q(f)·e^{−j2πf(τ₀+δ)}``
 is subtracted coherently (:meth:`Calibration.apply`). The fit there is one linearised
 least-squares step with precomputed bases (cheap, exact to O(δ²)); the echo detector then
@@ -337,6 +339,57 @@ def _leak_template_model(cal: Calibration, sectors: tuple[int, ...]) -> LeakageM
                               components=(comp_delay, comp_gain))
 
 
+POLISH_ITERATIONS = 20  # Gauss–Newton steps of the template fit (converges in 2–4)
+
+
+def _polish_template(spectrum: np.ndarray, pulse: np.ndarray, delays: np.ndarray,
+                     gains: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The leakage components of one sector (``delays`` in samples, complex ``gains``)
+    fitted to convergence on the calibration spectrum ``[N]`` over every bin: the ML fit
+    of those paths in white noise (variable projection: the gains solved jointly for given
+    delays, Gauss–Newton steps on the delays). The detector stops its Newton steps once a
+    step moves a component by less than the noise, which leaves a ~110 dB leakage's delay
+    10–20 × its Cramér–Rao bound off (10⁻⁵ samples); every sweep's leakage fit takes the
+    template's delay as given, so that error would stand 20 dB above the noise. Returned
+    unchanged if the fit is singular (components merged) or does not improve the residual."""
+    n = spectrum.size
+    f = np.fft.fftfreq(n)
+    y = np.asarray(spectrum, np.complex128)
+    d = np.array(delays, np.float64)
+    best = (d.copy(), np.array(gains, np.complex128), np.inf)
+    for _ in range(POLISH_ITERATIONS + 1):
+        cols = pulse[None, :] * np.exp(-2j * np.pi * f[None, :] * d[:, None])  # [C, N]
+        dcols = -2j * np.pi * f[None, :] * cols
+        g = np.einsum("cn,dn->cd", cols.conj(), cols)
+        try:
+            x = np.linalg.solve(g, np.einsum("cn,n->c", cols.conj(), y))
+        except np.linalg.LinAlgError:
+            break
+        e = y - np.einsum("c,cn->n", x, cols)
+        cost = float(np.vdot(e, e).real)
+        if not cost < best[2]:
+            break
+        best = (d.copy(), x, cost)
+        jac = x[:, None] * dcols
+        w = np.linalg.solve(g, np.einsum("cn,jn->cj", cols.conj(), jac))
+        jac = jac - np.einsum("cj,cn->jn", w, cols)
+        h = np.einsum("jn,ln->jl", jac.conj(), jac).real
+        try:
+            step = np.linalg.solve(h, np.einsum("jn,n->j", jac.conj(), e).real)
+        except np.linalg.LinAlgError:
+            break
+        d = d + np.clip(step, -0.25, 0.25)
+        if np.max(np.abs(step)) < 1e-10:
+            cols = pulse[None, :] * np.exp(-2j * np.pi * f[None, :] * d[:, None])
+            x = np.linalg.solve(np.einsum("cn,dn->cd", cols.conj(), cols),
+                                np.einsum("cn,n->c", cols.conj(), y))
+            e = y - np.einsum("c,cn->n", x, cols)
+            if float(np.vdot(e, e).real) < best[2]:
+                best = (d.copy(), x, 0.0)
+            break
+    return best[0], best[1]
+
+
 def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceSpec, *,
                         device: str = "", taper: str = "none",
                         loopback_delay_s: float | None = k.DEFAULT_LEAKAGE_DELAY_S,
@@ -394,6 +447,9 @@ def measure_calibration(sweeps: Sequence[Sequence[Capture]], sequence: SequenceS
         comps = [e for e in se.echoes if abs(e.rtt_s - strongest.rtt_s) <= LEAKAGE_WINDOW_S]
         templates_raw.append((s, np.array([e.rtt_s for e in comps]),
                               np.array([e.amplitude for e in comps])))
+    templates_raw = [(s, *_polish_template(spec[sectors.index(s)], raw.pulse, dl * fs, al))
+                     for s, dl, al in templates_raw]
+    templates_raw = [(s, dl / fs, al) for s, dl, al in templates_raw]
     leak_delays_raw = np.array([t[1][np.argmax(np.abs(t[2]))] for t in templates_raw])
     if system_delay_s is not None:
         sys_delay, method = float(system_delay_s), "given"
