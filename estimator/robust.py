@@ -153,24 +153,38 @@ def model_sigma_m(range_m: float) -> float:
 
 
 def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> None:
-    """Mark echoes whose range recurs in most sectors of their node (floor, ceiling)."""
+    """Mark echoes whose range recurs in most sectors of their node (floor, ceiling).
+
+    For each echo: the node's echoes within :data:`VERTICAL_RANGE_TOL_M` of it (its range
+    cluster); when they span enough sectors, the echo is vertical unless it stands out by
+    :data:`VERTICAL_STANDOUT_DB` above the reference (a percentile over the cluster's
+    sectors of each sector's strongest echo). All echoes of a node at once, as arrays
+    ``[echo, echo]`` and ``[echo, sector]``.
+    """
     for node_id, sectors in index.items():
         n_sect = len(sectors)
         need = max(3, math.ceil(VERTICAL_MIN_SECTOR_FRACTION * n_sect))
         idx = np.flatnonzero(t.node == node_id)
-        for i in idx:
-            near = idx[np.abs(t.range_m[idx] - t.range_m[i]) <= VERTICAL_RANGE_TOL_M]
-            if len(set(t.sector[near].tolist())) < need:
-                continue
-            # the strongest echo per sector in this range cluster
-            per_sector = {}
-            for j in near:
-                s = int(t.sector[j])
-                per_sector[s] = max(per_sector.get(s, -np.inf), t.power_db[j])
-            ref_db = float(np.percentile(list(per_sector.values()),
-                                         VERTICAL_REFERENCE_PERCENTILE))
-            if t.power_db[i] < ref_db + VERTICAL_STANDOUT_DB:
-                t.vertical[i] = True
+        if len(idx) == 0:
+            continue
+        r = t.range_m[idx]
+        near = np.abs(r[:, None] - r[None, :]) <= VERTICAL_RANGE_TOL_M  # [i, j]
+        power = np.where(near, t.power_db[idx][None, :], -np.inf)
+        sect = t.sector[idx]
+        present = np.unique(sect)
+        # the strongest echo of each sector in each echo's range cluster (-inf: none)
+        per_sector = np.stack([power[:, sect == s].max(axis=1) for s in present], axis=1)
+        seen = per_sector > -np.inf
+        cand = np.flatnonzero(seen.sum(axis=1) >= need)
+        if len(cand) == 0:
+            continue
+        if VERTICAL_REFERENCE_PERCENTILE == 0.0:  # the 0th percentile is the minimum
+            ref_db = np.where(seen[cand], per_sector[cand], np.inf).min(axis=1)
+        else:
+            ref_db = np.array([float(np.percentile(per_sector[i][seen[i]],
+                                                   VERTICAL_REFERENCE_PERCENTILE))
+                               for i in cand])
+        t.vertical[idx[cand[t.power_db[idx[cand]] < ref_db + VERTICAL_STANDOUT_DB]]] = True
 
 
 def _reflectivity(t: EchoTable, sel: np.ndarray, gain_db: np.ndarray,
@@ -220,7 +234,7 @@ def _support(view: _View, predicted_m: float) -> float:
     if len(view.range_m) == 0 or not (predicted_m > 0):
         return 0.0
     z = (view.range_m - predicted_m) / view.sigma_m
-    return float(np.max(view.weight * np.exp(-0.5 * z * z)))
+    return float((view.weight * np.exp(-0.5 * z * z)).max())
 
 
 def _merge(values: list[tuple[float, float]], tol: float, keep: int) -> list[float]:
@@ -547,11 +561,18 @@ def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
         sig = t.sigma_m[rows]
         obs = t.range_m[rows]
 
-        def resid(x: np.ndarray, assoc=assoc, obs=obs, sig=sig, wts=wts) -> np.ndarray:
+        # each distinct (node, feature) is predicted once per evaluation, then gathered
+        feats = sorted({(a[4], a[1], a[2]) for a in assoc})
+        feat_of = {f: i for i, f in enumerate(feats)}
+        where = np.array([feat_of[(a[4], a[1], a[2])] for a in assoc])
+        sqrt_wts = np.sqrt(wts)
+
+        def resid(x: np.ndarray, feats=feats, where=where, obs=obs, sig=sig,
+                  sqrt_wts=sqrt_wts) -> np.ndarray:
             ww = walls.copy()
             ww[free] = x
-            pred = np.array([_predict(ww, by_id[a[4]], a[1], a[2]) for a in assoc])
-            return np.sqrt(wts) * (obs - pred) / sig
+            pred = np.array([_predict(ww, by_id[n], kind, i) for n, kind, i in feats])
+            return sqrt_wts * (obs - pred[where]) / sig
 
         lo = np.array([-np.inf, limits[1], -np.inf, limits[3]])[free]
         hi = np.array([limits[0], np.inf, limits[2], np.inf])[free]
