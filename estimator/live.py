@@ -7,6 +7,18 @@ sweep. It degrades gracefully: a node that has not reported for ``stale_after_s`
 or a sector missing from every held sweep is left out and the map is flagged
 (DEGRADED, SINGLE_NODE, WALL_UNOBSERVED) — never silently wrong. A sweep with invalid
 values is rejected and counted; the previous map stays current.
+
+With the robust method an update does not redo the hypothesis search (which echoes are
+which walls, stages 3–4 of :mod:`.robust`) when the echoes agree with the ones the current
+hypothesis was chosen on: each map is the refined fit (stage 5) of that hypothesis to all
+held echoes, a fraction of a full solve. When a node's merged echoes have moved on (an echo
+came or went, moved by more than :data:`AGREE_SIGMA` of its range σ or changed by more than
+:data:`AGREE_DB` in amplitude), the map of that update is still refined under the current
+hypothesis and the search is redone on those echoes by :meth:`LiveEstimator.prepare` —
+between sweeps when the caller has time for it, otherwise at the start of the next update —
+so the next map uses it. Either way the maps depend only on the sequence of updates. The
+first estimate, and one after the contributing nodes or their poses change, is a full
+solve.
 """
 
 from __future__ import annotations
@@ -25,7 +37,12 @@ from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.geometry import validate_poses
 from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
 from sectormap.estimator.paper import estimate_paper
-from sectormap.estimator.robust import solve
+from sectormap.estimator.robust import (
+    MIN_RANGE_SIGMA_M,
+    model_sigma_m,
+    refine_hypothesis,
+    solve,
+)
 from sectormap.estimator.types import MapQuality, NodePose, RoomMap
 from sectormap.firmware_iface import base as k
 
@@ -36,6 +53,11 @@ DEFAULT_STALE_AFTER_S = 5.0  # a node silent this long is left out
 MERGE_TOL_M = 0.10  # echoes of one sector within this of a cluster's mean join it
 MERGE_TOL_SIGMA = 2.5  # ... or within this many of the echo's own σ, if larger
 MIN_PERSISTENCE = 0.5  # share of held sweeps an echo must appear in to be used
+# A node's merged echoes agree with those a hypothesis was chosen on when every sector holds
+# as many echoes, each within this many of its range σ (the robust estimator's) and this
+# many dB in amplitude of its counterpart.
+AGREE_SIGMA = 1.0
+AGREE_DB = 3.0
 
 
 def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
@@ -165,6 +187,54 @@ def _drop_negative(sweep: list[SectorEchoes]) -> tuple[list[SectorEchoes], list[
     return out, notes
 
 
+def _evidence(sectors: dict[int, SectorEchoes]) -> dict[int, tuple[tuple[float, float, float],
+                                                                     ...]]:
+    """A node's merged echoes as the agreement test compares them: per sector, in RTT order,
+    (range m, range σ m as the robust estimator takes it, |amplitude|)."""
+    c2 = k.SPEED_OF_LIGHT_M_S / 2.0
+    out = {}
+    for s, se in sectors.items():
+        rows = []
+        for e in sorted(se.echoes, key=lambda e: e.rtt_s):
+            r = e.rtt_s * c2
+            rows.append((r, math.hypot(max(e.sigma_s * c2, MIN_RANGE_SIGMA_M), model_sigma_m(r)),
+                         abs(e.amplitude)))
+        out[s] = tuple(rows)
+    return out
+
+
+def _agrees(a: dict[int, tuple[tuple[float, float, float], ...]],
+            b: dict[int, tuple[tuple[float, float, float], ...]]) -> bool:
+    """Whether two :func:`_evidence` of one node agree (see :data:`AGREE_SIGMA`)."""
+    if a.keys() != b.keys():
+        return False
+    amp_ratio = 10.0 ** (AGREE_DB / 20.0)
+    for s, rows in a.items():
+        other = b[s]
+        if len(rows) != len(other):
+            return False
+        for (r1, s1, a1), (r2, s2, a2) in zip(rows, other, strict=True):
+            if abs(r1 - r2) > AGREE_SIGMA * min(s1, s2):
+                return False
+            lo, hi = min(a1, a2), max(a1, a2)
+            if hi > lo * amp_ratio:
+                return False
+    return True
+
+
+@dataclasses.dataclass
+class _Hypothesis:
+    """The robust joint choice a full solve made, and the echoes it was made on."""
+
+    map: RoomMap  # the full solve's map (extras: hypothesis_m, candidates_m, joint_top)
+    poses: dict[int, NodePose]
+    evidence: dict[int, dict]  # node -> _evidence of its merged echoes
+    merged: dict[int, dict[int, SectorEchoes]]  # the merged echoes themselves
+    quality: MapQuality  # what the solve added to the caller's quality (walls unobserved)
+    notes: list[str]  # ... and to the caller's notes
+    walls_m: tuple[float, float, float, float]  # the walls last fitted under it
+
+
 class LiveEstimator:
     """The current room map, updated one sweep at a time.
 
@@ -203,7 +273,13 @@ class LiveEstimator:
         self.counters = {"sweeps": 0, "rejected_sweeps": 0, "estimates": 0,
                          "failed_estimates": 0, "negative_rtt_dropped": 0,
                          "bad_capture_sectors": 0}
+        if method == "robust":
+            self.counters.update(full_solves=0, refined_updates=0)
         self._negative_notes: list[str] = []
+        self._hypothesis: _Hypothesis | None = None
+        # the inputs of the last estimate when its echoes no longer agreed with the
+        # hypothesis: prepare() searches them
+        self._pending: tuple | None = None
 
     def update(self, sweep: Iterable[SectorEchoes], now_s: float | None = None) -> RoomMap | None:
         """Add one sweep (SectorEchoes of one node, any subset of sectors) and re-estimate.
@@ -289,8 +365,7 @@ class LiveEstimator:
         by_id = {n: self.poses[n] for n in index}
         try:
             if self.method == "robust":
-                m = solve(index, by_id, quality, notes, self.carrier_hz,
-                          companion_pull=self.companion_pull)
+                m = self._robust(index, by_id, quality, notes)
             else:
                 m = estimate_paper([se for s in index.values() for se in s.values()],
                                    list(by_id.values()), bandwidth_hz=self.bandwidth_hz)
@@ -308,4 +383,59 @@ class LiveEstimator:
                         n: len(self._history[n]) for n in index}})
         self.counters["estimates"] += 1
         self.current = m
+        return m
+
+    def prepare(self) -> None:
+        """Redo the robust hypothesis search on the echoes of the last estimate if they no
+        longer agreed with the current hypothesis (nothing otherwise, and nothing with the
+        paper method). Call it between sweeps: the next :meth:`update` does it first
+        otherwise, with the same outcome, so maps never depend on when (or whether) it was
+        called."""
+        if self._pending is None:
+            return
+        index, by_id, quality, notes = self._pending
+        self._pending = None
+        try:
+            self._full_solve(index, by_id, quality, notes)
+        except EstimatorError as exc:  # the refined maps go on under the old hypothesis
+            self.counters["failed_estimates"] += 1
+            log.warning("hypothesis search failed: %s", exc)
+
+    def _full_solve(self, index: dict[int, dict[int, SectorEchoes]],
+                    by_id: dict[int, NodePose], quality: MapQuality,
+                    notes: list[str]) -> RoomMap:
+        m = solve(index, by_id, quality, list(notes), self.carrier_hz,
+                  companion_pull=self.companion_pull)
+        self.counters["full_solves"] += 1
+        added = MapQuality(m.quality & ~quality & ~MapQuality.INCONSISTENT)
+        if added & MapQuality.WALL_UNOBSERVED:
+            added |= MapQuality.DEGRADED  # the solve sets both, whatever the caller had
+        own_notes = [n for n in m.extras["notes"][len(notes):]
+                     if not n.startswith("reduced chi2")]
+        self._hypothesis = _Hypothesis(
+            map=m, poses=dict(by_id), merged=dict(index),
+            evidence={n: _evidence(sectors) for n, sectors in index.items()},
+            quality=added, notes=own_notes, walls_m=m.walls_m)
+        return m
+
+    def _robust(self, index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+                quality: MapQuality, notes: list[str]) -> RoomMap:
+        """The robust map of these echoes: a full solve, or the refined fit of the current
+        hypothesis (see the module doc)."""
+        self.prepare()
+        h = self._hypothesis
+        if h is None or h.poses != by_id:
+            return self._full_solve(index, by_id, quality, notes)
+        m = refine_hypothesis(index, by_id, quality | h.quality, notes + h.notes, h.map,
+                              self.carrier_hz, companion_pull=self.companion_pull,
+                              start_m=h.walls_m)
+        h.walls_m = m.walls_m  # the next fit starts from this one
+        self.counters["refined_updates"] += 1
+        for n, sectors in index.items():
+            if sectors.keys() == h.merged[n].keys() and all(
+                    se is h.merged[n][s] for s, se in sectors.items()):
+                continue  # the very echoes the hypothesis was chosen on
+            if not _agrees(_evidence(sectors), h.evidence[n]):
+                self._pending = (index, by_id, quality, notes)
+                break
         return m

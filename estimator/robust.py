@@ -463,6 +463,62 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
                 "candidates_m": candidates,
                 "joint_top": [(round(sc, 3), [round(v, 3) for v in c]) for sc, c in scored[:3]],
+                "hypothesis_m": [float(v) for v in walls0],
+                "vertical_rejected": int(np.count_nonzero(t.vertical))})
+
+
+def refine_hypothesis(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+                      quality: MapQuality, notes: list[str], hypothesis: RoomMap,
+                      carrier_hz: float = k.DEFAULT_CARRIER_HZ, *, companion_pull: bool = True,
+                      start_m: tuple[float, float, float, float] | None = None) -> RoomMap:
+    """Stage 5 alone: the refined fit of the joint choice an earlier :func:`solve` made
+    (``hypothesis``: its map, whose ``extras["hypothesis_m"]`` holds the choice) to these
+    echoes, without stages 3 and 4.
+
+    ``quality`` and ``notes`` are the caller's, with whatever the earlier solve found about
+    the walls (unobserved, seen only by corners): this adds only the fit's own
+    (INCONSISTENT). The map's ``candidates_m`` and ``joint_top`` are the earlier solve's.
+    Given the echoes that solve had, it returns the map that solve returned. ``start_m``:
+    start the fit there instead (walls refined under this hypothesis before, e.g. the last
+    map's: NaN where the hypothesis has no wall), and stop once its associations settle.
+    """
+    wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
+    t = build_table(index, by_id, companion_pull)
+    nodes = sorted(by_id)
+    xs = [by_id[n].x_m for n in nodes]
+    ys = [by_id[n].y_m for n in nodes]
+    limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
+              min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
+    views: dict[tuple[int, float, int], _View] = {}
+
+    def view(n: int, az: float, bounces: int) -> _View:
+        key = (n, az, bounces)
+        if key not in views:
+            views[key] = _view(t, n, az, wavelength_m, bounces)
+        return views[key]
+
+    walls0 = np.array(hypothesis.extras["hypothesis_m"], dtype=float)
+    if start_m is not None:
+        start = np.array(start_m, dtype=float)
+        if not np.array_equal(np.isnan(start), np.isnan(walls0)):
+            raise EstimatorError("start_m must have the hypothesis's walls")
+        walls, sigma, used, chi2 = _refine(t, by_id, start, limits, view, settle=True)
+    else:
+        walls, sigma, used, chi2 = _refine(t, by_id, walls0, limits, view)
+    if chi2 > INCONSISTENT_CHI2:
+        quality |= MapQuality.INCONSISTENT
+        notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
+    walls_t = (float(walls[0]), float(walls[1]), float(walls[2]), float(walls[3]))
+    sweeps = tuple(sorted({(se.node_id, se.sweep_id) for s in index.values()
+                           for se in s.values()}))
+    ex = hypothesis.extras
+    return RoomMap(
+        walls_m=walls_t, sigma_m=tuple(float(s) for s in sigma), poses=tuple(by_id[n] for n in nodes),
+        wall_distances_m={n: node_wall_distances(walls_t, by_id[n]) for n in nodes},
+        method="robust", sweeps=sweeps, quality=quality,
+        extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
+                "candidates_m": ex["candidates_m"], "joint_top": ex["joint_top"],
+                "hypothesis_m": ex["hypothesis_m"],
                 "vertical_rejected": int(np.count_nonzero(t.vertical))})
 
 
@@ -539,22 +595,41 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
     return math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m)
 
 
+SETTLED_WEIGHT_RTOL = 1e-3  # _refine(settle=True): weights this close are the same problem
+
+
+def _settled(assoc: list[tuple], previous: list[tuple] | None) -> bool:
+    """Whether two associations (:func:`_associate`) pair the same echoes with the same
+    features, with weights within :data:`SETTLED_WEIGHT_RTOL`."""
+    if previous is None or len(assoc) != len(previous):
+        return False
+    for (r1, k1, i1, w1, n1), (r2, k2, i2, w2, n2) in zip(assoc, previous, strict=True):
+        if (r1, k1, i1, n1) != (r2, k2, i2, n2) or abs(w1 - w2) > SETTLED_WEIGHT_RTOL * w2:
+            return False
+    return True
+
+
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
             limits: tuple[float, float, float, float],
-            view: Callable[[int, float, int], _View]
+            view: Callable[[int, float, int], _View], *, settle: bool = False
             ) -> tuple[np.ndarray, np.ndarray, int, float]:
     """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ².
 
-    ``view``: the echoes of a node toward a feature, as for :func:`_associate`."""
+    ``view``: the echoes of a node toward a feature, as for :func:`_associate`. ``settle``:
+    stop early when the walls fitted associate the same echoes with the same features as the
+    walls they were fitted from, every weight within :data:`SETTLED_WEIGHT_RTOL` (another
+    fit would start at its own solution of all but the same problem)."""
     walls = walls0.copy()
     free = np.flatnonzero(~np.isnan(walls))
     sigma = np.full(4, np.nan)
     chi2 = 0.0
     used = 0
+    previous = None
     for _ in range(REFINE_ITERATIONS):
         assoc = _associate(by_id, walls, view)
-        if not assoc:
+        if not assoc or (settle and _settled(assoc, previous)):
             break
+        previous = assoc
         rows = np.array([a[0] for a in assoc])
         wts = np.array([a[3] for a in assoc])
         wts = wts / max(float(np.max(wts)), 1e-12)

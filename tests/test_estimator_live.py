@@ -16,8 +16,11 @@ import pytest
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.inputs import index_echoes
 from sectormap.estimator.live import LiveEstimator, merge_sweeps
+from sectormap.estimator.robust import refine_hypothesis, solve
 from sectormap.estimator.types import MapQuality, NodePose
+from sectormap.tools.record.derived import entry_digest
 
 WALLS = (-1.5, 3.5, -5.0, 1.0)
 POSES = [NodePose(1, 0.0, 0.0), NodePose(2, 1.5, -2.5)]
@@ -170,16 +173,85 @@ def test_bad_capture_sectors_count_as_missing():
     assert any("sectors [2] missing" in n for n in m.extras["notes"])
 
 
-def test_map_after_interleaved_updates_equals_a_fresh_estimate_of_the_held_sweeps():
+@pytest.mark.parametrize("method", ["paper", "robust"])
+def test_map_after_interleaved_updates_equals_a_fresh_estimate_of_the_held_sweeps(method):
     # each node's merged history is kept between updates; it must follow every new sweep
     rng = np.random.default_rng(7)
     sweeps = [(1 + i % 3 % 2, _sweep(1 + i % 3 % 2, i, rng, sigma_m=0.1)) for i in range(14)]
-    live = LiveEstimator(POSES, history_sweeps=3)
+    live = LiveEstimator(POSES, method, history_sweeps=3)
     for i, (_node, sw) in enumerate(sweeps):
         m = live.update(sw, now_s=float(i))
-    fresh = LiveEstimator(POSES, history_sweeps=3)
+    fresh = LiveEstimator(POSES, method, history_sweeps=3)
     held = [sw for node in (1, 2) for sw in [x for n, x in sweeps if n == node][-3:]]
     for sw in held:
         m_fresh = fresh.update(sw, now_s=13.0)
-    assert m.walls_m == m_fresh.walls_m  # the same held sweeps give the same walls, exactly
-    assert m.sigma_m == m_fresh.sigma_m
+    assert live._merged == fresh._merged  # the same held sweeps merge to the same echoes
+    if method == "paper":
+        assert m.walls_m == m_fresh.walls_m  # ... and give the same walls, exactly
+        assert m.sigma_m == m_fresh.sigma_m
+    else:
+        # the live map is the fit of the hypothesis it kept, started from the last map; the
+        # fresh one a full solve: the same walls to the fit's convergence (~1e-9 m here)
+        assert live.counters["refined_updates"] > 0
+        np.testing.assert_allclose(m.walls_m, m_fresh.walls_m, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(m.sigma_m, m_fresh.sigma_m, rtol=1e-6, atol=0)
+        assert m.quality == m_fresh.quality
+
+
+def test_refined_fit_of_a_solves_own_echoes_is_that_solve():
+    rng = np.random.default_rng(11)
+    echoes = [se for node in (1, 2) for se in _sweep(node, 0, rng, sigma_m=0.05)]
+    index, by_id, quality, notes = index_echoes(echoes, POSES)
+    m = solve(index, by_id, quality, list(notes))
+    again = refine_hypothesis(index, by_id, quality, list(notes), m)
+    assert again.walls_m == m.walls_m and again.sigma_m == m.sigma_m
+    assert again.quality == m.quality and again.extras == m.extras
+
+
+MOVED = (-1.5, 4.3, -5.0, 1.0)  # WALLS with the right wall 0.8 m farther
+
+
+def _moving_room_updates(rng):
+    """Sweeps of both nodes in WALLS, then in MOVED (the right wall 0.8 m farther)."""
+    out = []
+    for i in range(24):
+        walls = WALLS if i < 8 else MOVED
+        node = 1 + i % 2
+        out.append(isrc.node_sweep(walls, POSES[node - 1], sweep_id=i // 2, rng=rng,
+                                   range_sigma_m=0.05))
+    return out
+
+
+def test_robust_live_keeps_its_hypothesis_while_echoes_agree_and_follows_a_moved_wall():
+    live = LiveEstimator(POSES, history_sweeps=4, companion_pull=False)  # ideal echoes
+    maps = [live.update(sw, now_s=float(i))
+            for i, sw in enumerate(_moving_room_updates(np.random.default_rng(5)))]
+    c = live.counters
+    # the first map of node 1 alone and the first of both nodes are full solves, the other
+    # 22 refined fits; echoes that changed (history filling, the moved wall) had the
+    # hypothesis searched again between updates
+    assert c["refined_updates"] == 22
+    assert c["full_solves"] >= 3
+    assert abs(maps[7].walls_m[1] - WALLS[1]) < 0.05
+    # the history (4 sweeps a node) holds only the moved room after 8 more updates
+    final = maps[-1]
+    assert abs(final.walls_m[1] - MOVED[1]) < 0.05
+    assert np.max(np.abs(np.array(final.walls_m) - np.array(MOVED))) < 0.05
+    # and it is the map a full solve of the held echoes gives, to the fit's convergence
+    m_full = solve({n: dict(live._merged[n]) for n in (1, 2)}, {q.node_id: q for q in POSES},
+                   MapQuality.NONE, [], companion_pull=False)
+    np.testing.assert_allclose(final.walls_m, m_full.walls_m, rtol=0, atol=1e-6)
+
+
+def test_robust_live_maps_do_not_depend_on_when_the_search_runs():
+    updates = _moving_room_updates(np.random.default_rng(9))
+    eager = LiveEstimator(POSES, history_sweeps=4, companion_pull=False)
+    lazy = LiveEstimator(POSES, history_sweeps=4, companion_pull=False)
+    for i, sw in enumerate(updates):
+        a = eager.update(sw, now_s=float(i))
+        eager.prepare()  # between sweeps, as the fusion does when it has time
+        b = lazy.update(sw, now_s=float(i))  # the next update does it first
+        assert entry_digest(None, None, a) == entry_digest(None, None, b)
+    assert eager.counters["full_solves"] >= 2
+    lazy.prepare()
+    assert eager.counters == lazy.counters

@@ -48,6 +48,10 @@ class Estimator(abc.ABC):
         """Sweeps taken, rejected, estimates made and failed (by name)."""
         return {}
 
+    def idle(self) -> None:  # noqa: B027 (optional, nothing by default)
+        """Work the estimator can do between sweeps to make the next :meth:`update` faster
+        (a caller with time to spare calls it; the maps are the same either way)."""
+
 
 class LiveSessionEstimator(Estimator):
     """:class:`~sectormap.estimator.live.LiveEstimator` (sweep history per node, merged
@@ -78,6 +82,10 @@ class LiveSessionEstimator(Estimator):
     @property
     def counters(self) -> dict[str, int]:
         return dict(self.inner.counters) if self.inner is not None else {}
+
+    def idle(self) -> None:
+        if self.inner is not None:
+            self.inner.prepare()
 
     def update(self, node_id: int, sector_echoes: Sequence[SectorEchoes],
                pose: NodePose | None, now_s: float) -> RoomMap | None:

@@ -4,7 +4,9 @@
 echo frame to an :class:`~.estimators.Estimator` — clocked by the frame's capture time,
 never by the host clock — and publishes the map (topic ``map``), the node poses
 (``poses``) and the echoes it used (``echoes``) on its own stream, which is what
-``sectormap listen`` and ``sectormap view`` read. With an
+``sectormap listen`` and ``sectormap view`` read. When no input is waiting after the maps
+went out it gives the estimator its idle time (:meth:`~.estimators.Estimator.idle`), which
+the maps do not depend on. With an
 :class:`~sectormap.tools.record.inputs.InputRecorder` it records every estimator input and
 map, and :func:`replay_inputs` reproduces those maps from the recording bit for bit.
 """
@@ -94,7 +96,13 @@ class Fusion:
             for _, msg in order:
                 self.server.publish(s.TOPIC_ECHOES, msg.body, dict(msg.arrays), key=msg.key)
         self.server.poll(0.0)
+        if maps and not self._input_waiting():
+            self.estimator.idle()  # between sweeps: the next update has less to do
         return maps
+
+    def _input_waiting(self) -> bool:
+        """Whether an agent's stream has input queued (the next step has work at once)."""
+        return any(c.sub.poll(0, zmq.POLLIN) for c in self.clients)
 
     def _echo_message(self, ev: StreamEvent) -> s.Message | None:
         """The echoes message an event carries (``None`` for other events, counted)."""
