@@ -76,6 +76,11 @@ def test_a_recording_of_the_fusions_inputs_replays_to_the_same_maps_bit_for_bit(
     assert result["entries"] == len(recorded.entries) >= MAPS
     assert result["identical"] == result["entries"]
     assert tuple(result["map"]["walls_m"]) == maps[-1]
+    if estimator == "live-robust":
+        # live, the fusion searched hypotheses between sweeps; replay, first in the next
+        # update: the same maps, fitted under a kept hypothesis after the first
+        counters = result["estimator_counters"]
+        assert counters["refined_updates"] > 0 and counters["full_solves"] >= 1
 
 
 def test_replay_says_so_when_the_recorded_maps_are_not_reproduced(tmp_path):

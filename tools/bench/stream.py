@@ -10,7 +10,11 @@ stream from this process and measures, over ``--duration`` seconds:
   subscriber had decoded that map;
 * gaps and missing updates the subscriber saw.
 
-Targets: ``map_rate_hz`` >= 10 and ``latency_ms_p99`` < 50 on a 2-core machine.
+Targets: ``map_rate_hz`` >= 10 and ``latency_ms_p99`` < 50 on a 2-core machine, with the
+fusion's default estimator. The in-run baseline (``--baseline``, default ``live``: the
+paper's method, the cheapest live estimator) runs the same pipeline first; its figures are
+under ``baseline`` and the ratios of the two as ``ratio_map_rate`` and
+``ratio_latency_p50`` / ``ratio_latency_p99`` (estimator / baseline).
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import selectors
 import subprocess
@@ -42,6 +47,9 @@ MAP_RATE_TARGET_HZ = 10.0
 DEFAULT_SIM_SWEEP_RATE_HZ = 10.0
 DEFAULT_SYNTHETIC_SWEEP_RATE_HZ = 20.0
 LATENCY_P99_TARGET_MS = 50.0
+BASELINE_ESTIMATOR = "live"  # the paper's method, live: the cheapest estimator
+BASELINE_FIELDS = ("map_rate_hz", "latency_ms_p50", "latency_ms_p99", "latency_ms_max",
+                   "maps", "fusion_ms_p50", "fusion_ms_p99", "agent_ms_p50", "agent_ms_p99")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -58,6 +66,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"fusion estimator (default {DEFAULT_FUSION_ESTIMATOR})")
     p.add_argument("--warmup", type=float, default=1.0, metavar="S",
                    help="seconds ignored after the first map (default 1)")
+    p.add_argument("--baseline", default=BASELINE_ESTIMATOR,
+                   choices=(*ESTIMATORS, "none"),
+                   help=f"fusion estimator of the in-run baseline, measured first "
+                        f"(default {BASELINE_ESTIMATOR}; none: no baseline)")
 
 
 def _spawn(argv: list[str]) -> subprocess.Popen:
@@ -102,6 +114,28 @@ def run(args: argparse.Namespace) -> dict:
     if args.sweep_rate_hz is None:
         args.sweep_rate_hz = (DEFAULT_SIM_SWEEP_RATE_HZ if args.source == "sim"
                               else DEFAULT_SYNTHETIC_SWEEP_RATE_HZ)
+    baseline = None
+    if args.baseline != "none" and args.baseline != args.estimator:
+        base = _run_pipeline(args, args.baseline)
+        baseline = {"estimator": base["estimator"],
+                    **{name: base[name] for name in BASELINE_FIELDS},
+                    "load_avg_1m": base["load_avg_1m"]}
+    result = _run_pipeline(args, args.estimator)
+    if baseline is not None:
+        result["baseline"] = baseline
+        result["ratio_map_rate"] = _ratio(result["map_rate_hz"], baseline["map_rate_hz"])
+        for q in ("p50", "p99"):
+            result[f"ratio_latency_{q}"] = _ratio(result[f"latency_ms_{q}"],
+                                                  baseline[f"latency_ms_{q}"])
+    return result
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return round(a / b, 2) if b and math.isfinite(a) and math.isfinite(b) else None
+
+
+def _run_pipeline(args: argparse.Namespace, estimator: str) -> dict:
+    """Two agents, a fusion running ``estimator`` and this subscriber: the figures."""
     load_start = os.getloadavg()[0]
     procs: list[subprocess.Popen] = []
     try:
@@ -114,7 +148,7 @@ def run(args: argparse.Namespace) -> dict:
         for node, p in zip((1, 2), procs, strict=True):
             agents.append(_read_ready(p, f"agent {node}", START_TIMEOUT_S))
         fusion_argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
-                       "--estimator", args.estimator]
+                       "--estimator", estimator]
         for a in agents:
             fusion_argv += ["--agent", f"{a['pub']},{a['snapshot']}"]
         procs.append(_spawn(fusion_argv))

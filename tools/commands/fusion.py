@@ -33,9 +33,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="an agent's endpoints (repeat per agent; default: nodes 1 and 2 on "
                         "their default ports)")
     p.add_argument("--estimator", default=DEFAULT_FUSION_ESTIMATOR, choices=tuple(ESTIMATORS),
-                   help="live (live estimator, paper method; default), live-robust (live "
-                        "estimator, robust method: ~17 ms an update), paper or robust "
-                        "(latest sweep of each node)")
+                   help="live-robust (live estimator, robust joint method; default), live "
+                        "(live estimator, the paper's method), paper or robust (latest sweep "
+                        "of each node)")
     p.add_argument("--record", metavar="DIR", type=Path, default=None,
                    help="record every estimator input and map to DIR (must not exist); "
                         "`sectormap replay DIR` reproduces the maps")

@@ -331,7 +331,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sweeps", type=int, help=f"sweeps per node (--sim default "
                    f"{SIM_DEFAULT_SWEEPS}; 0 = until Ctrl-C)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--method", choices=sc.ESTIMATOR_METHODS, help="estimator")
+    p.add_argument("--method", choices=sc.ESTIMATOR_METHODS,
+                   help="estimator method, run live: robust (the session file's default) or "
+                        "paper")
     p.add_argument("--record", metavar="DIR", help="record to DIR (must not exist)")
     p.add_argument("--no-fsync", action="store_true",
                    help="do not fsync after every sweep (still safe against a killed "

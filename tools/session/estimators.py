@@ -8,9 +8,12 @@ run's inputs replays to the same maps bit for bit.
 
 Registered (:data:`ESTIMATORS`, :func:`make_estimator`):
 
-* ``"live"``: :class:`~sectormap.estimator.live.LiveEstimator` with the paper's method over
-  a few sweeps of history per node (~3 ms an update);
-* ``"live-robust"``: the same with the robust joint estimator (~17 ms an update);
+* ``"live-robust"`` (:data:`DEFAULT_FUSION_ESTIMATOR`, what the fusion, the survey and
+  ``bench stream`` run): :class:`~sectormap.estimator.live.LiveEstimator` with the robust
+  joint estimator over a few sweeps of history per node; an update refits the current
+  hypothesis (~8 ms), the hypothesis search runs when the echoes stop agreeing with it, in
+  :meth:`Estimator.idle` when the caller has time;
+* ``"live"``: the same with the paper's method (~3 ms an update);
 * ``"paper"``, ``"robust"``: that method on the latest sweep of each node.
 """
 
@@ -144,7 +147,7 @@ ESTIMATORS: dict[str, Callable[..., Estimator]] = {
     "paper": lambda **kw: LatestSweepEstimator("paper", **kw),
     "robust": lambda **kw: LatestSweepEstimator("robust", **kw),
 }
-DEFAULT_FUSION_ESTIMATOR = "live"  # what `sectormap fusion` runs unless told otherwise
+DEFAULT_FUSION_ESTIMATOR = "live-robust"  # what `sectormap fusion` runs unless told otherwise
 # the live estimator of each method, as a session file's `session.method` names it
 LIVE_ESTIMATOR_OF_METHOD = {"paper": "live", "robust": "live-robust"}
 
