@@ -153,24 +153,38 @@ def model_sigma_m(range_m: float) -> float:
 
 
 def _mark_vertical(t: EchoTable, index: dict[int, dict[int, SectorEchoes]]) -> None:
-    """Mark echoes whose range recurs in most sectors of their node (floor, ceiling)."""
+    """Mark echoes whose range recurs in most sectors of their node (floor, ceiling).
+
+    For each echo: the node's echoes within :data:`VERTICAL_RANGE_TOL_M` of it (its range
+    cluster); when they span enough sectors, the echo is vertical unless it stands out by
+    :data:`VERTICAL_STANDOUT_DB` above the reference (a percentile over the cluster's
+    sectors of each sector's strongest echo). All echoes of a node at once, as arrays
+    ``[echo, echo]`` and ``[echo, sector]``.
+    """
     for node_id, sectors in index.items():
         n_sect = len(sectors)
         need = max(3, math.ceil(VERTICAL_MIN_SECTOR_FRACTION * n_sect))
         idx = np.flatnonzero(t.node == node_id)
-        for i in idx:
-            near = idx[np.abs(t.range_m[idx] - t.range_m[i]) <= VERTICAL_RANGE_TOL_M]
-            if len(set(t.sector[near].tolist())) < need:
-                continue
-            # the strongest echo per sector in this range cluster
-            per_sector = {}
-            for j in near:
-                s = int(t.sector[j])
-                per_sector[s] = max(per_sector.get(s, -np.inf), t.power_db[j])
-            ref_db = float(np.percentile(list(per_sector.values()),
-                                         VERTICAL_REFERENCE_PERCENTILE))
-            if t.power_db[i] < ref_db + VERTICAL_STANDOUT_DB:
-                t.vertical[i] = True
+        if len(idx) == 0:
+            continue
+        r = t.range_m[idx]
+        near = np.abs(r[:, None] - r[None, :]) <= VERTICAL_RANGE_TOL_M  # [i, j]
+        power = np.where(near, t.power_db[idx][None, :], -np.inf)
+        sect = t.sector[idx]
+        present = np.unique(sect)
+        # the strongest echo of each sector in each echo's range cluster (-inf: none)
+        per_sector = np.stack([power[:, sect == s].max(axis=1) for s in present], axis=1)
+        seen = per_sector > -np.inf
+        cand = np.flatnonzero(seen.sum(axis=1) >= need)
+        if len(cand) == 0:
+            continue
+        if VERTICAL_REFERENCE_PERCENTILE == 0.0:  # the 0th percentile is the minimum
+            ref_db = np.where(seen[cand], per_sector[cand], np.inf).min(axis=1)
+        else:
+            ref_db = np.array([float(np.percentile(per_sector[i][seen[i]],
+                                                   VERTICAL_REFERENCE_PERCENTILE))
+                               for i in cand])
+        t.vertical[idx[cand[t.power_db[idx[cand]] < ref_db + VERTICAL_STANDOUT_DB]]] = True
 
 
 def _reflectivity(t: EchoTable, sel: np.ndarray, gain_db: np.ndarray,
@@ -220,7 +234,7 @@ def _support(view: _View, predicted_m: float) -> float:
     if len(view.range_m) == 0 or not (predicted_m > 0):
         return 0.0
     z = (view.range_m - predicted_m) / view.sigma_m
-    return float(np.max(view.weight * np.exp(-0.5 * z * z)))
+    return float((view.weight * np.exp(-0.5 * z * z)).max())
 
 
 def _merge(values: list[tuple[float, float]], tol: float, keep: int) -> list[float]:
@@ -449,6 +463,62 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
                 "candidates_m": candidates,
                 "joint_top": [(round(sc, 3), [round(v, 3) for v in c]) for sc, c in scored[:3]],
+                "hypothesis_m": [float(v) for v in walls0],
+                "vertical_rejected": int(np.count_nonzero(t.vertical))})
+
+
+def refine_hypothesis(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+                      quality: MapQuality, notes: list[str], hypothesis: RoomMap,
+                      carrier_hz: float = k.DEFAULT_CARRIER_HZ, *, companion_pull: bool = True,
+                      start_m: tuple[float, float, float, float] | None = None) -> RoomMap:
+    """Stage 5 alone: the refined fit of the joint choice an earlier :func:`solve` made
+    (``hypothesis``: its map, whose ``extras["hypothesis_m"]`` holds the choice) to these
+    echoes, without stages 3 and 4.
+
+    ``quality`` and ``notes`` are the caller's, with whatever the earlier solve found about
+    the walls (unobserved, seen only by corners): this adds only the fit's own
+    (INCONSISTENT). The map's ``candidates_m`` and ``joint_top`` are the earlier solve's.
+    Given the echoes that solve had, it returns the map that solve returned. ``start_m``:
+    start the fit there instead (walls refined under this hypothesis before, e.g. the last
+    map's: NaN where the hypothesis has no wall), and stop once its associations settle.
+    """
+    wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
+    t = build_table(index, by_id, companion_pull)
+    nodes = sorted(by_id)
+    xs = [by_id[n].x_m for n in nodes]
+    ys = [by_id[n].y_m for n in nodes]
+    limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
+              min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
+    views: dict[tuple[int, float, int], _View] = {}
+
+    def view(n: int, az: float, bounces: int) -> _View:
+        key = (n, az, bounces)
+        if key not in views:
+            views[key] = _view(t, n, az, wavelength_m, bounces)
+        return views[key]
+
+    walls0 = np.array(hypothesis.extras["hypothesis_m"], dtype=float)
+    if start_m is not None:
+        start = np.array(start_m, dtype=float)
+        if not np.array_equal(np.isnan(start), np.isnan(walls0)):
+            raise EstimatorError("start_m must have the hypothesis's walls")
+        walls, sigma, used, chi2 = _refine(t, by_id, start, limits, view, settle=True)
+    else:
+        walls, sigma, used, chi2 = _refine(t, by_id, walls0, limits, view)
+    if chi2 > INCONSISTENT_CHI2:
+        quality |= MapQuality.INCONSISTENT
+        notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
+    walls_t = (float(walls[0]), float(walls[1]), float(walls[2]), float(walls[3]))
+    sweeps = tuple(sorted({(se.node_id, se.sweep_id) for s in index.values()
+                           for se in s.values()}))
+    ex = hypothesis.extras
+    return RoomMap(
+        walls_m=walls_t, sigma_m=tuple(float(s) for s in sigma), poses=tuple(by_id[n] for n in nodes),
+        wall_distances_m={n: node_wall_distances(walls_t, by_id[n]) for n in nodes},
+        method="robust", sweeps=sweeps, quality=quality,
+        extras={"notes": notes, "observations_used": used, "reduced_chi2": chi2,
+                "candidates_m": ex["candidates_m"], "joint_top": ex["joint_top"],
+                "hypothesis_m": ex["hypothesis_m"],
                 "vertical_rejected": int(np.count_nonzero(t.vertical))})
 
 
@@ -525,33 +595,59 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
     return math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m)
 
 
+SETTLED_WEIGHT_RTOL = 1e-3  # _refine(settle=True): weights this close are the same problem
+
+
+def _settled(assoc: list[tuple], previous: list[tuple] | None) -> bool:
+    """Whether two associations (:func:`_associate`) pair the same echoes with the same
+    features, with weights within :data:`SETTLED_WEIGHT_RTOL`."""
+    if previous is None or len(assoc) != len(previous):
+        return False
+    for (r1, k1, i1, w1, n1), (r2, k2, i2, w2, n2) in zip(assoc, previous, strict=True):
+        if (r1, k1, i1, n1) != (r2, k2, i2, n2) or abs(w1 - w2) > SETTLED_WEIGHT_RTOL * w2:
+            return False
+    return True
+
+
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
             limits: tuple[float, float, float, float],
-            view: Callable[[int, float, int], _View]
+            view: Callable[[int, float, int], _View], *, settle: bool = False
             ) -> tuple[np.ndarray, np.ndarray, int, float]:
     """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ².
 
-    ``view``: the echoes of a node toward a feature, as for :func:`_associate`."""
+    ``view``: the echoes of a node toward a feature, as for :func:`_associate`. ``settle``:
+    stop early when the walls fitted associate the same echoes with the same features as the
+    walls they were fitted from, every weight within :data:`SETTLED_WEIGHT_RTOL` (another
+    fit would start at its own solution of all but the same problem)."""
     walls = walls0.copy()
     free = np.flatnonzero(~np.isnan(walls))
     sigma = np.full(4, np.nan)
     chi2 = 0.0
     used = 0
+    previous = None
     for _ in range(REFINE_ITERATIONS):
         assoc = _associate(by_id, walls, view)
-        if not assoc:
+        if not assoc or (settle and _settled(assoc, previous)):
             break
+        previous = assoc
         rows = np.array([a[0] for a in assoc])
         wts = np.array([a[3] for a in assoc])
         wts = wts / max(float(np.max(wts)), 1e-12)
         sig = t.sigma_m[rows]
         obs = t.range_m[rows]
 
-        def resid(x: np.ndarray, assoc=assoc, obs=obs, sig=sig, wts=wts) -> np.ndarray:
+        # each distinct (node, feature) is predicted once per evaluation, then gathered
+        feats = sorted({(a[4], a[1], a[2]) for a in assoc})
+        feat_of = {f: i for i, f in enumerate(feats)}
+        where = np.array([feat_of[(a[4], a[1], a[2])] for a in assoc])
+        sqrt_wts = np.sqrt(wts)
+
+        def resid(x: np.ndarray, feats=feats, where=where, obs=obs, sig=sig,
+                  sqrt_wts=sqrt_wts) -> np.ndarray:
             ww = walls.copy()
             ww[free] = x
-            pred = np.array([_predict(ww, by_id[a[4]], a[1], a[2]) for a in assoc])
-            return np.sqrt(wts) * (obs - pred) / sig
+            pred = np.array([_predict(ww, by_id[n], kind, i) for n, kind, i in feats])
+            return sqrt_wts * (obs - pred[where]) / sig
 
         lo = np.array([-np.inf, limits[1], -np.inf, limits[3]])[free]
         hi = np.array([limits[0], np.inf, limits[2], np.inf])[free]
