@@ -18,8 +18,13 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("sectormap hardware")
     group.addoption("--radio", default=None, metavar="ARGS",
                     help="transceiver args string, e.g. usb:serial=ABC123 (default: simulated)")
-    group.addoption("--switch", default=None, metavar="URL",
-                    help="switch pyserial URL, e.g. /dev/ttyUSB0 or socket://host:23")
+    group.addoption("--switch", default=None, metavar="ADDRESS",
+                    help="switch address: a serial path or pyserial URL (/dev/ttyUSB0, "
+                         "socket://host:port), mcl-usb:serial=…, http://HOST or "
+                         "telnet://HOST[:PORT] (docs/protocol.md section 2.1)")
+    group.addoption("--sim-switch", default="sp8tsim",
+                    choices=("sp8tsim", "pty", "hid", "http", "telnet"),
+                    help="transport of the simulated node's switch (default sp8tsim)")
 
 
 @pytest.fixture
@@ -71,4 +76,4 @@ def device_pair(hardware, request) -> tuple[str, str]:
     if hardware is not None:
         return hardware
     node = request.getfixturevalue("sim_node")
-    return node.radio_args, node.switch_url
+    return node.radio_args, node.switch_address(request.config.getoption("--sim-switch"))

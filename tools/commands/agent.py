@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pair", type=int, default=0, help="sim: node-pair placement")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--radio", metavar="ARGS", help="node: transceiver args, e.g. usb:serial=A1")
-    p.add_argument("--switch", metavar="URL", help="node: switch URL, e.g. /dev/ttyUSB0")
+    p.add_argument("--switch", metavar="URL", help="node: switch address, e.g. /dev/ttyUSB0, "
+                   "mcl-usb:serial=X, http://HOST, telnet://HOST")
     p.add_argument("--pose", metavar="X,Y[,HEADING]",
                    help="node: the node's pose in node 1's frame (m, m, deg)")
     p.add_argument("--max-sweeps", type=int, default=None)

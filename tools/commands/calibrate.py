@@ -21,7 +21,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", metavar="FILE", required=True, help="calibration file to write")
     p.add_argument("--node", type=int, default=1, help="node id (default 1)")
     p.add_argument("--radio", metavar="ARGS", help="real transceiver args (default: simulated)")
-    p.add_argument("--switch", metavar="URL", help="real switch URL")
+    p.add_argument("--switch", metavar="URL", help="real switch address (serial path or URL, "
+                   "mcl-usb:serial=X, http://HOST, telnet://HOST)")
     p.add_argument("--sim", metavar="SCENARIO", help="simulated scenario (default paper-room)")
     p.add_argument("--pair", type=int, help="simulated node-pair placement")
     p.add_argument("--seed", type=int, help="simulator noise seed")

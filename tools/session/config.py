@@ -409,7 +409,7 @@ seed = 0                       # noise seed
 # [[nodes]]
 # id = 1                                # node 1: the map is in its frame
 # radio = "usb:serial=ABC123"           # transceiver args (`sectormap probe` lists them)
-# switch = "/dev/ttyUSB0"               # SP8T switch: a serial port or pyserial URL
+# switch = "/dev/ttyUSB0"               # SP8T switch: serial port/URL, mcl-usb:serial=..., http://, telnet://
 # pose = [0.0, 0.0, 0.0]                # [x_m, y_m, heading_deg] in node 1's frame
 # calibration = "node1-cal.json"        # optional (`sectormap calibrate`)
 #
