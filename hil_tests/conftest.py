@@ -12,6 +12,8 @@ from __future__ import annotations
 import pytest
 
 HIL_TIME_BOUND_S = 60  # per test, enforced with SIGALRM (a module may set TIME_BOUND_S)
+# the simulated switch's transports (firmware_iface.sim.testbed.SimNode.switch_address)
+SIM_SWITCH_TRANSPORTS = ("sp8tsim", "pty", "hid", "http", "telnet")
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -22,9 +24,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
                     help="switch address: a serial path or pyserial URL (/dev/ttyUSB0, "
                          "socket://host:port), mcl-usb:serial=…, http://HOST or "
                          "telnet://HOST[:PORT] (docs/protocol.md section 2.1)")
-    group.addoption("--sim-switch", default="sp8tsim",
-                    choices=("sp8tsim", "pty", "hid", "http", "telnet"),
-                    help="transport of the simulated node's switch (default sp8tsim)")
+    group.addoption("--sim-switch", default="all", choices=("all", *SIM_SWITCH_TRANSPORTS),
+                    help="transport of the simulated node's switch (default all: every test "
+                         "on the device pair runs over each transport)")
 
 
 @pytest.fixture
@@ -70,10 +72,25 @@ def sim_node(hardware):
     testbed.remove_node("hil1")
 
 
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """A test on the device pair runs once per switch transport of the simulated node
+    (``--sim-switch``; all by default), once on real devices."""
+    if "switch_transport" not in metafunc.fixturenames:
+        return
+    cfg = metafunc.config
+    if cfg.getoption("--radio"):
+        transports: tuple[str, ...] = ("hardware",)
+    else:
+        chosen = cfg.getoption("--sim-switch")
+        transports = SIM_SWITCH_TRANSPORTS if chosen == "all" else (chosen,)
+    metafunc.parametrize("switch_transport", transports)
+
+
 @pytest.fixture
-def device_pair(hardware, request) -> tuple[str, str]:
-    """``(radio_args, switch_url)`` of the devices under test: real ones or the simulated."""
+def device_pair(hardware, request, switch_transport) -> tuple[str, str]:
+    """``(radio_args, switch_address)`` of the devices under test: real ones, or the
+    simulated node with its switch on ``switch_transport``."""
     if hardware is not None:
         return hardware
     node = request.getfixturevalue("sim_node")
-    return node.radio_args, node.switch_address(request.config.getoption("--sim-switch"))
+    return node.radio_args, node.switch_address(switch_transport)
