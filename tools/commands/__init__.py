@@ -12,6 +12,7 @@ from sectormap.tools.commands import (
     bench,
     calibrate,
     evaluate,
+    export,
     fusion,
     info,
     keys,
@@ -24,5 +25,5 @@ from sectormap.tools.commands import (
 )
 
 # in the order `sectormap --help` lists them
-COMMANDS: tuple[ModuleType, ...] = (survey, replay, info, calibrate, probe, sim, evaluate,
+COMMANDS: tuple[ModuleType, ...] = (survey, replay, info, export, calibrate, probe, sim, evaluate,
                                     listen, view, keys, agent, fusion, bench)
