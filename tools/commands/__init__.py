@@ -13,6 +13,7 @@ from sectormap.tools.commands import (
     calibrate,
     evaluate,
     export,
+    foxglove,
     fusion,
     info,
     keys,
@@ -26,4 +27,4 @@ from sectormap.tools.commands import (
 
 # in the order `sectormap --help` lists them
 COMMANDS: tuple[ModuleType, ...] = (survey, replay, info, export, calibrate, probe, sim, evaluate,
-                                    listen, view, keys, agent, fusion, bench)
+                                    listen, view, foxglove, keys, agent, fusion, bench)
