@@ -12,6 +12,8 @@ from sectormap.tools.commands import (
     bench,
     calibrate,
     evaluate,
+    export,
+    foxglove,
     fusion,
     info,
     keys,
@@ -24,5 +26,5 @@ from sectormap.tools.commands import (
 )
 
 # in the order `sectormap --help` lists them
-COMMANDS: tuple[ModuleType, ...] = (survey, replay, info, calibrate, probe, sim, evaluate,
-                                    listen, view, keys, agent, fusion, bench)
+COMMANDS: tuple[ModuleType, ...] = (survey, replay, info, export, calibrate, probe, sim, evaluate,
+                                    listen, view, foxglove, keys, agent, fusion, bench)
