@@ -38,6 +38,11 @@ from numba import njit, uint64
 
 from sectormap.firmware_iface.base import ConfigError
 
+# LLVM fast-math flags of the inner loops: no NaN/Inf, signed zeros ignored, reciprocals,
+# contraction to FMA, approximate library functions. Not "reassoc": reassociation lets
+# the vectoriser reorder sums differently in a fresh compilation and a cached build, and
+# replay must get the same bits from both (tests/test_replay_tolerance.py).
+FASTMATH = {"nnan", "ninf", "nsz", "arcp", "contract", "afn"}
 PI = math.pi
 FIT_MARGIN_TAPS = 4  # the fit region reaches this far beyond every fit window
 SERIES_BELOW = 1e-3  # |d| under this (samples): the kernel from its Taylor series
@@ -353,7 +358,7 @@ def _offset(t: float, n: int) -> tuple[int, float, float, float, float, float]:
             math.cos(u * delta), math.sin(u * delta))
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _run(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
          par: np.ndarray, m: int, length: int, sd: float, cu: float, su: float, cr: float,
          ci: float, even: bool) -> None:
@@ -422,7 +427,7 @@ def _add_pulse(r: np.ndarray, row: int, coef: complex, tau: float, sn: np.ndarra
     _accumulate(r, row, reg[0], reg[1], coef, tau, sn, cs, par, even)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _wsum_run(r: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
               par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float,
               su: float, n: int, even: bool, deriv: bool
@@ -653,7 +658,7 @@ def _tail_floor(r: np.ndarray, row: int, lo: int, hi: int) -> float:
     return 0.5 * (lower + upper) / math.log(2.0)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _run2(out: np.ndarray, row: int, k: int, sn: np.ndarray, cs: np.ndarray,
           par: np.ndarray, mo: int, length: int, sd: float, cd: float, cu: float, su: float,
           n: int, coef: complex, coef_d: complex, even: bool) -> None:
@@ -747,7 +752,7 @@ def _leak_sub(out: np.ndarray, row: int, k_start: int, length: int, shift: float
                          anchor0[s] + cdl[s, i] - shift, sn, cs, par, even)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _leak_basis(bases: np.ndarray, s: int, reg: np.ndarray, lk: tuple, sn: np.ndarray,
                 cs: np.ndarray, par: np.ndarray, even: bool) -> None:
     """Row ``s``'s leakage bases b1 (``bases[0]``) and b2 (``bases[1]``) at its current
@@ -769,7 +774,7 @@ def _leak_basis(bases: np.ndarray, s: int, reg: np.ndarray, lk: tuple, sn: np.nd
         _accumulate2(bases, _ONE, reg[0], reg[1], 0j, -g, t, sn, cs, par, even)
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
 def _roi_gram(bases: np.ndarray, reg: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Gram matrix of the leakage bases over the fit region, and its inverse (complex
     ``[2, 2]``)."""
