@@ -21,6 +21,9 @@ Stages (docs/estimator.md explains each):
 5. **Refinement.** ``scipy.optimize.least_squares`` with a soft-L1 loss over all
    associated echoes; per-wall σ from the Jacobian, scaled by the residual spread when it
    exceeds the stated σ, plus the model floor.
+6. **Ambiguity.** A wall only one node sees, that won a near-tie against another position,
+   or behind which a node sees a stronger unexplained echo gets a σ that covers the
+   alternative, and the map is flagged AMBIGUOUS (:func:`_ambiguity`).
 """
 
 from __future__ import annotations
@@ -79,6 +82,18 @@ UNEXPLAINED_BEFORE_WEIGHT = 1.0
 # the wall's normal (a sector 45° off sees it at its beam edge, behind oblique paths).
 FIT_WALL_MIN_GAIN_DB = -6.0
 EDGE_CLAIM_SIGMA = 0.05  # ... but within this many σ of the wall it is the wall's, not a corner's
+# A wall one node alone sees may be the front face of a piece standing against it: metal
+# shelving and cabinets 0.3-0.65 m deep stand 2-5 cm off walls, so its σ gets this added.
+SINGLE_VIEW_SIGMA_M = 0.3
+# Two room hypotheses whose scores differ by less than this (in units of one full-strength
+# wall echo's weight: |Γ| = 1 at boresight is 1.0) are a near-tie when they put a wall more
+# than TIE_SEPARATION_M apart (beyond the candidates' merge distance and σ).
+TIE_MARGIN = 0.3
+TIE_SEPARATION_M = 0.5
+# An echo beyond a fitted wall, in a sector facing it, that no flutter or corner of the room
+# explains and that is at least this share of the wall's own echo's weight contradicts the
+# wall (walls are the room's outer boundary; an unexplained strong surface lies farther).
+CONTRADICTION_RATIO = 1.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -435,10 +450,60 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
     combos = [(x[0], x[1], y[0], y[1]) for x in axis_options[0] for y in axis_options[1]]
     scored = sorted(((joint_score(c), c) for c in combos), key=lambda p: -p[0])
     walls0 = np.array(scored[0][1], dtype=float)
-    walls, sigma, used, chi2 = _refine(t, by_id, walls0, limits, view)
+    walls, sigma, used, chi2, assoc = _refine(t, by_id, walls0, limits, view)
     if chi2 > INCONSISTENT_CHI2:
         quality |= MapQuality.INCONSISTENT
         notes.append(f"reduced chi2 {chi2:.1f} of the refined fit")
+
+    def sees(n: int, w: int) -> bool:
+        """Whether node ``n`` has an echo of wall ``w`` at its fitted place (within the
+        association gate) in a sector facing it."""
+        v = wall_views[(n, w)]
+        d = node_wall_distances_1(w, by_id[n], float(walls[w]))
+        return bool(np.any((np.abs(v.range_m - d) <= ASSOCIATION_GATE_SIGMA * v.sigma_m)
+                           & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)))
+
+    def contradiction(w: int) -> float:
+        """How far (m) behind fitted wall ``w`` the strongest contradicting echo lies: an
+        echo in a sector of a node facing the wall, beyond it, that no flutter or corner of
+        the fitted room explains, at least :data:`CONTRADICTION_RATIO` times as strong as
+        that node's own echo of the wall (within the gate); 0 when there is none."""
+        wa, wb = (0, 1) if w < 2 else (2, 3)
+        extent = float(walls[wb] - walls[wa])
+        worst = 0.0
+        for n in nodes:
+            p = by_id[n]
+            v = wall_views[(n, w)]
+            d = node_wall_distances_1(w, p, float(walls[w]))
+            explained = [extent, d + extent, 2.0 * extent]
+            for wx, wy in CORNERS:
+                if w in (wx, wy):
+                    explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
+            ex = np.array([e for e in explained if math.isfinite(e)])
+            gate = ASSOCIATION_GATE_SIGMA * v.sigma_m
+            far = (v.range_m > d + gate) & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)
+            if ex.size:
+                far &= np.all(np.abs(v.range_m[:, None] - ex[None, :]) > gate[:, None], axis=1)
+            if not np.any(far):
+                continue
+            j = np.flatnonzero(far)[int(np.argmax(v.weight[far]))]
+            own = (np.abs(v.range_m - d) <= gate) & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)
+            own_w = float(np.max(v.weight[own])) if np.any(own) else 0.0
+            if v.weight[j] >= CONTRADICTION_RATIO * own_w:
+                worst = max(worst, float(v.range_m[j] - d))
+        return worst
+
+    sigma, ambiguous = _ambiguity(walls, sigma, scored, sees, nodes, notes)
+    for w in range(4):
+        if math.isnan(walls[w]):
+            continue
+        behind = contradiction(w)
+        if behind > 0:
+            sigma[w] = max(sigma[w], behind / 2.0)
+            ambiguous = True
+            notes.append(f"wall {w}: an unexplained echo {behind:.2f} m behind it")
+    if ambiguous:
+        quality |= MapQuality.AMBIGUOUS
     walls_t = (float(walls[0]), float(walls[1]), float(walls[2]), float(walls[3]))
     sweeps = tuple(sorted({(se.node_id, se.sweep_id) for s in index.values()
                            for se in s.values()}))
@@ -450,6 +515,43 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 "candidates_m": candidates,
                 "joint_top": [(round(sc, 3), [round(v, 3) for v in c]) for sc, c in scored[:3]],
                 "vertical_rejected": int(np.count_nonzero(t.vertical))})
+
+
+def _ambiguity(walls: np.ndarray, sigma: np.ndarray, scored: list,
+               sees: Callable[[int, int], bool],
+               nodes: list[int], notes: list[str]) -> tuple[np.ndarray, bool]:
+    """σ and flag of the walls the evidence does not pin down.
+
+    * A wall of which only one node has an echo (``sees``: within the association gate,
+      in a sector facing it), while another node took part: nothing cross-checks it, and the one view cannot tell a wall from the front
+      face of a piece standing against it (or a far wall from a double bounce): its σ gets
+      :data:`SINGLE_VIEW_SIGMA_M` added in quadrature.
+    * A wall whose best competing room hypothesis (another position more than
+      :data:`TIE_SEPARATION_M` away) scored within :data:`TIE_MARGIN` of the chosen one:
+      the two are about equally likely, so its σ is at least that of an equal two-point
+      mixture, half their separation.
+
+    Either flags the map AMBIGUOUS (returns the new σ and whether any wall was)."""
+    sigma = sigma.copy()
+    ambiguous = False
+    best_score, best = scored[0]
+    for w in range(4):
+        if math.isnan(walls[w]):
+            continue
+        seen_by = {n for n in nodes if sees(n, w)}
+        if len(nodes) > 1 and len(seen_by) < 2:
+            sigma[w] = math.hypot(sigma[w], SINGLE_VIEW_SIGMA_M)
+            ambiguous = True
+            notes.append(f"wall {w}: only {'one node sees' if seen_by else 'corners see'} it")
+        rivals = [(best_score - sc, c[w]) for sc, c in scored[1:]
+                  if abs(c[w] - best[w]) > TIE_SEPARATION_M]
+        if rivals:
+            gap, alt = min(rivals)
+            if gap < TIE_MARGIN:
+                sigma[w] = max(sigma[w], abs(alt - walls[w]) / 2.0)
+                ambiguous = True
+                notes.append(f"wall {w}: near-tie with {alt:.2f} m (score gap {gap:.2f})")
+    return sigma, ambiguous
 
 
 def node_wall_distances_1(wall: int, pose: NodePose, coord: float) -> float:
@@ -528,8 +630,9 @@ def _predict(walls: np.ndarray, p: NodePose, kind: str, idx: int) -> float:
 def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
             limits: tuple[float, float, float, float],
             view: Callable[[int, float, int], _View]
-            ) -> tuple[np.ndarray, np.ndarray, int, float]:
-    """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ².
+            ) -> tuple[np.ndarray, np.ndarray, int, float, list]:
+    """Soft-L1 least squares on the associated echoes; returns walls, σ, count, reduced χ²
+    and the last association (rows of :func:`_associate`).
 
     ``view``: the echoes of a node toward a feature, as for :func:`_associate`."""
     walls = walls0.copy()
@@ -537,6 +640,7 @@ def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
     sigma = np.full(4, np.nan)
     chi2 = 0.0
     used = 0
+    assoc: list = []
     for _ in range(REFINE_ITERATIONS):
         assoc = _associate(by_id, walls, view)
         if not assoc:
@@ -582,4 +686,4 @@ def _refine(t: EchoTable, by_id: dict[int, NodePose], walls0: np.ndarray,
         scale = max(1.0, chi2)
         s_free = np.sqrt(np.maximum(np.diag(cov), 0.0) * scale)
         sigma[free] = np.hypot(s_free, RANGE_MODEL_SIGMA_M)
-    return walls, sigma, used, chi2
+    return walls, sigma, used, chi2, assoc

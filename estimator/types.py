@@ -13,6 +13,7 @@ class MapQuality(enum.IntFlag):
     WALL_UNOBSERVED = 1 << 2  # at least one wall has no surviving observation
     INCONSISTENT = 1 << 3  # nodes disagree beyond their σ
     NOT_CONVERGED = 1 << 4  # solver did not converge
+    AMBIGUOUS = 1 << 5  # a wall only one node sees, or that won a near-tie (σ covers it)
 
 
 @dataclass(frozen=True)

@@ -454,3 +454,41 @@ def test_a_heading_between_the_sectors_keeps_walls_within_their_stated_sigma():
     poses = [NodePose(1, 0.0, 0.0), NodePose(2, 2.0, -3.5, 30.0)]
     m = _ideal(_sweeps(poses=poses), poses)
     assert np.all(np.abs(_errors(m)) < np.array(m.sigma_m))
+
+
+def test_a_wall_only_one_node_sees_gets_a_wide_sigma_and_flags_the_map():
+    # exact echoes plus, for node 1 only, a strong point scatterer 1.0 m in front of the
+    # bottom wall on its normal (a metal cabinet's face): node 1 alone sees it, node 2 sees
+    # the real wall. A wall off by more than 0.5 m must come with σ >= 0.3 m (the single-view
+    # σ: the depth of a piece standing against a wall) and the map flagged AMBIGUOUS; a wall
+    # within 0.5 m must be within 3σ. (Measured: the bottom wall lands 0.81 m inward, between
+    # the cabinet and the wall, σ 0.37 m, flagged: not yet at the real wall.)
+    cabinet = (isrc.Scatterer(0.0, WALLS[2] + 1.0, 3.0),)
+    sweeps = [se for se in _sweeps(scatterers=cabinet) if se.node_id == 1]
+    sweeps += [se for se in _sweeps() if se.node_id == 2]
+    m = _ideal(sweeps, POSES)
+    err = np.abs(_errors(m))
+    for w in range(4):
+        if err[w] > 0.5:
+            assert m.sigma_m[w] >= 0.3, (w, err[w], m.sigma_m[w])
+            assert MapQuality.AMBIGUOUS in m.quality
+        else:
+            assert err[w] < 3 * m.sigma_m[w], (w, err[w], m.sigma_m[w])
+
+
+def test_furnished_rooms_never_give_an_unflagged_wall_1m_off_with_a_small_sigma():
+    # random furnished rooms (tune seeds 0-23: metal shelving and cabinets 2-5 cm off the
+    # walls, nodes near walls, in corners and in line with end faces), the fast CIR chain:
+    # a wall more than 1 m off must either have a σ of 0.3 m or more or its map a quality
+    # flag (on these seeds 5 of the 96 walls are more than 1 m off, every one of them in a
+    # flagged map with σ >= 0.5 m)
+    from sectormap.estimator.evaluate import evaluate_pair
+    over = 0
+    for pair in range(24):
+        r = evaluate_pair("random-furnished", pair, "robust", chain="cir")
+        for w in range(4):
+            err = abs(r.walls_m[w] - r.truth_walls_m[w])
+            if err > 1.0:
+                over += 1
+                assert r.quality != 0 and r.sigma_m[w] >= 0.3, (pair, w, err, r.sigma_m[w])
+    assert over >= 1  # the seeds hold the failure this test is about
