@@ -36,6 +36,13 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, uint64
 
+from sectormap.dsp.leakage import (
+    JOINT_ITERATIONS,
+    JOINT_MAX_MOVE_TAPS,
+    JOINT_MIN_LEAK_OFFSET_TAPS,
+    JOINT_MIN_SEPARATION_TAPS,
+    JOINT_STEP_TOL,
+)
 from sectormap.firmware_iface.base import ConfigError
 
 # LLVM fast-math flags of the inner loops: no NaN/Inf, signed zeros ignored, reciprocals,
@@ -1013,6 +1020,281 @@ def _cover(r: np.ndarray, r0: np.ndarray, s: int, t_lo: float, t_hi: float,
 
 
 @njit(cache=True, error_model="numpy")
+def _csolve(g: np.ndarray, b: np.ndarray) -> bool:
+    """Solve the small complex system ``g·x = b`` in place (``b`` becomes x) by Gaussian
+    elimination with partial pivoting; False (nothing solved) when ``g`` is singular to
+    working precision."""
+    m = b.size
+    scale = 0.0
+    for i in range(m):
+        scale = max(scale, abs(g[i, i]))
+    if scale == 0.0:
+        return False
+    for c in range(m):
+        piv = c
+        for i in range(c + 1, m):
+            if abs(g[i, c]) > abs(g[piv, c]):
+                piv = i
+        if abs(g[piv, c]) <= 1e-13 * scale:
+            return False
+        if piv != c:
+            for j in range(m):
+                t = g[c, j]
+                g[c, j] = g[piv, j]
+                g[piv, j] = t
+            t = b[c]
+            b[c] = b[piv]
+            b[piv] = t
+        for i in range(c + 1, m):
+            f = g[i, c] / g[c, c]
+            for j in range(c, m):
+                g[i, j] -= f * g[c, j]
+            b[i] -= f * b[c]
+    for c in range(m - 1, -1, -1):
+        v = b[c]
+        for j in range(c + 1, m):
+            v -= g[c, j] * b[j]
+        b[c] = v / g[c, c]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int) -> bool:
+    """Whether a joint fit's delays ``t`` (from ``t_start``, leakage at ``lt``) stay
+    resolvable (see :data:`~sectormap.dsp.leakage.JOINT_MIN_SEPARATION_TAPS`)."""
+    for j in range(t.size):
+        if (_circ_dist(t[j], lt, n) < JOINT_MIN_LEAK_OFFSET_TAPS
+                or abs(t[j] - t_start[j]) > JOINT_MAX_MOVE_TAPS):
+            return False
+        for i in range(j):
+            if _circ_dist(t[j], t[i], n) < JOINT_MIN_SEPARATION_TAPS:
+                return False
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _near_leak(s: int, tau: np.ndarray, count: int, lk: tuple, radius: float, n: int
+               ) -> np.ndarray:
+    """Indices of row ``s``'s first ``count`` components within ``radius`` taps of its
+    leakage."""
+    lt = _leak_tau(s, lk[3], lk[4], lk[2])
+    idx = np.empty(count, np.int64)
+    m = 0
+    for j in range(count):
+        if _circ_dist(tau[j], lt, n) < radius:
+            idx[m] = j
+            m += 1
+    return idx[:m]
+
+
+@njit(cache=True, error_model="numpy")
+def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
+                gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
+                near: np.ndarray, n_iter: int, max_step: float, tau0: np.ndarray,
+                sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> bool:
+    """Joint least-squares fit of row ``s``'s leakage and the components ``near`` (within
+    a few taps of it) over the fit region. The leakage is held at its calibrated delay
+    ``tau0`` (with an echo inside a tap its delay shift trades against the echo's delay and
+    is not identifiable from the row; a board's coupling path drifts by far less than the
+    resolution this would need), its gain free. For given delays the amplitudes are solved
+    together; the components' delays take Gauss–Newton steps on the residual with the
+    amplitudes projected out (variable projection, Kaufman's Jacobian). Alternating single
+    fits converges as ρ² per pass (ρ the pulses' correlation: 0.9 at 0.3 taps); this
+    converges in a few steps. Residual, leakage and components updated in place; left
+    unchanged when the system is singular (two components merged). The leakage is
+    re-anchored at ``tau0`` (bases and Gram matrix rebuilt): the linear model about an
+    anchor pulled 5·10⁻³ samples away is off by 10⁻⁴ of the leakage, 20 dB over the noise."""
+    c1, c2, anchor = lk[3], lk[4], lk[2]
+    if c1[s] == 0 or near.size == 0:
+        return True
+    n = r.shape[2]
+    even = n % 2 == 0
+    length = reg[1]
+    kk = near.size
+    m = kk + 1  # amplitudes: the leakage's, then the components'
+    nl = kk  # delays: the components'
+    a = np.empty((m, length), np.complex128)
+    dd = np.empty((nl, length), np.complex128)
+    b1 = np.empty(length, np.complex128)
+    y = np.empty(length, np.complex128)
+    t = np.empty(kk)
+    for j in range(kk):
+        t[j] = tau[near[j]]
+    for i in range(length):
+        k = (reg[0] + i) % n
+        v = complex(r[s, 0, k], r[s, 1, k]) + c1[s] * complex(bases[0, 0, k], bases[0, 1, k]) \
+            + c2[s] * complex(bases[1, 0, k], bases[1, 1, k])
+        for j in range(kk):
+            p0, _, _ = _kernel_point(_wrap(k - t[j], n), n, even)
+            v += amp[near[j]] * p0
+        y[i] = v
+    # the model as it is, restored if the joint fit is not kept
+    old_anchor = anchor[s]
+    old_bases = bases.copy()
+    old_gram = gram.copy()
+    old_inv = gram_inv.copy()
+    if anchor[s] != tau0[s]:
+        anchor[s] = tau0[s]
+        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
+        g2, inv = _roi_gram(bases, reg)
+        gram[:, :] = g2
+        gram_inv[:, :] = inv
+    for i in range(length):
+        k = (reg[0] + i) % n
+        b1[i] = complex(bases[0, 0, k], bases[0, 1, k])
+    g = np.empty((m, m), np.complex128)
+    x = np.empty(m, np.complex128)
+    h = np.empty((nl, nl), np.complex128)
+    q = np.empty(nl, np.complex128)
+    w = np.empty(m, np.complex128)
+    pv = np.empty(length, np.complex128)
+    jac = np.empty((nl, length), np.complex128)
+    t_start = t.copy()
+    t_best = t.copy()
+    x_best = np.empty(m, np.complex128)
+    best = math.inf
+    it = 0
+    done = False
+    failed = False
+    while True:
+        for i in range(length):
+            a[0, i] = b1[i]
+        for j in range(kk):
+            for i in range(length):
+                k = (reg[0] + i) % n
+                p0, p1, _ = _kernel_point(_wrap(k - t[j], n), n, even)
+                a[j + 1, i] = p0
+                dd[j, i] = -p1
+        for u in range(m):
+            acc = 0j
+            for i in range(length):
+                acc += a[u, i].conjugate() * y[i]
+            x[u] = acc
+            for v in range(m):
+                acc = 0j
+                for i in range(length):
+                    acc += a[u, i].conjugate() * a[v, i]
+                g[u, v] = acc
+        gs = g.copy()
+        if not _csolve(gs, x):
+            failed = True
+            break
+        # the iterate of least misfit is kept (a Gauss–Newton step on two components
+        # under a tap apart can overshoot)
+        cost = 0.0
+        for i in range(length):
+            e = y[i]
+            for u in range(m):
+                e -= x[u] * a[u, i]
+            cost += e.real * e.real + e.imag * e.imag
+        if cost < best:
+            best = cost
+            for j in range(kk):
+                t_best[j] = t[j]
+            for u in range(m):
+                x_best[u] = x[u]
+        if done or it == n_iter:
+            break
+        # Kaufman's Jacobian: J_j = P⊥·(amplitude·∂column/∂delay), P⊥ onto the columns'
+        # orthogonal complement
+        for j in range(nl):
+            for i in range(length):
+                pv[i] = x[j + 1] * dd[j, i]
+            for u in range(m):
+                acc = 0j
+                for i in range(length):
+                    acc += a[u, i].conjugate() * pv[i]
+                w[u] = acc
+            gs = g.copy()
+            if not _csolve(gs, w):
+                failed = True
+                break
+            for i in range(length):
+                v = pv[i]
+                for u in range(m):
+                    v -= w[u] * a[u, i]
+                jac[j, i] = v
+        if failed:
+            break
+        for j in range(nl):
+            acc = 0j
+            for i in range(length):
+                e = y[i]
+                for u in range(m):
+                    e -= x[u] * a[u, i]
+                acc += jac[j, i].conjugate() * e
+            q[j] = acc.real
+            for l2 in range(nl):
+                acc = 0j
+                for i in range(length):
+                    acc += jac[j, i].conjugate() * jac[l2, i]
+                h[j, l2] = acc.real
+        if not _csolve(h, q):
+            failed = True
+            break
+        big = 0.0
+        for j in range(kk):
+            st = min(max(q[j].real, -max_step), max_step)
+            t[j] += st
+            big = max(big, abs(st))
+        done = big < JOINT_STEP_TOL  # one more amplitude solve at the final delays, then stop
+        it += 1
+    if failed and best == math.inf:  # the model as it was (the leakage at its new anchor)
+        x_best[0] = c1[s]
+        for j in range(kk):
+            t_best[j] = t_start[j]
+            x_best[j + 1] = amp[near[j]]
+    if not _joint_kept(t_best, t_start, tau0[s], n):
+        anchor[s] = old_anchor
+        bases[:, :, :] = old_bases
+        gram[:, :] = old_gram
+        gram_inv[:, :] = old_inv
+        return False
+    for j in range(kk):
+        t[j] = t_best[j]
+    for u in range(m):
+        x[u] = x_best[u]
+    for j in range(kk):
+        for i in range(length):
+            k = (reg[0] + i) % n
+            p0, _, _ = _kernel_point(_wrap(k - t[j], n), n, even)
+            a[j + 1, i] = p0
+    for i in range(length):
+        k = (reg[0] + i) % n
+        e = y[i]
+        for u in range(m):
+            e -= x[u] * a[u, i]
+        r[s, 0, k] = e.real
+        r[s, 1, k] = e.imag
+    c1[s] = x[0]
+    c2[s] = 0j
+    for j in range(kk):
+        tau[near[j]] = t[j]
+        amp[near[j]] = x[j + 1]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _joint_leak(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
+                gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
+                near: np.ndarray, n_iter: int, max_step: float, tau0: np.ndarray,
+                sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> None:
+    """:func:`_joint_near` of the components ``near``; if that fit is not kept (two of them
+    not resolvable), of the strongest of them alone (the others held as they are)."""
+    if _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, near, n_iter, max_step,
+                   tau0, sn, cs, par) or near.size < 2:
+        return
+    best = near[0]
+    for j in near:
+        if abs(amp[j]) > abs(amp[best]):
+            best = j
+    one = np.empty(1, np.int64)
+    one[0] = best
+    _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, one, n_iter, max_step, tau0,
+                sn, cs, par)
+
+
+@njit(cache=True, error_model="numpy")
 def _leak_tau(s: int, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray) -> float:
     if c1[s] == 0:
         return anchor[s]
@@ -1288,6 +1570,9 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
                             break
                     _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples,
                               reg_s)
+                    _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
+                                _near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n),
+                                JOINT_ITERATIONS, max_step, tau0, sn, cs, par)
             # earlier components within refine_radius_taps of a new one
             old = np.empty(count, np.int64)
             no = 0
@@ -1333,6 +1618,9 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
                        conv, p.two_pi_beta, reg_s, ctx)
         if active:
             _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
+            _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
+                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n),
+                        JOINT_ITERATIONS, max_step, tau0, sn, cs, par)
             if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
                          par, even):
                 # the shift was fitted on the linear model: once more at the new anchor

@@ -49,8 +49,25 @@ from sectormap.dsp.correlate import (
     _fused_sums,
     noise_power_from_tail,
 )
-from sectormap.dsp.fit import MAX_NEWTON_STEP, crb_delay, newton_fit, rms_bandwidth
-from sectormap.dsp.leakage import MAX_DRIFT_SAMPLES, REANCHOR_SAMPLES, LeakageModel
+from sectormap.dsp.fit import (
+    MAX_NEWTON_STEP,
+    TWO_PI,
+    crb_delay,
+    joint_crb,
+    newton_fit,
+    phase_ramp,
+    rms_bandwidth,
+)
+from sectormap.dsp.leakage import (
+    JOINT_ITERATIONS,
+    JOINT_MAX_MOVE_TAPS,
+    JOINT_MIN_LEAK_OFFSET_TAPS,
+    JOINT_MIN_SEPARATION_TAPS,
+    JOINT_STEP_TOL,
+    MAX_DRIFT_SAMPLES,
+    REANCHOR_SAMPLES,
+    LeakageModel,
+)
 from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import BAD_CAPTURE_FLAGS, CaptureFlags, ConfigError
@@ -262,7 +279,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                 else sfft.fft(taps, axis=-1, workers=FFT_WORKERS))
         comp_tau, comp_amp, sigma2 = _clean_compiled(spec, alive, search, max_tap, leak,
                                                      cfg)
-        return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
+        return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg, leak, pulse,
+                              width), leak
 
     search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
     thr_global = cfg.global_alpha * sigma2  # [S]
@@ -328,6 +346,11 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                 resid, leak, rows, tau, amp, ramp, contrib, pulse_conj, pulse_energy,
                 pulse64, cfg, conv)
         new = comps.add(rows, tau, amp, ramp, contrib)
+        if leak is not None:
+            # the rows with a new component near their leakage: fitted jointly with it
+            d = np.abs(tau - leak.tau[rows]) % n
+            near_rows = np.unique(rows[np.minimum(d, n - d) < cfg.leak_guard_taps])
+            _joint_with_leak(resid, leak, comps, near_rows, pulse64, cfg)
         counts += np.bincount(rows, minlength=s_rows)
         # echoes closer than ~2/B to an earlier one pull each other: Gauss–Seidel between
         # the new ones and their neighbours before the next pick can turn the misfit into
@@ -363,6 +386,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
         leak.fit_subtract(resid, rows, weighted=False)
+        _joint_with_leak(resid, leak, comps, rows, pulse64, cfg)
         leak.reanchor(resid, rows)
 
     comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
@@ -374,7 +398,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_amp[r].append(a)
 
     sigma2 = _tail_floor(_power_2x(resid))
-    return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg), leak
+    return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg, leak, pulse,
+                          width), leak
 
 
 @lru_cache(maxsize=1)
@@ -668,6 +693,110 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
     return tau, amp, ramp, contrib
 
 
+def _joint_with_leak(resid: np.ndarray, leak: LeakageModel, comps: _Components,
+                     rows: np.ndarray, pulse64: np.ndarray | None, cfg: DetectorConfig
+                     ) -> None:
+    """Joint least-squares fit of the leakage of each of ``rows`` and its components within
+    ``leak_guard_taps`` of it, over the whole spectrum (the spectral form of
+    :func:`sectormap.dsp.clean_flat._joint_near`): the leakage re-anchored at its
+    calibrated delay ``tau0`` (its delay shift trades against a near echo's delay and is not
+    identifiable from the row), its gain and the components' amplitudes solved together
+    for given delays, the components' delays by Gauss–Newton steps with the amplitudes
+    projected out (variable projection, Kaufman's Jacobian). Alternating single fits
+    converges as ρ² per pass (ρ ≈ 0.9 at 0.3 taps); this converges in a few steps."""
+    n = resid.shape[-1]
+    live = comps.live
+    if live.size == 0:
+        return
+    f = np.fft.fftfreq(n)
+    two_pi_f = TWO_PI * f
+    pulse = np.ones(n) if pulse64 is None else pulse64.astype(np.complex128)
+    for r in rows.tolist():
+        if not leak.active[r] or leak.c1[r] == 0:
+            continue
+        mine = live[comps.rows[live] == r]
+        d = np.abs(comps.tau[mine] - leak.tau[r]) % n
+        idx = mine[np.minimum(d, n - d) < cfg.leak_guard_taps]
+        if idx.size == 0:
+            continue
+        if not _joint_row(resid, leak, comps, r, idx, pulse, pulse64, two_pi_f) and idx.size > 1:
+            # two of them not resolvable: the strongest alone, the others held as they are
+            strongest = idx[np.argmax(np.abs(comps.amp[idx]))]
+            _joint_row(resid, leak, comps, r, np.array([strongest]), pulse, pulse64, two_pi_f)
+
+
+def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int,
+               idx: np.ndarray, pulse: np.ndarray, pulse64: np.ndarray | None,
+               two_pi_f: np.ndarray) -> bool:
+    """The joint fit of row ``r``'s leakage and its components ``idx`` (see
+    :func:`_joint_with_leak`); whether it was kept."""
+    n = resid.shape[-1]
+    one = np.array([r])
+    y = resid[r].astype(np.complex128)
+    y += leak.spectra(one)[0]
+    y += comps.contrib[idx].astype(np.complex128).sum(axis=0)
+    # the leakage at its calibrated delay (the model is moved there if the fit is kept)
+    b1 = leak.shape[r] * np.conj(phase_ramp(leak.tau0[one], n))[0]
+    t = comps.tau[idx].copy()
+    done = False
+    t_fit, x_fit, cols_fit = None, None, None
+    best = math.inf
+    try:
+        for it in range(JOINT_ITERATIONS + 1):
+            cols = np.vstack([b1, pulse[None, :]
+                              * np.exp(-1j * two_pi_f[None, :] * t[:, None])])
+            g = np.einsum("cn,dn->cd", cols.conj(), cols)
+            x = np.linalg.solve(g, np.einsum("cn,n->c", cols.conj(), y))
+            e = y - np.einsum("c,cn->n", x, cols)
+            # the iterate of least misfit is kept (a Gauss–Newton step on two
+            # components under a tap apart can overshoot)
+            cost = float(np.vdot(e, e).real)
+            if cost < best:
+                best, t_fit, x_fit, cols_fit = cost, t.copy(), x, cols
+            if it == JOINT_ITERATIONS or done:
+                break
+            jac = x[1:, None] * (-1j * two_pi_f[None, :]) * cols[1:]
+            w = np.linalg.solve(g, np.einsum("cn,jn->cj", cols.conj(), jac))
+            jac -= np.einsum("cj,cn->jn", w, cols)
+            h = np.einsum("jn,ln->jl", jac.conj(), jac).real
+            step = np.linalg.solve(h, np.einsum("jn,n->j", jac.conj(), e).real)
+            step = np.clip(step, -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
+            t = t + step
+            done = bool(np.max(np.abs(step)) < JOINT_STEP_TOL)
+    except np.linalg.LinAlgError:
+        pass
+    if t_fit is None:
+        # two components merged: the model as it was, the leakage at its new anchor
+        t_fit = comps.tau[idx].copy()
+        x_fit = np.concatenate(([leak.c1[r]], comps.amp[idx]))
+        cols_fit = np.vstack([b1, pulse[None, :]
+                              * np.exp(-1j * two_pi_f[None, :] * t_fit[:, None])])
+    if not _joint_kept(t_fit, comps.tau[idx], float(leak.tau0[r]), n):
+        return False  # the model as it was
+    leak.move_anchor(one, leak.tau0[one])
+    resid[r] = (y - np.einsum("c,cn->n", x_fit, cols_fit)).astype(resid.dtype)
+    leak.c1[r], leak.c2[r] = x_fit[0], 0.0
+    ramp = np.exp(1j * two_pi_f[None, :] * t_fit[:, None]).astype(np.complex64)
+    comps.tau[idx], comps.amp[idx], comps.ramp[idx] = t_fit, x_fit[1:], ramp
+    comps.contrib[idx] = _contrib(x_fit[1:], ramp, pulse64)
+    return True
+
+
+def _joint_kept(t: np.ndarray, t_start: np.ndarray, leak_tau: float, n: int) -> bool:
+    """Whether a joint fit's delays ``t`` (from ``t_start``, leakage at ``leak_tau``) stay
+    resolvable (the same test as :func:`sectormap.dsp.clean_flat._joint_kept`)."""
+    def dist(a: float, b: float) -> float:
+        d = abs(a - b) % n
+        return min(d, n - d)
+    tl, ts = t.tolist(), t_start.tolist()
+    for j, tj in enumerate(tl):
+        if dist(tj, leak_tau) < JOINT_MIN_LEAK_OFFSET_TAPS or abs(tj - ts[j]) > JOINT_MAX_MOVE_TAPS:
+            return False
+        if any(dist(tj, tl[i]) < JOINT_MIN_SEPARATION_TAPS for i in range(j)):
+            return False
+    return True
+
+
 @dataclass(frozen=True)
 class _PulseInfo:
     """What the detector derives from a pulse spectrum, computed once per distinct pulse:
@@ -851,8 +980,22 @@ _F_LOW = int(EchoFlags.LOW_SNR)
 _F_STRONG = int(EchoFlags.STRONGEST)
 _F_FIRST = int(EchoFlags.FIRST_PATH)
 _F_UNRES = int(EchoFlags.UNRESOLVED)
+_F_OVERLAP = int(EchoFlags.LEAKAGE_OVERLAP)
 _C_CLIPPED = int(CaptureFlags.CLIPPED)
 _C_BAD = int(BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED)
+
+
+def _overlap_sigma(leak: LeakageModel, row: int, leak_tau: float, pulse: np.ndarray,
+                   taus: list[float], amps: list[complex], sigma2: float) -> np.ndarray:
+    """Delay σ (samples) of components fitted jointly with row ``row``'s leakage: the
+    Cramér–Rao bound of the joint model (the leakage template at its delay ``leak_tau``
+    with a free complex gain, the components' complex amplitudes and delays;
+    :func:`~sectormap.dsp.fit.joint_crb`). An echo 0.2–0.5 taps from the leakage is
+    2–7× less certain than alone: its amplitude and delay trade against the leakage gain."""
+    n = pulse.size
+    lead = leak.shape[row] * np.conj(phase_ramp(np.array([leak_tau]), n))[0]
+    sig, _ = joint_crb(lead, pulse, np.array(taus), np.array(amps, np.complex128), sigma2)
+    return sig
 
 
 @lru_cache(maxsize=256)
@@ -862,12 +1005,17 @@ def _echo_flags(value: int) -> EchoFlags:
 
 
 def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[complex]],
-                   sigma2: np.ndarray, e_p: float, beta: float, cfg: DetectorConfig
-                   ) -> list[SectorEchoes]:
+                   sigma2: np.ndarray, e_p: float, beta: float, cfg: DetectorConfig,
+                   leak: LeakageModel | None = None, pulse: np.ndarray | None = None,
+                   width: float = 1.0) -> list[SectorEchoes]:
     """The echo list of every row: components (delays in samples, amplitudes) per row,
     noise power per tap ``sigma2`` ``[S]``, pulse energy ``e_p`` and RMS bandwidth ``beta``
     (cycles per sample). RTT = τ / f_s (circular: τ > N/2 is negative), SNR = |a|²·E_p/σ²,
-    σ the Cramér–Rao bound; flags as documented in :class:`EchoFlags`."""
+    σ the Cramér–Rao bound; flags as documented in :class:`EchoFlags`. With the re-fitted
+    leakage ``leak`` and the pulse spectrum ``pulse``, the components within
+    ``leak_guard_taps`` of a row's leakage (fitted jointly with it) take the joint bound
+    (:func:`_overlap_sigma`), and those within ``width`` taps (the pulse's main lobe) are
+    flagged ``LEAKAGE_OVERLAP``."""
     fs = cir.sample_rate_hz
     taps = cir.taps
     n = taps.shape[-1]
@@ -901,6 +1049,17 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
                         break
         order = sorted(range(m), key=tau.__getitem__)
         sig = [crb_delay(x, beta) / fs for x in snr]  # the Cramér–Rao σ, seconds
+        if m and leak is not None and pulse is not None and leak.active[s] and sig2 > 0:
+            lt = float(leak.tau[s])
+            dist = [abs((t - lt + n / 2) % n - n / 2) for t in taus]
+            near = [i for i in range(m) if dist[i] < cfg.leak_guard_taps]
+            if near:
+                joint = _overlap_sigma(leak, s, lt, pulse, [taus[i] for i in near],
+                                       [amps[i] for i in near], sig2)
+                for i, sj in zip(near, joint, strict=True):
+                    sig[i] = max(sig[i], float(sj) / fs)
+                    if dist[i] < width:
+                        flags[i] |= _F_OVERLAP
         for i in order:
             if not flags[i] & _F_LOW and tau[i] >= -0.5:
                 flags[i] |= _F_FIRST

@@ -177,3 +177,38 @@ def crb_delay_samples(snr_linear: np.ndarray | float, beta_cycles_per_sample: fl
     with np.errstate(divide="ignore"):
         return 1.0 / (TWO_PI * beta_cycles_per_sample
                       * np.sqrt(2.0 * np.where(snr > 0.0, snr, 0.0)))
+
+
+def joint_crb(lead: np.ndarray, pulse: np.ndarray, tau: np.ndarray, amp: np.ndarray,
+              sigma2: float) -> tuple[np.ndarray, float]:
+    """Cramér–Rao bounds of the joint model ``c·L(f) + Σ_j a_j·P(f)·e^{−j2πfτ_j}`` in white
+    complex Gaussian noise of power ``sigma2`` per tap: a nuisance component ``lead``
+    (spectrum ``[N]``, e.g. the leakage template at its calibrated delay) of unknown complex
+    gain c, and paths of unknown complex amplitudes ``amp`` and delays ``tau`` (samples),
+    pulse spectrum ``pulse`` ``[N]``. The Fisher information of the real parameters
+    (Re c, Im c, Re a_j, Im a_j, τ_j) is ``(2/(N·σ²))·Re(GᴴG)``, G the model's derivatives
+    over the N bins (noise power N·σ² per bin); its inverse's delay entries are returned as
+    σ_τ ``[k]`` (samples; ``inf`` where the information is singular), with the variance of
+    c (``E|ĉ − c|²``, tap units²). With no nuisance overlap the delay entry is the
+    single-path :func:`crb_delay` (the amplitude is orthogonal to the delay derivative)."""
+    n = pulse.size
+    tau = np.asarray(tau, np.float64).reshape(-1)
+    amp = np.asarray(amp, np.complex128).reshape(-1)
+    k = tau.size
+    f = freq_weights(n)[0]
+    cols = np.asarray(pulse, np.complex128)[None, :] * np.conj(phase_ramp(tau, n))
+    g = np.empty((2 + 3 * k, n), np.complex128)
+    g[0] = lead
+    g[1] = 1j * lead
+    g[2:2 + k] = cols
+    g[2 + k:2 + 2 * k] = 1j * cols
+    g[2 + 2 * k:] = (amp[:, None] * (-1j * TWO_PI) * f[None, :]) * cols
+    fim = (2.0 / (n * sigma2)) * (g.conj() @ g.T).real
+    try:
+        cov = np.linalg.inv(fim)
+    except np.linalg.LinAlgError:
+        return np.full(k, math.inf), math.inf
+    d = np.diag(cov)
+    if not np.all(np.isfinite(d)) or np.any(d <= 0):
+        return np.full(k, math.inf), math.inf
+    return np.sqrt(d[2 + 2 * k:]), float(d[0] + d[1])

@@ -21,6 +21,16 @@ from sectormap.dsp.correlate import spectral_taper
 from sectormap.dsp.fit import TWO_PI, freq_weights, phase_ramp
 
 REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(δ²) error)
+# the joint fit of the leakage and the echoes within a few taps of it (detect.py,
+# clean_flat.py): Gauss–Newton steps at most, and the delay step (samples) that ends them
+JOINT_ITERATIONS = 8
+JOINT_STEP_TOL = 1e-9
+# a joint fit is kept only when its components stay resolvable (taps): each this far from the
+# leakage (closer, a component takes up the template's own misfit), from each other (closer,
+# they trade for an opposite-amplitude pair), and this close to where CLEAN put it
+JOINT_MIN_LEAK_OFFSET_TAPS = 0.1
+JOINT_MIN_SEPARATION_TAPS = 0.5
+JOINT_MAX_MOVE_TAPS = 1.0
 MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibration (50 ps at
 #                           100 Msps, 7.5 mm of coupling path): beyond it a near echo is
 #                           being absorbed, not the leakage followed

@@ -23,6 +23,9 @@ class EchoFlags(enum.IntFlag):
     BAD_CAPTURE = 1 << 6  # the capture behind it was flagged (gap, overflow, …)
     LEAKAGE_MISFIT = 1 << 7  # leakage re-fit far from the calibration: another sequence in
     #                          the capture than the one processed, or the RF path changed
+    LEAKAGE_OVERLAP = 1 << 8  # within one tap (the pulse's main lobe) of the leakage: fitted
+    #                           jointly with it, σ the joint Cramér–Rao bound (leakage gain,
+    #                           echo amplitude and delay), which grows fast as it nears 0
 
 
 @dataclass(frozen=True)
