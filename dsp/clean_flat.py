@@ -36,13 +36,7 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit, uint64
 
-from sectormap.dsp.leakage import (
-    JOINT_ITERATIONS,
-    JOINT_MAX_MOVE_TAPS,
-    JOINT_MIN_LEAK_OFFSET_TAPS,
-    JOINT_MIN_SEPARATION_TAPS,
-    JOINT_STEP_TOL,
-)
+from sectormap.dsp import leakage as _leakage
 from sectormap.firmware_iface.base import ConfigError
 
 # LLVM fast-math flags of the inner loops: no NaN/Inf, signed zeros ignored, reciprocals,
@@ -297,6 +291,18 @@ _I64 = np.dtype(np.int64)
 _BOOL = np.dtype(np.bool_)
 
 
+def joint_settings() -> np.ndarray:
+    """The settings of the joint leakage fit (:mod:`sectormap.dsp.leakage`: ``JOINT_*``)
+    as the kernel reads them, float64 ``[5]``: Gauss–Newton steps at most, the step that
+    ends them (samples), and the distances (taps) of :func:`_joint_kept` — the least from
+    the leakage, the least between two components, the most from where CLEAN put one. Read
+    at each call and passed in, not compiled in: numba's cache does not see a changed
+    constant of another module."""
+    return np.array([_leakage.JOINT_ITERATIONS, _leakage.JOINT_STEP_TOL,
+                     _leakage.JOINT_MIN_LEAK_OFFSET_TAPS, _leakage.JOINT_MIN_SEPARATION_TAPS,
+                     _leakage.JOINT_MAX_MOVE_TAPS], np.float64)
+
+
 def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
           params: CleanParams) -> None:
     """CLEAN of every row of a sweep with the schedule of
@@ -328,7 +334,7 @@ def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
         if a.shape != shape or a.dtype != dtype:
             raise ConfigError(f"clean: {name} must be {dtype.name} {shape}, got "
                               f"{a.dtype.name} {a.shape}", key=name, value=a.shape)
-    _clean(tuple(data), tuple(leakage), tuple(out), params.kernel_tuple())
+    _clean(tuple(data), tuple(leakage), tuple(out), params.kernel_tuple(), joint_settings())
 
 
 @njit(cache=True, error_model="numpy")
@@ -1059,15 +1065,15 @@ def _csolve(g: np.ndarray, b: np.ndarray) -> bool:
 
 
 @njit(cache=True, error_model="numpy")
-def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int) -> bool:
+def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int, jp: np.ndarray
+                ) -> bool:
     """Whether a joint fit's delays ``t`` (from ``t_start``, leakage at ``lt``) stay
-    resolvable (see :data:`~sectormap.dsp.leakage.JOINT_MIN_SEPARATION_TAPS`)."""
+    resolvable (``jp``: see :func:`joint_settings`)."""
     for j in range(t.size):
-        if (_circ_dist(t[j], lt, n) < JOINT_MIN_LEAK_OFFSET_TAPS
-                or abs(t[j] - t_start[j]) > JOINT_MAX_MOVE_TAPS):
+        if _circ_dist(t[j], lt, n) < jp[2] or abs(t[j] - t_start[j]) > jp[4]:
             return False
         for i in range(j):
-            if _circ_dist(t[j], t[i], n) < JOINT_MIN_SEPARATION_TAPS:
+            if _circ_dist(t[j], t[i], n) < jp[3]:
                 return False
     return True
 
@@ -1075,8 +1081,8 @@ def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int) -> bool:
 @njit(cache=True, error_model="numpy")
 def _near_leak(s: int, tau: np.ndarray, count: int, lk: tuple, radius: float, n: int
                ) -> np.ndarray:
-    """Indices of row ``s``'s first ``count`` components within ``radius`` taps of its
-    leakage."""
+    """Indices (ascending) of row ``s``'s first ``count`` components within ``radius`` taps
+    of its leakage."""
     lt = _leak_tau(s, lk[3], lk[4], lk[2])
     idx = np.empty(count, np.int64)
     m = 0
@@ -1088,105 +1094,140 @@ def _near_leak(s: int, tau: np.ndarray, count: int, lk: tuple, radius: float, n:
 
 
 @njit(cache=True, error_model="numpy")
+def _leak_dot(s: int, x: float, lk: tuple, a: float, c1: complex, c2: complex, n: int,
+              even: bool) -> tuple[complex, complex]:
+    """⟨P_x, L⟩ and ⟨Q_x, L⟩ over all N taps, in closed form: P_x = D(· − x) the pulse at
+    delay x, Q_x = ∂P_x/∂x = −D′(· − x), L = Σ_i g_i·(c1·P_{a+Δ_i} + c2·Q_{a+Δ_i}) row
+    ``s``'s leakage template (delays Δ_i, gains g_i) about anchor ``a``. For the flat band
+    the pulse's circular autocorrelation is the kernel itself: ⟨P_x, P_t⟩ = D(x − t),
+    ⟨P_x, Q_t⟩ = −D′(x − t), ⟨Q_x, P_t⟩ = D′(x − t), ⟨Q_x, Q_t⟩ = −D″(x − t)."""
+    cdl, cgn = lk[0], lk[1]
+    z0 = 0j
+    z1 = 0j
+    for i in range(cdl.shape[1]):
+        g = cgn[s, i]
+        if g == 0:
+            continue
+        d0, d1, d2 = _kernel_point(_wrap(x - a - cdl[s, i], n), n, even)
+        z0 += g * (c1 * d0 - c2 * d1)
+        z1 += g * (c1 * d1 - c2 * d2)
+    return z0, z1
+
+
+@njit(cache=True, error_model="numpy")
 def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
                 gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
-                near: np.ndarray, n_iter: int, max_step: float, tau0: np.ndarray,
-                sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> bool:
+                near: np.ndarray, max_step: float, tau0: np.ndarray, window: int,
+                jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> bool:
     """Joint least-squares fit of row ``s``'s leakage and the components ``near`` (within
-    a few taps of it) over the fit region. The leakage is held at its calibrated delay
-    ``tau0`` (with an echo inside a tap its delay shift trades against the echo's delay and
-    is not identifiable from the row; a board's coupling path drifts by far less than the
-    resolution this would need), its gain free. For given delays the amplitudes are solved
-    together; the components' delays take Gauss–Newton steps on the residual with the
-    amplitudes projected out (variable projection, Kaufman's Jacobian). Alternating single
-    fits converges as ρ² per pass (ρ the pulses' correlation: 0.9 at 0.3 taps); this
-    converges in a few steps. Residual, leakage and components updated in place; left
-    unchanged when the system is singular (two components merged). The leakage is
-    re-anchored at ``tau0`` (bases and Gram matrix rebuilt): the linear model about an
-    anchor pulled 5·10⁻³ samples away is off by 10⁻⁴ of the leakage, 20 dB over the noise."""
+    a few taps of it): the model of :func:`sectormap.dsp.detect._joint_row`, the same steps
+    from the same start. The leakage is held at its calibrated delay ``tau0`` (with an echo
+    inside a tap its delay shift trades against the echo's delay and is not identifiable
+    from the row; a board's coupling path drifts by far less than the resolution this would
+    need), its gain free. For given delays the amplitudes are solved together; the
+    components' delays take Gauss–Newton steps on the residual with the amplitudes
+    projected out (variable projection, Kaufman's Jacobian).
+
+    The system is tiny (1 + k unknowns, k ≤ a few) and is built without forming any
+    column: the Gram matrix and every product of two model columns (pulses, their delay
+    derivatives, the leakage template) in closed form from the kernel's autocorrelation
+    (:func:`_leak_dot`: over all N taps, as the spectral form's products over the bins);
+    the products with the residual (data minus the whole model: small) are the
+    matched-filter sums over ±``window`` taps of each pulse (:func:`_window_sums`), as in
+    every other fit here, and the spectral form takes the same sums. The pulse's energy
+    beyond ±``window`` taps is 2/(π²·window) of it (sidelobes 1/(π·d)): 0.6 % at 32 taps,
+    so the truncated products miss ~8 % of the residual's own (noise) amplitude on each
+    column, and both forms miss the same. The model parts it re-fits are added back exactly
+    in the products. Residual (over the fit region), leakage and components are updated
+    only when the fit is kept (:func:`_joint_kept`)."""
     c1, c2, anchor = lk[3], lk[4], lk[2]
     if c1[s] == 0 or near.size == 0:
         return True
     n = r.shape[2]
     even = n % 2 == 0
-    length = reg[1]
+    cdl, cgn = lk[0], lk[1]
     kk = near.size
     m = kk + 1  # amplitudes: the leakage's, then the components'
-    nl = kk  # delays: the components'
-    a = np.empty((m, length), np.complex128)
-    dd = np.empty((nl, length), np.complex128)
-    b1 = np.empty(length, np.complex128)
-    y = np.empty(length, np.complex128)
-    t = np.empty(kk)
+    a_old = anchor[s]
+    o1 = c1[s]
+    o2 = c2[s]
+    lt0 = tau0[s]
+    t_old = np.empty(kk)
+    x_old = np.empty(kk, np.complex128)
     for j in range(kk):
-        t[j] = tau[near[j]]
-    for i in range(length):
-        k = (reg[0] + i) % n
-        v = complex(r[s, 0, k], r[s, 1, k]) + c1[s] * complex(bases[0, 0, k], bases[0, 1, k]) \
-            + c2[s] * complex(bases[1, 0, k], bases[1, 1, k])
+        t_old[j] = tau[near[j]]
+        x_old[j] = amp[near[j]]
+    # the leakage column b1 at tau0: ⟨b1, b1⟩, ⟨b1, y⟩ (y: the residual plus the model
+    # parts re-fitted here — the leakage as it is and the components `near`)
+    g00 = 0j
+    hy0 = 0j
+    for i in range(cdl.shape[1]):
+        g = cgn[s, i]
+        if g == 0:
+            continue
+        t_i = lt0 + cdl[s, i]
+        z, _ = _leak_dot(s, t_i, lk, lt0, 1.0 + 0j, 0j, n, even)
+        g00 += g.conjugate() * z
+        z, _ = _leak_dot(s, t_i, lk, a_old, o1, o2, n, even)
+        zr, _, _ = _window_sums(r, s, t_i, window, sn, cs, par, even, _NO)
+        hy0 += g.conjugate() * (z + zr)
         for j in range(kk):
-            p0, _, _ = _kernel_point(_wrap(k - t[j], n), n, even)
-            v += amp[near[j]] * p0
-        y[i] = v
-    # the model as it is, restored if the joint fit is not kept
-    old_anchor = anchor[s]
-    old_bases = bases.copy()
-    old_gram = gram.copy()
-    old_inv = gram_inv.copy()
-    if anchor[s] != tau0[s]:
-        anchor[s] = tau0[s]
-        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
-        g2, inv = _roi_gram(bases, reg)
-        gram[:, :] = g2
-        gram_inv[:, :] = inv
-    for i in range(length):
-        k = (reg[0] + i) % n
-        b1[i] = complex(bases[0, 0, k], bases[0, 1, k])
+            d0, _, _ = _kernel_point(_wrap(t_i - t_old[j], n), n, even)
+            hy0 += g.conjugate() * d0 * x_old[j]
     g = np.empty((m, m), np.complex128)
+    gs = np.empty((m, m), np.complex128)
+    hy = np.empty(m, np.complex128)  # ⟨c_u, y⟩
     x = np.empty(m, np.complex128)
-    h = np.empty((nl, nl), np.complex128)
-    q = np.empty(nl, np.complex128)
-    w = np.empty(m, np.complex128)
-    pv = np.empty(length, np.complex128)
-    jac = np.empty((nl, length), np.complex128)
-    t_start = t.copy()
-    t_best = t.copy()
+    qy = np.empty(kk, np.complex128)  # ⟨Q_j, y⟩
+    aq = np.empty((m, kk), np.complex128)  # ⟨c_u, Q_j⟩
+    w = np.empty((m, kk), np.complex128)
+    col = np.empty(m, np.complex128)
+    hh = np.empty((kk, kk), np.complex128)
+    q = np.empty(kk, np.complex128)
+    t = t_old.copy()
+    t_best = t_old.copy()
     x_best = np.empty(m, np.complex128)
     best = math.inf
     it = 0
     done = False
     failed = False
+    n_iter = int(jp[0])
     while True:
-        for i in range(length):
-            a[0, i] = b1[i]
+        g[0, 0] = g00
+        hy[0] = hy0
         for j in range(kk):
-            for i in range(length):
-                k = (reg[0] + i) % n
-                p0, p1, _ = _kernel_point(_wrap(k - t[j], n), n, even)
-                a[j + 1, i] = p0
-                dd[j, i] = -p1
+            # the leakage column against the pulse at t_j and its derivative
+            zp, zq = _leak_dot(s, t[j], lk, lt0, 1.0 + 0j, 0j, n, even)
+            g[0, j + 1] = zp.conjugate()
+            g[j + 1, 0] = zp
+            aq[0, j] = zq.conjugate()
+            # against the residual and the re-fitted model parts
+            z0, z1, _ = _window_sums(r, s, t[j], window, sn, cs, par, even, _YES)
+            lp, lq = _leak_dot(s, t[j], lk, a_old, o1, o2, n, even)
+            z0 += lp
+            z1 += lq
+            for l2 in range(kk):
+                d0, d1, _ = _kernel_point(_wrap(t[j] - t_old[l2], n), n, even)
+                z0 += d0 * x_old[l2]
+                z1 += d1 * x_old[l2]
+            hy[j + 1] = z0
+            qy[j] = z1
+            for l2 in range(kk):
+                d0, d1, d2 = _kernel_point(_wrap(t[j] - t[l2], n), n, even)
+                g[j + 1, l2 + 1] = d0  # ⟨P_j, P_l⟩
+                aq[j + 1, l2] = -d1  # ⟨P_j, Q_l⟩
+                hh[j, l2] = -d2  # ⟨Q_j, Q_l⟩ (scaled by the amplitudes below)
+        gs[:, :] = g
         for u in range(m):
-            acc = 0j
-            for i in range(length):
-                acc += a[u, i].conjugate() * y[i]
-            x[u] = acc
-            for v in range(m):
-                acc = 0j
-                for i in range(length):
-                    acc += a[u, i].conjugate() * a[v, i]
-                g[u, v] = acc
-        gs = g.copy()
+            x[u] = hy[u]
         if not _csolve(gs, x):
             failed = True
             break
         # the iterate of least misfit is kept (a Gauss–Newton step on two components
-        # under a tap apart can overshoot)
+        # under a tap apart can overshoot): |e|² = |y|² − Re⟨hy, x⟩, |y|² fixed
         cost = 0.0
-        for i in range(length):
-            e = y[i]
-            for u in range(m):
-                e -= x[u] * a[u, i]
-            cost += e.real * e.real + e.imag * e.imag
+        for u in range(m):
+            cost -= (hy[u].conjugate() * x[u]).real
         if cost < best:
             best = cost
             for j in range(kk):
@@ -1195,41 +1236,30 @@ def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
                 x_best[u] = x[u]
         if done or it == n_iter:
             break
-        # Kaufman's Jacobian: J_j = P⊥·(amplitude·∂column/∂delay), P⊥ onto the columns'
-        # orthogonal complement
-        for j in range(nl):
-            for i in range(length):
-                pv[i] = x[j + 1] * dd[j, i]
+        # Kaufman's Jacobian J_j = P⊥·(x_j·Q_j): JᴴJ = x̄_j·x_l·(⟨Q_j, Q_l⟩ −
+        # ⟨c, Q_j⟩ᴴ·G⁻¹·⟨c, Q_l⟩), Jᴴe = x̄_j·(⟨Q_j, y⟩ − Σ_u ⟨Q_j, c_u⟩·x_u)
+        for l2 in range(kk):
+            gs[:, :] = g
             for u in range(m):
-                acc = 0j
-                for i in range(length):
-                    acc += a[u, i].conjugate() * pv[i]
-                w[u] = acc
-            gs = g.copy()
-            if not _csolve(gs, w):
+                col[u] = aq[u, l2]
+            if not _csolve(gs, col):
                 failed = True
                 break
-            for i in range(length):
-                v = pv[i]
-                for u in range(m):
-                    v -= w[u] * a[u, i]
-                jac[j, i] = v
+            for u in range(m):
+                w[u, l2] = col[u]
         if failed:
             break
-        for j in range(nl):
-            acc = 0j
-            for i in range(length):
-                e = y[i]
+        for j in range(kk):
+            e = qy[j]
+            for u in range(m):
+                e -= aq[u, j].conjugate() * x[u]
+            q[j] = (x[j + 1].conjugate() * e).real
+            for l2 in range(kk):
+                v = hh[j, l2]
                 for u in range(m):
-                    e -= x[u] * a[u, i]
-                acc += jac[j, i].conjugate() * e
-            q[j] = acc.real
-            for l2 in range(nl):
-                acc = 0j
-                for i in range(length):
-                    acc += jac[j, i].conjugate() * jac[l2, i]
-                h[j, l2] = acc.real
-        if not _csolve(h, q):
+                    v -= aq[u, j].conjugate() * w[u, l2]
+                hh[j, l2] = (x[j + 1].conjugate() * x[l2 + 1] * v).real
+        if not _csolve(hh, q):
             failed = True
             break
         big = 0.0
@@ -1237,52 +1267,49 @@ def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
             st = min(max(q[j].real, -max_step), max_step)
             t[j] += st
             big = max(big, abs(st))
-        done = big < JOINT_STEP_TOL  # one more amplitude solve at the final delays, then stop
+        done = big < jp[1]  # one more amplitude solve at the final delays, then stop
         it += 1
     if failed and best == math.inf:  # the model as it was (the leakage at its new anchor)
-        x_best[0] = c1[s]
+        x_best[0] = o1
         for j in range(kk):
-            t_best[j] = t_start[j]
-            x_best[j + 1] = amp[near[j]]
-    if not _joint_kept(t_best, t_start, tau0[s], n):
-        anchor[s] = old_anchor
-        bases[:, :, :] = old_bases
-        gram[:, :] = old_gram
-        gram_inv[:, :] = old_inv
+            t_best[j] = t_old[j]
+            x_best[j + 1] = x_old[j]
+    if not _joint_kept(t_best, t_old, lt0, n, jp):
         return False
+    # the residual over the fit region: the re-fitted parts as they were added back, the
+    # fit subtracted
+    for i in range(cdl.shape[1]):
+        gi = cgn[s, i]
+        if gi == 0:
+            continue
+        _accumulate2(r, s, reg[0], reg[1], gi * o1, -gi * o2, a_old + cdl[s, i], sn, cs,
+                     par, even)
+        _accumulate2(r, s, reg[0], reg[1], -gi * x_best[0], 0j, lt0 + cdl[s, i], sn, cs,
+                     par, even)
     for j in range(kk):
-        t[j] = t_best[j]
-    for u in range(m):
-        x[u] = x_best[u]
-    for j in range(kk):
-        for i in range(length):
-            k = (reg[0] + i) % n
-            p0, _, _ = _kernel_point(_wrap(k - t[j], n), n, even)
-            a[j + 1, i] = p0
-    for i in range(length):
-        k = (reg[0] + i) % n
-        e = y[i]
-        for u in range(m):
-            e -= x[u] * a[u, i]
-        r[s, 0, k] = e.real
-        r[s, 1, k] = e.imag
-    c1[s] = x[0]
+        _move(r, s, x_old[j], t_old[j], x_best[j + 1], t_best[j], sn, cs, par, even, reg)
+        tau[near[j]] = t_best[j]
+        amp[near[j]] = x_best[j + 1]
+    c1[s] = x_best[0]
     c2[s] = 0j
-    for j in range(kk):
-        tau[near[j]] = t[j]
-        amp[near[j]] = x[j + 1]
+    if anchor[s] != lt0:
+        anchor[s] = lt0
+        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
+        g2, inv = _roi_gram(bases, reg)
+        gram[:, :] = g2
+        gram_inv[:, :] = inv
     return True
 
 
 @njit(cache=True, error_model="numpy")
 def _joint_leak(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
                 gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
-                near: np.ndarray, n_iter: int, max_step: float, tau0: np.ndarray,
-                sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> None:
+                near: np.ndarray, max_step: float, tau0: np.ndarray, window: int,
+                jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> None:
     """:func:`_joint_near` of the components ``near``; if that fit is not kept (two of them
     not resolvable), of the strongest of them alone (the others held as they are)."""
-    if _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, near, n_iter, max_step,
-                   tau0, sn, cs, par) or near.size < 2:
+    if _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, near, max_step, tau0,
+                   window, jp, sn, cs, par) or near.size < 2:
         return
     best = near[0]
     for j in near:
@@ -1290,9 +1317,8 @@ def _joint_leak(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
             best = j
     one = np.empty(1, np.int64)
     one[0] = best
-    _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, one, n_iter, max_step, tau0,
-                sn, cs, par)
-
+    _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, one, max_step, tau0, window,
+                jp, sn, cs, par)
 
 @njit(cache=True, error_model="numpy")
 def _leak_tau(s: int, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray) -> float:
@@ -1445,7 +1471,8 @@ def _circ_dist(a: float, b: float, n: int) -> float:
 
 
 @njit(cache=True, error_model="numpy")
-def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
+def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarray
+           ) -> None:
     """CLEAN of every row with the schedule of :func:`sectormap.dsp.detect.detect_echoes`
     (the compiled kernel behind :func:`clean`, which checks its arguments; see there). The
     records arrive as plain tuples of their fields in their own order and are rebuilt by
@@ -1494,8 +1521,16 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
         ctx = (r0, count, lk, active, bases, gram, gram_inv)
         if active:
             lt = _leak_tau(s, c1, c2, anchor)
-            _cover(r, r0, s, lt, lt, reg_s, tau, amp, count, lk, active, bases, gram,
-                   gram_inv, window, sn, cs, par, even)
+            # the fit region holds the fit windows of every template component (the joint
+            # fit's products with the residual are summed there), from tau0 and the anchor
+            d_lo = min(0.0, tau0[s] - lt)
+            d_hi = max(0.0, tau0[s] - lt)
+            for i in range(leak.comp_delay.shape[1]):
+                if leak.comp_gain[s, i] != 0:
+                    d_lo = min(d_lo, leak.comp_delay[s, i] + min(0.0, tau0[s] - lt))
+                    d_hi = max(d_hi, leak.comp_delay[s, i] + max(0.0, tau0[s] - lt))
+            _cover(r, r0, s, lt + d_lo, lt + d_hi, reg_s, tau, amp, count, lk, active, bases,
+                   gram, gram_inv, window, sn, cs, par, even)
             _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
                       par, even)
         snap[0] = math.nan
@@ -1570,9 +1605,12 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
                             break
                     _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples,
                               reg_s)
-                    _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
-                                _near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n),
-                                JOINT_ITERATIONS, max_step, tau0, sn, cs, par)
+                    # jointly with the leakage, when a new component lies within
+                    # leak_guard_taps of it (the spectral form's rows)
+                    jn = _near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n)
+                    if jn.size and jn[-1] >= count:
+                        _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp, jn,
+                                    max_step, tau0, window, jp, sn, cs, par)
             # earlier components within refine_radius_taps of a new one
             old = np.empty(count, np.int64)
             no = 0
@@ -1619,8 +1657,8 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple) -> None:
         if active:
             _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
             _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
-                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n),
-                        JOINT_ITERATIONS, max_step, tau0, sn, cs, par)
+                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n), max_step,
+                        tau0, window, jp, sn, cs, par)
             if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
                          par, even):
                 # the shift was fitted on the linear model: once more at the new anchor
@@ -1646,3 +1684,84 @@ def _tables_nb(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         cs[i] = math.cos(u * m)
         par[i] = 1.0 if m % 2 == 0 else -1.0
     return sn, cs, par
+
+
+@njit(cache=True, error_model="numpy")
+def joint_crb_flat_nb(lead_delay: np.ndarray, lead_gain: np.ndarray, tau: np.ndarray,
+                      amp: np.ndarray, sigma2: float, n: int) -> np.ndarray:
+    """:func:`sectormap.dsp.fit.joint_crb_flat` compiled (the same closed form, the kernel
+    from :func:`_kernel_point`): σ_τ ``[k]`` (samples, ``inf`` where the information is
+    singular) and, as entry k, the nuisance gain's variance."""
+    even = n % 2 == 0
+    k = tau.size
+    c = lead_delay.size
+    mc = 1 + 2 * k
+    # the complex Gram matrix of the lead, the paths and their amplitude × delay derivatives
+    m = np.zeros((mc, mc), np.complex128)
+    for i in range(c):
+        for j in range(c):
+            d0, _, _ = _kernel_point(_wrap(lead_delay[i] - lead_delay[j], n), n, even)
+            m[0, 0] += lead_gain[i].conjugate() * d0 * lead_gain[j]
+        for j in range(k):
+            d0, d1, _ = _kernel_point(_wrap(lead_delay[i] - tau[j], n), n, even)
+            m[0, 1 + j] += lead_gain[i].conjugate() * d0
+            m[0, 1 + k + j] -= lead_gain[i].conjugate() * d1 * amp[j]
+    for i in range(k):
+        for j in range(k):
+            d0, d1, d2 = _kernel_point(_wrap(tau[i] - tau[j], n), n, even)
+            m[1 + i, 1 + j] = d0
+            m[1 + i, 1 + k + j] = -d1 * amp[j]
+            m[1 + k + i, 1 + k + j] = -d2 * amp[i].conjugate() * amp[j]
+    for i in range(mc):
+        for j in range(i):
+            m[i, j] = m[j, i].conjugate()
+    # the real parameters (Re c, Im c, Re a_j, Im a_j, τ_j): column of m and factor 1 or j
+    p = 2 + 3 * k
+    col = np.empty(p, np.int64)
+    rot = np.empty(p, np.complex128)
+    col[0] = 0
+    rot[0] = 1.0
+    col[1] = 0
+    rot[1] = 1j
+    for j in range(k):
+        col[2 + j] = 1 + j
+        rot[2 + j] = 1.0
+        col[2 + k + j] = 1 + j
+        rot[2 + k + j] = 1j
+        col[2 + 2 * k + j] = 1 + k + j
+        rot[2 + 2 * k + j] = 1.0
+    a = np.empty((p, 2 * p))
+    for i in range(p):
+        for j in range(p):
+            a[i, j] = (2.0 / sigma2) * (rot[i].conjugate() * rot[j] * m[col[i], col[j]]).real
+            a[i, p + j] = 1.0 if i == j else 0.0
+    out = np.full(k + 1, np.inf)
+    # Gauss–Jordan with partial pivoting
+    for cc in range(p):
+        piv = cc
+        for i in range(cc + 1, p):
+            if abs(a[i, cc]) > abs(a[piv, cc]):
+                piv = i
+        if a[piv, cc] == 0.0:
+            return out
+        if piv != cc:
+            for j in range(2 * p):
+                t = a[cc, j]
+                a[cc, j] = a[piv, j]
+                a[piv, j] = t
+        f = 1.0 / a[cc, cc]
+        for j in range(2 * p):
+            a[cc, j] *= f
+        for i in range(p):
+            if i != cc and a[i, cc] != 0.0:
+                g = a[i, cc]
+                for j in range(2 * p):
+                    a[i, j] -= g * a[cc, j]
+    for i in range(p):
+        d = a[i, p + i]
+        if not (math.isfinite(d) and d > 0.0):
+            return out
+    for j in range(k):
+        out[j] = math.sqrt(a[2 + 2 * k + j, p + 2 + 2 * k + j])
+    out[k] = a[0, p] + a[1, p + 1]
+    return out

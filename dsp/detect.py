@@ -53,7 +53,9 @@ from sectormap.dsp.fit import (
     MAX_NEWTON_STEP,
     TWO_PI,
     crb_delay,
+    dirichlet,
     joint_crb,
+    joint_crb_flat,
     newton_fit,
     phase_ramp,
     rms_bandwidth,
@@ -442,6 +444,9 @@ def warm_up() -> float:
                               c1=np.array([0.0j]),
                               components=(np.zeros((1, 1)), np.ones((1, 1), complex)))
     detect_echoes(cir, pulse, leakage=leak, config=DetectorConfig(max_delay_s=None))
+    from sectormap.dsp.clean_flat import joint_crb_flat_nb  # the joint bound near the leakage
+    joint_crb_flat_nb(np.zeros(1), np.ones(1, complex), np.array([0.5]), np.ones(1, complex),
+                      1.0, n)
     fused = _fused_sums()  # and the CIR stage's compiled period sums
     if fused is not None:
         fused(np.zeros((2, 4), np.int16), np.zeros(4, np.float32), np.zeros(4, np.int32))
@@ -711,6 +716,9 @@ def _joint_with_leak(resid: np.ndarray, leak: LeakageModel, comps: _Components,
     f = np.fft.fftfreq(n)
     two_pi_f = TWO_PI * f
     pulse = np.ones(n) if pulse64 is None else pulse64.astype(np.complex128)
+    # the flat pulse and a template of pulses: the compiled detector's step, term by term
+    flat = pulse64 is None and leak.comp_delay is not None
+    window = min(cfg.fit_window_taps, (n - 1) // 2)
     for r in rows.tolist():
         if not leak.active[r] or leak.c1[r] == 0:
             continue
@@ -719,10 +727,20 @@ def _joint_with_leak(resid: np.ndarray, leak: LeakageModel, comps: _Components,
         idx = mine[np.minimum(d, n - d) < cfg.leak_guard_taps]
         if idx.size == 0:
             continue
-        if not _joint_row(resid, leak, comps, r, idx, pulse, pulse64, two_pi_f) and idx.size > 1:
+        if flat:
+            rt = sfft.ifft(resid[r].astype(np.complex128), workers=FFT_WORKERS)
+            kept = _joint_row_flat(resid, rt, leak, comps, r, idx, window, two_pi_f)
+        else:
+            kept = _joint_row(resid, leak, comps, r, idx, pulse, pulse64, two_pi_f)
+        if not kept and idx.size > 1:
             # two of them not resolvable: the strongest alone, the others held as they are
             strongest = idx[np.argmax(np.abs(comps.amp[idx]))]
-            _joint_row(resid, leak, comps, r, np.array([strongest]), pulse, pulse64, two_pi_f)
+            if flat:
+                _joint_row_flat(resid, rt, leak, comps, r, np.array([strongest]), window,
+                                two_pi_f)
+            else:
+                _joint_row(resid, leak, comps, r, np.array([strongest]), pulse, pulse64,
+                           two_pi_f)
 
 
 def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int,
@@ -779,6 +797,109 @@ def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int
     ramp = np.exp(1j * two_pi_f[None, :] * t_fit[:, None]).astype(np.complex64)
     comps.tau[idx], comps.amp[idx], comps.ramp[idx] = t_fit, x_fit[1:], ramp
     comps.contrib[idx] = _contrib(x_fit[1:], ramp, pulse64)
+    return True
+
+
+def _window_products(rt: np.ndarray, t: float, window: int) -> tuple[complex, complex]:
+    """⟨P_t, r⟩ and ⟨∂_t P_t, r⟩ of the delay-domain residual ``rt`` ``[N]`` summed over the
+    taps within ``window`` of t's nearest tap (the sums of
+    :func:`sectormap.dsp.clean_flat._window_sums`)."""
+    n = rt.size
+    k = math.floor(t + 0.5) + np.arange(-window, window + 1)
+    d0, d1, _ = dirichlet(k - t, n)
+    x = rt[k % n]
+    return complex(np.sum(np.conj(d0) * x)), complex(-np.sum(np.conj(d1) * x))
+
+
+def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
+                    comps: _Components, r: int, idx: np.ndarray, window: int,
+                    two_pi_f: np.ndarray) -> bool:
+    """:func:`_joint_row` for the flat pulse and a leakage template of pulses: the steps of
+    :func:`sectormap.dsp.clean_flat._joint_near`, term by term — products of two model
+    columns in closed form (:func:`~sectormap.dsp.fit.dirichlet`, equal to their products
+    over the bins), products with the residual (``rt``: the row's residual in the delay
+    domain) over ±``window`` taps of each pulse (:func:`_window_products`). Whether the fit
+    was kept (the model updated as :func:`_joint_row` does)."""
+    n = resid.shape[-1]
+    dl = leak.comp_delay[r]
+    gl = leak.comp_gain[r]
+    live = gl != 0
+    dl, gl = dl[live], gl[live]
+    a_old, o1, o2 = float(leak.anchor[r]), complex(leak.c1[r]), complex(leak.c2[r])
+    lt0 = float(leak.tau0[r])
+    t_old = comps.tau[idx].astype(np.float64)
+    x_old = comps.amp[idx].astype(np.complex128)
+    kk = idx.size
+    m = kk + 1
+
+    def leak_dot(x: float, a: float, c1: complex, c2: complex) -> tuple[complex, complex]:
+        d0, d1, d2 = dirichlet(x - a - dl, n)
+        return (complex(np.sum(gl * (c1 * d0 - c2 * d1))),
+                complex(np.sum(gl * (c1 * d1 - c2 * d2))))
+
+    g00 = 0j
+    hy0 = 0j
+    for di, gi in zip(dl.tolist(), gl.tolist(), strict=True):
+        t_i = lt0 + di
+        g00 += np.conj(gi) * leak_dot(t_i, lt0, 1.0, 0.0)[0]
+        zr, _ = _window_products(rt, t_i, window)
+        hy0 += np.conj(gi) * (leak_dot(t_i, a_old, o1, o2)[0] + zr)
+        hy0 += np.conj(gi) * np.sum(dirichlet(t_i - t_old, n)[0] * x_old)
+    t = t_old.copy()
+    t_best, x_best, best = t_old.copy(), None, math.inf
+    done = False
+    try:
+        for it in range(JOINT_ITERATIONS + 1):
+            g = np.empty((m, m), np.complex128)
+            hy = np.empty(m, np.complex128)
+            qy = np.empty(kk, np.complex128)
+            aq = np.empty((m, kk), np.complex128)
+            g[0, 0], hy[0] = g00, hy0
+            for j in range(kk):
+                zp, zq = leak_dot(t[j], lt0, 1.0, 0.0)
+                g[0, j + 1], g[j + 1, 0], aq[0, j] = np.conj(zp), zp, np.conj(zq)
+                z0, z1 = _window_products(rt, t[j], window)
+                lp, lq = leak_dot(t[j], a_old, o1, o2)
+                e0, e1, _ = dirichlet(t[j] - t_old, n)
+                hy[j + 1] = z0 + lp + np.sum(e0 * x_old)
+                qy[j] = z1 + lq + np.sum(e1 * x_old)
+            p0, p1, p2 = dirichlet(t[:, None] - t[None, :], n)
+            g[1:, 1:] = p0
+            aq[1:, :] = -p1
+            x = np.linalg.solve(g, hy)
+            cost = -float(np.sum(np.conj(hy) * x).real)  # |e|² − |y|²
+            if cost < best:
+                best, t_best, x_best = cost, t.copy(), x.copy()
+            if it == JOINT_ITERATIONS or done:
+                break
+            w = np.linalg.solve(g, aq)
+            e = qy - np.sum(np.conj(aq) * x[:, None], axis=0)
+            q = (np.conj(x[1:]) * e).real
+            hh = (np.conj(x[1:])[:, None] * x[None, 1:]
+                  * (-p2 - np.einsum("uj,ul->jl", np.conj(aq), w))).real
+            step = np.clip(np.linalg.solve(hh, q), -MAX_NEWTON_STEP, MAX_NEWTON_STEP)
+            t = t + step
+            done = bool(np.max(np.abs(step)) < JOINT_STEP_TOL)
+    except np.linalg.LinAlgError:
+        pass
+    if x_best is None:
+        # two components merged: the model as it was, the leakage at its new anchor
+        t_best = t_old.copy()
+        x_best = np.concatenate(([o1], x_old))
+    if not _joint_kept(t_best, t_old, lt0, n):
+        return False  # the model as it was
+    one = np.array([r])
+    y = resid[r].astype(np.complex128)
+    y += leak.spectra(one)[0]
+    y += comps.contrib[idx].astype(np.complex128).sum(axis=0)
+    b1 = leak.shape[r] * np.conj(phase_ramp(leak.tau0[one], n))[0]
+    cols = np.exp(-1j * two_pi_f[None, :] * t_best[:, None])
+    leak.move_anchor(one, leak.tau0[one])
+    resid[r] = (y - x_best[0] * b1 - np.einsum("j,jn->n", x_best[1:], cols)).astype(resid.dtype)
+    leak.c1[r], leak.c2[r] = x_best[0], 0.0
+    ramp = np.exp(1j * two_pi_f[None, :] * t_best[:, None]).astype(np.complex64)
+    comps.tau[idx], comps.amp[idx], comps.ramp[idx] = t_best, x_best[1:], ramp
+    comps.contrib[idx] = _contrib(x_best[1:], ramp, None)
     return True
 
 
@@ -986,13 +1107,24 @@ _C_BAD = int(BAD_CAPTURE_FLAGS | CaptureFlags.SECTOR_UNVERIFIED)
 
 
 def _overlap_sigma(leak: LeakageModel, row: int, leak_tau: float, pulse: np.ndarray,
-                   taus: list[float], amps: list[complex], sigma2: float) -> np.ndarray:
+                   taus: list[float], amps: list[complex], sigma2: float, flat: bool
+                   ) -> np.ndarray:
     """Delay σ (samples) of components fitted jointly with row ``row``'s leakage: the
     Cramér–Rao bound of the joint model (the leakage template at its delay ``leak_tau``
     with a free complex gain, the components' complex amplitudes and delays;
     :func:`~sectormap.dsp.fit.joint_crb`). An echo 0.2–0.5 taps from the leakage is
     2–7× less certain than alone: its amplitude and delay trade against the leakage gain."""
     n = pulse.size
+    if flat and leak.comp_delay is not None:
+        # the flat pulse and a template of pulses: the same bound in closed form
+        gain = leak.comp_gain[row]
+        live = gain != 0
+        args = (leak_tau + leak.comp_delay[row][live], gain[live],
+                np.array(taus, np.float64), np.array(amps, np.complex128), sigma2, n)
+        if _compiled_available():
+            from sectormap.dsp.clean_flat import joint_crb_flat_nb
+            return joint_crb_flat_nb(*args)[:-1]
+        return joint_crb_flat(*args)[0]
     lead = leak.shape[row] * np.conj(phase_ramp(np.array([leak_tau]), n))[0]
     sig, _ = joint_crb(lead, pulse, np.array(taus), np.array(amps, np.complex128), sigma2)
     return sig
@@ -1019,6 +1151,8 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
     fs = cir.sample_rate_hz
     taps = cir.taps
     n = taps.shape[-1]
+    leak_tau = leak.tau if leak is not None and pulse is not None else None  # once: [S]
+    flat = pulse is not None and bool(np.all(np.abs(pulse - 1.0) <= FLAT_PULSE_TOLERANCE))
     p_tap = taps.real ** 2 + taps.imag ** 2
     k_max = np.argmax(p_tap, axis=-1).tolist()
     last_wins = (p_tap[:, -1] > p_tap[:, 0]).tolist()
@@ -1049,13 +1183,13 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
                         break
         order = sorted(range(m), key=tau.__getitem__)
         sig = [crb_delay(x, beta) / fs for x in snr]  # the Cramér–Rao σ, seconds
-        if m and leak is not None and pulse is not None and leak.active[s] and sig2 > 0:
-            lt = float(leak.tau[s])
+        if m and leak_tau is not None and leak.active[s] and sig2 > 0:
+            lt = float(leak_tau[s])
             dist = [abs((t - lt + n / 2) % n - n / 2) for t in taus]
             near = [i for i in range(m) if dist[i] < cfg.leak_guard_taps]
             if near:
                 joint = _overlap_sigma(leak, s, lt, pulse, [taus[i] for i in near],
-                                       [amps[i] for i in near], sig2)
+                                       [amps[i] for i in near], sig2, flat)
                 for i, sj in zip(near, joint, strict=True):
                     sig[i] = max(sig[i], float(sj) / fs)
                     if dist[i] < width:

@@ -197,13 +197,26 @@ def joint_crb(lead: np.ndarray, pulse: np.ndarray, tau: np.ndarray, amp: np.ndar
     k = tau.size
     f = freq_weights(n)[0]
     cols = np.asarray(pulse, np.complex128)[None, :] * np.conj(phase_ramp(tau, n))
-    g = np.empty((2 + 3 * k, n), np.complex128)
-    g[0] = lead
-    g[1] = 1j * lead
-    g[2:2 + k] = cols
-    g[2 + k:2 + 2 * k] = 1j * cols
-    g[2 + 2 * k:] = (amp[:, None] * (-1j * TWO_PI) * f[None, :]) * cols
-    fim = (2.0 / (n * sigma2)) * (g.conj() @ g.T).real
+    # the complex Gram matrix of the 1 + 2k distinct columns (lead, paths, delay
+    # derivatives); a column times j only rotates its products. einsum, not a BLAS matmul:
+    # a multi-threaded BLAS on a process pinned to one CPU costs ~1 ms per call here
+    v = np.empty((1 + 2 * k, n), np.complex128)
+    v[0] = lead
+    v[1:1 + k] = cols
+    v[1 + k:] = (amp[:, None] * (-1j * TWO_PI) * f[None, :]) * cols
+    m = np.einsum("in,jn->ij", v.conj(), v)
+    # real parameters (Re c, Im c, Re a_j, Im a_j, τ_j): column index into v and the
+    # factor (1 or j) it carries
+    idx = np.r_[0, 0, 1:1 + k, 1:1 + k, 1 + k:1 + 2 * k]
+    rot = np.r_[1.0, 1j, np.ones(k), np.full(k, 1j), np.ones(k)]
+    fim = (2.0 / (n * sigma2)) * (np.conj(rot)[:, None] * rot[None, :]
+                                  * m[idx[:, None], idx[None, :]]).real
+    return _crb_from_fim(fim, k)
+
+
+def _crb_from_fim(fim: np.ndarray, k: int) -> tuple[np.ndarray, float]:
+    """The delay σ ``[k]`` and the nuisance gain's variance of :func:`joint_crb` from the
+    Fisher information of (Re c, Im c, Re a_j, Im a_j, τ_j)."""
     try:
         cov = np.linalg.inv(fim)
     except np.linalg.LinAlgError:
@@ -212,3 +225,61 @@ def joint_crb(lead: np.ndarray, pulse: np.ndarray, tau: np.ndarray, amp: np.ndar
     if not np.all(np.isfinite(d)) or np.any(d <= 0):
         return np.full(k, math.inf), math.inf
     return np.sqrt(d[2 + 2 * k:]), float(d[0] + d[1])
+
+
+def dirichlet(d: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The flat band's pulse in the delay domain, the periodic Dirichlet kernel
+    ``D(d) = (1/N)·Σ_f e^{j2πfd}`` over f = fftfreq(N) (``e^{−jπd/N}·sin(πd)/(N·sin(πd/N))``
+    for N even), and its first two derivatives, at delays ``d`` (samples, any shape; wrapped
+    into [−N/2, N/2)); the closed form of :func:`sectormap.dsp.clean_flat._kernel_point`."""
+    d = (np.asarray(d, np.float64) + 0.5 * n) % n - 0.5 * n
+    u = math.pi / n
+    a = math.pi ** 2 - u * u
+    small = np.abs(d) < 1e-3
+    ds = np.where(small, 1.0, d)
+    b = n * np.sin(u * ds)
+    ucot = n * u * np.cos(u * ds) / b
+    g = np.sin(math.pi * ds) / b
+    g1 = (math.pi * np.cos(math.pi * ds) - g * n * u * np.cos(u * ds)) / b
+    g2 = -a * g - 2.0 * ucot * g1
+    g = np.where(small, 1.0 - a * d * d / 6.0, g)
+    g1 = np.where(small, -a * d / 3.0, g1)
+    g2 = np.where(small, -a / 3.0, g2)
+    if n % 2:
+        return g.astype(np.complex128), g1.astype(np.complex128), g2.astype(np.complex128)
+    h = np.exp(-1j * u * d)
+    return h * g, h * (g1 - 1j * u * g), h * (g2 - u * u * g - 2j * u * g1)
+
+
+def joint_crb_flat(lead_delay: np.ndarray, lead_gain: np.ndarray, tau: np.ndarray,
+                   amp: np.ndarray, sigma2: float, n: int) -> tuple[np.ndarray, float]:
+    """:func:`joint_crb` for the flat pulse (every bin 1) and a nuisance made of pulses
+    (``lead_delay`` samples, ``lead_gain``: e.g. the leakage template's components at its
+    delay), in closed form: the products of two model columns over the N bins are N times
+    their products over the taps, which for the flat band are the kernel's own values —
+    ``⟨P_s, P_t⟩ = D(s − t)``, ``⟨P_s, ∂_t P_t⟩ = −D′(s − t)``,
+    ``⟨∂_s P_s, ∂_t P_t⟩ = −D″(s − t)`` (:func:`dirichlet`). No N-bin array is formed (and
+    no BLAS call made)."""
+    tau = np.asarray(tau, np.float64).reshape(-1)
+    amp = np.asarray(amp, np.complex128).reshape(-1)
+    ld = np.asarray(lead_delay, np.float64).reshape(-1)
+    lg = np.asarray(lead_gain, np.complex128).reshape(-1)
+    k = tau.size
+    # the 1 + 2k distinct columns (lead, paths, amplitude × delay derivatives): Gram matrix
+    m = np.empty((1 + 2 * k, 1 + 2 * k), np.complex128)
+    d0, _, _ = dirichlet(ld[:, None] - ld[None, :], n)
+    m[0, 0] = np.sum(lg.conj()[:, None] * d0 * lg[None, :])
+    e0, e1, _ = dirichlet(ld[:, None] - tau[None, :], n)  # [C, k]
+    m[0, 1:1 + k] = np.sum(lg.conj()[:, None] * e0, axis=0)
+    m[0, 1 + k:] = -np.sum(lg.conj()[:, None] * e1, axis=0) * amp
+    p0, p1, p2 = dirichlet(tau[:, None] - tau[None, :], n)
+    m[1:1 + k, 1:1 + k] = p0
+    m[1:1 + k, 1 + k:] = -p1 * amp[None, :]
+    m[1 + k:, 1 + k:] = -p2 * (amp.conj()[:, None] * amp[None, :])
+    low = np.tril_indices(1 + 2 * k, -1)
+    m[low] = m.T[low].conj()
+    idx = np.r_[0, 0, 1:1 + k, 1:1 + k, 1 + k:1 + 2 * k]
+    rot = np.r_[1.0, 1j, np.ones(k), np.full(k, 1j), np.ones(k)]
+    fim = (2.0 / sigma2) * (np.conj(rot)[:, None] * rot[None, :]
+                            * m[idx[:, None], idx[None, :]]).real
+    return _crb_from_fim(fim, k)

@@ -75,11 +75,14 @@ def sweep(distance_m: float, below_leak_db: float, seed: int):
     return sim, process_sweep(sim.sweep_captures(TX, 7, LATER), SPEC, cal)
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: the spectral detector meets it (residue "
-                   "−3…+17 dB per sector against a joint-CRB bound of 5.9–18 dB, the echo "
-                   "within 2σ of the joint bound); the compiled one still keeps the CLEAN "
-                   "component in some sectors (one of 8 at 58 dB at 0.3 and 0.5 m, one at "
-                   "14 dB at 0.7 m)")
+@pytest.mark.xfail(strict=True, reason="issue 13: with the joint fit converged, both "
+                   "detectors give the same floors (to 0.1 dB in most sectors) and both "
+                   "exceed the bound: mean residue 20.0 dB over thermal at 0.3 m against "
+                   "18.0 dB (26.8 dB in one sector) and 7.2 dB (compiled) / 9.0 dB "
+                   "(spectral) at 0.7 m against 5.9 dB; at 0.3 and 0.5 m a second "
+                   "component 35–36 dB over the floor at 0.37–0.43 tap is kept beside the "
+                   "echo in one sector: the converged joint least-squares fit itself "
+                   "falls short, not one detector")
 @pytest.mark.parametrize(("distance_m", "seed"), [(0.3, 1), (0.5, 2), (0.7, 3)])
 def test_leakage_residue_near_zero_delay_is_within_3_db_of_thermal_and_the_gain_bound(
         distance_m, seed):
