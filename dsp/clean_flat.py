@@ -1065,15 +1065,27 @@ def _csolve(g: np.ndarray, b: np.ndarray) -> bool:
 
 
 @njit(cache=True, error_model="numpy")
-def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int, jp: np.ndarray
-                ) -> bool:
+def _joint_kept(t: np.ndarray, t_start: np.ndarray, lt: float, n: int, jp: np.ndarray,
+                tau: np.ndarray, count: int, near: np.ndarray) -> bool:
     """Whether a joint fit's delays ``t`` (from ``t_start``, leakage at ``lt``) stay
-    resolvable (``jp``: see :func:`joint_settings`)."""
+    resolvable (``jp``: see :func:`joint_settings`): from the leakage, from each other, and
+    none moved onto one of the row's other components (``tau[:count]`` but ``near``, held
+    as they are: within the least separation of one it started outside of — it would be
+    fitting that echo's misfit, not an echo)."""
     for j in range(t.size):
         if _circ_dist(t[j], lt, n) < jp[2] or abs(t[j] - t_start[j]) > jp[4]:
             return False
         for i in range(j):
             if _circ_dist(t[j], t[i], n) < jp[3]:
+                return False
+        for i in range(count):
+            other = True
+            for u in range(near.size):
+                if near[u] == i:
+                    other = False
+                    break
+            if (other and _circ_dist(t[j], tau[i], n) < jp[3]
+                    and _circ_dist(t_start[j], tau[i], n) >= jp[3]):
                 return False
     return True
 
@@ -1117,8 +1129,9 @@ def _leak_dot(s: int, x: float, lk: tuple, a: float, c1: complex, c2: complex, n
 @njit(cache=True, error_model="numpy")
 def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
                 gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
-                near: np.ndarray, max_step: float, tau0: np.ndarray, window: int,
-                jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> bool:
+                near: np.ndarray, count: int, max_step: float, tau0: np.ndarray,
+                window: int, jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray
+                ) -> bool:
     """Joint least-squares fit of row ``s``'s leakage and the components ``near`` (within
     a few taps of it): the model of :func:`sectormap.dsp.detect._joint_row`, the same steps
     from the same start. The leakage is held at its calibrated delay ``tau0`` (with an echo
@@ -1274,7 +1287,7 @@ def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
         for j in range(kk):
             t_best[j] = t_old[j]
             x_best[j + 1] = x_old[j]
-    if not _joint_kept(t_best, t_old, lt0, n, jp):
+    if not _joint_kept(t_best, t_old, lt0, n, jp, tau, count, near):
         return False
     # the residual over the fit region: the re-fitted parts as they were added back, the
     # fit subtracted
@@ -1304,12 +1317,13 @@ def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
 @njit(cache=True, error_model="numpy")
 def _joint_leak(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndarray,
                 gram_inv: np.ndarray, reg: np.ndarray, tau: np.ndarray, amp: np.ndarray,
-                near: np.ndarray, max_step: float, tau0: np.ndarray, window: int,
-                jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray) -> None:
+                near: np.ndarray, count: int, max_step: float, tau0: np.ndarray,
+                window: int, jp: np.ndarray, sn: np.ndarray, cs: np.ndarray, par: np.ndarray
+                ) -> None:
     """:func:`_joint_near` of the components ``near``; if that fit is not kept (two of them
     not resolvable), of the strongest of them alone (the others held as they are)."""
-    if _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, near, max_step, tau0,
-                   window, jp, sn, cs, par) or near.size < 2:
+    if _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, near, count, max_step,
+                   tau0, window, jp, sn, cs, par) or near.size < 2:
         return
     best = near[0]
     for j in near:
@@ -1317,8 +1331,8 @@ def _joint_leak(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
             best = j
     one = np.empty(1, np.int64)
     one[0] = best
-    _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, one, max_step, tau0, window,
-                jp, sn, cs, par)
+    _joint_near(r, s, lk, bases, gram, gram_inv, reg, tau, amp, one, count, max_step, tau0,
+                window, jp, sn, cs, par)
 
 @njit(cache=True, error_model="numpy")
 def _leak_tau(s: int, c1: np.ndarray, c2: np.ndarray, anchor: np.ndarray) -> float:
@@ -1610,7 +1624,7 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
                     jn = _near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n)
                     if jn.size and jn[-1] >= count:
                         _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp, jn,
-                                    max_step, tau0, window, jp, sn, cs, par)
+                                    count + npk, max_step, tau0, window, jp, sn, cs, par)
             # earlier components within refine_radius_taps of a new one
             old = np.empty(count, np.int64)
             no = 0
@@ -1657,8 +1671,8 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
         if active:
             _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
             _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
-                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n), max_step,
-                        tau0, window, jp, sn, cs, par)
+                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n), count,
+                        max_step, tau0, window, jp, sn, cs, par)
             if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
                          par, even):
                 # the shift was fitted on the linear model: once more at the new anchor

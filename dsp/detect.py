@@ -789,7 +789,8 @@ def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int
         x_fit = np.concatenate(([leak.c1[r]], comps.amp[idx]))
         cols_fit = np.vstack([b1, pulse[None, :]
                               * np.exp(-1j * two_pi_f[None, :] * t_fit[:, None])])
-    if not _joint_kept(t_fit, comps.tau[idx], float(leak.tau0[r]), n):
+    if not _joint_kept(t_fit, comps.tau[idx], float(leak.tau0[r]), n,
+                       _others(comps, r, idx)):
         return False  # the model as it was
     leak.move_anchor(one, leak.tau0[one])
     resid[r] = (y - np.einsum("c,cn->n", x_fit, cols_fit)).astype(resid.dtype)
@@ -798,6 +799,13 @@ def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int
     comps.tau[idx], comps.amp[idx], comps.ramp[idx] = t_fit, x_fit[1:], ramp
     comps.contrib[idx] = _contrib(x_fit[1:], ramp, pulse64)
     return True
+
+
+def _others(comps: _Components, r: int, idx: np.ndarray) -> np.ndarray:
+    """Delays of row ``r``'s live components other than ``idx``."""
+    live = comps.live
+    mine = live[comps.rows[live] == r]
+    return comps.tau[np.setdiff1d(mine, idx)]
 
 
 def _window_products(rt: np.ndarray, t: float, window: int) -> tuple[complex, complex]:
@@ -886,7 +894,7 @@ def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
         # two components merged: the model as it was, the leakage at its new anchor
         t_best = t_old.copy()
         x_best = np.concatenate(([o1], x_old))
-    if not _joint_kept(t_best, t_old, lt0, n):
+    if not _joint_kept(t_best, t_old, lt0, n, _others(comps, r, idx)):
         return False  # the model as it was
     one = np.array([r])
     y = resid[r].astype(np.complex128)
@@ -903,9 +911,11 @@ def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
     return True
 
 
-def _joint_kept(t: np.ndarray, t_start: np.ndarray, leak_tau: float, n: int) -> bool:
+def _joint_kept(t: np.ndarray, t_start: np.ndarray, leak_tau: float, n: int,
+                others: np.ndarray) -> bool:
     """Whether a joint fit's delays ``t`` (from ``t_start``, leakage at ``leak_tau``) stay
-    resolvable (the same test as :func:`sectormap.dsp.clean_flat._joint_kept`)."""
+    resolvable, also from the row's other components ``others`` (delays; the same test as
+    :func:`sectormap.dsp.clean_flat._joint_kept`)."""
     def dist(a: float, b: float) -> float:
         d = abs(a - b) % n
         return min(d, n - d)
@@ -915,6 +925,9 @@ def _joint_kept(t: np.ndarray, t_start: np.ndarray, leak_tau: float, n: int) -> 
             return False
         if any(dist(tj, tl[i]) < JOINT_MIN_SEPARATION_TAPS for i in range(j)):
             return False
+        if any(dist(tj, o) < JOINT_MIN_SEPARATION_TAPS <= dist(ts[j], o)
+               for o in others.tolist()):
+            return False  # moved onto another component
     return True
 
 
