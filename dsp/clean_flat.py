@@ -291,26 +291,28 @@ _I64 = np.dtype(np.int64)
 _BOOL = np.dtype(np.bool_)
 
 
-def joint_settings() -> np.ndarray:
+def joint_settings(enabled: bool = False) -> np.ndarray:
     """The settings of the joint leakage fit (:mod:`sectormap.dsp.leakage`: ``JOINT_*``)
-    as the kernel reads them, float64 ``[5]``: Gauss–Newton steps at most, the step that
+    as the kernel reads them, float64 ``[6]``: Gauss–Newton steps at most, the step that
     ends them (samples), and the distances (taps) of :func:`_joint_kept` — the least from
-    the leakage, the least between two components, the most from where CLEAN put one. Read
+    the leakage, the least between two components, the most from where CLEAN put one — and
+    1.0 when the joint fit runs at all (``DetectorConfig.joint_leakage``), else 0.0. Read
     at each call and passed in, not compiled in: numba's cache does not see a changed
     constant of another module."""
     return np.array([_leakage.JOINT_ITERATIONS, _leakage.JOINT_STEP_TOL,
                      _leakage.JOINT_MIN_LEAK_OFFSET_TAPS, _leakage.JOINT_MIN_SEPARATION_TAPS,
-                     _leakage.JOINT_MAX_MOVE_TAPS], np.float64)
+                     _leakage.JOINT_MAX_MOVE_TAPS, 1.0 if enabled else 0.0], np.float64)
 
 
 def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
-          params: CleanParams) -> None:
+          params: CleanParams, *, joint_leakage: bool = False) -> None:
     """CLEAN of every row of a sweep with the schedule of
     :func:`sectormap.dsp.detect.detect_echoes`, compiled: ``data`` is cleaned (its taps
     overwritten by the residual), ``leakage`` re-fitted in place (re-linearised when its
     shift exceeds ``params.reanchor_samples``), the components and noise floors written to
     ``out``. The arrays' shapes and dtypes are checked against ``params`` first
-    (:class:`ConfigError` naming the array)."""
+    (:class:`ConfigError` naming the array). ``joint_leakage``: fit the leakage jointly
+    with the components near it (:func:`_joint_near`)."""
     s_rows = data.taps.shape[0]
     n = params.n_taps
     k = params.max_echoes
@@ -334,7 +336,8 @@ def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
         if a.shape != shape or a.dtype != dtype:
             raise ConfigError(f"clean: {name} must be {dtype.name} {shape}, got "
                               f"{a.dtype.name} {a.shape}", key=name, value=a.shape)
-    _clean(tuple(data), tuple(leakage), tuple(out), params.kernel_tuple(), joint_settings())
+    _clean(tuple(data), tuple(leakage), tuple(out), params.kernel_tuple(),
+           joint_settings(joint_leakage))
 
 
 @njit(cache=True, error_model="numpy")
@@ -1501,6 +1504,7 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
     s_rows, n = r.shape[0], r.shape[2]
     window = p.fit_window_taps
     max_step = p.max_newton_step_samples
+    joint = jp[5] > 0.0  # DetectorConfig.joint_leakage
     sn, cs, par = _tables_nb(n)
     even = n % 2 == 0
     picks = np.empty(p.max_echoes)
@@ -1537,9 +1541,9 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
             lt = _leak_tau(s, c1, c2, anchor)
             # the fit region holds the fit windows of every template component (the joint
             # fit's products with the residual are summed there), from tau0 and the anchor
-            d_lo = min(0.0, tau0[s] - lt)
-            d_hi = max(0.0, tau0[s] - lt)
-            for i in range(leak.comp_delay.shape[1]):
+            d_lo = min(0.0, tau0[s] - lt) if joint else 0.0
+            d_hi = max(0.0, tau0[s] - lt) if joint else 0.0
+            for i in range(leak.comp_delay.shape[1] if joint else 0):
                 if leak.comp_gain[s, i] != 0:
                     d_lo = min(d_lo, leak.comp_delay[s, i] + min(0.0, tau0[s] - lt))
                     d_hi = max(d_hi, leak.comp_delay[s, i] + max(0.0, tau0[s] - lt))
@@ -1621,7 +1625,8 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
                               reg_s)
                     # jointly with the leakage, when a new component lies within
                     # leak_guard_taps of it (the spectral form's rows)
-                    jn = _near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n)
+                    jn = (_near_leak(s, tau, count + npk, lk, p.leak_guard_taps, n) if joint
+                          else np.empty(0, np.int64))
                     if jn.size and jn[-1] >= count:
                         _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp, jn,
                                     count + npk, max_step, tau0, window, jp, sn, cs, par)
@@ -1670,9 +1675,10 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
                        conv, p.two_pi_beta, reg_s, ctx)
         if active:
             _leak_fit(r, s, lk, tau0, bases, gram, gram_inv, p.max_drift_samples, reg_s)
-            _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
-                        _near_leak(s, tau, count, lk, p.leak_guard_taps, n), count,
-                        max_step, tau0, window, jp, sn, cs, par)
+            if joint:
+                _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp,
+                            _near_leak(s, tau, count, lk, p.leak_guard_taps, n), count,
+                            max_step, tau0, window, jp, sn, cs, par)
             if _reanchor(r, s, lk, bases, gram, gram_inv, reg_s, p.reanchor_samples, sn, cs,
                          par, even):
                 # the shift was fitted on the linear model: once more at the new anchor

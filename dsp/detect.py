@@ -106,7 +106,12 @@ class DetectorConfig:
     the leakage model has its template's components; False, or any other pulse: the
     spectral reference implementation of the same schedule, several times slower;
     ``fit_window_taps``: the residual taps each side of a delay that a compiled fit sums
-    (the fitted pulse itself is never truncated).
+    (the fitted pulse itself is never truncated). ``joint_leakage``: fit the leakage (held
+    at its calibrated delay) jointly with the echoes within ``leak_guard_taps`` of it, and
+    give those echoes the joint Cramér–Rao σ and ``LEAKAGE_OVERLAP`` (docs/dsp.md, "Near
+    zero delay"); off by default: far better near walls on the simulated ADC chain, but
+    the two detectors do not yet agree on every dense cluster beside the leakage and it
+    costs 1.6× the echo time.
     """
 
     pfa: float = 1e-4
@@ -129,6 +134,7 @@ class DetectorConfig:
     refine_passes: int = 1
     compiled: bool = True
     fit_window_taps: int = 32
+    joint_leakage: bool = False
 
     def __post_init__(self) -> None:
         if not (0.0 < self.pfa < 1.0):
@@ -281,7 +287,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                 else sfft.fft(taps, axis=-1, workers=FFT_WORKERS))
         comp_tau, comp_amp, sigma2 = _clean_compiled(spec, alive, search, max_tap, leak,
                                                      cfg)
-        return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg, leak, pulse,
+        return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg,
+                          leak if cfg.joint_leakage else None, pulse,
                               width), leak
 
     search2 = np.repeat(search, 2)  # on the 2× grid: cell 2k is tap k, 2k+1 is k + ½
@@ -348,7 +355,7 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
                 resid, leak, rows, tau, amp, ramp, contrib, pulse_conj, pulse_energy,
                 pulse64, cfg, conv)
         new = comps.add(rows, tau, amp, ramp, contrib)
-        if leak is not None:
+        if leak is not None and cfg.joint_leakage:
             # the rows with a new component near their leakage: fitted jointly with it
             d = np.abs(tau - leak.tau[rows]) % n
             near_rows = np.unique(rows[np.minimum(d, n - d) < cfg.leak_guard_taps])
@@ -388,7 +395,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
     if leak is not None and comps.size:
         rows = np.flatnonzero(leak.active)
         leak.fit_subtract(resid, rows, weighted=False)
-        _joint_with_leak(resid, leak, comps, rows, pulse64, cfg)
+        if cfg.joint_leakage:
+            _joint_with_leak(resid, leak, comps, rows, pulse64, cfg)
         leak.reanchor(resid, rows)
 
     comp_tau: list[list[float]] = [[] for _ in range(s_rows)]
@@ -400,7 +408,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
         comp_amp[r].append(a)
 
     sigma2 = _tail_floor(_power_2x(resid))
-    return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg, leak, pulse,
+    return _sector_echoes(cir, comp_tau, comp_amp, sigma2, e_p, beta, cfg,
+                          leak if cfg.joint_leakage else None, pulse,
                           width), leak
 
 
@@ -504,7 +513,7 @@ def _clean_compiled(resid: np.ndarray, alive: np.ndarray, search: np.ndarray, ma
                               search=np.asarray(search, np.bool_)),
         clean_flat.KernelLeakage(active=active, comp_delay=comp_delay, comp_gain=comp_gain,
                                  c1=c1, c2=c2, anchor=anchor, tau0=tau0),
-        out, _clean_params(cfg, n, max_tap))
+        out, _clean_params(cfg, n, max_tap), joint_leakage=cfg.joint_leakage)
     if leak is not None:
         moved = np.flatnonzero(active & (anchor != leak.anchor))
         if moved.size:  # the kernel re-linearised these rows: their bases follow
