@@ -7,20 +7,14 @@ another). Where no interpreter can import GNU Radio the test is skipped:
 from __future__ import annotations
 
 import os
-import re
 import shutil
-import signal
 import subprocess
-import sys
 import textwrap
 
 import numpy as np
 import pytest
+from gnuradio_survey import N_TAPS, check_recorded_cirs, gr_cirs_survey
 
-from sectormap.tools.record.derived import load_derived
-
-CLI = [sys.executable, "-m", "sectormap.tools.cli"]
-N_TAPS = 1024  # the default sounding sequence's length: the SUB Source's vector length
 VECTORS = 40  # five sweeps of node 1
 FLOWGRAPH = textwrap.dedent("""
     import sys
@@ -57,35 +51,10 @@ GR_PYTHON = _gnuradio_python()
 def test_a_real_gnuradio_flowgraph_reads_the_surveys_cirs(tmp_path):
     rec, out, script = tmp_path / "rec", tmp_path / "got.npy", tmp_path / "flowgraph.py"
     script.write_text(FLOWGRAPH)
-    proc = subprocess.Popen(CLI + ["-v", "survey", "--sim", "--sweeps", "0", "--no-stream",
-                                   "--quiet", "--set", "radio.periods=8", "--record", str(rec),
-                                   "--gr-cirs", "1=tcp://127.0.0.1:*"],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    try:
-        endpoint = None
-        for line in proc.stderr:
-            m = re.search(r"node 1 CIRs for GNU Radio on (tcp://\S+)", line)
-            if m:
-                endpoint = m.group(1)
-                break
-        assert endpoint is not None, "the survey never bound the GNU Radio stream"
+    with gr_cirs_survey(rec) as endpoint:
         fg = subprocess.run([GR_PYTHON, str(script), endpoint, str(VECTORS), str(N_TAPS),
                              str(out)], capture_output=True, text=True, timeout=600)
         assert fg.returncode == 0, fg.stderr
-        proc.send_signal(signal.SIGINT)
-        proc.communicate(timeout=120)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0
     got = np.load(out)
     assert got.shape == (VECTORS, N_TAPS)
-    rows = [(s, row.astype("<c8").tobytes())
-            for e in load_derived(rec / "derived") if e.node_id == 1 and e.cir is not None
-            for s, row in zip(e.cir.sectors, e.cir.taps, strict=True)]
-    index = {b: i for i, (_, b) in enumerate(rows)}
-    found = [index.get(v.astype("<c8").tobytes()) for v in got]
-    assert None not in found, "GNU Radio read a vector that is not one of the survey's CIRs"
-    assert found == list(range(found[0], found[0] + VECTORS))
-    sectors = [rows[i][0] for i in found]
-    assert sectors == [(sectors[0] + j) % 8 for j in range(VECTORS)]
+    check_recorded_cirs(rec, [v.astype("<c8").tobytes() for v in got])
