@@ -24,11 +24,12 @@ REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(
 MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibration (50 ps at
 #                           100 Msps, 7.5 mm of coupling path): beyond it a near echo is
 #                           being absorbed, not the leakage followed
+LEAK_FIT_TAPER = "hann"  # spectral weight of every leakage fit (a spectral_taper name)
 
 
 def leak_fit_weight(n: int) -> np.ndarray:
     """Spectral weight of every leakage fit, float64 ``[n]`` (Hann, mean 1)."""
-    return spectral_taper(n, "hann")
+    return spectral_taper(n, LEAK_FIT_TAPER)
 
 
 @dataclass

@@ -87,6 +87,25 @@ class SequenceSpec:
         """Register length of an MLS (log2(N + 1)); 0 for other kinds."""
         return (self.length + 1).bit_length() - 1 if self.kind == "mls" else 0
 
+    def feedback_taps(self) -> tuple[int, ...]:
+        """The MLS feedback taps :meth:`generate` uses: ``taps``, or when it is empty the
+        default of :func:`scipy.signal.max_len_seq` for ``nbits`` (sorted, descending);
+        ``()`` for other kinds. A recording states them so that no table is needed to
+        regenerate the sequence."""
+        if self.kind != "mls":
+            return ()
+        if self.taps:
+            return tuple(sorted({int(t) for t in self.taps}, reverse=True))
+        # scipy keeps its default taps in a private table; the sequence is checked against
+        # a regeneration from them so that a change there cannot go unnoticed
+        from scipy.signal._max_len_seq import _mls_taps
+        taps = tuple(sorted((int(t) for t in _mls_taps[self.nbits]), reverse=True))
+        bits = lfsr_bits(self.nbits, taps)
+        if not np.array_equal(1.0 - 2.0 * bits, self.generate().real):
+            raise ConfigError(f"scipy's default MLS taps for nbits={self.nbits} do not "
+                              f"regenerate the sequence", key="taps", value=taps)
+        return taps
+
     def generate(self) -> np.ndarray:
         """One period, complex128 ``[N]``, unit mean power. A fresh (writable) copy."""
         return _generate_cached(self).copy()
@@ -157,6 +176,24 @@ def golay_pair(length: int) -> tuple[np.ndarray, np.ndarray]:
     """The Golay complementary pair (a, b), each complex128 ``[length]``, ±1 values."""
     return (SequenceSpec("golay", length, member="a").generate(),
             SequenceSpec("golay", length, member="b").generate())
+
+
+def lfsr_bits(nbits: int, taps: tuple[int, ...]) -> np.ndarray:
+    """One period of the Fibonacci LFSR of :func:`scipy.signal.max_len_seq` (all-ones initial
+    state), as int8 bits ``[2**nbits − 1]``: with register ``s[0 … nbits−1]`` and index
+    ``i = 0``, every output bit is ``b = s[i]``, then ``s[i] = b ⊕ s[(i + t) mod nbits]``
+    over every tap t, and ``i = (i + 1) mod nbits``."""
+    s = [1] * nbits
+    out = np.empty((1 << nbits) - 1, np.int8)
+    i = 0
+    for n in range(out.size):
+        b = s[i]
+        out[n] = b
+        for t in taps:
+            b ^= s[(i + t) % nbits]
+        s[i] = b
+        i = (i + 1) % nbits
+    return out
 
 
 @lru_cache(maxsize=32)
