@@ -21,8 +21,9 @@ from sectormap.tools.record.errors import RecordingError
 # Schema of the sectormap fields inside the SigMF metadata. Readers accept the same major
 # version and refuse any other; bump the minor version for additive changes only.
 RECORDING_SCHEMA = "sectormap.recording"
-RECORDING_SCHEMA_VERSION = "1.2"  # 1.1: sectormap:crc32 of every dwell; 1.2: antenna:model,
-#                                   sectormap:sector_azimuth_deg (no antenna:azimuth_angle)
+RECORDING_SCHEMA_VERSION = "1.3"  # 1.1: sectormap:crc32 of every dwell; 1.2: antenna:model,
+#                                   sectormap:sector_azimuth_deg (no antenna:azimuth_angle);
+#                                   1.3: sectormap:cir_recipe (how to rebuild the CIRs)
 SECTORMAP_EXTENSION = {"name": "sectormap", "version": "1.0.0", "optional": True}
 ANTENNA_EXTENSION = {"name": "antenna", "version": "1.0.0", "optional": True}
 DEFAULT_SWEEPS_PER_SEGMENT = 256  # ~13 s of one node at 20 sweeps/s; bounds meta rewrites

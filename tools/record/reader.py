@@ -190,6 +190,10 @@ class RecordingReader:
                 f"{g.get('sectormap:software_version', '?')}) cannot be read by this software, "
                 f"which reads schema {RECORDING_SCHEMA_VERSION.split('.')[0]}.x")
         check_fields(g, REQUIRED_GLOBAL, f"{meta_path}: global")
+        recipe = g.get("sectormap:cir_recipe")  # since 1.3; older files have none
+        if recipe is not None and not isinstance(recipe, dict):
+            raise RecordingError(f"{meta_path}: sectormap:cir_recipe must be an object, got "
+                                 f"{recipe!r}"[:300])
         captures = meta.get("captures")
         if not isinstance(captures, list):
             raise RecordingError(f"{meta_path}: 'captures' must be a list")

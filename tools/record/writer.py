@@ -42,8 +42,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sectormap.dsp.recipe import cir_recipe
+from sectormap.dsp.sequences import SequenceSpec
 from sectormap.firmware_iface import base as k
-from sectormap.firmware_iface.base import Capture, RadioConfig
+from sectormap.firmware_iface.base import Capture, ConfigError, RadioConfig
 from sectormap.tools import software_version
 from sectormap.tools.record.derived import DEFAULT_FLUSH_ENTRIES, DerivedWriter
 from sectormap.tools.record.errors import RecordingError
@@ -114,7 +116,10 @@ class SessionRecorder:
     * ``node_radios``: ``{node_id: RadioConfig}``, the settings each node's radio really
       applied (a radio coerces its carrier, gains or rate within its tolerances); a node's
       files carry its own as ``sectormap:radio`` (default: ``radio``).
-    * ``sequence``: the sounding-sequence definition (a JSON-ready dict from the DSP layer).
+    * ``sequence``: the sounding-sequence definition (``SequenceSpec.to_dict()`` of the DSP
+      layer); with it the metadata also carries ``sectormap:cir_recipe``
+      (:func:`sectormap.dsp.recipe.cir_recipe`), and a definition the DSP cannot read is
+      refused.
     * ``poses``: node poses in node 1's frame, ``{node_id: NodePose-like}``.
     * ``calibration``: a reference to the calibration in use (path, digest, …) or ``None``.
     * ``session_config``: the effective session configuration (JSON-ready dict).
@@ -147,6 +152,7 @@ class SessionRecorder:
         if not (isinstance(sweeps_per_segment, int) and sweeps_per_segment >= 1):
             raise RecordingError(f"sweeps_per_segment must be an integer >= 1, got "
                                  f"{sweeps_per_segment!r}")
+        recipe = _recipe(sequence, radio)
         self.path = create_recording_dir(path)
         self.radio = radio
         # a node's own settings, as its radio applied them (coerced carrier, gain, rate):
@@ -175,6 +181,7 @@ class SessionRecorder:
             "sectormap:session_id": self.session_id,
             "sectormap:radio": dataclasses.asdict(radio),
             "sectormap:sequence": jsonable(dict(sequence or {}), "sequence"),
+            **({} if recipe is None else {"sectormap:cir_recipe": recipe}),
             "sectormap:calibration": jsonable(None if calibration is None
                                                else dict(calibration), "calibration"),
             "sectormap:poses": [pose_dict(nid, p) for nid, p in sorted((poses or {}).items())],
@@ -442,6 +449,18 @@ class SessionRecorder:
         }}
         atomic_write_text(self.path / f"{COLLECTION_NAME}.sigmf-collection",
                            json.dumps(coll, indent=2) + "\n", durable=self.durable)
+
+
+def _recipe(sequence: Mapping | None, radio: RadioConfig) -> dict | None:
+    """``sectormap:cir_recipe`` of the session's sequence (None without one)."""
+    if not sequence:
+        return None
+    try:
+        spec = SequenceSpec.from_dict(dict(sequence))
+    except ConfigError as exc:
+        raise RecordingError(f"sequence {dict(sequence)!r} is not a sequence the DSP can "
+                             f"regenerate: {exc}") from exc
+    return jsonable(cir_recipe(spec, radio.sample_rate_hz), "cir_recipe")
 
 
 def _check_sweep(caps: list[Capture], radio: RadioConfig) -> None:
