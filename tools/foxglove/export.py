@@ -18,9 +18,9 @@ from pathlib import Path
 import foxglove
 
 from sectormap.estimator.types import NodePose
-from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools import software_version
 from sectormap.tools.foxglove.messages import FoxgloveChannels
+from sectormap.tools.foxglove.writer import check_new_mcap_path, open_mcap_file
 from sectormap.tools.record.derived import load_derived
 from sectormap.tools.record.errors import Damage, RecordingError
 from sectormap.tools.record.reader import RecordingReader
@@ -50,15 +50,13 @@ def export_mcap(rec: str | os.PathLike, out: str | os.PathLike, *, overwrite: bo
     """Write ``rec``'s derived data to the MCAP file ``out``; return a summary:
     ``entries``, ``messages`` per topic, ``first_s``/``last_s`` (capture clock), ``damage``.
 
-    Refuses (:class:`ConfigError`) an ``out`` that exists unless ``overwrite``;
+    Refuses (:class:`~sectormap.firmware_iface.base.ConfigError`) an ``out`` that exists unless ``overwrite``;
     :class:`RecordingError` when ``rec`` has no derived data or an entry has no capture
     time."""
     rec, out = Path(rec), Path(out)
     if not rec.is_dir():
         raise RecordingError(f"{rec}: not a recording directory")
-    if out.exists() and not overwrite:
-        raise ConfigError(f"{out} exists (give --force to overwrite it)", key="mcap",
-                          value=str(out))
+    check_new_mcap_path(out, overwrite=overwrite)
     damage: list[Damage] = []
     entries = load_derived(rec / "derived", damage)
     if not entries:
@@ -79,9 +77,9 @@ def export_mcap(rec: str | os.PathLike, out: str | os.PathLike, *, overwrite: bo
 
     ctx = foxglove.Context()
     kwargs = {} if cir_max_range_m is None else {"cir_max_range_m": cir_max_range_m}
-    writer = foxglove.open_mcap(out, allow_overwrite=overwrite, context=ctx)
+    ch = FoxgloveChannels(ctx, **kwargs)
+    writer = open_mcap_file(out, ctx, overwrite=overwrite)
     try:
-        ch = FoxgloveChannels(ctx, **kwargs)
         meta = {"software_version": software_version(), "recording": str(rec),
                 "session_id": str(g.get("sectormap:session_id", "")),
                 "entries": str(len(entries))}
@@ -89,17 +87,9 @@ def export_mcap(rec: str | os.PathLike, out: str | os.PathLike, *, overwrite: bo
             meta["truth_walls_m"] = json.dumps(list(truth_walls))
         writer.write_metadata("sectormap", meta)
         for t, e in stamped:
-            pose = e.pose or pose_of.get(e.node_id)
-            if e.room_map is not None:
-                pose = pose or next((p for p in e.room_map.poses if p.node_id == e.node_id),
-                                    None)
-            if e.sector_echoes is not None:
-                ch.log_echoes(e.node_id, e.sweep_id, e.sector_echoes, pose, t)
-            if e.cir is not None:
-                ch.log_cir(e.cir, t)
-            if e.room_map is not None:
-                ch.log_map(e.room_map, t, truth_walls=truth_walls, node_id=e.node_id,
-                           sweep_id=e.sweep_id)
+            ch.log_sweep(e.node_id, e.sweep_id, t, sector_echoes=e.sector_echoes, cir=e.cir,
+                         room_map=e.room_map, pose=e.pose or pose_of.get(e.node_id),
+                         truth_walls=truth_walls)
     finally:
         writer.close()
     return {"recording": str(rec), "mcap": str(out), "entries": len(entries),

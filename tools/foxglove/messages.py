@@ -260,6 +260,25 @@ class FoxgloveChannels:
         for t in topics:
             self.counts[t] += 1
 
+    def log_sweep(self, node_id: int, sweep_id: int, t_s: float, *,
+                  sector_echoes: Sequence[Any] | None = None, cir: Any = None,
+                  room_map: RoomMap | None = None, pose: NodePose | None = None,
+                  truth_walls: Sequence[float] | None = None) -> None:
+        """Everything one node's processed sweep becomes, the one rule of the export and
+        of a live session: ``/echoes`` and ``/rays`` of its echoes, ``/cir`` of its CIR and,
+        when the estimator made a map with it, ``/map``, ``/room``, ``/tf`` and ``/poses``,
+        all at ``t_s`` (the sweep's end on the capture clock). ``pose``: the node's known
+        pose, else its pose in ``room_map``."""
+        if pose is None and room_map is not None:
+            pose = next((p for p in room_map.poses if p.node_id == node_id), None)
+        if sector_echoes is not None:
+            self.log_echoes(node_id, sweep_id, sector_echoes, pose, t_s)
+        if cir is not None:
+            self.log_cir(cir, t_s)
+        if room_map is not None:
+            self.log_map(room_map, t_s, truth_walls=truth_walls, node_id=node_id,
+                         sweep_id=sweep_id)
+
     def log_map(self, room: RoomMap, t_s: float, *, truth_walls: Sequence[float] | None = None,
                 node_id: int | None = None, sweep_id: int | None = None,
                 extra: dict | None = None) -> None:
