@@ -139,3 +139,78 @@ def open_client(args: argparse.Namespace, heartbeat_events: bool = False) -> Str
         client.close()
         raise
     return client
+
+
+# --- live Foxglove output of a session (survey, fusion) -----------------------------------
+FOXGLOVE_HINT = "needs the foxglove extra: pip install 'sectormap[foxglove]'"
+DEFAULT_FOXGLOVE_HOST = "127.0.0.1"
+
+
+def add_foxglove_arguments(p: argparse.ArgumentParser, *, cirs: bool = False) -> None:
+    """``--mcap FILE``, ``--force``, ``--foxglove [HOST:]PORT`` (and ``--cir-max-range-m``
+    with ``cirs``) of a command that runs a session."""
+    p.add_argument("--mcap", type=Path, default=None, metavar="FILE",
+                   help="write the map, poses, echoes" + (" and CIRs" if cirs else "") +
+                        " to the MCAP file FILE while running, for Foxglove (refused if it "
+                        "exists, unless --force; docs/foxglove.md)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing --mcap FILE")
+    p.add_argument("--foxglove", default=None, metavar="[HOST:]PORT",
+                   help="serve the live map to Foxglove over its WebSocket protocol on "
+                        f"HOST:PORT (HOST default {DEFAULT_FOXGLOVE_HOST}; PORT 0: a free one)")
+    if cirs:
+        p.add_argument("--cir-max-range-m", type=float, default=None, metavar="M",
+                       help="with --mcap/--foxglove: CIR taps on /cir, one-way range 0..M "
+                            "(default 30)")
+
+
+def parse_host_port(text: str, *, option: str = "--foxglove") -> tuple[str, int]:
+    """``[HOST:]PORT`` (``[::1]:PORT`` for an IPv6 host) → ``(host, port)``; the host
+    defaults to :data:`DEFAULT_FOXGLOVE_HOST`."""
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]") if sep else DEFAULT_FOXGLOVE_HOST
+    try:
+        n = int(port)
+    except ValueError:
+        n = -1
+    if not host or not 0 <= n <= 65535:
+        raise ConfigError(f"{option} must be [HOST:]PORT with PORT 0..65535, got {text!r}",
+                          key=option.lstrip("-"), value=text)
+    return host, n
+
+
+def check_foxglove_arguments(args: argparse.Namespace) -> tuple[str, int] | None:
+    """Check ``--mcap``/``--foxglove`` before a session starts: the foxglove extra is
+    installed (else the :class:`ConfigError` with the install hint), the MCAP file is new
+    (or ``--force``), the address parses. Returns the server address (``None``: none)."""
+    serve = None if args.foxglove is None else parse_host_port(args.foxglove)
+    if args.mcap is None and serve is None:
+        return None
+    option = "--mcap" if args.mcap is not None else "--foxglove"
+    try:
+        from sectormap.tools.foxglove.writer import check_new_mcap_path
+    except ImportError as exc:
+        raise ConfigError(f"{option} {FOXGLOVE_HINT} ({exc})", key=option.lstrip("-"),
+                          value=str(args.mcap if args.mcap is not None else args.foxglove)
+                          ) from exc
+    if args.mcap is not None:
+        check_new_mcap_path(args.mcap, overwrite=args.force)
+    return serve
+
+
+def open_live_foxglove(args: argparse.Namespace, serve: tuple[str, int] | None, *,
+                       source: str, truth_walls: object = None,
+                       metadata: dict | None = None) -> object:
+    """The session's :class:`~sectormap.tools.foxglove.live.LiveFoxglove` (``None``
+    without ``--mcap`` and ``--foxglove``); ``serve`` from
+    :func:`check_foxglove_arguments`. Announces the server on stderr."""
+    if args.mcap is None and serve is None:
+        return None
+    from sectormap.tools.foxglove.live import LiveFoxglove
+    live = LiveFoxglove(source=source, mcap=args.mcap, overwrite=args.force, serve=serve,
+                        truth_walls=truth_walls, metadata=metadata,
+                        cir_max_range_m=getattr(args, "cir_max_range_m", None))
+    if live.url is not None:
+        sys.stderr.write(f"foxglove WebSocket on {live.url} (Foxglove: Open connection, "
+                         "Foxglove WebSocket)\n")
+        sys.stderr.flush()
+    return live

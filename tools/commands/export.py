@@ -6,9 +6,7 @@ import argparse
 from pathlib import Path
 
 from sectormap.firmware_iface.base import ConfigError
-from sectormap.tools.commands.common import print_json
-
-FOXGLOVE_HINT = "needs the foxglove extra: pip install 'sectormap[foxglove]'"
+from sectormap.tools.commands.common import FOXGLOVE_HINT, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -7,12 +7,11 @@ import logging
 import time
 
 from sectormap.firmware_iface.base import ConfigError
-from sectormap.tools.commands.common import print_ready, stop_on_signals
+from sectormap.tools.commands.common import FOXGLOVE_HINT, print_ready, stop_on_signals
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
 
 log = logging.getLogger(__name__)
-FOXGLOVE_HINT = "needs the foxglove extra: pip install 'sectormap[foxglove]'"
 DEFAULT_PORT = 8765  # Foxglove's default WebSocket port
 
 

@@ -7,7 +7,10 @@ from pathlib import Path
 
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.commands.common import (
+    add_foxglove_arguments,
     add_server_arguments,
+    check_foxglove_arguments,
+    open_live_foxglove,
     open_server,
     print_ready,
     stop_on_signals,
@@ -48,6 +51,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--agent-curve-server-key", type=Path, default=None,
                    help="the agents' public certificate")
     add_server_arguments(p, default=(s.DEFAULT_MAP_ENDPOINT, s.DEFAULT_MAP_SNAPSHOT_ENDPOINT))
+    add_foxglove_arguments(p)
     p.set_defaults(func=cmd_fusion)
 
 
@@ -68,29 +72,43 @@ def cmd_fusion(args: argparse.Namespace) -> int:
     if not agents:
         agents = [s.agent_endpoints(1), s.agent_endpoints(2)]
     agent_curve = _agent_curve(args)
+    serve = check_foxglove_arguments(args)
     radio = RadioConfig()
     estimator = make_estimator(args.estimator, radio=radio)
-    inputs = None
+    inputs = live = None
+    failing: str | None = None
     if args.record is not None:
         inputs = InputRecorder(args.record, estimator=args.estimator, radio=radio,
                                durable=not args.no_fsync,
                                extra={"processing_code_sha256": processing_code_sha256()})
     try:
+        live = open_live_foxglove(args, serve, source="fusion", metadata={
+            "recording": inputs.path if inputs is not None else None,
+            "estimator": args.estimator})
         with stop_on_signals() as stop, open_server(args, s.DEFAULT_MAP_ENDPOINT,
                                                     s.DEFAULT_MAP_SNAPSHOT_ENDPOINT) as server:
             clients = connect_agents(agents, curve=agent_curve)
             try:
                 fusion = Fusion(clients, server, estimator, inputs=inputs,
-                                forward_echoes=not args.no_forward_echoes)
+                                forward_echoes=not args.no_forward_echoes, on_step=live)
                 print_ready(role="fusion", pub=server.pub_endpoint,
                             snapshot=server.snapshot_endpoint, publisher=server.publisher_id,
                             estimator=args.estimator,
-                            record=str(inputs.path) if inputs is not None else None)
+                            record=str(inputs.path) if inputs is not None else None,
+                            mcap=str(args.mcap) if args.mcap is not None else None,
+                            foxglove=live.url if live is not None else None)
                 fusion.run(duration_s=args.duration, stop=stop)
             finally:
                 for c in clients:
                     c.close()
+    except BaseException as exc:
+        failing = repr(exc)
+        raise
     finally:
-        if inputs is not None:
-            inputs.close()
+        try:
+            if live is not None:
+                live.close(error=failing)
+        finally:
+            if inputs is not None:
+                inputs.close()
     return 0

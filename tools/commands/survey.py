@@ -8,6 +8,7 @@ itself (sources, calibration, processing, estimation, recording, streaming) is
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import sys
 from collections.abc import Callable
@@ -17,7 +18,14 @@ from sectormap.dsp.detect import warm_up
 from sectormap.estimator.evaluate import map_errors
 from sectormap.estimator.types import WALL_NAMES
 from sectormap.firmware_iface.base import ConfigError
-from sectormap.tools.commands.common import add_server_arguments, open_server, print_json
+from sectormap.tools.commands.common import (
+    add_foxglove_arguments,
+    add_server_arguments,
+    check_foxglove_arguments,
+    open_live_foxglove,
+    open_server,
+    print_json,
+)
 from sectormap.tools.record.errors import RecordingError
 from sectormap.tools.record.files import check_new_recording_path
 from sectormap.tools.record.writer import SessionRecorder
@@ -192,6 +200,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     spec = sequence_spec(config.sequence, config.radio)
     if config.recording_path:
         check_new_recording_path(config.recording_path)
+    serve = check_foxglove_arguments(args)
     _check_sim_request(args, config)
     warm_up()  # compile the echo detector before the radios start, not on the first sweep
     simulated = bool(args.sim) or is_simulated(config)
@@ -202,7 +211,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     else:
         nodes = open_real_nodes(config, spec)
         max_sweeps = config.sweeps or 0
-    recorder = publisher = gr_cirs = None
+    recorder = publisher = gr_cirs = live = None
     status = None if args.json or args.quiet else _status_printer()
     try:
         calibrations, cal_ref = session_calibrations(config, nodes, spec, simulated=simulated)
@@ -244,7 +253,12 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 derived_flush_entries=config.recording_derived_flush_sweeps,
                 antenna=nodes.antenna,
                 extra_global={"sectormap:processing_code_sha256": processing_code_sha256()})
-        sinks = [s for s in (publisher, gr_cirs) if s is not None]
+        live = open_live_foxglove(
+            args, serve, source="survey",
+            truth_walls=None if nodes.truth is None else nodes.truth.walls_m,
+            metadata={"recording": recorder.path if recorder else None,
+                      "session_config": json.dumps(config.to_dict())})
+        sinks = [s for s in (publisher, gr_cirs, live) if s is not None]
         with StopFlag() as stop:
             summary = run_session(nodes.sources, pipeline, recorder=recorder,
                                   max_sweeps=max_sweeps, duration_s=config.duration_s,
@@ -253,16 +267,18 @@ def cmd_survey(args: argparse.Namespace) -> int:
         if gr_cirs is not None:
             summary["gr_cirs"] = {"sent": dict(gr_cirs.sent), "dropped": dict(gr_cirs.dropped)}
         summary["estimator_counters"] = estimator.counters
-    except BaseException:
-        _close_session(status, recorder, publisher, nodes, failing=True)
+    except BaseException as exc:
+        _close_session(status, recorder, publisher, nodes, live, failing=repr(exc))
         raise
     finally:
         if gr_cirs is not None:
             gr_cirs.close()
-    _close_session(status, recorder, publisher, nodes, failing=False)
+    _close_session(status, recorder, publisher, nodes, live, failing=None)
     room_map = summary.pop("map")
     out: dict[str, Any] = {"summary": summary, "map": room_map.to_dict() if room_map else None,
                            "recording": str(recorder.path) if recorder else None}
+    if live is not None:
+        out["foxglove"] = live.summary()
     if nodes.truth is not None and room_map is not None:
         out["truth"] = nodes.truth_info
         out["error"] = map_errors(room_map, nodes.truth.walls_m)
@@ -282,10 +298,11 @@ def _fan_out(sinks: list) -> Any:
 
 
 def _close_session(status: Any, recorder: SessionRecorder | None,
-                   publisher: MapPublisher | None, nodes: SessionNodes, *,
-                   failing: bool) -> None:
-    """Finalise the recording and close stream and nodes. While an error is propagating,
-    a second error from finalising is logged instead of hiding the first."""
+                   publisher: MapPublisher | None, nodes: SessionNodes, live: Any, *,
+                   failing: str | None) -> None:
+    """Finalise the recording and the MCAP file, close stream, Foxglove server and nodes.
+    ``failing``: the error propagating (then a second error from finalising is logged
+    instead of hiding the first)."""
     if status is not None:
         sys.stderr.write("\n")
     try:
@@ -296,9 +313,17 @@ def _close_session(status: Any, recorder: SessionRecorder | None,
             raise
         log.error("finalising the recording failed as well: %s", exc)
     finally:
-        if publisher is not None:
-            publisher.close()
-        nodes.close()
+        try:
+            if live is not None:
+                live.close(error=failing)
+        except Exception as exc:
+            if not failing:
+                raise
+            log.error("finalising the MCAP file failed as well: %s", exc)
+        finally:
+            if publisher is not None:
+                publisher.close()
+            nodes.close()
 
 
 def _print_map(out: dict) -> None:
@@ -383,6 +408,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_server_arguments(p, None, default_help=("the session file's stream.map_endpoint",
                                                  "the session file's stream.snapshot_endpoint"),
                          duration=False)
+    add_foxglove_arguments(p, cirs=True)
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override any session-file setting (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no live status line")

@@ -28,6 +28,7 @@ from sectormap.tools.record.derived import entry_digest
 from sectormap.tools.record.inputs import InputRecorder, read_inputs
 from sectormap.tools.session.agent import freeze_startup_objects
 from sectormap.tools.session.estimators import Estimator, make_estimator
+from sectormap.tools.session.pipeline import StepResult
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
 from sectormap.tools.stream.net import CurveClientKeys, StreamClient, StreamEvent, StreamServer
@@ -43,18 +44,23 @@ class Fusion:
     ``clients``: one :class:`StreamClient` per agent (topic ``echoes``). ``poses``: known
     poses used when a frame carries none. ``forward_echoes``: republish the echo frames it
     used on the map stream (for viewers), after the map they went into. ``inputs``: record
-    every estimator input and its map there.
+    every estimator input and its map there. ``on_step``: called with every sweep the
+    estimator took, as a :class:`~.pipeline.StepResult` (no CIR), and the true walls when
+    the agents sent them (``None`` otherwise), e.g. a live Foxglove output.
     """
 
     def __init__(self, clients: list[StreamClient], server: StreamServer,
                  estimator: Estimator, *, poses: Iterable[NodePose] = (),
-                 forward_echoes: bool = True, inputs: InputRecorder | None = None) -> None:
+                 forward_echoes: bool = True, inputs: InputRecorder | None = None,
+                 on_step: Callable[[StepResult, list[float] | None], None] | None = None
+                 ) -> None:
         self.clients = clients
         self.server = server
         self.estimator = estimator
         self.poses = {q.node_id: q for q in poses}
         self.forward_echoes = forward_echoes
         self.inputs = inputs
+        self.on_step = on_step
         self.counters: collections.Counter[str] = collections.Counter()
         server.counter_groups["fusion"] = self.counters
         self._truth_walls: list[float] | None = None
@@ -140,6 +146,11 @@ class Fusion:
             self.inputs.add(node_id=frame.node_id, sweep_id=frame.sweep_id,
                             sector_echoes=frame.sectors, pose=pose,
                             time_s=frame.sweep_end_wall_s, room_map=room)
+        if self.on_step is not None:
+            self.on_step(StepResult(node_id=frame.node_id, sweep_id=frame.sweep_id,
+                                    sweep_end_s=frame.sweep_end_wall_s, cir=None,
+                                    sector_echoes=tuple(frame.sectors), room_map=room,
+                                    pose=pose), self._truth_walls)
         self.server.counter_groups["estimator"] = collections.Counter(self.estimator.counters)
         if room is None:
             return 0
