@@ -21,6 +21,7 @@ Example::
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from sectormap.firmware_iface.base import ConfigError
@@ -70,6 +71,15 @@ class Fault:
     @property
     def exhausted(self) -> bool:
         return self.fired >= self.times
+
+
+def replug_after(delay_s: float | None, replug: Callable[[], None]) -> None:
+    """Bring an unplugged device back: call ``replug`` on a daemon timer ``delay_s`` seconds
+    from now (an unplug fault's ``replug_after_s``); ``None`` leaves it unplugged."""
+    if delay_s is not None:
+        timer = threading.Timer(delay_s, replug)
+        timer.daemon = True
+        timer.start()
 
 
 class FaultPlan:

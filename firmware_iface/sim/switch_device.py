@@ -24,7 +24,7 @@ from collections import deque
 
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface import protocol as p
-from sectormap.firmware_iface.sim.faults import FaultPlan
+from sectormap.firmware_iface.sim.faults import FaultPlan, replug_after
 
 log = logging.getLogger(__name__)
 
@@ -72,10 +72,7 @@ class SwitchModel:
             self.generation += 1
             self._plug_changed.notify_all()
         log.debug("switch %s unplugged (back after %s s)", self.serial, replug_after_s)
-        if replug_after_s is not None:
-            timer = threading.Timer(replug_after_s, self.replug)
-            timer.daemon = True
-            timer.start()
+        replug_after(replug_after_s, self.replug)
 
     def replug(self) -> None:
         with self._lock:

@@ -2,7 +2,8 @@
 
 :class:`SimUsbBackend` is a ``usb.backend.IBackend``: ``usb.core.find(backend=…)`` finds
 its devices, and every pyusb call of the host driver (descriptors, string descriptors,
-claim, control and bulk transfers) lands here as it would land in libusb. Each device is a
+claim, control and bulk transfers) lands here as it would land in libusb (the bus mechanics
+shared with the simulated USB switch are :mod:`.usb_bus`'s). Each device is a
 :class:`SimTransceiverFirmware`, which implements docs/protocol.md section 1 with the
 request table of :mod:`sectormap.firmware_iface.protocol`:
 
@@ -28,18 +29,27 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-import usb.backend
 import usb.util
-from usb.core import USBError, USBTimeoutError
+from usb.core import USBError
 
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
-from sectormap.firmware_iface.sim.faults import FaultPlan
+from sectormap.firmware_iface.sim.faults import FaultPlan, replug_after
 from sectormap.firmware_iface.sim.switch_device import SwitchModel
+from sectormap.firmware_iface.sim.usb_bus import (
+    DescriptorLayout,
+    SimBusBackend,
+    fill,
+    no_device,
+    pipe_error,
+    string_descriptor,
+    timeout_error,
+)
 
 log = logging.getLogger(__name__)
 
@@ -77,19 +87,6 @@ def _next_address() -> int:
 def _access_denied() -> USBError:
     return USBError("Access denied (insufficient permissions)", p.LIBUSB_ERROR_ACCESS,
                     errno_mod.EACCES)
-
-
-def _no_device() -> USBError:
-    return USBError("No such device (it may have been disconnected)", p.LIBUSB_ERROR_NO_DEVICE,
-                    errno_mod.ENODEV)
-
-
-def _pipe_error() -> USBError:
-    return USBError("Pipe error", p.LIBUSB_ERROR_PIPE, errno_mod.EPIPE)
-
-
-def _timeout_error() -> USBTimeoutError:
-    return USBTimeoutError("Operation timed out", p.LIBUSB_ERROR_TIMEOUT, errno_mod.ETIMEDOUT)
 
 
 class NoiseSynthesiser:
@@ -221,10 +218,12 @@ class SimTransceiverFirmware:
             self.generation += 1
             self.claimed_by = None
         log.debug("sim %s unplugged (replug after %s s)", self.serial, replug_after_s)
-        if replug_after_s is not None:
-            timer = threading.Timer(replug_after_s, self.replug)
-            timer.daemon = True
-            timer.start()
+        replug_after(replug_after_s, self.replug)
+
+    @property
+    def present(self) -> bool:
+        """On the bus now (:class:`.usb_bus.BusDevice`): while plugged in."""
+        return self.plugged
 
     def replug(self) -> None:
         with self._lock:
@@ -247,13 +246,13 @@ class SimTransceiverFirmware:
         if fault is not None:
             if fault.kind == "control_timeout":
                 _sleep(timeout_s)
-                raise _timeout_error()
+                raise timeout_error()
             if fault.kind == "unplug":
                 self.unplug(fault.params.get("replug_after_s"))
-                raise _no_device()
+                raise no_device()
             if fault.kind == "stall":
                 self._record_stall(int(fault.params.get("errno", p.ERRNO_BY_NAME["EIO"])), code)
-                raise _pipe_error()
+                raise pipe_error()
         with self._lock:
             try:
                 if req is None:
@@ -262,7 +261,7 @@ class SimTransceiverFirmware:
                 return handler(req, w_value, data)
             except _Stall as stall:
                 self._record_stall(stall.errno, code)
-                raise _pipe_error() from None
+                raise pipe_error() from None
 
     def _record_stall(self, errno: int, code: int) -> None:
         with self._lock:
@@ -474,7 +473,7 @@ class SimTransceiverFirmware:
             if cap is not None and not cap.ready.is_set():
                 left = None if deadline is None else max(0.0, deadline - time.monotonic())
                 if not cap.ready.wait(left):
-                    raise _timeout_error()
+                    raise timeout_error()
             if cap is not None and cap.error is not None:
                 raise USBError(f"capture synthesis failed: {cap.error}", -1, errno_mod.EIO)
             with self._lock:
@@ -487,7 +486,7 @@ class SimTransceiverFirmware:
                     done = self._bus_done(ready_at, n_bytes)
             if not pending or (deadline is not None and done > deadline):
                 _sleep_until(deadline)  # nothing (in time): the frame, if any, stays queued
-                raise _timeout_error()
+                raise timeout_error()
             with self._lock:
                 fault = self.faults.check("bulk")
                 kind = fault.kind if fault is not None else None
@@ -505,10 +504,10 @@ class SimTransceiverFirmware:
                         self._bus_free_at = done
             if kind == "bulk_timeout":
                 _sleep_until(deadline)
-                raise _timeout_error()
+                raise timeout_error()
             if kind == "bulk_unplug":
                 self.unplug(fault.params.get("replug_after_s"))
-                raise _no_device()
+                raise no_device()
             if kind == "sequence_gap":
                 continue  # lost on the device: the host sees the next frame's seq jump
             data = p.build_frame(replace(hdr, seq=seq), payload)
@@ -526,7 +525,7 @@ class SimTransceiverFirmware:
             if self.realtime and (wait_s > BUS_SLEEP_QUANTUM_S or ready_at > now):
                 time.sleep(max(wait_s, ready_at - now))
             if not self.plugged:
-                raise _no_device()
+                raise no_device()
             if len(data) > len(buff) * buff.itemsize:
                 raise USBError("Overflow", p.LIBUSB_ERROR_OVERFLOW, errno_mod.EOVERFLOW)
             memoryview(buff).cast("B")[:len(data)] = data
@@ -560,136 +559,36 @@ def _sleep_until(deadline: float | None) -> None:
 
 
 # --- the pyusb backend ----------------------------------------------------------------------
-class _Desc:
-    """Attribute bag standing in for libusb's descriptor structs."""
-
-    def __init__(self, **fields: object) -> None:
-        self.__dict__.update(fields)
-
-
-@dataclass(frozen=True)
-class _DevId:
-    firmware: SimTransceiverFirmware
-    generation: int
-
-
-class _Handle:
-    def __init__(self, firmware: SimTransceiverFirmware, generation: int) -> None:
-        self.firmware = firmware
-        self.generation = generation
-        self.open = True
-
-    def check(self) -> SimTransceiverFirmware:
-        fw = self.firmware
-        if not self.open or not fw.plugged or fw.generation != self.generation:
-            raise _no_device()
-        return fw
-
-
-class SimUsbBackend(usb.backend.IBackend):
+class SimUsbBackend(SimBusBackend[SimTransceiverFirmware]):
     """A pyusb backend whose bus holds simulated sectormap transceivers."""
 
-    def __init__(self) -> None:
-        super().__init__()
-        self._lock = threading.Lock()
-        self._devices: list[SimTransceiverFirmware] = []
-
-    def attach(self, firmware: SimTransceiverFirmware) -> None:
-        with self._lock:
-            if firmware not in self._devices:
-                self._devices.append(firmware)
+    # SuperSpeed, one vendor-class interface with bulk IN and OUT endpoints
+    layout = DescriptorLayout(
+        bcdUSB=0x0320, bMaxPacketSize0=9, idVendor=p.USB_VENDOR_ID, idProduct=p.USB_PRODUCT_ID,
+        iSerialNumber=3, bus=1, speed=usb.util.SPEED_SUPER, wTotalLength=32, bMaxPower=112,
+        bInterfaceNumber=p.INTERFACE_NUMBER, bInterfaceClass=0xFF,
+        endpoints=(p.EP_CAPTURE_IN, p.EP_RESERVED_OUT), transfer_type=usb.util.ENDPOINT_TYPE_BULK,
+        wMaxPacketSize=p.BULK_MAX_PACKET, bInterval=0)
 
     def detach(self, firmware: SimTransceiverFirmware) -> None:
-        with self._lock:
-            if firmware in self._devices:
-                self._devices.remove(firmware)
+        """Take ``firmware`` off the bus: it is unplugged for good."""
+        super().detach(firmware)
         firmware.unplug(None)
 
-    @property
-    def devices(self) -> list[SimTransceiverFirmware]:
-        with self._lock:
-            return list(self._devices)
-
-    # descriptors
-    def enumerate_devices(self):
-        for fw in self.devices:
-            if fw.plugged:
-                yield _DevId(fw, fw.generation)
-
-    def get_parent(self, dev):
-        return None
-
-    def get_device_descriptor(self, dev):
-        fw = dev.firmware
-        index = self.devices.index(fw) if fw in self.devices else 0
-        return _Desc(bLength=18, bDescriptorType=usb.util.DESC_TYPE_DEVICE, bcdUSB=0x0320,
-                     bDeviceClass=0, bDeviceSubClass=0, bDeviceProtocol=0, bMaxPacketSize0=9,
-                     idVendor=p.USB_VENDOR_ID, idProduct=p.USB_PRODUCT_ID,
-                     bcdDevice=fw.api_version, iManufacturer=1, iProduct=2, iSerialNumber=3,
-                     bNumConfigurations=1, address=fw.address, bus=1, port_number=index + 1,
-                     port_numbers=(index + 1,), speed=usb.util.SPEED_SUPER)
-
-    def get_configuration_descriptor(self, dev, config):
-        return _Desc(bLength=9, bDescriptorType=usb.util.DESC_TYPE_CONFIG, wTotalLength=32,
-                     bNumInterfaces=1, bConfigurationValue=1, iConfiguration=0,
-                     bmAttributes=0x80, bMaxPower=112, extra_descriptors=[])
-
-    def get_interface_descriptor(self, dev, intf, alt, config):
-        return _Desc(bLength=9, bDescriptorType=usb.util.DESC_TYPE_INTERFACE,
-                     bInterfaceNumber=p.INTERFACE_NUMBER, bAlternateSetting=0, bNumEndpoints=2,
-                     bInterfaceClass=0xFF, bInterfaceSubClass=0, bInterfaceProtocol=0,
-                     iInterface=0, extra_descriptors=[])
-
-    def get_endpoint_descriptor(self, dev, ep, intf, alt, config):
-        address = (p.EP_CAPTURE_IN, p.EP_RESERVED_OUT)[ep]
-        return _Desc(bLength=7, bDescriptorType=usb.util.DESC_TYPE_ENDPOINT,
-                     bEndpointAddress=address, bmAttributes=usb.util.ENDPOINT_TYPE_BULK,
-                     wMaxPacketSize=p.BULK_MAX_PACKET, bInterval=0, bRefresh=0,
-                     bSynchAddress=0, extra_descriptors=[])
+    def bcd_device(self, device: SimTransceiverFirmware) -> int:
+        return device.api_version
 
     # handles
-    def open_device(self, dev):
-        fw = dev.firmware
-        if not fw.plugged or fw.generation != dev.generation:
-            raise _no_device()
-        if fw.access_denied:
+    def check_open(self, device: SimTransceiverFirmware) -> None:
+        """Without the udev rules the host user may not open it: ``LIBUSB_ERROR_ACCESS``."""
+        if device.access_denied:
             raise _access_denied()
-        with fw._lock:
-            fw.open_handles += 1
-        return _Handle(fw, dev.generation)
 
-    def close_device(self, dev_handle):
-        fw = dev_handle.firmware
-        with fw._lock:
-            if fw.claimed_by is dev_handle:
-                fw.claimed_by = None
-            if dev_handle.open:
-                fw.open_handles -= 1
-            dev_handle.open = False
+    def device_lock(self, device: SimTransceiverFirmware) -> AbstractContextManager[object]:
+        """Handles are counted and claimed under the firmware's own lock."""
+        return device._lock
 
-    def set_configuration(self, dev_handle, config_value):
-        dev_handle.check()
-
-    def get_configuration(self, dev_handle):
-        dev_handle.check()
-        return 1
-
-    def set_interface_altsetting(self, dev_handle, intf, altsetting):
-        dev_handle.check()
-
-    def claim_interface(self, dev_handle, intf):
-        fw = dev_handle.check()
-        with fw._lock:
-            if fw.claimed_by is not None and fw.claimed_by is not dev_handle:
-                raise USBError("Resource busy", p.LIBUSB_ERROR_BUSY, errno_mod.EBUSY)
-            fw.claimed_by = dev_handle
-
-    def release_interface(self, dev_handle, intf):
-        fw = dev_handle.firmware
-        with fw._lock:
-            if fw.claimed_by is dev_handle:
-                fw.claimed_by = None
-
+    # no kernel driver binds a vendor-class interface
     def is_kernel_driver_active(self, dev_handle, intf):
         return False
 
@@ -699,13 +598,10 @@ class SimUsbBackend(usb.backend.IBackend):
     def attach_kernel_driver(self, dev_handle, intf):
         pass
 
-    def clear_halt(self, dev_handle, ep):
-        dev_handle.check()
-
     def reset_device(self, dev_handle):
         fw = dev_handle.check()
         fw.unplug(0.0)  # a port reset re-enumerates the device
-        raise _no_device()
+        raise no_device()
 
     # transfers
     def ctrl_transfer(self, dev_handle, bmRequestType, bRequest, wValue, wIndex, data, timeout):
@@ -716,42 +612,31 @@ class SimUsbBackend(usb.backend.IBackend):
         if rtype == usb.util.CTRL_TYPE_STANDARD:
             if bRequest == 0x06 and is_in:  # GET_DESCRIPTOR
                 reply = self._descriptor(fw, wValue >> 8, wValue & 0xFF)
-                return _fill(data, reply)
-            raise _pipe_error()
+                return fill(data, reply)
+            raise pipe_error()
         if rtype != usb.util.CTRL_TYPE_VENDOR:
-            raise _pipe_error()
+            raise pipe_error()
         out = b"" if is_in else bytes(data)
         reply = fw.control(bRequest, wValue, wIndex, out, timeout_s)
         dev_handle.check()
         if is_in:
-            return _fill(data, reply or b"")
+            return fill(data, reply or b"")
         return len(out)
 
     def _descriptor(self, fw: SimTransceiverFirmware, dtype: int, index: int) -> bytes:
         if dtype == usb.util.DESC_TYPE_STRING:
-            if index == 0:
-                return bytes((4, 3)) + p.LANGID_EN_US.to_bytes(2, "little")
-            strings = {1: p.MANUFACTURER, 2: p.PRODUCT, 3: fw.serial}
-            if index not in strings:
-                raise _pipe_error()
-            text = strings[index].encode("utf-16-le")
-            return bytes((2 + len(text), 3)) + text
-        raise _pipe_error()
+            return string_descriptor(index, {1: p.MANUFACTURER, 2: p.PRODUCT, 3: fw.serial})
+        raise pipe_error()
 
     def bulk_read(self, dev_handle, ep, intf, buff, timeout):
         fw = dev_handle.check()
         if ep != p.EP_CAPTURE_IN:
-            raise _pipe_error()
+            raise pipe_error()
         n = fw.bulk_read(buff, None if not timeout else timeout / 1000.0)
         dev_handle.check()
         return n
 
     def bulk_write(self, dev_handle, ep, intf, data, timeout):
         dev_handle.check()
-        raise _pipe_error()  # EP 0x01 is reserved in API 1.x
+        raise pipe_error()  # EP 0x01 is reserved in API 1.x
 
-
-def _fill(buff, reply: bytes) -> int:
-    n = min(len(buff) * buff.itemsize, len(reply))
-    memoryview(buff).cast("B")[:n] = reply[:n]
-    return n
