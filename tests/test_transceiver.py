@@ -64,10 +64,11 @@ class SteppedClock:
         return time.monotonic() + self.offset_s
 
 
-def make(serial="T0001", frame_max_samples=512, radio=None, **kwargs):
+def make(serial="T0001", frame_max_samples=512, radio=None, uptime_s=0.0, **kwargs):
     node = testbed.create_node(serial=serial, name=serial, synthesiser=PatternSynthesiser(),
                                frame_max_samples=frame_max_samples, switch_baudrate=None,
                                **kwargs)
+    node.firmware.age_clock(uptime_s)
     trx = Transceiver.open(node.radio_args, control_timeout_s=0.2)
     trx.configure(radio or RadioConfig(sequence_length=N, periods=M, discard_periods=D))
     trx.upload_sequence(sequence())
@@ -518,7 +519,9 @@ def test_capture_times_come_from_the_device_sample_clock():
 
 
 def test_a_sample_counter_restart_is_marked_and_the_sample_index_stays_monotonic():
-    node, trx = make()
+    # an hour of uptime before the replug, as a device in the field would have: the restart
+    # is seen from the counter however long the host takes to reconnect (below an hour)
+    node, trx = make(uptime_s=3600.0)
     before = trx.capture(3, periods=M, discard=D)
     node.firmware.unplug()
     node.firmware.replug()  # power cycle: the device's sample counter starts again from 0

@@ -232,6 +232,13 @@ class SimTransceiverFirmware:
             self.plugged = True
         log.debug("sim %s replugged at address %d", self.serial, self.address)
 
+    def age_clock(self, seconds: float) -> None:
+        """Make the device ``seconds`` longer powered up: its sample counter jumps ahead by
+        ``seconds × sample rate`` (a device in the field has run for hours before a replug
+        restarts its counter)."""
+        with self._lock:
+            self._t0 -= seconds
+
     def sample_counter(self, now: float | None = None) -> int:
         now = time.monotonic() if now is None else now
         return int((now - self._t0) * self.radio.sample_rate_hz)
