@@ -481,7 +481,14 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         """How far (m) behind fitted wall ``w`` the strongest contradicting echo lies: an
         echo in a sector of a node facing the wall, beyond it, that no flutter or corner of
         the fitted room explains, at least :data:`CONTRADICTION_RATIO` times as strong as
-        that node's own echo of the wall (within the gate); 0 when there is none."""
+        that node's own echo of the wall (within the gate); 0 when there is none.
+
+        Explained are the flutters of the wall's axis (node–wall–opposite wall, range the
+        extent; one and two more crossings, ``d + extent`` and ``2·extent``) and every
+        corner of the room, not only the wall's own two: the beam-edge sectors facing a wall
+        (45° off its normal) also see the corners of the opposite wall, whose echo beyond
+        a near wall is no evidence against it. (The other axis's flutters are not: their
+        ranges fall where a real wall behind a piece of furniture would be.)"""
         wa, wb = (0, 1) if w < 2 else (2, 3)
         extent = float(walls[wb] - walls[wa])
         worst = 0.0
@@ -491,8 +498,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             d = node_wall_distances_1(w, p, float(walls[w]))
             explained = [extent, d + extent, 2.0 * extent]
             for wx, wy in CORNERS:
-                if w in (wx, wy):
-                    explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
+                explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
             ex = np.array([e for e in explained if math.isfinite(e)])
             gate = ASSOCIATION_GATE_SIGMA * v.sigma_m
             far = (v.range_m > d + gate) & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)

@@ -128,7 +128,10 @@ def test_main_job_json_reports_the_same_accuracy_and_its_error_is_map_minus_trut
     true_w = r["truth"]["walls_m"][1] - r["truth"]["walls_m"][0]
     assert r["error"]["rel_width_error"] == pytest.approx(
         (r["map"]["width_m"] - true_w) / true_w, abs=1e-12)
-    assert r["map"]["quality_flags"] == []  # an unflagged map of both nodes
+    # a map of both nodes; the paper room's bookcase stands flush against x_left, where
+    # one node sees the wall only through it: that wall may be flagged AMBIGUOUS (its σ
+    # then covers its error, checked above), nothing else
+    assert set(r["map"]["quality_flags"]) <= {"AMBIGUOUS"}, r["map"]["quality_flags"]
 
 
 def test_survey_for_a_duration_reports_walls_truth_and_error_as_json(env):
