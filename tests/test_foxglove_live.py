@@ -11,11 +11,8 @@ from __future__ import annotations
 import asyncio
 import base64
 import json
-import re
 import signal
 import struct
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -29,30 +26,15 @@ from sectormap.tools.foxglove import messages as fm  # noqa: E402
 from sectormap.tools.stream import schema as s  # noqa: E402
 from sectormap.tools.stream.net import StreamClient  # noqa: E402
 from tests.processes import start, stop_all  # noqa: E402
+from tests.test_stream_survey import _survey as stream_survey  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")
 TIME_BOUND_S = 240
 EPHEMERAL = "tcp://127.0.0.1:*"
-STREAM_LINE = re.compile(r"map stream on (\S+) \(snapshots (\S+)\)")
 # foxglove-sdk 0.30's server speaks the Foxglove WebSocket protocol under its current name
 # foxglove.sdk.v1 (formerly foxglove.websocket.v1, which it no longer accepts)
 SUBPROTOCOLS = ("foxglove.sdk.v1", "foxglove.websocket.v1")
 MESSAGE_DATA = 0x01  # binary opcode: subscription id u32, receive time u64, payload
-
-
-def _survey() -> tuple[subprocess.Popen, str, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", "survey", "--sim",
-                             "--sweeps", "0", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
-                             "--heartbeat-s", "0.5"],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        m = STREAM_LINE.search(line)
-        if m:
-            return proc, m.group(1), m.group(2)
-    proc.wait()
-    raise AssertionError(f"survey exited ({proc.returncode}) without a stream: {seen[-20:]}")
 
 
 def _decoder(channel: dict):
@@ -64,37 +46,44 @@ def _decoder(channel: dict):
     return DecoderFactory().decoder_for("protobuf", schema)
 
 
-async def _client(url: str, done) -> dict[str, list]:
+async def _client(url: str, done, *, until_closed: bool = False) -> dict[str, list]:
     """Subscribe to every advertised channel and decode what arrives, by topic, until
-    ``done(topic, value, got)`` (run in a thread: it may wait on processes) is true."""
+    ``done(topic, value, got)`` (run in a thread: it may wait on processes) is true, or with
+    ``until_closed`` also until the server closes the connection."""
     got: dict[str, list] = {}
     loop = asyncio.get_running_loop()
     async with websockets.connect(url, subprotocols=list(SUBPROTOCOLS), max_size=None) as ws:
         assert ws.subprotocol in SUBPROTOCOLS
         subs: dict[int, tuple[str, object]] = {}
-        while True:
-            frame = await ws.recv()
-            if isinstance(frame, str):
-                op = json.loads(frame)
-                if op["op"] == "advertise":
-                    new = []
-                    for ch in op["channels"]:
-                        sub_id = len(subs) + 1
-                        subs[sub_id] = (ch["topic"], _decoder(ch))
-                        new.append({"id": sub_id, "channelId": ch["id"]})
-                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                continue
-            assert frame[0] == MESSAGE_DATA
-            sub_id, _t_ns = struct.unpack_from("<IQ", frame, 1)
-            topic, decode = subs[sub_id]
-            value = decode(frame[13:])
-            got.setdefault(topic, []).append(value)
-            if await loop.run_in_executor(None, done, topic, value, got):
-                return got
+        try:
+            while True:
+                frame = await ws.recv()
+                if isinstance(frame, str):
+                    op = json.loads(frame)
+                    if op["op"] == "advertise":
+                        new = []
+                        for ch in op["channels"]:
+                            sub_id = len(subs) + 1
+                            subs[sub_id] = (ch["topic"], _decoder(ch))
+                            new.append({"id": sub_id, "channelId": ch["id"]})
+                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
+                    continue
+                assert frame[0] == MESSAGE_DATA
+                sub_id, _t_ns = struct.unpack_from("<IQ", frame, 1)
+                topic, decode = subs[sub_id]
+                value = decode(frame[13:])
+                got.setdefault(topic, []).append(value)
+                if await loop.run_in_executor(None, done, topic, value, got):
+                    return got
+        except websockets.ConnectionClosed:
+            if not until_closed:
+                raise
+            return got
 
 
 def test_a_foxglove_client_sees_the_surveys_map_live():
-    survey, pub, snapshot = _survey()
+    survey, pub, snapshot = stream_survey("--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
+                                          "--heartbeat-s", "0.5")
     procs = [survey]
     own = StreamClient(pub, snapshot, topics=[s.TOPIC_MAP, s.TOPIC_POSES])
     try:

@@ -8,7 +8,6 @@ from __future__ import annotations
 import asyncio
 import json
 import signal
-import struct
 import subprocess
 import sys
 
@@ -27,12 +26,8 @@ from sectormap.tools.record.reader import RecordingReader  # noqa: E402
 from sectormap.tools.stream import schema as s  # noqa: E402
 from sectormap.tools.stream.net import StreamClient  # noqa: E402
 from tests.processes import start, stop_all  # noqa: E402
-from tests.test_foxglove_live import (  # noqa: E402
-    MESSAGE_DATA,
-    STREAM_LINE,
-    SUBPROTOCOLS,
-    _decoder,
-)
+from tests.test_foxglove_live import _client  # noqa: E402
+from tests.test_stream_survey import STREAM_LINE  # noqa: E402
 
 pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")
 TIME_BOUND_S = 300
@@ -239,36 +234,6 @@ def test_ctrl_c_ends_a_survey_with_a_complete_mcap(tmp_path):
     assert msgs[fm.TOPIC_MAP][-1][2]["walls_m"] == list(with_map[-1].room_map.walls_m)
 
 
-async def _until_closed(url: str, done) -> dict[str, list]:
-    """Subscribe to every channel and decode what arrives, by topic, until
-    ``done(topic, value, got)`` is true or the server closes the connection."""
-    got: dict[str, list] = {}
-    async with websockets.connect(url, subprotocols=list(SUBPROTOCOLS), max_size=None) as ws:
-        assert ws.subprotocol in SUBPROTOCOLS
-        subs: dict[int, tuple[str, object]] = {}
-        try:
-            while True:
-                frame = await ws.recv()
-                if isinstance(frame, str):
-                    op = json.loads(frame)
-                    if op["op"] == "advertise":
-                        new = []
-                        for ch in op["channels"]:
-                            subs[len(subs) + 1] = (ch["topic"], _decoder(ch))
-                            new.append({"id": len(subs), "channelId": ch["id"]})
-                        await ws.send(json.dumps({"op": "subscribe", "subscriptions": new}))
-                    continue
-                assert frame[0] == MESSAGE_DATA
-                sub_id, _t_ns = struct.unpack_from("<IQ", frame, 1)
-                topic, decode = subs[sub_id]
-                value = decode(frame[13:])
-                got.setdefault(topic, []).append(value)
-                if done(topic, value, got):
-                    return got
-        except websockets.ConnectionClosed:
-            return got
-
-
 def test_a_foxglove_client_sees_the_surveys_maps_in_process(tmp_path):
     rec = tmp_path / "rec"
     proc = _survey("--sweeps", "0", "--foxglove", "127.0.0.1:0", "--record", str(rec),
@@ -287,7 +252,7 @@ def test_a_foxglove_client_sees_the_surveys_maps_in_process(tmp_path):
                 proc.send_signal(signal.SIGINT)  # stops after the current sweep
                 stopped.append(True)
             return bool(stopped) and topic == fm.TOPIC_STATUS and value["ended"]
-        got = asyncio.run(asyncio.wait_for(_until_closed(url, done), SURVEY_TIMEOUT_S))
+        got = asyncio.run(asyncio.wait_for(_client(url, done, until_closed=True), SURVEY_TIMEOUT_S))
         stdout, stderr = proc.communicate(timeout=SURVEY_TIMEOUT_S)
     finally:
         if proc.poll() is None:
