@@ -278,27 +278,36 @@ def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodeP
     return solve(index, by_id, quality, notes, carrier_hz, companion_pull=companion_pull)
 
 
-def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
-          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ,
-          *, companion_pull: bool = True) -> RoomMap:
-    """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
+def _setup(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+           carrier_hz: float, companion_pull: bool
+           ) -> tuple[EchoTable, list[int], tuple[float, float, float, float],
+                      Callable[[int, float, int], _View]]:
+    """What :func:`solve` and :func:`refine_hypothesis` start from: the echo table, the node
+    ids in order, the wall limits (m: x_left ≤, x_right ≥, y_bottom ≤, y_top ≥; a wall must
+    be beyond every node by MIN_WALL_RANGE_M, constraint 2 of the paper) and
+    ``view(node, azimuth_deg, bounces)``: :func:`_view` of that table, each computed once."""
     wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
     t = build_table(index, by_id, companion_pull)
     nodes = sorted(by_id)
     xs = [by_id[n].x_m for n in nodes]
     ys = [by_id[n].y_m for n in nodes]
-    # a wall must be beyond every node by MIN_WALL_RANGE_M (constraint 2 of the paper)
     limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
               min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
-
     views: dict[tuple[int, float, int], _View] = {}
 
     def view(n: int, az: float, bounces: int) -> _View:
-        """:func:`_view` of this table, each (node, azimuth, bounces) computed once."""
         key = (n, az, bounces)
         if key not in views:
             views[key] = _view(t, n, az, wavelength_m, bounces)
         return views[key]
+    return t, nodes, limits, view
+
+
+def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ,
+          *, companion_pull: bool = True) -> RoomMap:
+    """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
+    t, nodes, limits, view = _setup(index, by_id, carrier_hz, companion_pull)
 
     wall_views = {(n, w): view(n, WALL_NORMAL_DEG[w], 1) for n in nodes for w in range(4)}
 
@@ -558,20 +567,7 @@ def refine_hypothesis(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int
     start the fit there instead (walls refined under this hypothesis before, e.g. the last
     map's: NaN where the hypothesis has no wall), and stop once its associations settle.
     """
-    wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
-    t = build_table(index, by_id, companion_pull)
-    nodes = sorted(by_id)
-    xs = [by_id[n].x_m for n in nodes]
-    ys = [by_id[n].y_m for n in nodes]
-    limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
-              min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
-    views: dict[tuple[int, float, int], _View] = {}
-
-    def view(n: int, az: float, bounces: int) -> _View:
-        key = (n, az, bounces)
-        if key not in views:
-            views[key] = _view(t, n, az, wavelength_m, bounces)
-        return views[key]
+    t, nodes, limits, view = _setup(index, by_id, carrier_hz, companion_pull)
 
     walls0 = np.array(hypothesis.extras["hypothesis_m"], dtype=float)
     if start_m is not None:
