@@ -34,11 +34,12 @@ JOINT_MAX_MOVE_TAPS = 1.0
 MAX_DRIFT_SAMPLES = 5e-3  # bound on the leakage delay change from its calibration (50 ps at
 #                           100 Msps, 7.5 mm of coupling path): beyond it a near echo is
 #                           being absorbed, not the leakage followed
+LEAK_FIT_TAPER = "hann"  # spectral weight of every leakage fit (a spectral_taper name)
 
 
 def leak_fit_weight(n: int) -> np.ndarray:
     """Spectral weight of every leakage fit, float64 ``[n]`` (Hann, mean 1)."""
-    return spectral_taper(n, "hann")
+    return spectral_taper(n, LEAK_FIT_TAPER)
 
 
 @dataclass

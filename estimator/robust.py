@@ -278,27 +278,36 @@ def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodeP
     return solve(index, by_id, quality, notes, carrier_hz, companion_pull=companion_pull)
 
 
-def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
-          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ,
-          *, companion_pull: bool = True) -> RoomMap:
-    """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
+def _setup(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+           carrier_hz: float, companion_pull: bool
+           ) -> tuple[EchoTable, list[int], tuple[float, float, float, float],
+                      Callable[[int, float, int], _View]]:
+    """What :func:`solve` and :func:`refine_hypothesis` start from: the echo table, the node
+    ids in order, the wall limits (m: x_left ≤, x_right ≥, y_bottom ≤, y_top ≥; a wall must
+    be beyond every node by MIN_WALL_RANGE_M, constraint 2 of the paper) and
+    ``view(node, azimuth_deg, bounces)``: :func:`_view` of that table, each computed once."""
     wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
     t = build_table(index, by_id, companion_pull)
     nodes = sorted(by_id)
     xs = [by_id[n].x_m for n in nodes]
     ys = [by_id[n].y_m for n in nodes]
-    # a wall must be beyond every node by MIN_WALL_RANGE_M (constraint 2 of the paper)
     limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
               min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
-
     views: dict[tuple[int, float, int], _View] = {}
 
     def view(n: int, az: float, bounces: int) -> _View:
-        """:func:`_view` of this table, each (node, azimuth, bounces) computed once."""
         key = (n, az, bounces)
         if key not in views:
             views[key] = _view(t, n, az, wavelength_m, bounces)
         return views[key]
+    return t, nodes, limits, view
+
+
+def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
+          quality: MapQuality, notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ,
+          *, companion_pull: bool = True) -> RoomMap:
+    """The robust estimate from already validated, indexed inputs (see :func:`estimate_robust`)."""
+    t, nodes, limits, view = _setup(index, by_id, carrier_hz, companion_pull)
 
     wall_views = {(n, w): view(n, WALL_NORMAL_DEG[w], 1) for n in nodes for w in range(4)}
 
@@ -481,7 +490,14 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         """How far (m) behind fitted wall ``w`` the strongest contradicting echo lies: an
         echo in a sector of a node facing the wall, beyond it, that no flutter or corner of
         the fitted room explains, at least :data:`CONTRADICTION_RATIO` times as strong as
-        that node's own echo of the wall (within the gate); 0 when there is none."""
+        that node's own echo of the wall (within the gate); 0 when there is none.
+
+        Explained are the flutters of the wall's axis (node–wall–opposite wall, range the
+        extent; one and two more crossings, ``d + extent`` and ``2·extent``) and every
+        corner of the room, not only the wall's own two: the beam-edge sectors facing a wall
+        (45° off its normal) also see the corners of the opposite wall, whose echo beyond
+        a near wall is no evidence against it. (The other axis's flutters are not: their
+        ranges fall where a real wall behind a piece of furniture would be.)"""
         wa, wb = (0, 1) if w < 2 else (2, 3)
         extent = float(walls[wb] - walls[wa])
         worst = 0.0
@@ -491,8 +507,7 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             d = node_wall_distances_1(w, p, float(walls[w]))
             explained = [extent, d + extent, 2.0 * extent]
             for wx, wy in CORNERS:
-                if w in (wx, wy):
-                    explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
+                explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
             ex = np.array([e for e in explained if math.isfinite(e)])
             gate = ASSOCIATION_GATE_SIGMA * v.sigma_m
             far = (v.range_m > d + gate) & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)
@@ -552,20 +567,7 @@ def refine_hypothesis(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int
     start the fit there instead (walls refined under this hypothesis before, e.g. the last
     map's: NaN where the hypothesis has no wall), and stop once its associations settle.
     """
-    wavelength_m = k.SPEED_OF_LIGHT_M_S / carrier_hz
-    t = build_table(index, by_id, companion_pull)
-    nodes = sorted(by_id)
-    xs = [by_id[n].x_m for n in nodes]
-    ys = [by_id[n].y_m for n in nodes]
-    limits = (min(xs) - MIN_WALL_RANGE_M, max(xs) + MIN_WALL_RANGE_M,
-              min(ys) - MIN_WALL_RANGE_M, max(ys) + MIN_WALL_RANGE_M)
-    views: dict[tuple[int, float, int], _View] = {}
-
-    def view(n: int, az: float, bounces: int) -> _View:
-        key = (n, az, bounces)
-        if key not in views:
-            views[key] = _view(t, n, az, wavelength_m, bounces)
-        return views[key]
+    t, nodes, limits, view = _setup(index, by_id, carrier_hz, companion_pull)
 
     walls0 = np.array(hypothesis.extras["hypothesis_m"], dtype=float)
     if start_m is not None:
