@@ -254,13 +254,14 @@ def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
     return out
 
 
-def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
-                     ) -> list[SectorEchoes]:
+def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
+                     joint_leakage: bool = False) -> list[SectorEchoes]:
     """The full chain for one node: simulated ADC dwells (leakage, system delay, switch
     transient, thermal noise, int16) → ``dsp.process_sweep`` with a calibration measured
     on the same radio with the room's paths removed (a loopback / anechoic calibration,
     system delay and gain given) → echoes; the paper method reads the DSP's strongest-peak
-    rule (``dsp.paper_rule``)."""
+    rule (``dsp.paper_rule``). ``joint_leakage``: the DSP's joint fit of the leakage with
+    the echoes near it (``DetectorConfig.joint_leakage``)."""
     n = radio.sequence_length
     seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
     x = seq.generate()
@@ -270,7 +271,8 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
                               system_gain=sim.adc_scale / k.ADC_FULL_SCALE_CODE)
     start = (k.N_SECTORS * (radio.discard_periods + radio.periods) * n) * (sweep_id + 1)
     caps = sim.sweep_captures(x, sweep_id=sweep_id, start_sample=start)
-    cir, echoes = process_sweep(caps, seq, cal)
+    detector = DetectorConfig(joint_leakage=True) if joint_leakage else None
+    cir, echoes = process_sweep(caps, seq, cal, detector=detector)
     if method != "paper":
         return echoes
     out = []
@@ -289,7 +291,8 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0
 
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = DEFAULT_CHAIN,
-                  radio: RadioConfig | None = None, detector: str = "dsp") -> PairResult:
+                  radio: RadioConfig | None = None, detector: str = "dsp",
+                  joint_leakage: bool = False) -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth."""
     radio = radio or RadioConfig()
     scene, index, info = _scene_for(scenario, pair, seed, paths_file)
@@ -300,7 +303,7 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     echoes: list[SectorEchoes] = []
     for sim in sims:
         if chain == "full":
-            echoes += node_echoes_full(sim, method, radio)
+            echoes += node_echoes_full(sim, method, radio, joint_leakage=joint_leakage)
         else:
             echoes += node_echoes_cir(sim, method, rtt_binning, radio, rng, detector=detector)
     tw = truth.walls_node1_m
@@ -444,7 +447,7 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
 def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
                    seed: int = 0, seed_set: str | None = None, paths_file: str | None = None,
                    chain: str = DEFAULT_CHAIN, radio: RadioConfig | None = None,
-                   detector: str = "dsp",
+                   detector: str = "dsp", joint_leakage: bool = False,
                    progress: Callable[[int, int, float], None] | None = None
                    ) -> tuple[dict, list[PairResult]]:
     """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results).
@@ -492,7 +495,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         try:
             results.append(evaluate_pair(scenario, i, method, rtt_binning=rtt_binning,
                                          seed=seed, paths_file=paths_file, chain=chain,
-                                         radio=radio, detector=detector))
+                                         radio=radio, detector=detector,
+                                         joint_leakage=joint_leakage))
         except ConfigError:
             raise
         except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
@@ -512,6 +516,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
                         detector if method == "robust" and rtt_binning == "none" else "builtin",
                         seed_set)
+    if joint_leakage:
+        summary["joint_leakage"] = True
     summary["elapsed_s"] = time.monotonic() - t0
     return summary, results
 

@@ -19,7 +19,13 @@ import numpy as np
 import pytest
 from test_dsp_calibration import one_wall_scene
 
-from sectormap.dsp import EchoFlags, SequenceSpec, measure_calibration, process_sweep
+from sectormap.dsp import (
+    DetectorConfig,
+    EchoFlags,
+    SequenceSpec,
+    measure_calibration,
+    process_sweep,
+)
 from sectormap.dsp.fit import crb_delay
 from sectormap.firmware_iface.base import ADC_FULL_SCALE_CODE, RadioConfig
 from sectormap.firmware_iface.sim.channel import ChannelSimulator
@@ -63,7 +69,7 @@ def thermal_per_tap(sim: ChannelSimulator) -> float:
     return 2 * sim.noise_sigma_codes ** 2 / (r.periods * r.sequence_length * sim.adc_scale ** 2)
 
 
-def sweep(distance_m: float, below_leak_db: float, seed: int):
+def sweep(distance_m: float, below_leak_db: float, seed: int, joint: bool = True):
     probe = ChannelSimulator(one_wall_scene(1e-3, distance_m), radio=RADIO, seed=seed)
     ratio = abs(probe.leakage_coupling[0]) ** 2 / abs(probe.path_gains[0, 0]) ** 2
     gain = 1e-3 * math.sqrt(ratio / 10 ** (below_leak_db / 10))
@@ -72,7 +78,8 @@ def sweep(distance_m: float, below_leak_db: float, seed: int):
     cal = measure_calibration([twin.sweep_captures(TX, 0, 0)], SPEC, device="sim:node=1",
                               system_delay_s=sim.system_delay_s,
                               system_gain=sim.adc_scale / ADC_FULL_SCALE_CODE)
-    return sim, process_sweep(sim.sweep_captures(TX, 7, LATER), SPEC, cal)
+    return sim, process_sweep(sim.sweep_captures(TX, 7, LATER), SPEC, cal,
+                              detector=DetectorConfig(joint_leakage=joint))
 
 
 @pytest.mark.xfail(strict=True, reason="issue 13: with the joint fit converged, both "
@@ -108,3 +115,26 @@ def test_leakage_residue_near_zero_delay_is_within_3_db_of_thermal_and_the_gain_
     assert wall[0].flags & EchoFlags.LEAKAGE_OVERLAP
     snr = 10 ** (wall[0].snr_db / 10)
     assert wall[0].sigma_s > 1.5 * crb_delay(snr, RADIO.sample_rate_hz / math.sqrt(12))
+
+
+@pytest.mark.parametrize(("distance_m", "seed"), [(0.3, 1), (0.5, 2), (0.7, 3)])
+def test_the_joint_fit_finds_an_echo_inside_the_leakages_tap_within_its_joint_sigma(
+        distance_m, seed):
+    # the echo of the sector facing the wall, 20 dB under the leakage and inside its first
+    # tap: with the joint fit (DetectorConfig.joint_leakage) it is found within 4 σ of its
+    # true range, flagged LEAKAGE_OVERLAP, its σ the joint bound (above the single-path
+    # one); without it, the leakage fit's free delay shift absorbs part of the echo
+    sim, (_, echoes) = sweep(distance_m, below_leak_db=20.0, seed=seed)
+    true_m = sim.path_delays_m()[0][1]
+    near = [e for e in echoes[0].echoes if abs(e.range_m - true_m) < 0.5]
+    assert near
+    wall = max(near, key=lambda e: e.snr_db)
+    sigma_m = wall.sigma_s * 3e8 / 2
+    assert abs(wall.range_m - true_m) <= SIGMAS * sigma_m, (wall.range_m, true_m, sigma_m)
+    assert wall.flags & EchoFlags.LEAKAGE_OVERLAP
+    snr = 10 ** (wall.snr_db / 10)
+    assert wall.sigma_s > 1.5 * crb_delay(snr, RADIO.sample_rate_hz / math.sqrt(12))
+    _, (_, plain) = sweep(distance_m, below_leak_db=20.0, seed=seed, joint=False)
+    before = [e for e in plain[0].echoes if abs(e.range_m - true_m) < 0.5]
+    assert not before or all(abs(e.range_m - true_m) > SIGMAS * e.sigma_s * 3e8 / 2
+                             for e in before)

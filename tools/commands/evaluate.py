@@ -79,6 +79,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                             + ", ".join(f"{n} {r.start}..{r.stop - 1}"
                                         for n, r in SEED_SETS.items())
                             + " (tune parameters on tune; report held-out figures once)")
+    p.add_argument("--joint-leakage", action="store_true",
+                   help="full chain: the DSP's joint fit of the leakage with the echoes near "
+                        "it (DetectorConfig.joint_leakage; docs/dsp.md, near zero delay)")
     p.add_argument("--paths", metavar="FILE", default=None,
                    help="evaluate on an external paths file (sectormap.paths/1)")
     p.add_argument("--periods", type=int, default=None,
@@ -98,7 +101,8 @@ def run(args: argparse.Namespace) -> int:
     summary, results = run_evaluation(
         args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
         seed_set=args.seed_set, paths_file=args.paths, chain=chain, radio=radio,
-        detector=args.detector, progress=None if args.quiet else stderr_progress)
+        detector=args.detector, joint_leakage=args.joint_leakage,
+        progress=None if args.quiet else stderr_progress)
     if args.per_pair:
         with open(args.per_pair, "w") as fh:
             for r in results:
