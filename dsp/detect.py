@@ -1212,8 +1212,13 @@ def _sector_echoes(cir: CIR, comp_tau: list[list[float]], comp_amp: list[list[co
             if near:
                 joint = _overlap_sigma(leak, s, lt, pulse, [taus[i] for i in near],
                                        [amps[i] for i in near], sig2, flat)
+                # where the joint information is singular (the echo cannot be told from
+                # the leakage) the delay is known only to lie within the guard: a uniform
+                # spread over ±leak_guard_taps, σ = 2·guard/√12 samples
+                cap = 2.0 * cfg.leak_guard_taps / math.sqrt(12.0)
                 for i, sj in zip(near, joint, strict=True):
-                    sig[i] = max(sig[i], float(sj) / fs)
+                    sj = float(sj)
+                    sig[i] = max(sig[i], (sj if math.isfinite(sj) and sj < cap else cap) / fs)
                     if dist[i] < width:
                         flags[i] |= _F_OVERLAP
         for i in order:

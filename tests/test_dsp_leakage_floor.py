@@ -138,3 +138,14 @@ def test_the_joint_fit_finds_an_echo_inside_the_leakages_tap_within_its_joint_si
     before = [e for e in plain[0].echoes if abs(e.range_m - true_m) < 0.5]
     assert not before or all(abs(e.range_m - true_m) > SIGMAS * e.sigma_s * 3e8 / 2
                              for e in before)
+
+
+def test_an_echo_the_joint_fit_cannot_tell_from_the_leakage_gets_a_finite_sigma():
+    # concrete-room pair 3 (full chain): node 1's sector 4 holds an echo so close to the
+    # leakage that the joint Fisher information is singular; its σ is the guard's uniform
+    # spread (2 · 1.5 taps / √12 = 0.87 tap), the pair is estimated, no wall left unseen
+    from sectormap.estimator.evaluate import evaluate_pair
+
+    r = evaluate_pair("concrete-room", 3, "robust", joint_leakage=True)
+    assert not r.error, r.error
+    assert all(math.isfinite(w) for w in r.walls_m)
