@@ -814,6 +814,19 @@ def _roi_gram(bases: np.ndarray, reg: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return g, inv
 
 
+@njit(cache=True, fastmath=FASTMATH, error_model="numpy")
+def _rebuild_leak_bases(bases: np.ndarray, gram: np.ndarray, gram_inv: np.ndarray, s: int,
+                        reg: np.ndarray, lk: tuple, sn: np.ndarray, cs: np.ndarray,
+                        par: np.ndarray, even: bool) -> None:
+    """Row ``s``'s leakage bases at its current anchor (:func:`_leak_basis`) and their Gram
+    matrix and inverse over the fit region (:func:`_roi_gram`), in place: after the
+    anchor or the region moved."""
+    _leak_basis(bases, s, reg, lk, sn, cs, par, even)
+    g2, inv = _roi_gram(bases, reg)
+    gram[:, :] = g2
+    gram_inv[:, :] = inv
+
+
 @njit(cache=True, error_model="numpy")
 def _leak_fit(r: np.ndarray, s: int, lk: tuple, tau0: np.ndarray, bases: np.ndarray,
               gram: np.ndarray, gram_inv: np.ndarray, max_drift: float, reg: np.ndarray
@@ -883,10 +896,7 @@ def _reanchor(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.ndar
                      sn, cs, par, even)
     anchor[s] += dl
     c2[s] = 0j
-    _leak_basis(bases, s, reg, lk, sn, cs, par, even)
-    g2, inv = _roi_gram(bases, reg)
-    gram[:, :] = g2
-    gram_inv[:, :] = inv
+    _rebuild_leak_bases(bases, gram, gram_inv, s, reg, lk, sn, cs, par, even)
     return True
 
 
@@ -1022,10 +1032,7 @@ def _cover(r: np.ndarray, r0: np.ndarray, s: int, t_lo: float, t_hi: float,
     if inside:
         return
     if _extend(r, r0, s, lo, hi, reg, tau, amp, count, lk, sn, cs, par, even) and active:
-        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
-        g2, inv = _roi_gram(bases, reg)
-        gram[:, :] = g2
-        gram_inv[:, :] = inv
+        _rebuild_leak_bases(bases, gram, gram_inv, s, reg, lk, sn, cs, par, even)
 
 
 @njit(cache=True, error_model="numpy")
@@ -1310,10 +1317,7 @@ def _joint_near(r: np.ndarray, s: int, lk: tuple, bases: np.ndarray, gram: np.nd
     c2[s] = 0j
     if anchor[s] != lt0:
         anchor[s] = lt0
-        _leak_basis(bases, s, reg, lk, sn, cs, par, even)
-        g2, inv = _roi_gram(bases, reg)
-        gram[:, :] = g2
-        gram_inv[:, :] = inv
+        _rebuild_leak_bases(bases, gram, gram_inv, s, reg, lk, sn, cs, par, even)
     return True
 
 
