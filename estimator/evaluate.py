@@ -468,6 +468,10 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         raise ConfigError("rtt_binning 'floor' bins path delays into taps, which only the "
                           "'cir' chain can do (the full chain's receiver is band-limited)",
                           key="rtt_binning", value=rtt_binning)
+    if joint_leakage and chain != "full":
+        raise ConfigError(f"joint_leakage is a fit of the DSP's leakage model, which only the "
+                          f"'full' chain runs (chain {chain!r})", key="joint_leakage",
+                          value=joint_leakage)
     if detector not in DETECTORS:
         raise ConfigError(f"detector must be one of {DETECTORS}, got {detector!r}",
                           key="detector", value=detector)

@@ -294,3 +294,11 @@ def test_random_furnished_pair_is_the_generated_room_with_its_truth():
                 for d in scene.room.wall_distances(node.x_m, node.y_m)]
     assert r.truth_wall_distances_m == pytest.approx(expected, abs=1e-12)
     assert r.extras["placement"] == room.placement and r.extras["room_seed"] == 13
+
+
+def test_the_joint_leakage_fit_on_a_chain_without_leakage_is_refused_by_name():
+    # the cir chain has no leakage to fit: asking for the joint fit there is an error, not
+    # a silently ignored option
+    with pytest.raises(ConfigError, match="joint_leakage.*'full' chain"):
+        evaluation.run_evaluation("concrete-room", 1, "robust", chain="cir",
+                                  joint_leakage=True)
