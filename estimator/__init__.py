@@ -18,6 +18,7 @@ from collections.abc import Iterable
 
 from sectormap.dsp.types import SectorEchoes
 from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import heading_unknown
 from sectormap.estimator.live import LiveEstimator
 from sectormap.estimator.paper import estimate_paper
 from sectormap.estimator.robust import estimate_robust
@@ -31,10 +32,17 @@ def estimate(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose],
              method: str = "robust", *, carrier_hz: float = _k.DEFAULT_CARRIER_HZ,
              bandwidth_hz: float = _k.DEFAULT_BANDWIDTH_HZ) -> RoomMap:
     """The room from one sweep of each node (SectorEchoes of sectors 0..7 per node) and the
-    nodes' poses in node 1's frame, by ``method`` ("robust" or "paper")."""
+    nodes' poses in node 1's frame, by ``method`` ("robust" or "paper").
+
+    Node 1's heading None (:class:`NodePose`): the poses are in node 1's own frame and the
+    robust method finds the room's orientation (the paper method needs it given)."""
+    poses = list(poses)
     if method == "robust":
         return estimate_robust(sector_echoes, poses, carrier_hz=carrier_hz)
     if method == "paper":
+        if heading_unknown(poses):
+            raise EstimatorError("the paper method needs the nodes' headings (wall-aligned); "
+                                 "an unknown heading is found by method 'robust'")
         return estimate_paper(sector_echoes, poses, bandwidth_hz=bandwidth_hz)
     raise EstimatorError(f"method must be one of {METHODS}, got {method!r}")
 

@@ -16,6 +16,7 @@ Conventions (see ``docs/estimator.md``):
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,8 +162,13 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
             raise EstimatorError(f"pose must be a NodePose, got {type(p).__name__}")
         for name in ("x_m", "y_m", "heading_deg"):
             v = getattr(p, name)
+            if name == "heading_deg" and v is None and p.node_id == 1:
+                continue  # the room's orientation unknown: the estimator finds it
             if not (isinstance(v, int | float) and math.isfinite(v)):
-                raise EstimatorError(f"node {p.node_id} pose {name} must be finite, got {v!r}")
+                raise EstimatorError(
+                    f"node {p.node_id} pose {name} must be finite, got {v!r}" +
+                    (" (only node 1's heading may be unknown: then node 2's pose is given "
+                     "in node 1's own frame)" if name == "heading_deg" and v is None else ""))
         if p.node_id in by_id:
             raise EstimatorError(f"node id {p.node_id} has two poses")
         by_id[p.node_id] = p
@@ -181,6 +187,49 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
                     f"nodes {a} and {b} are {sep:.3f} m apart (< {MIN_NODE_SEPARATION_M} m): "
                     "impossible pose")
     return by_id
+
+
+def heading_unknown(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[NodePose]) -> bool:
+    """True when node 1's heading is given as unknown (None): the poses are in node 1's own
+    frame and the room's orientation is to be found."""
+    items = poses.values() if isinstance(poses, dict) else poses
+    return any(p.node_id == 1 and p.heading_deg is None for p in items)
+
+
+def body_to_wall_frame(poses: dict[int, NodePose], node1_heading_deg: float
+                       ) -> dict[int, NodePose]:
+    """Poses given in node 1's own frame (node 1 at the origin facing +x) in the walls'
+    frame where node 1's heading is ``node1_heading_deg``: positions turned by it, headings
+    increased by it."""
+    c, s = math.cos(math.radians(node1_heading_deg)), math.sin(math.radians(node1_heading_deg))
+    return {n: NodePose(n, c * p.x_m - s * p.y_m, s * p.x_m + c * p.y_m,
+                        float(node1_heading_deg) + (p.heading_deg or 0.0))
+            for n, p in poses.items()}
+
+
+def quarter_turns(from_heading_deg: float, to_heading_deg: float) -> int:
+    """How many 90° turns of the frame (CCW, 0..3) bring a node whose heading is
+    ``from_heading_deg`` nearest ``to_heading_deg`` (a rectangle looks the same after each)."""
+    return int(round((from_heading_deg - to_heading_deg) / 90.0)) % 4
+
+
+def turn_walls(walls_m: tuple[float, float, float, float], turns: int
+               ) -> tuple[float, float, float, float]:
+    """Walls (x_left, x_right, y_bottom, y_top; m, node 1 at the origin) in the frame turned
+    ``turns`` × 90° CCW: a point (x, y) is (y, −x) there, and headings are 90° less."""
+    xl, xr, yb, yt = walls_m
+    for _ in range(turns % 4):
+        xl, xr, yb, yt = yb, yt, -xr, -xl
+    return (xl, xr, yb, yt)
+
+
+def turn_wall_distances(distances_m: Sequence[float], turns: int
+                        ) -> tuple[float, float, float, float]:
+    """A node's distances to (left, right, bottom, top) in the frame of :func:`turn_walls`."""
+    left, right, bottom, top = distances_m
+    for _ in range(turns % 4):
+        left, right, bottom, top = bottom, top, right, left
+    return (left, right, bottom, top)
 
 
 def heading_is_wall_aligned(pose: NodePose) -> bool:
@@ -218,8 +267,9 @@ def room_to_node1_frame(width_m: float, length_m: float, node1_x_m: float, node1
 
 
 __all__ = [
-    "CORNERS", "CORNER_NAMES", "WALL_NAMES", "WALL_NORMAL_DEG", "Feature", "corner_sector",
-    "expected_features", "heading_is_wall_aligned", "node_wall_distances", "orthogonal_sector",
+    "CORNERS", "CORNER_NAMES", "WALL_NAMES", "WALL_NORMAL_DEG", "Feature", "body_to_wall_frame",
+    "corner_sector", "expected_features", "heading_is_wall_aligned", "heading_unknown",
+    "quarter_turns", "turn_wall_distances", "turn_walls", "node_wall_distances", "orthogonal_sector",
     "room_to_node1_frame", "sector_azimuth_deg", "sector_gain_db", "sectors_seeing",
     "validate_poses", "wall_from_distance", "walls_contain_nodes", "wrap_deg",
 ]

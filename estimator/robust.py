@@ -42,6 +42,7 @@ from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.geometry import (
     CORNERS,
     WALL_NORMAL_DEG,
+    heading_unknown,
     node_wall_distances,
     sector_azimuth_deg,
     sector_gain_db,
@@ -273,8 +274,15 @@ def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodeP
     NaN and flagged WALL_UNOBSERVED. ``companion_pull`` (default True, for echoes of a
     band-limited receiver): echoes of a node that sees the floor or ceiling are moved earlier
     by :func:`range_bias_m`; False for echo lists of an ideal detector (exact path delays).
+    Node 1's heading None: the poses are in node 1's own frame and the room's orientation is
+    found too (:func:`.heading.solve_unknown_heading`).
     """
+    poses = list(poses)
     index, by_id, quality, notes = index_echoes(sector_echoes, poses)
+    if heading_unknown(poses):  # the room's orientation is to be found (heading.py)
+        from sectormap.estimator.heading import solve_unknown_heading
+        return solve_unknown_heading(index, by_id, quality, notes, carrier_hz,
+                                     companion_pull=companion_pull)
     return solve(index, by_id, quality, notes, carrier_hz, companion_pull=companion_pull)
 
 

@@ -14,16 +14,23 @@ class MapQuality(enum.IntFlag):
     INCONSISTENT = 1 << 3  # nodes disagree beyond their σ
     NOT_CONVERGED = 1 << 4  # solver did not converge
     AMBIGUOUS = 1 << 5  # a wall only one node sees, or that won a near-tie (σ covers it)
+    HEADING_UNCERTAIN = 1 << 6  # the estimated heading's σ or a rival heading says it may be off
 
 
 @dataclass(frozen=True)
 class NodePose:
-    """A node's pose in node 1's frame: position in metres, heading in degrees (CCW from +x)."""
+    """A node's pose in node 1's frame: position in metres, heading in degrees (CCW from +x).
+
+    Node 1's frame has its axes along the walls. ``heading_deg=None`` on node 1 says the
+    room's orientation is unknown: then every pose is given in node 1's own frame (node 1
+    at the origin facing +x; node 2's position and heading relative to it) and the robust
+    estimator finds the orientation (``docs/estimator.md``, "Unknown heading").
+    """
 
     node_id: int
     x_m: float
     y_m: float
-    heading_deg: float = 0.0
+    heading_deg: float | None = 0.0
 
 
 WALL_NAMES = ("x_left", "x_right", "y_bottom", "y_top")
@@ -36,6 +43,9 @@ class RoomMap:
     ``walls_m`` = (x_left, x_right, y_bottom, y_top); ``sigma_m`` the same order.
     ``wall_distances_m[node_id]`` = distances of that node to (left, right, bottom, top).
     ``sweeps`` lists the (node_id, sweep_id) pairs the estimate used.
+    ``heading_sigma_deg[node_id]``: 1-σ (deg) of a heading the estimator found (node 1's
+    given as unknown); empty when every heading was given. The poses then hold the found
+    headings: node 1's is ``-room_axis_deg``.
     """
 
     walls_m: tuple[float, float, float, float]
@@ -46,6 +56,16 @@ class RoomMap:
     sweeps: tuple[tuple[int, int], ...] = ()
     quality: MapQuality = MapQuality.NONE
     extras: dict = field(default_factory=dict)
+    heading_sigma_deg: dict[int, float] = field(default_factory=dict)
+
+    @property
+    def room_axis_deg(self) -> float | None:
+        """The room's x axis in node 1's own frame (deg in [0, 90)) when the estimator found
+        it, else None."""
+        if 1 not in self.heading_sigma_deg:
+            return None
+        p1 = next(p for p in self.poses if p.node_id == 1)
+        return float((-p1.heading_deg) % 90.0)
 
     @property
     def width_m(self) -> float:
@@ -61,6 +81,8 @@ class RoomMap:
         """A JSON-ready dict (no numpy types)."""
         d = asdict(self)
         d["wall_distances_m"] = {str(k): list(v) for k, v in self.wall_distances_m.items()}
+        d["heading_sigma_deg"] = {str(k): v for k, v in self.heading_sigma_deg.items()}
+        d["room_axis_deg"] = self.room_axis_deg
         d["quality"] = int(self.quality)
         d["quality_flags"] = [f.name for f in MapQuality if f and f in self.quality]
         d["width_m"] = self.width_m

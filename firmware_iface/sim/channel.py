@@ -25,6 +25,7 @@ clock ``t = start_sample / f_s``, so a calibration must be re-fitted to follow i
 from __future__ import annotations
 
 import copy
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -97,6 +98,8 @@ class ChannelSimulator:
     ``pair`` picks the placement (``scene.pair(pair)``), ``node`` (1 or 2) the node in it.
     ``seed`` makes noise and leakage deterministic: the same seed, sector and
     ``start_sample`` always give the same samples, whatever the call order.
+    ``headings_deg`` (node 1's, node 2's; deg CCW from the room's +x) turns the pair's nodes
+    in place instead of the scene's headings (the truth's poses follow).
     """
 
     def __init__(self, scene: Scene, radio: RadioConfig | None = None, pair: int = 0,
@@ -106,7 +109,8 @@ class ChannelSimulator:
                  system_delay_s: float = DEFAULT_SYSTEM_DELAY_S,
                  max_order: int = DEFAULT_MAX_ORDER,
                  sectors: SectorAntennas | None = None, tx_antenna: OmniAntenna | None = None,
-                 noise: bool = True) -> None:
+                 noise: bool = True,
+                 headings_deg: tuple[float, float] | None = None) -> None:
         if node not in (1, 2):
             raise ConfigError(f"node must be 1 or 2, got {node!r}", key="node", value=node)
         self.scene = scene
@@ -116,6 +120,8 @@ class ChannelSimulator:
         self.seed = int(seed)
         self.noise_enabled = noise
         placements = self._placements(scene, pair)
+        if headings_deg is not None:
+            placements = _with_headings(placements, headings_deg)
         self.placement = placements[node - 1]
         if sectors is None and scene.antenna is not None:
             sectors = SectorAntennas(scene.antenna.sector_peak_gain_dbi,
@@ -358,9 +364,25 @@ def _warn_outside_material_range(scene: Scene, carrier_hz: float) -> None:
 _WARNED_MATERIALS: set[str] = set()
 
 
+def _with_headings(placements: tuple[NodePlacement, NodePlacement],
+                   headings_deg: tuple[float, float]) -> tuple[NodePlacement, NodePlacement]:
+    """The placements turned to ``headings_deg`` (deg, CCW from the room's +x; one per
+    node), positions unchanged; :class:`ConfigError` for a value that is not finite."""
+    if len(headings_deg) != 2:
+        raise ConfigError(f"headings_deg must have one heading per node (2), got "
+                          f"{headings_deg!r}", key="headings_deg", value=headings_deg)
+    for h in headings_deg:
+        if not (isinstance(h, int | float | np.floating) and math.isfinite(h)):
+            raise ConfigError(f"headings_deg must be finite numbers, got {headings_deg!r}",
+                              key="headings_deg", value=headings_deg)
+    return (dataclasses.replace(placements[0], heading_deg=float(headings_deg[0])),
+            dataclasses.replace(placements[1], heading_deg=float(headings_deg[1])))
+
+
 def pair_simulators(scene: Scene, radio: RadioConfig | None = None, pair: int = 0,
                     seed: int = 0, **kwargs) -> tuple[ChannelSimulator, ChannelSimulator]:
-    """The two nodes' simulators of one pair placement (node 1 and node 2)."""
+    """The two nodes' simulators of one pair placement (node 1 and node 2); ``kwargs`` go
+    to :class:`ChannelSimulator` (e.g. ``headings_deg`` to turn the nodes)."""
     if not isinstance(scene, Scene):
         raise SceneError("scene must be a Scene (see load_scene)", key="scene", value=scene)
     return (ChannelSimulator(scene, radio, pair, 1, seed, **kwargs),

@@ -1,0 +1,221 @@
+"""The room's orientation when no node knows how it is turned (node 1's heading unknown).
+
+The poses are given in node 1's own frame (node 1 at the origin facing +x, node 2's
+position and heading relative to it). The walls' frame is that frame turned by node 1's
+heading ``φ`` in it; a rectangle looks the same after every 90° turn, so ``φ`` is sought in
+(−90°, 0] and the room's axis in node 1's frame is ``θ = −φ`` in [0°, 90°): the wall whose
+normal points along node 1's frame turned by θ is ``x_right``.
+
+What fixes ``φ`` (``docs/estimator.md``, "Unknown heading"):
+
+* **Sector amplitudes.** An echo from a wall (or a corner) is received in two or three
+  adjacent sectors with the ratio of their gains toward its direction; with 45° beams the
+  ratio of two neighbours changes by about 0.5 dB per degree. Each wall and corner echo the
+  fit associates is an amplitude residual ``P_s − G(az − boresight_s) − c`` (dB) with one
+  free level ``c`` per feature, its σ :data:`AMPLITUDE_SIGMA_DB` (unresolved paths).
+* **Range geometry.** Node 2's position in the walls' frame turns with ``φ``: the two nodes'
+  ranges to one wall differ by the projection of their baseline on its normal.
+
+Stages: the robust solve (:func:`.robust.solve`) at every :data:`HEADING_GRID_STEP_DEG`
+over the 90° period, the :data:`HEADING_CANDIDATES` best by its joint score refined by a
+least-squares fit of walls and ``φ`` to both kinds of residual, the refined heading whose
+robust solve scores best kept, and the map solved there. σ(φ) comes from the fit's
+Jacobian (scaled by its residual spread); the walls' σ gain the change of the map over
+±σ(φ). HEADING_UNCERTAIN flags a σ(φ) above :data:`HEADING_UNCERTAIN_SIGMA_DEG` or a rival
+heading more than :data:`HEADING_RIVAL_SEPARATION_DEG` away whose solve scored within
+:data:`.robust.TIE_MARGIN`.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sectormap.dsp.types import SectorEchoes
+from sectormap.estimator import robust
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import (
+    CORNERS,
+    WALL_NORMAL_DEG,
+    body_to_wall_frame,
+    sector_gain_db,
+    wrap_deg,
+)
+from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.firmware_iface import base as k
+
+HEADING_PERIOD_DEG = 90.0  # a rectangle is the same room after a quarter turn
+HEADING_GRID_STEP_DEG = 7.5  # coarse search step: the refinement converges from ±3.75°
+HEADING_CANDIDATES = 3  # best coarse headings refined
+HEADING_REFINE_ITERATIONS = 2  # fits of each, the echoes re-associated at the last heading
+# σ of a sector's echo power about the pattern's prediction (dB): unresolved wall+floor
+# companions and furniture at the same range change each sector's fit differently
+AMPLITUDE_SIGMA_DB = 3.0
+AMPLITUDE_MIN_SECTORS = 2  # a feature's level is free, so one sector says nothing
+HEADING_FIT_BOUND_DEG = 10.0  # the fine fit stays within this of its coarse start
+HEADING_UNCERTAIN_SIGMA_DEG = 3.0  # σ(φ) above this flags HEADING_UNCERTAIN
+HEADING_RIVAL_SEPARATION_DEG = 5.0  # a near-tie this far away flags it too
+
+
+def _feature_azimuth_deg(walls: np.ndarray, pose: NodePose, kind: str, idx: int) -> float:
+    """Arrival azimuth (deg, walls' frame) of a wall or corner echo at ``pose``."""
+    if kind == "wall":
+        return WALL_NORMAL_DEG[idx]
+    wx, wy = CORNERS[idx]
+    return math.degrees(math.atan2(walls[wy] - pose.y_m, walls[wx] - pose.x_m))
+
+
+def _solve_at(index: dict[int, dict[int, SectorEchoes]], body: dict[int, NodePose],
+              phi_deg: float, quality: MapQuality, notes: list[str], carrier_hz: float,
+              companion_pull: bool) -> RoomMap:
+    """The robust solve with node 1's heading ``phi_deg`` in the walls' frame."""
+    return robust.solve(index, body_to_wall_frame(body, phi_deg), quality, list(notes),
+                        carrier_hz, companion_pull=companion_pull)
+
+
+def _score(room: RoomMap) -> float:
+    return float(room.extras["joint_top"][0][0])
+
+
+def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, NodePose],
+                   room: RoomMap, phi0_deg: float, carrier_hz: float = k.DEFAULT_CARRIER_HZ,
+                   *, companion_pull: bool = True) -> tuple[float, float]:
+    """Node 1's heading (deg, walls' frame) and its 1-σ fitted jointly with the walls to the
+    echoes the robust fit ``room`` (solved at ``phi0_deg``) associates: range residuals as
+    in :func:`.robust._refine` with node 2's position turning with the heading, and the
+    sector-amplitude residuals of every feature seen in :data:`AMPLITUDE_MIN_SECTORS` or
+    more sectors. Soft-L1 loss; the heading stays within :data:`HEADING_FIT_BOUND_DEG`."""
+    by0 = body_to_wall_frame(body, phi0_deg)
+    t, _nodes, limits, view = robust._setup(index, by0, carrier_hz, companion_pull)
+    walls = np.array(room.walls_m, dtype=float)
+    free = np.flatnonzero(~np.isnan(walls))
+    assoc = robust._associate(by0, walls, view)
+    if not assoc or len(free) == 0:
+        return phi0_deg, math.inf
+    rows = np.array([a[0] for a in assoc])
+    sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
+    # per (node, feature): the strongest associated echo of each sector
+    groups: dict[tuple[int, str, int], dict[int, int]] = {}
+    for row, kind, fi, _w, n in assoc:
+        g = groups.setdefault((n, kind, fi), {})
+        s = int(t.sector[row])
+        if s not in g or t.power_db[row] > t.power_db[g[s]]:
+            g[s] = int(row)
+    keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
+    amp_rows = [(gi, s, r) for gi, key in enumerate(keys) for s, r in groups[key].items()]
+    a_gi = np.array([a[0] for a in amp_rows], dtype=int)
+    a_sector = np.array([a[1] for a in amp_rows], dtype=float)
+    a_power = t.power_db[np.array([a[2] for a in amp_rows], dtype=int)] if amp_rows \
+        else np.zeros(0)
+    nf = len(free)
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        ww = walls.copy()
+        ww[free] = x[:nf]
+        phi = x[nf]
+        poses = body_to_wall_frame(body, phi)
+        pred = np.array([robust._predict(ww, poses[n], kind, fi) for _, kind, fi, _, n in assoc])
+        out = [sqrt_w * (t.range_m[rows] - pred) / t.sigma_m[rows]]
+        if amp_rows:
+            az = np.array([_feature_azimuth_deg(ww, poses[keys[gi][0]], keys[gi][1],
+                                                keys[gi][2]) for gi in a_gi])
+            head = np.array([poses[keys[gi][0]].heading_deg for gi in a_gi])
+            gain = sector_gain_db(az - head - a_sector * k.SECTOR_SPACING_DEG)
+            out.append((a_power - gain - x[nf + 1 + a_gi]) / AMPLITUDE_SIGMA_DB)
+        return np.concatenate(out)
+
+    levels = [float(np.mean([t.power_db[r] for r in groups[key].values()])) for key in keys]
+    lo = np.concatenate([np.array([-np.inf, limits[1], -np.inf, limits[3]])[free],
+                         [phi0_deg - HEADING_FIT_BOUND_DEG], np.full(len(keys), -np.inf)])
+    hi = np.concatenate([np.array([limits[0], np.inf, limits[2], np.inf])[free],
+                         [phi0_deg + HEADING_FIT_BOUND_DEG], np.full(len(keys), np.inf)])
+    x0 = np.concatenate([np.clip(walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), [phi0_deg],
+                         levels])
+    res = least_squares(resid, x0, loss="soft_l1", f_scale=robust.SOFT_L1_SCALE,
+                        bounds=(lo, hi), x_scale=np.concatenate([np.full(nf, 0.5), [2.0],
+                                                                 np.full(len(keys), 3.0)]))
+    dof = max(len(res.fun) - len(x0), 1)
+    chi2 = float(np.sum(res.fun ** 2) / dof)
+    try:
+        cov = np.linalg.pinv(res.jac.T @ res.jac)
+        sigma = math.sqrt(max(float(cov[nf, nf]), 0.0) * max(1.0, chi2))
+    except np.linalg.LinAlgError:
+        sigma = math.inf
+    return float(res.x[nf]), sigma
+
+
+def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
+                          body: dict[int, NodePose], quality: MapQuality, notes: list[str],
+                          carrier_hz: float = k.DEFAULT_CARRIER_HZ, *,
+                          companion_pull: bool = True,
+                          start_deg: float | None = None) -> RoomMap:
+    """The robust map with node 1's heading found (module doc): ``body`` holds the poses in
+    node 1's own frame (node 1's heading None). ``start_deg``: a heading (walls' frame)
+    known to be near, e.g. the last estimate's: the coarse search is skipped and the fit
+    starts there. The map's poses hold the found headings, ``heading_sigma_deg`` their σ."""
+    if any(p.heading_deg is None for n, p in body.items() if n != 1):
+        raise EstimatorError("only node 1's heading may be unknown; give the other nodes' "
+                             "headings relative to node 1")
+    body = {n: NodePose(n, p.x_m, p.y_m, 0.0 if n == 1 else p.heading_deg)
+            for n, p in body.items()}
+    solves: dict[float, RoomMap] = {}
+
+    def at(phi: float) -> RoomMap:
+        key = round(phi, 6)
+        if key not in solves:
+            solves[key] = _solve_at(index, body, phi, quality, notes, carrier_hz,
+                                    companion_pull)
+        return solves[key]
+
+    if start_deg is None:
+        grid = np.arange(-HEADING_PERIOD_DEG, 0.0, HEADING_GRID_STEP_DEG) \
+            + HEADING_GRID_STEP_DEG
+        starts = sorted(grid.tolist(), key=lambda g: -_score(at(g)))[:HEADING_CANDIDATES]
+    else:
+        starts = [float(start_deg)]
+    refined = []
+    for g in starts:
+        phi = g
+        for _ in range(HEADING_REFINE_ITERATIONS):  # re-associated at each better heading
+            phi, sig = refine_heading(index, body, at(phi), phi, carrier_hz,
+                                      companion_pull=companion_pull)
+        refined.append((_score(at(phi)), phi, sig))
+    refined.sort(key=lambda r: -r[0])
+    best_score, phi, sig = refined[0]
+    # φ in (−90°, 0] (θ = −φ in [0°, 90°)): the same room, its walls named from there
+    phi -= HEADING_PERIOD_DEG * math.ceil(phi / HEADING_PERIOD_DEG)
+    room = at(phi)
+    quality = room.quality
+    out_notes = list(room.extras.get("notes", []))
+    # the walls' σ gain what ±σ(φ) does to the map (node 2's echoes turn with φ)
+    sigma = np.array(room.sigma_m, dtype=float)
+    if math.isfinite(sig) and sig > 0:
+        lo_map, hi_map = at(phi - sig), at(phi + sig)
+        spread = np.abs(np.array(hi_map.walls_m) - np.array(lo_map.walls_m)) / 2.0
+        sigma = np.where(np.isfinite(spread), np.hypot(sigma, spread), sigma)
+    uncertain = not (sig <= HEADING_UNCERTAIN_SIGMA_DEG)
+    if uncertain:
+        out_notes.append(f"heading: σ {sig:.1f}° of the fit")
+    for sc, other, _ in refined[1:]:
+        sep = abs(float(wrap_deg((other - phi) * 4.0)) / 4.0)  # on the 90° circle
+        if sep > HEADING_RIVAL_SEPARATION_DEG and best_score - sc < robust.TIE_MARGIN:
+            uncertain = True
+            sig = max(sig, sep / 2.0)
+            out_notes.append(f"heading: near-tie with {other:.1f}° (score gap "
+                             f"{best_score - sc:.2f})")
+            break
+    if uncertain:
+        quality |= MapQuality.HEADING_UNCERTAIN
+    poses = body_to_wall_frame(body, phi)
+    ids = sorted(poses)
+    extras = dict(room.extras, notes=out_notes,
+                  heading={"node1_deg": phi, "sigma_deg": sig,
+                           "candidates_deg": [(round(s, 3), round(p, 2)) for s, p, _ in refined]})
+    return RoomMap(walls_m=room.walls_m, sigma_m=tuple(float(s) for s in sigma),
+                   poses=tuple(poses[n] for n in ids),
+                   wall_distances_m=room.wall_distances_m, method="robust",
+                   sweeps=room.sweeps, quality=quality, extras=extras,
+                   heading_sigma_deg={n: float(sig) for n in ids})
+
