@@ -33,6 +33,15 @@ maps the estimator did not flag (``unflagged_wall_error_m``: the requirement is 
 wall of an unflagged map is off by more than :data:`UNFLAGGED_WALL_LIMIT_M`) and of those
 it flagged (``flagged_wall_error_m``).
 
+Headings (``headings``): ``None`` keeps the scene's; ``"random"`` turns each node of pair
+``i`` to a uniform heading (seeded by ``seed + i``); a number turns both nodes to it (22.5°:
+every wall normal on a sector boundary). The estimator is then told only node 2's pose
+relative to node 1 (node 1's heading unknown, :class:`NodePose`) unless
+``known_headings``; the map it returns is named from its own heading, so the truth is
+turned by the quarter turns that bring the true heading nearest the estimated one
+(:func:`sectormap.estimator.geometry.turn_walls`) and ``heading_error_deg`` is the
+difference within ±45°.
+
 ``rtt_binning="floor"`` reproduces the paper's data: each path's delay is binned *down*
 into its 1/f_s tap (as the WHERE2 ray tracer's CIRs are) instead of band-limited, so the
 strongest tap's RTT and RTT + 1/BW bracket the true delay.
@@ -61,7 +70,13 @@ from sectormap.dsp import (
 from sectormap.dsp.types import CIR, SectorEchoes
 from sectormap.estimator import METHODS, cir_echoes, estimate
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.types import WALL_NAMES, NodePose, RoomMap
+from sectormap.estimator.geometry import (
+    quarter_turns,
+    turn_wall_distances,
+    turn_walls,
+    wrap_deg,
+)
+from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
 from sectormap.firmware_iface.sim.channel import pair_simulators
@@ -110,6 +125,9 @@ class PairResult:
     # true node-to-wall distances (m), in the order of wall_errors_m (node 1's left, right,
     # bottom, top, then node 2's); empty when the truth is unknown
     truth_wall_distances_m: list[float] = field(default_factory=list)
+    # estimated − true heading of node 1 (deg, within ±45°) and its σ, when it was estimated
+    heading_error_deg: float | None = None
+    heading_sigma_deg: float | None = None
 
 
 def _scene_for(scenario: str, pair: int, seed: int, paths_file: str | None):
@@ -289,16 +307,53 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
     return out
 
 
+HEADING_MODES = ("random",)  # besides a number (deg) and None (the scene's)
+HEADING_SEED_TAG = 0x4EAD  # random headings of pair i: Generator([seed + i, this])
+
+
+def pair_headings(headings: str | float | None, seed: int) -> tuple[float, float] | None:
+    """The two nodes' headings (deg, room frame) of a pair with noise seed ``seed``:
+    ``None`` (the scene's), uniform in [0, 360) each (``"random"``) or both ``headings``."""
+    if headings is None:
+        return None
+    if headings == "random":
+        rng = np.random.default_rng([seed, HEADING_SEED_TAG])
+        return (float(rng.uniform(0.0, 360.0)), float(rng.uniform(0.0, 360.0)))
+    return (float(headings), float(headings))
+
+
+def body_frame_poses(truth_poses: Sequence[tuple[int, float, float, float]]
+                     ) -> list[NodePose]:
+    """The poses a robot knows when the room's orientation is unknown: node 1 at the origin
+    of its own frame, heading None; node 2's position and heading relative to node 1."""
+    (_, x1, y1, h1) = truth_poses[0]
+    c, s = math.cos(math.radians(-h1)), math.sin(math.radians(-h1))
+    out = [NodePose(truth_poses[0][0], 0.0, 0.0, None)]
+    for nid, x, y, h in truth_poses[1:]:
+        dx, dy = x - x1, y - y1
+        out.append(NodePose(nid, c * dx - s * dy, s * dx + c * dy,
+                            float(wrap_deg(h - h1))))
+    return out
+
+
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = DEFAULT_CHAIN,
                   radio: RadioConfig | None = None, detector: str = "dsp",
-                  joint_leakage: bool = False) -> PairResult:
-    """Simulate, detect and estimate one pair; errors against the simulator's truth."""
+                  joint_leakage: bool = False, headings: str | float | None = None,
+                  known_headings: bool = False) -> PairResult:
+    """Simulate, detect and estimate one pair; errors against the simulator's truth
+    (module doc for ``headings`` and ``known_headings``)."""
     radio = radio or RadioConfig()
     scene, index, info = _scene_for(scenario, pair, seed, paths_file)
-    sims = pair_simulators(scene, radio, index, seed=seed + pair)
+    turned = pair_headings(headings, seed + pair)
+    sims = pair_simulators(scene, radio, index, seed=seed + pair, headings_deg=turned)
     truth = sims[0].truth
     poses = [NodePose(nid, x, y, h) for nid, x, y, h in truth.poses]
+    unknown = headings is not None and not known_headings
+    if unknown:
+        poses = body_frame_poses(truth.poses)
+    if turned is not None:
+        info = {**info, "headings_deg": list(turned)}
     rng = np.random.default_rng([seed, pair, 0xE7])
     echoes: list[SectorEchoes] = []
     for sim in sims:
@@ -315,17 +370,31 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     except EstimatorError as exc:
         return PairResult(pair, tw, (math.nan,) * 4, (math.nan,) * 4, (math.inf, math.inf),
                           [math.inf] * 8, -1, str(exc), dict(info), true_distances)
+    heading_error = heading_sigma = None
+    truth_node_distances = [sim.truth.wall_distances_m for sim in sims]
+    if unknown:
+        # the map is named from the estimated heading: turn the truth to match it
+        h_est = next(p.heading_deg for p in m.poses if p.node_id == 1)
+        h_true = truth.poses[0][3]
+        turns = quarter_turns(h_true, h_est)
+        heading_error = float(wrap_deg(h_est - (h_true - 90.0 * turns)))
+        heading_sigma = m.heading_sigma_deg.get(1)
+        tw = turn_walls(tw, turns)
+        true_dims = (tw[1] - tw[0], tw[3] - tw[2])
+        truth_node_distances = [turn_wall_distances(d, turns) for d in truth_node_distances]
+        true_distances = [float(d) for dist in truth_node_distances for d in dist]
     dims = (m.width_m, m.length_m)
     rel = tuple(abs(d - t) / t if math.isfinite(d) else math.inf
                 for d, t in zip(dims, true_dims, strict=True))
     errs = []
-    for sim in sims:
+    for sim, true_d in zip(sims, truth_node_distances, strict=True):
         est = m.wall_distances_m.get(sim.node_id, (math.nan,) * 4)
-        for e, t in zip(est, sim.truth.wall_distances_m, strict=True):
+        for e, t in zip(est, true_d, strict=True):
             errs.append(abs(e - t) if math.isfinite(e) else math.inf)
     return PairResult(pair, tw, m.walls_m, m.sigma_m, rel, errs, int(m.quality),
                       extras={"notes": m.extras.get("notes", []), **info},
-                      truth_wall_distances_m=true_distances)
+                      truth_wall_distances_m=true_distances, heading_error_deg=heading_error,
+                      heading_sigma_deg=heading_sigma)
 
 
 def map_errors(room_map: RoomMap, truth_walls_m: Sequence[float]) -> dict:
@@ -428,6 +497,21 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
                            "within_2sigma": float(np.mean(za <= 2)) if za.size else math.nan},
         "paper_reference": {"rel_dim_error": PAPER_REL_DIM, "wall_error_m": PAPER_WALL_ERROR_M},
     }
+    heading = [abs(r.heading_error_deg) for r in results if r.heading_error_deg is not None]
+    if heading:  # node 1's heading was estimated
+        unflagged_h = [abs(r.heading_error_deg) for r in results
+                       if r.heading_error_deg is not None
+                       and not (r.quality & MapQuality.HEADING_UNCERTAIN)]
+        hz = [abs(r.heading_error_deg) / r.heading_sigma_deg for r in results
+              if r.heading_error_deg is not None and r.heading_sigma_deg
+              and math.isfinite(r.heading_sigma_deg)]
+        out["heading_error_deg"] = {
+            **percentiles(heading, {"p50": 50, "p95": 95, "max": 100}),
+            "count": len(heading),
+            "flagged_pairs": sum(1 for r in results if r.quality > 0
+                                 and r.quality & MapQuality.HEADING_UNCERTAIN),
+            "unflagged_max": max(unflagged_h) if unflagged_h else math.nan,
+            "within_1sigma": float(np.mean(np.asarray(hz) <= 1)) if hz else math.nan}
     placements = sorted({r.extras["placement"] for r in results if "placement" in r.extras})
     if placements:  # generated rooms: the errors per placement rule
         out["by_placement"] = {}
@@ -448,6 +532,7 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                    seed: int = 0, seed_set: str | None = None, paths_file: str | None = None,
                    chain: str = DEFAULT_CHAIN, radio: RadioConfig | None = None,
                    detector: str = "dsp", joint_leakage: bool = False,
+                   headings: str | float | None = None, known_headings: bool = False,
                    progress: Callable[[int, int, float], None] | None = None
                    ) -> tuple[dict, list[PairResult]]:
     """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results).
@@ -472,6 +557,20 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         raise ConfigError(f"joint_leakage is a fit of the DSP's leakage model, which only the "
                           f"'full' chain runs (chain {chain!r})", key="joint_leakage",
                           value=joint_leakage)
+    if headings is not None and headings not in HEADING_MODES and not (
+            isinstance(headings, int | float) and math.isfinite(headings)):
+        raise ConfigError(f"headings must be one of {HEADING_MODES} or a number (deg), got "
+                          f"{headings!r}", key="headings", value=headings)
+    if known_headings and headings is None:
+        raise ConfigError("known_headings says the estimator is told the headings set by "
+                          "'headings'; give headings too", key="known_headings",
+                          value=known_headings)
+    if method == "paper" and headings is not None and (
+            not known_headings or headings == "random" or float(headings) % 90.0 != 0.0):
+        raise ConfigError("the paper method needs known, wall-aligned headings (multiples "
+                          f"of 90°); headings {headings!r}"
+                          f"{'' if known_headings else ' unknown to the estimator'}",
+                          key="headings", value=headings)
     if detector not in DETECTORS:
         raise ConfigError(f"detector must be one of {DETECTORS}, got {detector!r}",
                           key="detector", value=detector)
@@ -500,7 +599,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
             results.append(evaluate_pair(scenario, i, method, rtt_binning=rtt_binning,
                                          seed=seed, paths_file=paths_file, chain=chain,
                                          radio=radio, detector=detector,
-                                         joint_leakage=joint_leakage))
+                                         joint_leakage=joint_leakage, headings=headings,
+                                         known_headings=known_headings))
         except ConfigError:
             raise
         except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
@@ -522,6 +622,9 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                         seed_set)
     if joint_leakage:
         summary["joint_leakage"] = True
+    if headings is not None:
+        summary["headings"] = headings
+        summary["known_headings"] = known_headings
     summary["elapsed_s"] = time.monotonic() - t0
     return summary, results
 

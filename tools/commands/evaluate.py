@@ -82,6 +82,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--joint-leakage", action="store_true",
                    help="full chain: the DSP's joint fit of the leakage with the echoes near "
                         "it (DetectorConfig.joint_leakage; docs/dsp.md, near zero delay)")
+    p.add_argument("--headings", type=_headings, default=None, metavar="random|DEG",
+                   help="turn the nodes: 'random' (uniform per node, seeded) or DEG (both; "
+                        "22.5 puts every wall normal on a sector boundary); the estimator "
+                        "is told only node 2's pose relative to node 1 and finds the "
+                        "room's orientation (heading_error_deg in the JSON)")
+    p.add_argument("--known-headings", action="store_true",
+                   help="with --headings: tell the estimator the true headings (the "
+                        "known-heading baseline for the same pairs)")
     p.add_argument("--paths", metavar="FILE", default=None,
                    help="evaluate on an external paths file (sectormap.paths/1)")
     p.add_argument("--periods", type=int, default=None,
@@ -95,13 +103,27 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def _headings(text: str) -> str | float:
+    """``--headings``: ``random`` or a finite number of degrees."""
+    if text == "random":
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be 'random' or degrees, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be a finite number of degrees, got {text!r}")
+    return value
+
+
 def run(args: argparse.Namespace) -> int:
     radio = RadioConfig() if args.periods is None else RadioConfig(periods=args.periods)
     chain = args.chain or ("cir" if args.rtt_binning != "none" else DEFAULT_CHAIN)
     summary, results = run_evaluation(
         args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
         seed_set=args.seed_set, paths_file=args.paths, chain=chain, radio=radio,
-        detector=args.detector, joint_leakage=args.joint_leakage,
+        detector=args.detector, joint_leakage=args.joint_leakage, headings=args.headings,
+        known_headings=args.known_headings,
         progress=None if args.quiet else stderr_progress)
     if args.per_pair:
         with open(args.per_pair, "w") as fh:
@@ -111,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
                     "sigma_m": r.sigma_m, "rel_dim_error": r.rel_dim_error,
                     "wall_errors_m": r.wall_errors_m,
                     "truth_wall_distances_m": r.truth_wall_distances_m, "quality": r.quality,
-                    "error": r.error,
+                    "error": r.error, "heading_error_deg": r.heading_error_deg,
+                    "heading_sigma_deg": r.heading_sigma_deg,
                     **{k: v for k, v in r.extras.items() if k != "notes"}})) + "\n")
     if args.plot:
         summary["plots"] = plot_cdfs(results, summary, Path(args.plot))
@@ -151,6 +174,11 @@ def _print_table(s: dict) -> None:
     print(f"failed pairs {s['failed_pairs']}  flagged pairs {s['flagged_pairs']}  "  # noqa: T201
           f"unobserved walls {s['unobserved_walls']}  elapsed {s['elapsed_s']:.1f} s  "
           f"seeds {s['seeds'][0]}..{s['seeds'][1]} ({s['seed_set']})")
+    if "heading_error_deg" in s:
+        h = s["heading_error_deg"]
+        print(f"heading error: p50 {h['p50']:.2f} deg  p95 {h['p95']:.2f} deg  "  # noqa: T201
+              f"max {h['max']:.2f} deg  ({h['flagged_pairs']} pairs flagged "
+              f"HEADING_UNCERTAIN; unflagged max {h['unflagged_max']:.2f} deg)")
     for name in s.get("plots", []):
         print(f"plot: {name}")  # noqa: T201
 
@@ -199,4 +227,8 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
          ([0.6, 0.7, 1.2], [0.70, 0.75, 0.95]),
          "paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %",
          "absolute node-to-wall error [m]", 3, "node-to-wall distance")
+    heading = [abs(r.heading_error_deg) for r in results if r.heading_error_deg is not None]
+    if heading:
+        save("heading", [(heading, "node 1 heading")], ([2.0], [0.95]), "2° @ 95 %",
+             "absolute heading error [deg]", 15, "heading (unknown to the estimator)")
     return files
