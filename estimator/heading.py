@@ -50,9 +50,12 @@ HEADING_PERIOD_DEG = 90.0  # a rectangle is the same room after a quarter turn
 HEADING_GRID_STEP_DEG = 7.5  # coarse search step: the refinement converges from ±3.75°
 HEADING_CANDIDATES = 3  # best coarse headings refined
 HEADING_REFINE_ITERATIONS = 2  # fits of each, the echoes re-associated at the last heading
-# σ of a sector's echo power about the pattern's prediction (dB): unresolved wall+floor
-# companions and furniture at the same range change each sector's fit differently
-AMPLITUDE_SIGMA_DB = 3.0
+# σ of a sector's echo power about the pattern's prediction (dB): paths from other
+# directions at nearly the same range (corners, furniture) change each sector's fit
+# differently; in an empty room the two sectors' ratio is within 1.1 dB half the time, with
+# tails of 4-6 dB and outliers of tens of dB (another echo taken), hence a Cauchy loss
+AMPLITUDE_SIGMA_DB = 2.0
+HEADING_FIT_LOSS = "cauchy"  # redescending: an outlier's pull on the heading vanishes
 AMPLITUDE_MIN_SECTORS = 2  # a feature's level is free, so one sector says nothing
 HEADING_FIT_BOUND_DEG = 10.0  # the fine fit stays within this of its coarse start
 HEADING_UNCERTAIN_SIGMA_DEG = 3.0  # σ(φ) above this flags HEADING_UNCERTAIN
@@ -86,7 +89,7 @@ def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, No
     echoes the robust fit ``room`` (solved at ``phi0_deg``) associates: range residuals as
     in :func:`.robust._refine` with node 2's position turning with the heading, and the
     sector-amplitude residuals of every feature seen in :data:`AMPLITUDE_MIN_SECTORS` or
-    more sectors. Soft-L1 loss; the heading stays within :data:`HEADING_FIT_BOUND_DEG`."""
+    more sectors. Cauchy loss (:data:`HEADING_FIT_LOSS`); the heading stays within :data:`HEADING_FIT_BOUND_DEG`."""
     by0 = body_to_wall_frame(body, phi0_deg)
     t, _nodes, limits, view = robust._setup(index, by0, carrier_hz, companion_pull)
     walls = np.array(room.walls_m, dtype=float)
@@ -133,7 +136,7 @@ def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, No
                          [phi0_deg + HEADING_FIT_BOUND_DEG], np.full(len(keys), np.inf)])
     x0 = np.concatenate([np.clip(walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), [phi0_deg],
                          levels])
-    res = least_squares(resid, x0, loss="soft_l1", f_scale=robust.SOFT_L1_SCALE,
+    res = least_squares(resid, x0, loss=HEADING_FIT_LOSS, f_scale=robust.SOFT_L1_SCALE,
                         bounds=(lo, hi), x_scale=np.concatenate([np.full(nf, 0.5), [2.0],
                                                                  np.full(len(keys), 3.0)]))
     dof = max(len(res.fun) - len(x0), 1)
