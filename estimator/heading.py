@@ -18,12 +18,13 @@ What fixes ``φ`` (``docs/estimator.md``, "Unknown heading"):
 
 Stages: the robust solve (:func:`.robust.solve`) at every :data:`HEADING_GRID_STEP_DEG`
 over the 90° period, the :data:`HEADING_CANDIDATES` best by its joint score refined by a
-least-squares fit of walls and ``φ`` to both kinds of residual, the refined heading whose
-robust solve scores best kept, and the map solved there. σ(φ) comes from the fit's
+least-squares fit of walls and ``φ`` to both kinds of residual (re-associated
+:data:`HEADING_REFINE_ITERATIONS` times), the refined heading with the smallest σ kept,
+and the map solved there. σ(φ) comes from the fit's
 Jacobian (scaled by its residual spread); the walls' σ gain the change of the map over
 ±σ(φ). HEADING_UNCERTAIN flags a σ(φ) above :data:`HEADING_UNCERTAIN_SIGMA_DEG` or a rival
-heading more than :data:`HEADING_RIVAL_SEPARATION_DEG` away whose solve scored within
-:data:`.robust.TIE_MARGIN`.
+heading more than :data:`HEADING_RIVAL_SEPARATION_DEG` away whose solve scored better or
+within :data:`.robust.TIE_MARGIN` of the kept one's.
 """
 
 from __future__ import annotations
@@ -82,10 +83,39 @@ def _score(room: RoomMap) -> float:
     return float(room.extras["joint_top"][0][0])
 
 
+def _amplitude_groups(t: robust.EchoTable, walls: np.ndarray, poses: dict[int, NodePose]
+                      ) -> dict[tuple[int, str, int], dict[int, int]]:
+    """Per (node, kind, feature index): the table row of each sector's echo of that wall or
+    corner — in every sector whose modelled gain toward it is at least
+    :data:`.robust.VIEW_MIN_GAIN_DB` (the beam-edge sectors carry the most bearing: their
+    gain changes fastest), the echo nearest its predicted range within the association gate,
+    floor and ceiling echoes excluded; an echo two features could take goes to the nearer."""
+    best: dict[int, tuple[float, tuple[int, str, int]]] = {}
+    for n, p in poses.items():
+        mine = (t.node == n) & ~t.vertical
+        for kind, idx, r_pred, az, _b in robust._features(walls, p):
+            gain = sector_gain_db(az - t.sector_az_deg)
+            z = np.abs(t.range_m - r_pred) / t.sigma_m
+            ok = mine & (gain >= robust.VIEW_MIN_GAIN_DB) & (z <= robust.ASSOCIATION_GATE_SIGMA)
+            for s in np.unique(t.sector[ok]):
+                rows = np.flatnonzero(ok & (t.sector == s))
+                r = int(rows[np.argmin(z[rows])])
+                if r not in best or z[r] < best[r][0]:
+                    best[r] = (float(z[r]), (n, kind, idx))
+    groups: dict[tuple[int, str, int], dict[int, int]] = {}
+    for r, (_z, key) in best.items():
+        g = groups.setdefault(key, {})
+        s = int(t.sector[r])
+        if s not in g:  # one echo per sector: two rows of one sector cannot both be it
+            g[s] = r
+    return groups
+
+
 def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, NodePose],
                    room: RoomMap, phi0_deg: float, carrier_hz: float = k.DEFAULT_CARRIER_HZ,
-                   *, companion_pull: bool = True) -> tuple[float, float]:
-    """Node 1's heading (deg, walls' frame) and its 1-σ fitted jointly with the walls to the
+                   *, companion_pull: bool = True) -> tuple[float, float, float]:
+    """Node 1's heading (deg, walls' frame), its 1-σ and the fit's mean loss per residual,
+    fitted jointly with the walls to the
     echoes the robust fit ``room`` (solved at ``phi0_deg``) associates: range residuals as
     in :func:`.robust._refine` with node 2's position turning with the heading, and the
     sector-amplitude residuals of every feature seen in :data:`AMPLITUDE_MIN_SECTORS` or
@@ -96,16 +126,10 @@ def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, No
     free = np.flatnonzero(~np.isnan(walls))
     assoc = robust._associate(by0, walls, view)
     if not assoc or len(free) == 0:
-        return phi0_deg, math.inf
+        return phi0_deg, math.inf, math.inf
     rows = np.array([a[0] for a in assoc])
     sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
-    # per (node, feature): the strongest associated echo of each sector
-    groups: dict[tuple[int, str, int], dict[int, int]] = {}
-    for row, kind, fi, _w, n in assoc:
-        g = groups.setdefault((n, kind, fi), {})
-        s = int(t.sector[row])
-        if s not in g or t.power_db[row] > t.power_db[g[s]]:
-            g[s] = int(row)
+    groups = _amplitude_groups(t, walls, by0)
     keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
     amp_rows = [(gi, s, r) for gi, key in enumerate(keys) for s, r in groups[key].items()]
     a_gi = np.array([a[0] for a in amp_rows], dtype=int)
@@ -146,7 +170,7 @@ def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, No
         sigma = math.sqrt(max(float(cov[nf, nf]), 0.0) * max(1.0, chi2))
     except np.linalg.LinAlgError:
         sigma = math.inf
-    return float(res.x[nf]), sigma
+    return float(res.x[nf]), sigma, float(2.0 * res.cost / len(res.fun))
 
 
 def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
@@ -182,11 +206,13 @@ def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
     for g in starts:
         phi = g
         for _ in range(HEADING_REFINE_ITERATIONS):  # re-associated at each better heading
-            phi, sig = refine_heading(index, body, at(phi), phi, carrier_hz,
-                                      companion_pull=companion_pull)
-        refined.append((_score(at(phi)), phi, sig))
-    refined.sort(key=lambda r: -r[0])
-    best_score, phi, sig = refined[0]
+            phi, sig, loss = refine_heading(index, body, at(phi), phi, carrier_hz,
+                                            companion_pull=companion_pull)
+        refined.append((_score(at(phi)), phi, sig, loss))
+    # the fit that pins the heading best (the robust score of a heading also moves with
+    # the walls the solve chose there, so it is no arbiter between close headings)
+    refined.sort(key=lambda r: r[2])
+    best_score, phi, sig, _loss = refined[0]
     # φ in (−90°, 0] (θ = −φ in [0°, 90°)): the same room, its walls named from there
     phi -= HEADING_PERIOD_DEG * math.ceil(phi / HEADING_PERIOD_DEG)
     room = at(phi)
@@ -201,9 +227,9 @@ def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
     uncertain = not (sig <= HEADING_UNCERTAIN_SIGMA_DEG)
     if uncertain:
         out_notes.append(f"heading: σ {sig:.1f}° of the fit")
-    for sc, other, _ in refined[1:]:
+    for sc, other, _, _ in refined[1:]:
         sep = abs(float(wrap_deg((other - phi) * 4.0)) / 4.0)  # on the 90° circle
-        if sep > HEADING_RIVAL_SEPARATION_DEG and best_score - sc < robust.TIE_MARGIN:
+        if sep > HEADING_RIVAL_SEPARATION_DEG and sc > best_score - robust.TIE_MARGIN:
             uncertain = True
             sig = max(sig, sep / 2.0)
             out_notes.append(f"heading: near-tie with {other:.1f}° (score gap "
@@ -215,7 +241,9 @@ def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
     ids = sorted(poses)
     extras = dict(room.extras, notes=out_notes,
                   heading={"node1_deg": phi, "sigma_deg": sig,
-                           "candidates_deg": [(round(s, 3), round(p, 2)) for s, p, _ in refined]})
+                           "candidates": [{"score": round(s, 3), "node1_deg": round(p, 2),
+                                           "sigma_deg": round(g, 2), "fit_loss": round(f, 3)}
+                                          for s, p, g, f in refined]})
     return RoomMap(walls_m=room.walls_m, sigma_m=tuple(float(s) for s in sigma),
                    poses=tuple(poses[n] for n in ids),
                    wall_distances_m=room.wall_distances_m, method="robust",

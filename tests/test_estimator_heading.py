@@ -113,13 +113,15 @@ def test_the_paper_method_refuses_an_unknown_heading_by_name():
 # --- the estimate -----------------------------------------------------------------------
 @pytest.mark.parametrize("headings", [(37.0, 211.0), (22.5, 22.5), (0.0, 90.0)])
 def test_an_unknown_heading_is_found_and_the_map_named_from_it(headings):
-    """Empty room (no furniture): the heading within 3 σ and 4°, walls within 0.35 m of the
-    truth in the map's naming, node 2 placed by its found pose."""
+    """Empty room (no furniture), a pair whose walls are all 1.3 m or more from both nodes
+    (walls inside the leakage taps are a separate problem): the heading within 3 σ and 4°,
+    walls within 0.35 m of the truth in the map's naming, node 2 placed by its found pose."""
     scene = "empty-room"
     from sectormap.estimator.evaluate import _scene_for
-    sc, index, _ = _scene_for(scene, 2, 0, None)
+    sc, index, _ = _scene_for(scene, 3, 0, None)
     radio = RadioConfig()
     sims = pair_simulators(sc, radio, index, seed=11, headings_deg=headings)
+    assert min(d for sim in sims for d in sim.truth.wall_distances_m) >= 1.3
     echoes = [e for sim in sims for e in node_echoes_full(sim, "robust", radio)]
     room = estimate(echoes, body_frame_poses(sims[0].truth.poses))
     walls, err, _ = _truth_in_map_frame(sims, room)
@@ -167,6 +169,19 @@ def test_evaluate_reports_heading_errors_against_the_truth():
     assert "heading_error_deg" not in known and all(r.heading_error_deg is None for r in kres)
     assert [r.extras["headings_deg"] for r in kres] == [r.extras["headings_deg"]
                                                         for r in results]
+
+
+def test_the_heading_sigma_is_honest_over_random_pairs():
+    """Twelve empty-room pairs, random headings: the error of every pair within 3 σ (a 3 σ
+    miss happens 0.3 % of the time for a Gaussian), a pair off by more than 5° flagged
+    HEADING_UNCERTAIN, and half the pairs within 3°."""
+    summary, results = run_evaluation("empty-room", 12, "robust", headings="random",
+                                      seed=700, progress=None)
+    errors = [abs(r.heading_error_deg) for r in results]
+    assert all(e <= 3.0 * r.heading_sigma_deg for e, r in zip(errors, results, strict=True))
+    assert all(r.quality & MapQuality.HEADING_UNCERTAIN
+               for e, r in zip(errors, results, strict=True) if e > 5.0)
+    assert summary["heading_error_deg"]["p50"] <= 3.0
 
 
 @pytest.mark.parametrize("kwargs, match", [
