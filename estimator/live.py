@@ -19,6 +19,17 @@ between sweeps when the caller has time for it, otherwise at the start of the ne
 so the next map uses it. Either way the maps depend only on the sequence of updates. The
 first estimate, and one after the contributing nodes or their poses change, is a full
 solve.
+
+Node 1's heading None (the room's orientation unknown; the poses in node 1's own frame, as
+:class:`~.types.NodePose` says): a full solve is :func:`.heading.solve_unknown_heading` —
+the first of the contributing nodes with the coarse search over the 90° period (~0.5 s),
+the searches redone when echoes moved on started at the current map's heading (a few
+robust solves, ~0.15 s). A hypothesis then holds the heading
+it was found at, and its refined fits run with the poses turned into the walls' frame there
+(:func:`.geometry.body_to_wall_frame`): every map carries those poses, the heading's σ
+(``heading_sigma_deg``), HEADING_UNCERTAIN when the full solve flagged it, and the walls'
+share of σ that the heading's σ gave the full solve. The robust method only: the paper's
+needs the headings.
 """
 
 from __future__ import annotations
@@ -34,7 +45,8 @@ import numpy as np
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.geometry import validate_poses
+from sectormap.estimator.geometry import body_to_wall_frame, heading_unknown, validate_poses
+from sectormap.estimator.heading import solve_unknown_heading
 from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
 from sectormap.estimator.paper import estimate_paper
 from sectormap.estimator.robust import (
@@ -227,18 +239,23 @@ class _Hypothesis:
     """The robust joint choice a full solve made, and the echoes it was made on."""
 
     map: RoomMap  # the full solve's map (extras: hypothesis_m, candidates_m, joint_top)
-    poses: dict[int, NodePose]
+    given: dict[int, NodePose]  # the poses the solve was given (node 1's own frame if
+    #   the heading was unknown)
+    poses: dict[int, NodePose]  # ... in the walls' frame: those its fits run with
     evidence: dict[int, dict]  # node -> _evidence of its merged echoes
     merged: dict[int, dict[int, SectorEchoes]]  # the merged echoes themselves
     quality: MapQuality  # what the solve added to the caller's quality (walls unobserved)
     notes: list[str]  # ... and to the caller's notes
     walls_m: tuple[float, float, float, float]  # the walls last fitted under it
+    # heading unknown: the share of each wall's σ (m) the heading's σ gave the full solve
+    heading_spread_m: np.ndarray | None = None
 
 
 class LiveEstimator:
     """The current room map, updated one sweep at a time.
 
-    ``poses``: the nodes' poses in node 1's frame (known, as in the paper); ``method``:
+    ``poses``: the nodes' poses in node 1's frame (known, as in the paper; or node 1's
+    heading None, robust method only: see the module doc); ``method``:
     ``"robust"`` (default) or ``"paper"``; ``history_sweeps``: sweeps per node merged;
     ``stale_after_s``: a node silent this long (by the ``now_s`` given to :meth:`update`,
     default ``time.monotonic()``) no longer contributes.
@@ -258,6 +275,10 @@ class LiveEstimator:
         if not (math.isfinite(stale_after_s) and stale_after_s > 0):
             raise EstimatorError(f"stale_after_s must be positive, got {stale_after_s!r}")
         self.poses = validate_poses(list(poses))
+        self.heading_unknown = heading_unknown(self.poses)
+        if self.heading_unknown and method != "robust":
+            raise EstimatorError("the paper method needs the nodes' headings (wall-aligned); "
+                                 "node 1's heading unknown needs method 'robust'")
         self.method = method
         self.carrier_hz = carrier_hz
         self.bandwidth_hz = bandwidth_hz
@@ -275,6 +296,8 @@ class LiveEstimator:
                          "bad_capture_sectors": 0}
         if method == "robust":
             self.counters.update(full_solves=0, refined_updates=0)
+            if self.heading_unknown:  # full solves with the coarse search / from a heading
+                self.counters.update(heading_searches=0, heading_refits=0)
         self._negative_notes: list[str] = []
         self._hypothesis: _Hypothesis | None = None
         # the inputs of the last estimate when its echoes no longer agreed with the
@@ -380,7 +403,8 @@ class LiveEstimator:
                                for se in h if se}))
         m = RoomMap(m.walls_m, m.sigma_m, m.poses, m.wall_distances_m, m.method, sweeps,
                     m.quality, {**m.extras, "sweeps_per_node": {
-                        n: len(self._history[n]) for n in index}})
+                        n: len(self._history[n]) for n in index}},
+                    heading_sigma_deg=m.heading_sigma_deg)
         self.counters["estimates"] += 1
         self.current = m
         return m
@@ -395,17 +419,35 @@ class LiveEstimator:
             return
         index, by_id, quality, notes = self._pending
         self._pending = None
-        try:
-            self._full_solve(index, by_id, quality, notes)
+        try:  # the same nodes as the current map: a heading to be found starts at its
+            self._full_solve(index, by_id, quality, notes, self._current_heading_deg())
         except EstimatorError as exc:  # the refined maps go on under the old hypothesis
             self.counters["failed_estimates"] += 1
             log.warning("hypothesis search failed: %s", exc)
 
     def _full_solve(self, index: dict[int, dict[int, SectorEchoes]],
                     by_id: dict[int, NodePose], quality: MapQuality,
-                    notes: list[str]) -> RoomMap:
-        m = solve(index, by_id, quality, list(notes), self.carrier_hz,
-                  companion_pull=self.companion_pull)
+                    notes: list[str], start_deg: float | None = None) -> RoomMap:
+        """The hypothesis search on these echoes; with node 1's heading unknown, from
+        ``start_deg`` (walls' frame) or, ``None``, with the coarse search."""
+        spread = None
+        if self.heading_unknown:
+            m = solve_unknown_heading(index, by_id, quality, list(notes), self.carrier_hz,
+                                      companion_pull=self.companion_pull,
+                                      start_deg=start_deg)
+            self.counters["heading_searches" if start_deg is None else "heading_refits"] += 1
+            fit_poses = body_to_wall_frame(by_id, m.extras["heading"]["node1_deg"])
+            # the fit's own σ at that heading (the refit of a solve's own echoes is that
+            # solve): what the full map's σ has on top of it is the heading's share
+            own = refine_hypothesis(index, fit_poses, quality, list(notes), m, self.carrier_hz,
+                                    companion_pull=self.companion_pull)
+            full_s, own_s = np.array(m.sigma_m), np.array(own.sigma_m)
+            with np.errstate(invalid="ignore"):
+                spread = np.sqrt(np.maximum(full_s ** 2 - own_s ** 2, 0.0))
+        else:
+            m = solve(index, by_id, quality, list(notes), self.carrier_hz,
+                      companion_pull=self.companion_pull)
+            fit_poses = dict(by_id)
         self.counters["full_solves"] += 1
         added = MapQuality(m.quality & ~quality & ~MapQuality.INCONSISTENT)
         if added & MapQuality.WALL_UNOBSERVED:
@@ -413,10 +455,22 @@ class LiveEstimator:
         own_notes = [n for n in m.extras["notes"][len(notes):]
                      if not n.startswith("reduced chi2")]
         self._hypothesis = _Hypothesis(
-            map=m, poses=dict(by_id), merged=dict(index),
+            map=m, given=dict(by_id), poses=fit_poses, merged=dict(index),
             evidence={n: _evidence(sectors) for n, sectors in index.items()},
-            quality=added, notes=own_notes, walls_m=m.walls_m)
+            quality=added, notes=own_notes, walls_m=m.walls_m, heading_spread_m=spread)
         return m
+
+    def _current_heading_deg(self) -> float | None:
+        """Node 1's heading (walls' frame) in the current map, when it found one: where the
+        next full solve starts."""
+        m = self.current
+        if m is None or not m.heading_sigma_deg:
+            return None
+        for p in m.poses:
+            given = self.poses.get(p.node_id)
+            if p.node_id in m.heading_sigma_deg and given is not None:
+                return float(p.heading_deg - (given.heading_deg or 0.0))
+        return None
 
     def _robust(self, index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
                 quality: MapQuality, notes: list[str]) -> RoomMap:
@@ -424,12 +478,21 @@ class LiveEstimator:
         hypothesis (see the module doc)."""
         self.prepare()
         h = self._hypothesis
-        if h is None or h.poses != by_id:
+        if h is None or h.given != by_id:  # the first solve of these nodes: a heading to be
+            # found is searched over the whole period (as a batch estimate does)
             return self._full_solve(index, by_id, quality, notes)
-        m = refine_hypothesis(index, by_id, quality | h.quality, notes + h.notes, h.map,
+        m = refine_hypothesis(index, h.poses, quality | h.quality, notes + h.notes, h.map,
                               self.carrier_hz, companion_pull=self.companion_pull,
                               start_m=h.walls_m)
         h.walls_m = m.walls_m  # the next fit starts from this one
+        if h.heading_spread_m is not None:  # the hypothesis's heading, its σ and share
+            sigma = np.array(m.sigma_m)
+            sigma = np.where(np.isfinite(h.heading_spread_m),
+                             np.hypot(sigma, h.heading_spread_m), sigma)
+            m = dataclasses.replace(
+                m, sigma_m=tuple(float(v) for v in sigma),
+                extras={**m.extras, "heading": h.map.extras.get("heading")},
+                heading_sigma_deg=dict(h.map.heading_sigma_deg))
         self.counters["refined_updates"] += 1
         for n, sectors in index.items():
             if sectors.keys() == h.merged[n].keys() and all(
