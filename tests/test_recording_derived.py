@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import math
 import zipfile
 
 import numpy as np
 import pytest
 
 from sectormap.estimator.synthetic import synthetic_sweep
-from sectormap.estimator.types import NodePose
+from sectormap.estimator.types import MapQuality, NodePose, RoomMap
 from sectormap.firmware_iface.base import RadioConfig
 from sectormap.tools.record.derived import (
     DerivedWriter,
@@ -69,6 +70,23 @@ def test_entries_read_back_equal_to_the_last_bit(tmp_path):
             entry_digest(None, echoes, room_map)
     assert derived_summary(tmp_path / "derived")["chunks"] == 3
     assert derived_summary(tmp_path / "derived")["entries"] == 5
+
+
+def test_a_map_with_found_headings_reads_back_with_its_heading_sigma(tmp_path):
+    # node 1's heading unknown: the map's poses hold the found headings, heading_sigma_deg
+    # their σ (∞ when the fit gave no bound), and the pose the estimator got has None
+    room = RoomMap(walls_m=(-6.7, 1.1, -4.1, 0.6), sigma_m=(0.2, 0.2, 0.2, 0.8),
+                   poses=(NodePose(1, 0.0, 0.0, -53.2), NodePose(2, -3.0, -1.5, 109.8)),
+                   wall_distances_m={1: (6.7, 1.1, 4.1, 0.6), 2: (3.7, 4.1, 2.6, 2.1)},
+                   method="robust", quality=MapQuality.HEADING_UNCERTAIN,
+                   heading_sigma_deg={1: 2.5, 2: math.inf})
+    w = DerivedWriter(tmp_path / "derived", flush_entries=1)
+    w.add(node_id=1, sweep_id=0, session_seq=0, room_map=room,
+          pose=NodePose(1, 0.0, 0.0, None), time_s=1.0)
+    w.close()
+    (e,) = load_derived(tmp_path / "derived")
+    assert e.room_map == room and e.room_map.room_axis_deg == pytest.approx(53.2)
+    assert e.pose == NodePose(1, 0.0, 0.0, None)
 
 
 def test_chunks_open_with_numpy_without_pickle_and_carry_a_versioned_manifest(tmp_path):

@@ -181,7 +181,75 @@ def test_end_of_stream_is_a_heartbeat_flag_absent_meaning_false():
     bad = s.decode(_frames(s.TOPIC_HEARTBEAT, {**end.body, "end": "yes"}))
     with pytest.raises(StreamError, match="end"):
         s.heartbeat_is_end(bad)
-    assert s.SCHEMA_MINOR == 1 and end.minor == 1
+    assert s.SCHEMA_MINOR >= 1 and end.minor == s.SCHEMA_MINOR
+
+
+def _turned_room(sigma_deg=2.5) -> RoomMap:
+    """A map whose node-1 heading the estimator found (-53.2° in the walls' frame)."""
+    return RoomMap(walls_m=(-6.69, 1.06, -4.07, 0.60), sigma_m=(0.18, 0.16, 0.18, 0.82),
+                   poses=(NodePose(1, 0.0, 0.0, -53.2), NodePose(2, -3.0, -1.5, 109.8)),
+                   wall_distances_m={1: (6.69, 1.06, 4.07, 0.6), 2: (3.69, 4.06, 2.57, 2.1)},
+                   method="robust", quality=MapQuality.HEADING_UNCERTAIN,
+                   heading_sigma_deg={1: sigma_deg, 2: sigma_deg})
+
+
+def test_map_and_poses_carry_the_found_headings_their_sigma_and_the_room_axis():
+    room = _turned_room()
+    frames = _frames(s.TOPIC_MAP, s.room_map_body(room))
+    body = _header(frames)["body"]
+    assert body["heading_sigma_deg"] == {"1": 2.5, "2": 2.5}
+    assert body["room_axis_deg"] == pytest.approx(53.2)
+    assert body["quality_flags"] == ["HEADING_UNCERTAIN"]
+    back = s.room_map_from_message(s.decode(frames))
+    assert back.poses == room.poses and back.heading_sigma_deg == room.heading_sigma_deg
+    assert back.room_axis_deg == room.room_axis_deg and back.quality == room.quality
+    pmsg = s.decode(_frames(s.TOPIC_POSES, s.poses_body(room.poses, room.heading_sigma_deg)))
+    assert s.poses_from_message(pmsg) == room.poses
+    assert s.poses_heading_sigma(pmsg) == {1: 2.5, 2: 2.5}
+    # no bound on the heading (the fit failed): null on the wire, ∞ back
+    unbounded = s.room_map_from_message(s.decode(_frames(
+        s.TOPIC_MAP, s.room_map_body(_turned_room(math.inf)))))
+    assert unbounded.heading_sigma_deg == {1: math.inf, 2: math.inf}
+
+
+def test_messages_without_heading_fields_still_parse_as_given_headings():
+    body = s.room_map_body(_room())
+    assert body["heading_sigma_deg"] == {} and body["room_axis_deg"] is None
+    for key in ("heading_sigma_deg", "room_axis_deg"):
+        del body[key]
+    for p in body["poses"]:
+        del p["heading_deg"]  # minor 0: a pose without a heading is wall-aligned
+    back = s.room_map_from_message(s.decode(_frames(s.TOPIC_MAP, body)))
+    assert back.heading_sigma_deg == {} and back.room_axis_deg is None
+    assert all(p.heading_deg == 0.0 for p in back.poses)
+    pmsg = s.decode(_frames(s.TOPIC_POSES, s.poses_body(_room().poses)))
+    assert "heading_sigma_deg" not in pmsg.body and s.poses_heading_sigma(pmsg) == {}
+
+
+def test_an_unknown_heading_travels_as_null():
+    sectors = (SectorEchoes(1, 0, 0, (Echo(0, 1e-8, 1e-10, 20.0, 1e-3),), -120.0),)
+    frame = s.EchoFrame(1, 0, 1.0, sectors, NodePose(1, 0.0, 0.0, None))
+    body, arrays = s.echoes_message_parts(frame)
+    assert body["pose"]["heading_deg"] is None
+    back = s.echo_frame_from_message(s.decode(_frames(s.TOPIC_ECHOES, body, arrays)))
+    assert back.pose == NodePose(1, 0.0, 0.0, None)
+
+
+@pytest.mark.parametrize(("change", "needle"), [
+    ({"room_axis_deg": 95.0}, "room_axis_deg must be in"),
+    ({"room_axis_deg": 10.0}, "disagrees"),
+    ({"room_axis_deg": "53"}, "room_axis_deg must be a finite number"),
+    ({"heading_sigma_deg": {"1": -1.0}}, ">= 0"),
+    ({"heading_sigma_deg": {"x": 1.0}}, "must be a node id"),
+    ({"heading_sigma_deg": {"3": 1.0}, "room_axis_deg": None}, "without a heading"),
+    ({"heading_sigma_deg": [1.0]}, "must be an object"),
+    ({"heading_sigma_deg": {str(i): 1.0 for i in range(s.MAX_HEADING_NODES + 1)}},
+     "at most"),
+])
+def test_bad_heading_fields_are_refused_naming_them(change, needle):
+    body = {**s.room_map_body(_turned_room()), **change}
+    with pytest.raises(StreamError, match=needle):
+        s.room_map_from_message(s.decode(_frames(s.TOPIC_MAP, body)))
 
 
 def test_echo_frame_with_sectors_claiming_more_echoes_than_sent_is_refused():
@@ -194,7 +262,8 @@ def test_echo_frame_with_sectors_claiming_more_echoes_than_sent_is_refused():
 
 # --- fuzzing: nothing but StreamError ever comes out of the decoders -----------------------
 _TYPED = (s.room_map_from_message, s.echo_frame_from_message, s.cir_from_message,
-          s.poses_from_message, s.heartbeat_fields, s.heartbeat_is_end, s.truth_from_body)
+          s.poses_from_message, s.poses_heading_sigma, s.heartbeat_fields, s.heartbeat_is_end,
+          s.truth_from_body)
 
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=8),
@@ -203,7 +272,8 @@ json_values = st.recursive(
     max_leaves=20)
 
 _VALID = {
-    s.TOPIC_MAP: _frames(s.TOPIC_MAP, s.room_map_body(_room())),
+    s.TOPIC_MAP: _frames(s.TOPIC_MAP, s.room_map_body(_turned_room())),
+    s.TOPIC_POSES: _frames(s.TOPIC_POSES, s.poses_body(_turned_room().poses, {1: 2.0})),
     s.TOPIC_ECHOES: _frames(s.TOPIC_ECHOES, *s.echoes_message_parts(s.EchoFrame(
         1, 0, 1.0, (SectorEchoes(1, 0, 0, (Echo(0, 1e-8, 1e-10, 20.0, 1e-3),), -120.0),),
         NodePose(1, 0.0, 0.0)))),

@@ -160,6 +160,9 @@ def map_from_dict(d: dict, where: str = "map") -> Any:
         data.update(poses=poses, wall_distances_m=wall, quality=MapQuality(d["quality"]))
         if "sweeps" in data:
             data["sweeps"] = tuple(tuple(s) for s in data["sweeps"])
+        if "heading_sigma_deg" in data:  # found headings' σ (node ids are JSON strings)
+            data["heading_sigma_deg"] = {int(k): float(v)
+                                         for k, v in data["heading_sigma_deg"].items()}
         for key in ("walls_m", "sigma_m"):
             data[key] = tuple(data[key])
         return RoomMap(**data)

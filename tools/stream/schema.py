@@ -27,13 +27,16 @@ from typing import Any
 import numpy as np
 
 from sectormap.dsp.types import CIR, Echo, EchoFlags, SectorEchoes
+from sectormap.estimator.geometry import wrap_deg
 from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, RoomMap
 from sectormap.tools.stream.errors import StreamError
 
 # --- schema identity and limits (the one home of the stream's numbers) -------------------
 SCHEMA_NAME = "sectormap.stream"
 SCHEMA_MAJOR = 1  # incompatible changes bump this; decoders refuse other majors
-SCHEMA_MINOR = 1  # compatible additions (new optional fields) bump this; 1: heartbeat "end"
+SCHEMA_MINOR = 2  # compatible additions (new optional fields) bump this; 1: heartbeat "end";
+#   2: a pose's heading_deg null (unknown), heading_sigma_deg on map and poses, room_axis_deg
+MAX_HEADING_NODES = 64  # node entries a heading_sigma_deg object may hold
 
 TOPIC_MAP = "map"
 TOPIC_POSES = "poses"
@@ -293,17 +296,47 @@ def node_key(node_id: int) -> str:
 
 
 def pose_to_json(pose: NodePose) -> dict:
+    """A pose's JSON object; ``heading_deg`` null when unknown (node 1's, minor 2)."""
     return {"node_id": int(pose.node_id), "x_m": float(pose.x_m), "y_m": float(pose.y_m),
-            "heading_deg": float(pose.heading_deg)}
+            "heading_deg": None if pose.heading_deg is None else float(pose.heading_deg)}
 
 
 def pose_from_json(d: object, what: str = "pose") -> NodePose:
+    """The :class:`NodePose` of a pose object: ``heading_deg`` absent is 0 (minor 0-1),
+    null is unknown (``None``: the room's orientation is to be found)."""
     if not isinstance(d, dict):
         raise StreamError(f"{what} must be an object, got {d!r:.60}")
+    heading = d.get("heading_deg", 0.0)
     return NodePose(node_id=_int(_get(d, "node_id", what), f"{what}.node_id"),
                     x_m=_finite(_get(d, "x_m", what), f"{what}.x_m"),
                     y_m=_finite(_get(d, "y_m", what), f"{what}.y_m"),
-                    heading_deg=_finite(d.get("heading_deg", 0.0), f"{what}.heading_deg"))
+                    heading_deg=None if heading is None else
+                    _finite(heading, f"{what}.heading_deg"))
+
+
+def heading_sigma_json(sigma_deg: dict[int, float]) -> dict[str, float | None]:
+    """``heading_sigma_deg`` on the wire: node id (a string) → 1-σ (deg), ``null`` when the
+    fit gave no bound (∞)."""
+    return {str(int(n)): _null_if_nan(float(v)) for n, v in sorted(sigma_deg.items())}
+
+
+def heading_sigma_from_body(body: dict, what: str) -> dict[int, float]:
+    """The ``heading_sigma_deg`` of a map or poses body (absent: ``{}``, the headings were
+    given); ``null`` values read as ∞."""
+    raw = body.get("heading_sigma_deg", {})
+    if not isinstance(raw, dict) or len(raw) > MAX_HEADING_NODES:
+        raise StreamError(f"{what}.heading_sigma_deg must be an object of at most "
+                          f"{MAX_HEADING_NODES} node ids, got {raw!r:.60}")
+    out = {}
+    for key, v in raw.items():
+        if not (key.isascii() and key.isdigit() and len(key) <= 9):
+            raise StreamError(f"{what}.heading_sigma_deg key must be a node id, got "
+                              f"{key!r:.20}")
+        sigma = math.inf if v is None else _finite(v, f"{what}.heading_sigma_deg[{key}]")
+        if sigma < 0:
+            raise StreamError(f"{what}.heading_sigma_deg[{key}] must be >= 0, got {sigma}")
+        out[int(key)] = sigma
+    return out
 
 
 def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
@@ -332,6 +365,8 @@ def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
         "quality": int(room.quality),
         "quality_flags": [f.name for f in MapQuality if f and f in room.quality],
         "extras": _jsonable(room.extras),
+        "heading_sigma_deg": heading_sigma_json(room.heading_sigma_deg),
+        "room_axis_deg": room.room_axis_deg,
     }
     if source_wall_s is not None:
         body["source_wall_s"] = float(source_wall_s)
@@ -377,10 +412,27 @@ def room_map_from_message(msg: Message) -> RoomMap:
     extras = b.get("extras", {})
     if not isinstance(extras, dict):
         raise StreamError(f"{what}.extras must be an object, got {extras!r:.60}")
-    return RoomMap(walls_m=walls, sigma_m=sigma, poses=poses,  # type: ignore[arg-type]
+    heading_sigma = heading_sigma_from_body(b, what)
+    ids = {p.node_id for p in poses}
+    if not set(heading_sigma) <= ids or any(
+            p.heading_deg is None for p in poses if p.node_id in heading_sigma):
+        raise StreamError(f"{what}.heading_sigma_deg names node(s) {sorted(heading_sigma)} "
+                          f"without a heading among the poses {sorted(ids)}")
+    room = RoomMap(walls_m=walls, sigma_m=sigma, poses=poses,  # type: ignore[arg-type]
                    wall_distances_m=wall_distances, method=method,  # type: ignore[arg-type]
                    sweeps=tuple((int(n), int(s)) for n, s in sweeps_raw),
-                   quality=MapQuality(quality & _ALL_QUALITY), extras=extras)
+                   quality=MapQuality(quality & _ALL_QUALITY), extras=extras,
+                   heading_sigma_deg=heading_sigma)
+    axis = b.get("room_axis_deg")
+    if axis is not None:
+        axis = _finite(axis, f"{what}.room_axis_deg")
+        if not 0.0 <= axis < 90.0:
+            raise StreamError(f"{what}.room_axis_deg must be in [0, 90), got {axis}")
+        found = room.room_axis_deg
+        if found is None or abs(float(wrap_deg((axis - found) * 4.0))) > 4e-6:
+            raise StreamError(f"{what}.room_axis_deg {axis} disagrees with node 1's found "
+                              f"heading ({found})")
+    return room
 
 
 _ALL_QUALITY = sum(int(f) for f in MapQuality)
@@ -405,9 +457,14 @@ def truth_from_body(body: dict) -> tuple[tuple[float, ...], tuple[NodePose, ...]
     return walls, tuple(pose_from_json(p, "truth.poses") for p in poses_raw)
 
 
-def poses_body(poses: list[NodePose] | tuple[NodePose, ...]) -> dict:
-    """Body of a ``poses`` message."""
-    return {"poses": [pose_to_json(p) for p in poses]}
+def poses_body(poses: list[NodePose] | tuple[NodePose, ...],
+               heading_sigma_deg: dict[int, float] | None = None) -> dict:
+    """Body of a ``poses`` message; ``heading_sigma_deg``: the 1-σ of the headings the
+    estimator found (a map's), omitted when none was."""
+    body: dict = {"poses": [pose_to_json(p) for p in poses]}
+    if heading_sigma_deg:
+        body["heading_sigma_deg"] = heading_sigma_json(heading_sigma_deg)
+    return body
 
 
 def poses_from_message(msg: Message) -> tuple[NodePose, ...]:
@@ -417,6 +474,13 @@ def poses_from_message(msg: Message) -> tuple[NodePose, ...]:
     if not isinstance(raw, list):
         raise StreamError(f"poses body.poses must be a list, got {raw!r:.60}")
     return tuple(pose_from_json(p, f"poses[{i}]") for i, p in enumerate(raw))
+
+
+def poses_heading_sigma(msg: Message) -> dict[int, float]:
+    """The ``heading_sigma_deg`` of a ``poses`` message (``{}``: the headings were given)."""
+    if msg.topic != TOPIC_POSES:
+        raise StreamError(f"expected a {TOPIC_POSES} message, got {msg.topic}")
+    return heading_sigma_from_body(msg.body, "poses body")
 
 
 @dataclass(frozen=True)
