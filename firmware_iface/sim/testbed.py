@@ -18,6 +18,7 @@ The device args string ``sim:scenario=paper-room,pair=0,node=1,serial=SIM0001`` 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from dataclasses import dataclass, field
 
@@ -39,7 +40,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_SCENARIO = "paper-room"
 NOISE_SCENARIO = "noise"  # no channel model: noise only (fast driver tests, probe)
-SIM_ARG_KEYS = ("scenario", "pair", "node", "serial", "name", "seed", "api", "realtime")
+SIM_ARG_KEYS = ("scenario", "pair", "node", "serial", "name", "seed", "api", "realtime",
+                "headings")
 
 _lock = threading.RLock()
 _backend: SimUsbBackend | None = None
@@ -52,10 +54,12 @@ SWITCH_TRANSPORTS = ("sp8tsim", "pty", "hid", "http", "telnet")
 class ChannelSynthesiser:
     """Synthesiser backed by the channel simulator, one instance per radio setting."""
 
-    def __init__(self, scenario: str, pair: int, node: int, seed: int) -> None:
+    def __init__(self, scenario: str, pair: int, node: int, seed: int,
+                 headings_deg: tuple[float, float] | None = None) -> None:
         from sectormap.firmware_iface.sim.scene import load_scene
         self.scenario = scenario
         self.pair, self.node, self.seed = pair, node, seed
+        self.headings_deg = headings_deg  # the pair's nodes turned (None: the scene's)
         # loaded and checked now, so a bad scenario or pair fails when the node is created
         # (SceneError, a ConfigError), not in the middle of the first capture
         self._scene = load_scene(scenario)
@@ -81,7 +85,8 @@ class ChannelSynthesiser:
             sim = self._sims.get(key)
             if sim is None:
                 sim = ChannelSimulator(self.scene, radio=radio, pair=self.pair,
-                                       node=self.node, seed=self.seed)
+                                       node=self.node, seed=self.seed,
+                                       headings_deg=self.headings_deg)
                 self._sims = {key: sim}
         return sim
 
@@ -111,12 +116,15 @@ class SimNode:
     firmware: SimTransceiverFirmware
     switch: SwitchModel
     faults: FaultPlan = field(default_factory=FaultPlan)
+    headings_deg: tuple[float, float] | None = None  # the pair's nodes turned to these
 
     @property
     def radio_args(self) -> str:
         """The args string that opens this node's transceiver."""
         return (f"sim:scenario={self.scenario},pair={self.pair},node={self.node},"
-                f"serial={self.serial},name={self.name}")
+                f"serial={self.serial},name={self.name}" +
+                (f",headings={format_headings(self.headings_deg)}"
+                 if self.headings_deg is not None else ""))
 
     @property
     def switch_url(self) -> str:
@@ -175,14 +183,37 @@ def serve_switch(key: str, transport: str) -> str:
         return server.port if transport == "pty" else server.url  # type: ignore[attr-defined]
 
 
+def format_headings(headings_deg: tuple[float, float]) -> str:
+    """The ``headings=`` value of ``sim:`` args: node 1's and node 2's heading (deg, CCW
+    from the room's +x), ``H1/H2``, each in Python's shortest round-trip repr."""
+    return f"{float(headings_deg[0])!r}/{float(headings_deg[1])!r}"
+
+
+def parse_headings(text: str) -> tuple[float, float]:
+    """``H1/H2`` (deg) of ``sim:`` args → the two headings; :class:`ConfigError` otherwise."""
+    parts = text.split("/")
+    try:
+        values = tuple(float(v) for v in parts)
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not all(math.isfinite(v) for v in values):
+        raise ConfigError(f"sim: headings must be H1/H2, node 1's and node 2's heading in "
+                          f"degrees (finite numbers), got {text!r}", key="headings",
+                          value=text)
+    return values  # type: ignore[return-value]
+
+
 def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 1,
                 serial: str | None = None, name: str | None = None, seed: int = 0,
                 api_version: int = p.API_VERSION, synthesiser: Synthesiser | None = None,
                 faults: FaultPlan | None = None, switch_baudrate: int | None = p.SWITCH_BAUDRATE,
                 realtime: bool = True, frame_max_samples: int = p.DEFAULT_FRAME_MAX_SAMPLES,
-                replace: bool = False) -> SimNode:
+                replace: bool = False,
+                headings_deg: tuple[float, float] | None = None) -> SimNode:
     """Create a simulated node and plug its transceiver into :func:`usb_backend`.
 
+    ``headings_deg``: the pair's nodes turned to these headings (node 1's, node 2's; deg,
+    CCW from the room's +x) instead of the scene's.
     ``scenario="noise"`` (or an explicit ``synthesiser``) needs no channel model. With
     ``replace`` an existing node of the same name or serial is unplugged and replaced;
     otherwise an existing one is returned unchanged.
@@ -207,12 +238,13 @@ def create_node(*, scenario: str = DEFAULT_SCENARIO, pair: int = 0, node: int = 
         faults = faults if faults is not None else FaultPlan()
         if synthesiser is None:
             synthesiser = (NoiseSynthesiser(seed=seed) if scenario == NOISE_SCENARIO
-                           else ChannelSynthesiser(scenario, pair, node, seed))
+                           else ChannelSynthesiser(scenario, pair, node, seed, headings_deg))
         switch = SwitchModel(serial, faults=faults, baudrate=switch_baudrate)
         fw = SimTransceiverFirmware(serial, switch=switch, synthesiser=synthesiser,
                                     faults=faults, api_version=api_version, realtime=realtime,
                                     frame_max_samples=frame_max_samples)
-        sim_node = SimNode(name, serial, scenario, pair, node, seed, fw, switch, faults)
+        sim_node = SimNode(name, serial, scenario, pair, node, seed, fw, switch, faults,
+                           headings_deg)
         _nodes[name] = sim_node
         usb_backend().attach(fw)
         hid_backend().attach(SimHidSwitch(switch))
@@ -271,7 +303,7 @@ def nodes() -> list[SimNode]:
 
 
 def _reused_node(params: dict[str, str], pair: int, node: int, seed: int,
-                 api: int) -> SimNode | None:
+                 api: int, headings: tuple[float, float] | None = None) -> SimNode | None:
     """The existing node ``sim:`` args address (by serial, name or ``node<node>``), after
     checking that every parameter the args give agrees with it (:class:`ConfigError`)."""
     with _lock:
@@ -285,11 +317,13 @@ def _reused_node(params: dict[str, str], pair: int, node: int, seed: int,
             return None
         have = {"scenario": existing.scenario, "pair": existing.pair, "node": existing.node,
                 "seed": existing.seed, "api": existing.firmware.api_version,
-                "serial": existing.serial, "name": existing.name}
+                "serial": existing.serial, "name": existing.name,
+                "headings": existing.headings_deg}
         want = {"scenario": params.get("scenario"), "pair": pair if "pair" in params else None,
                 "node": node if "node" in params else None,
                 "seed": seed if "seed" in params else None,
-                "api": api if "api" in params else None, "serial": serial, "name": name}
+                "api": api if "api" in params else None, "serial": serial, "name": name,
+                "headings": headings}
         conflicts = {key: (v, have[key]) for key, v in want.items()
                      if v is not None and v != have[key]}
         if conflicts:
@@ -321,9 +355,10 @@ def node_from_args(params: dict[str, str]) -> SimNode:
         raise ConfigError(f"sim: pair, node, seed and api must be integers, got {params}",
                           key="args", value=params) from exc
     realtime = params.get("realtime", "1") not in ("0", "false", "off")
-    existing = _reused_node(params, pair, node, seed, api)
+    headings = parse_headings(params["headings"]) if "headings" in params else None
+    existing = _reused_node(params, pair, node, seed, api, headings)
     if existing is not None:
         return existing
     return create_node(scenario=params.get("scenario", DEFAULT_SCENARIO), pair=pair, node=node,
                        serial=params.get("serial"), name=params.get("name"), seed=seed,
-                       api_version=api, realtime=realtime)
+                       api_version=api, realtime=realtime, headings_deg=headings)
