@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 
 from sectormap.dsp.detect import warm_up
 from sectormap.estimator.types import NodePose
@@ -14,6 +15,7 @@ from sectormap.tools.commands.common import (
     stop_on_signals,
 )
 from sectormap.tools.session.agent import NodeAgent
+from sectormap.tools.session.config import UNKNOWN_HEADING
 from sectormap.tools.session.sources import SOURCES, SweepSource, open_source
 from sectormap.tools.stream import schema as s
 
@@ -38,24 +40,58 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--switch", metavar="URL", help="node: switch address, e.g. /dev/ttyUSB0, "
                    "mcl-usb:serial=X, http://HOST, telnet://HOST")
     p.add_argument("--pose", metavar="X,Y[,HEADING]",
-                   help="node: the node's pose in node 1's frame (m, m, deg)")
+                   help="node: the node's pose in node 1's frame (m, m, deg; no HEADING: 0); "
+                        "node 1's HEADING 'unknown': the room's orientation unknown, node 2's "
+                        "pose then relative to node 1")
+    p.add_argument("--headings", metavar="DEG|H1,H2",
+                   help="sim: the pair's nodes turned to these headings (room frame, deg; "
+                        "give both agents the same); the node's pose is then in node 1's own "
+                        "frame, node 1's heading unknown to the fusion's estimator")
     p.add_argument("--max-sweeps", type=int, default=None)
     add_server_arguments(p, default=None)
     p.set_defaults(func=cmd_agent)
 
 
 def _pose(node_id: int, text: str | None) -> NodePose:
+    """``X,Y[,HEADING]`` (m, m, deg; no heading: 0); node 1's HEADING ``unknown``: the
+    room's orientation unknown (the fusion's estimator finds it)."""
     try:
-        values = [float(v) for v in (text or "").split(",")]
-        if len(values) not in (2, 3):
+        parts = [v.strip() for v in (text or "").split(",")]
+        if len(parts) not in (2, 3):
+            raise ValueError(text)
+        heading = None if len(parts) == 3 and parts[2] == UNKNOWN_HEADING else \
+            float(parts[2]) if len(parts) == 3 else 0.0
+        x, y = float(parts[0]), float(parts[1])
+    except ValueError as exc:
+        raise ConfigError(f"--pose must be X,Y[,HEADING] in m, m, deg (HEADING "
+                          f"'{UNKNOWN_HEADING}' for node 1); got {text!r}",
+                          key="--pose", value=text) from exc
+    if heading is None and node_id != 1:
+        raise ConfigError(f"--pose {text!r}: only node 1's heading may be unknown (the "
+                          f"room's orientation); give node {node_id}'s heading relative to "
+                          f"node 1", key="--pose", value=text)
+    return NodePose(node_id, x, y, heading)
+
+
+def _headings(text: str | None) -> tuple[float, float] | None:
+    """``--headings H1,H2`` or ``DEG`` (both): the simulated pair turned (room frame)."""
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+        if len(values) not in (1, 2) or not all(math.isfinite(v) for v in values):
             raise ValueError(text)
     except ValueError as exc:
-        raise ConfigError(f"--pose must be X,Y[,HEADING] in m, m, deg; got {text!r}",
-                          key="--pose", value=text) from exc
-    return NodePose(node_id, *values)
+        raise ConfigError(f"--headings must be DEG or H1,H2 (node 1's, node 2's heading in "
+                          f"the room frame, deg; both agents of a pair get the same), got "
+                          f"{text!r}", key="--headings", value=text) from exc
+    return (values[0], values[-1])
 
 
 def _open(args: argparse.Namespace) -> SweepSource:
+    if args.headings is not None and args.source != "sim":
+        raise ConfigError("--headings turns the simulated pair (--source sim)",
+                          key="--headings", value=args.headings)
     if args.source == "synthetic":
         return open_source("synthetic", args.node, seed=args.seed,
                            sweep_rate_hz=args.sweep_rate_hz)
@@ -66,7 +102,7 @@ def _open(args: argparse.Namespace) -> SweepSource:
     if args.source == "sim":
         return open_source("sim", args.node, scenario=args.scenario, pair=args.pair,
                            seed=args.seed, sweep_rate_hz=args.sweep_rate_hz,
-                           radio_thread=True)
+                           radio_thread=True, headings_deg=_headings(args.headings))
     return open_source("node", args.node, radio_args=args.radio, switch=args.switch,
                        pose=_pose(args.node, args.pose), sweep_rate_hz=args.sweep_rate_hz,
                        radio_thread=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable
 from typing import Any
@@ -49,6 +50,7 @@ from sectormap.tools.session.setup import (
     session_calibrations,
 )
 from sectormap.tools.stream.errors import StreamError
+from sectormap.tools.stream.frames import heading_error_deg, truth_as_named_by
 from sectormap.tools.stream.gnuradio import GnuRadioCirPublisher, parse_endpoints
 
 log = logging.getLogger(__name__)
@@ -84,6 +86,8 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
     })
     if args.sim:
         overrides["sim.scenario"] = args.sim
+    if args.headings is not None:
+        overrides["sim.headings"] = _headings_arg(args.headings)
     if args.accumulate:
         overrides["session.accumulate"] = True
     if args.no_fsync:
@@ -114,6 +118,20 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
     if args.node or any("calibration" in d for d in nodes):
         overrides["nodes"] = nodes
     return sc.with_overrides(base, overrides)
+
+
+def _headings_arg(text: str) -> str | float:
+    """``--headings random|DEG`` → the session file's ``sim.headings``."""
+    if text in sc.HEADING_MODES:
+        return text
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ConfigError(f"--headings must be 'random' or a heading in degrees, got "
+                          f"{text!r}", key="--headings", value=text)
+    return value
 
 
 NODE_ARG_KEYS = ("radio", "switch", "pose", "calibration")  # keys of --node ID key=value,…
@@ -159,10 +177,12 @@ def _parse_node_arg(text: str) -> dict:
     for key, pieces in values.items():
         value = ",".join(pieces).strip(",")
         if key == "pose":
-            try:
-                d["pose"] = [float(v) for v in value.split(",")]
+            try:  # x,y[,heading]; heading "unknown": the room's orientation (node 1 only)
+                d["pose"] = [v.strip() if i == 2 and v.strip() == sc.UNKNOWN_HEADING
+                             else float(v) for i, v in enumerate(value.split(","))]
             except ValueError as exc:
-                raise ConfigError(f"--node {node_id} pose must be x,y[,heading], got "
+                raise ConfigError(f"--node {node_id} pose must be x,y[,heading] (heading in "
+                                  f"degrees, or '{sc.UNKNOWN_HEADING}' for node 1), got "
                                   f"{value!r}", key="nodes.pose", value=value) from exc
         else:
             if not value:
@@ -191,6 +211,21 @@ def _check_sim_request(args: argparse.Namespace, config: sc.SessionConfig) -> No
 
 
 
+def _check_heading_request(config: sc.SessionConfig, simulated: bool) -> None:
+    """``sim.headings`` turns simulated nodes only; an unknown heading needs the robust
+    method (the paper's takes the headings as given)."""
+    if config.sim_headings is not None and not simulated:
+        raise ConfigError("--headings / sim.headings turns the simulated nodes; this session "
+                          "opens real nodes (give node 1's pose as 0,0,unknown instead)",
+                          key="sim.headings", value=config.sim_headings)
+    unknown = config.sim_headings is not None if simulated else any(
+        n.pose is not None and n.pose[2] is None for n in config.nodes)
+    if unknown and config.method != "robust":
+        raise ConfigError(f"node 1's heading unknown needs the robust estimator; method "
+                          f"{config.method!r} takes the headings as given",
+                          key="session.method", value=config.method)
+
+
 def cmd_survey(args: argparse.Namespace) -> int:
     if args.write_config:
         path = sc.write_default(args.write_config)
@@ -202,8 +237,9 @@ def cmd_survey(args: argparse.Namespace) -> int:
         check_new_recording_path(config.recording_path)
     serve = check_foxglove_arguments(args)
     _check_sim_request(args, config)
-    warm_up()  # compile the echo detector before the radios start, not on the first sweep
     simulated = bool(args.sim) or is_simulated(config)
+    _check_heading_request(config, simulated)
+    warm_up()  # compile the echo detector before the radios start, not on the first sweep
     if simulated:
         nodes = open_sim_nodes(config, spec)
         max_sweeps = config.sweeps if config.sweeps is not None else \
@@ -280,8 +316,13 @@ def cmd_survey(args: argparse.Namespace) -> int:
     if live is not None:
         out["foxglove"] = live.summary()
     if nodes.truth is not None and room_map is not None:
-        out["truth"] = nodes.truth_info
-        out["error"] = map_errors(room_map, nodes.truth.walls_m)
+        out["truth"] = dict(nodes.truth_info)
+        h1_true = next(q.heading_deg for q in nodes.truth.poses if q.node_id == 1)
+        walls, turns = truth_as_named_by(room_map, nodes.truth.walls_m, h1_true)
+        out["error"] = map_errors(room_map, walls)
+        if room_map.room_axis_deg is not None:  # the map names its walls from its heading
+            out["truth"].update(map_walls_m=list(walls), map_quarter_turns=turns)
+            out["error"]["heading_error_deg"] = heading_error_deg(room_map, h1_true)
     if args.json:
         print_json(out)
     else:
@@ -349,12 +390,19 @@ def _print_map(out: dict) -> None:
             row = f"  {name:9s} {m['walls_m'][i]:+8.3f} ± {m['sigma_m'][i]:.3f}"
             if err is not None:
                 e = err["wall_error_m"][name]
-                row += f"   truth {out['truth']['walls_m'][i]:+8.3f}   error " + \
+                truth_walls = out["truth"].get("map_walls_m", out["truth"]["walls_m"])
+                row += f"   truth {truth_walls[i]:+8.3f}   error " + \
                     (f"{e:+.3f}" if e is not None else "n/a")
             lines.append(row)
         for p in m["poses"]:
+            sigma = m.get("heading_sigma_deg", {}).get(str(p["node_id"]))
             lines.append(f"  node {p['node_id']}: x {p['x_m']:+.3f}  y {p['y_m']:+.3f}  "
-                         f"heading {p['heading_deg']:.1f}°")
+                         f"heading {p['heading_deg']:.1f}°" +
+                         (f" ± {sigma:.1f}° (found)" if sigma is not None else ""))
+        if m.get("room_axis_deg") is not None:
+            he = (err or {}).get("heading_error_deg")
+            lines.append(f"  room axis in node 1's frame {m['room_axis_deg']:.1f}°" +
+                         (f"; heading error {he:+.1f}° (mod 90°)" if he is not None else ""))
         if err is not None:
             rw, rl = err["rel_width_error"], err["rel_length_error"]
             lines.append("  room-size error: width " +
@@ -379,10 +427,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--sim", metavar="SCENARIO", nargs="?", const=sc.DEFAULT_SCENARIO,
                    help="use the simulated radio on SCENARIO (default paper-room)")
     p.add_argument("--pair", type=int, help="node-pair placement of the scenario")
+    p.add_argument("--headings", metavar="random|DEG",
+                   help="simulated nodes turned: random (each uniform in [0, 360), seeded by "
+                        "--seed and --pair) or both at DEG (room frame); the estimator gets "
+                        "only node 2's pose relative to node 1 (node 1's heading unknown) and "
+                        "finds the room's orientation (session file: sim.headings)")
     p.add_argument("--seed", type=int, help="simulator noise seed")
     p.add_argument("--node", action="append", nargs="+", metavar="ID radio=..,switch=..,pose=x,y,h",
                    help="a real node, e.g. --node 1 radio=usb:serial=A1,switch=/dev/ttyUSB0,"
-                   "pose=0,0,0 (repeat for node 2)")
+                   "pose=0,0,0 (repeat for node 2); pose=x,y is heading 0; node 1's "
+                   "pose=0,0,unknown: the room's orientation unknown (node 2's pose then "
+                   "relative to node 1)")
     p.add_argument("--sweeps", type=int, help=f"sweeps per node (--sim default "
                    f"{SIM_DEFAULT_SWEEPS}; 0 = until Ctrl-C)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

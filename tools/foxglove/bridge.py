@@ -36,6 +36,7 @@ class FoxgloveBridge:
         self.clients = list(clients)
         self.channels = channels
         self.poses: dict[int, NodePose] = {}
+        self.found_headings = False  # the last map found the nodes' headings
         self.quality_flags: list[str] = []
         self.counters = {"maps": 0, "poses": 0, "echoes": 0, "cirs": 0, "heartbeats": 0,
                          "events": 0, "malformed": 0}
@@ -56,7 +57,10 @@ class FoxgloveBridge:
                 self.counters["poses"] += 1
             elif m.topic == s.TOPIC_ECHOES:
                 f = s.echo_frame_from_message(m)
-                pose = f.pose or self.poses.get(f.node_id)
+                # a map that found the headings places the node (an agent's pose is then
+                # in node 1's own frame, not the room's)
+                pose = self.poses.get(f.node_id) if self.found_headings else \
+                    (f.pose or self.poses.get(f.node_id))
                 self.channels.log_echoes(f.node_id, f.sweep_id, f.sectors, pose,
                                          f.sweep_end_wall_s)
                 self.counters["echoes"] += 1
@@ -78,6 +82,7 @@ class FoxgloveBridge:
         t_s = src if isinstance(src, float) else m.t_wall_s
         last = room.sweeps[-1] if room.sweeps else (None, None)
         self.poses.update({p.node_id: p for p in room.poses})
+        self.found_headings = bool(room.heading_sigma_deg)
         self.quality_flags = [f.name for f in MapQuality if f and f in room.quality]
         self.channels.log_map(room, t_s, truth_walls=None if truth is None else truth[0],
                               node_id=last[0], sweep_id=last[1],

@@ -23,6 +23,7 @@ from sectormap.tools.foxglove.messages import FoxgloveChannels
 from sectormap.tools.foxglove.writer import check_new_mcap_path, open_mcap_file
 from sectormap.tools.record.derived import load_derived
 from sectormap.tools.record.errors import Damage, RecordingError
+from sectormap.tools.record.format import recorded_pose
 from sectormap.tools.record.reader import RecordingReader
 
 
@@ -39,9 +40,7 @@ def _raw_context(rec: Path, damage: list[Damage]) -> tuple[dict, dict, list[Node
             seq, t = int(a["sectormap:session_seq"]), float(a["sectormap:timestamp_s"])
             times[seq] = max(t, times.get(seq, t))
     g = reader.global_info
-    poses = [NodePose(node_id=int(p["node_id"]), x_m=float(p["x_m"]), y_m=float(p["y_m"]),
-                      heading_deg=float(p.get("heading_deg", 0.0)))
-             for p in g.get("sectormap:poses") or []]
+    poses = [recorded_pose(p) for p in g.get("sectormap:poses") or []]
     return times, g, poses
 
 

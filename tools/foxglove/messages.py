@@ -136,7 +136,7 @@ def _num(v: float) -> float | None:
 
 def pose_json(p: NodePose) -> dict:
     return {"node_id": int(p.node_id), "x_m": _num(p.x_m), "y_m": _num(p.y_m),
-            "heading_deg": _num(p.heading_deg)}
+            "heading_deg": None if p.heading_deg is None else _num(p.heading_deg)}
 
 
 def snr_color(snr_db: float, lo: float = SNR_RANGE_DB[0], hi: float = SNR_RANGE_DB[1]
@@ -268,8 +268,9 @@ class FoxgloveChannels:
         of a live session: ``/echoes`` and ``/rays`` of its echoes, ``/cir`` of its CIR and,
         when the estimator made a map with it, ``/map``, ``/room``, ``/tf`` and ``/poses``,
         all at ``t_s`` (the sweep's end on the capture clock). ``pose``: the node's known
-        pose, else its pose in ``room_map``."""
-        if pose is None and room_map is not None:
+        pose, else its pose in ``room_map`` — which it is also when the map found the
+        headings (the known pose is then in node 1's own frame, not the room's)."""
+        if room_map is not None and (pose is None or room_map.heading_sigma_deg):
             pose = next((p for p in room_map.poses if p.node_id == node_id), None)
         if sector_echoes is not None:
             self.log_echoes(node_id, sweep_id, sector_echoes, pose, t_s)
@@ -340,7 +341,7 @@ class FoxgloveChannels:
                         for se in sectors]}
         self.echoes.log(body, log_time=ns)
         self._count(TOPIC_ECHOES)
-        if pose is None:
+        if pose is None or pose.heading_deg is None:  # not placed in the room (yet)
             return
         pts, colors = [], []
         for sector, e in sorted(best.items()):

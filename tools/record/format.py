@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 from sigmf import __specification__
 
+from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import BAD_CAPTURE_FLAGS, CaptureFlags, ConfigError, RadioConfig
 from sectormap.tools.record.errors import RecordingError
@@ -94,6 +95,14 @@ def pose_dict(node_id: int, pose: object) -> dict:
                              f"{type(pose).__name__}")
     d["node_id"] = int(node_id)
     return jsonable(d, f"poses[{node_id}]")
+
+
+def recorded_pose(q: Mapping) -> NodePose:
+    """A pose of a recording's ``sectormap:poses``: heading absent is 0, null unknown
+    (node 1's: the room's orientation was to be found, node 2's pose relative to node 1)."""
+    heading = q.get("heading_deg", 0.0)
+    return NodePose(int(q["node_id"]), float(q["x_m"]), float(q["y_m"]),
+                    None if heading is None else float(heading))
 
 
 def jsonable(obj: object, name: str) -> object:

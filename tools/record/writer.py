@@ -339,7 +339,8 @@ class SessionRecorder:
         carrier = float(self.radio.carrier_hz)
         half_bw = float(self.radio.bandwidth_hz) / 2.0
         pose = seg.global_info.get("sectormap:node_pose") or {}
-        heading = float(pose.get("heading_deg", 0.0))
+        # node 1's frame: node 1's heading unknown (null) is 0 in its own frame
+        heading = float(pose.get("heading_deg") or 0.0)
         for c, blob in zip(caps, blobs, strict=True):
             n_samples = len(blob) // (2 * dtype.itemsize)
             air_samples = (c.discard_periods + c.periods) * c.period_length

@@ -38,13 +38,15 @@ class NodeConfig:
     """One node: id, transceiver args string, switch URL, pose in node 1's frame.
 
     ``pose`` is ``(x_m, y_m, heading_deg)`` or ``None`` (simulated nodes take theirs from the
-    scenario; real nodes must give one).
+    scenario; real nodes must give one). Node 1's ``heading_deg`` may be ``None``
+    (``"unknown"`` in the file): the room's orientation is unknown, the estimator finds it,
+    and node 2's pose is given relative to node 1 (in node 1's own frame).
     """
 
     id: int
     radio: str = ""
     switch: str = ""
-    pose: tuple[float, float, float] | None = None
+    pose: tuple[float, float, float | None] | None = None
     calibration: str = ""  # this node's calibration file ("" = calibration.path or measure)
 
 
@@ -72,6 +74,7 @@ class SessionConfig:
     sim_scenario: str = DEFAULT_SCENARIO
     sim_pair: int = 0
     sim_seed: int = 0
+    sim_headings: str | float | None = None  # None: the scene's; "random" or deg: turned
 
     def to_dict(self) -> dict:
         """The nested TOML layout as a JSON-ready dict (round-trips through from_dict)."""
@@ -89,10 +92,12 @@ class SessionConfig:
                        "map_endpoint": self.stream_map_endpoint,
                        "snapshot_endpoint": self.stream_snapshot_endpoint},
             "sim": {"scenario": self.sim_scenario, "pair": self.sim_pair,
-                    "seed": self.sim_seed},
+                    "seed": self.sim_seed,
+                    **({"headings": self.sim_headings} if self.sim_headings is not None
+                       else {})},
             "nodes": [{"id": n.id, "radio": n.radio, "switch": n.switch,
                        "calibration": n.calibration,
-                       **({"pose": list(n.pose)} if n.pose is not None else {})}
+                       **({"pose": pose_to_list(n.pose)} if n.pose is not None else {})}
                       for n in self.nodes],
         }
 
@@ -217,14 +222,32 @@ def _sequence(d: dict) -> dict:
     return out
 
 
-def _pose(v: Any, key: str) -> tuple[float, float, float] | None:
+UNKNOWN_HEADING = "unknown"  # node 1's heading in a pose: the room's orientation unknown
+
+
+def pose_to_list(pose: tuple[float, float, float | None]) -> list:
+    """A node's pose as the session file writes it (``"unknown"`` for a heading None)."""
+    x, y, h = pose
+    return [x, y, UNKNOWN_HEADING if h is None else h]
+
+
+def _finite_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def _pose(v: Any, key: str) -> tuple[float, float, float | None] | None:
+    """``[x, y]`` (heading 0: wall-aligned, as always), ``[x, y, heading]`` or
+    ``[x, y, "unknown"]`` (heading None)."""
     if v is None:
         return None
     if not isinstance(v, list | tuple) or len(v) not in (2, 3) or not all(
-            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
-            for x in v):
-        raise _bad(key, v, "[x_m, y_m] or [x_m, y_m, heading_deg] (finite numbers)")
-    return (float(v[0]), float(v[1]), float(v[2]) if len(v) == 3 else 0.0)
+            _finite_number(x) for x in v[:2]) or (
+            len(v) == 3 and not (_finite_number(v[2]) or v[2] == UNKNOWN_HEADING)):
+        raise _bad(key, v, f"[x_m, y_m], [x_m, y_m, heading_deg] (finite numbers) or "
+                           f"[x_m, y_m, {UNKNOWN_HEADING!r}]")
+    if len(v) == 2:
+        return (float(v[0]), float(v[1]), 0.0)
+    return (float(v[0]), float(v[1]), None if v[2] == UNKNOWN_HEADING else float(v[2]))
 
 
 def _nodes(v: Any) -> tuple[NodeConfig, ...]:
@@ -242,11 +265,33 @@ def _nodes(v: Any) -> tuple[NodeConfig, ...]:
                        "the map is in, and node 2)")
         if any(o.id == node_id for o in out):
             raise _bad(f"{prefix}id", node_id, "unique among the nodes")
+        pose = _pose(n.get("pose"), f"{prefix}pose")
+        if pose is not None and pose[2] is None and node_id != 1:
+            raise ConfigError(
+                f"session config: {prefix}pose (node {node_id}) has heading "
+                f"{UNKNOWN_HEADING!r}, {n.get('pose')!r}: only node 1's heading may be "
+                f"unknown (the room's orientation); give node {node_id}'s heading relative "
+                f"to node 1", key=f"{prefix}pose", value=n.get("pose"))
         out.append(NodeConfig(id=node_id, radio=_str(n, "radio", prefix, ""),
-                              switch=_str(n, "switch", prefix, ""),
-                              pose=_pose(n.get("pose"), f"{prefix}pose"),
+                              switch=_str(n, "switch", prefix, ""), pose=pose,
                               calibration=_str(n, "calibration", prefix, "")))
     return tuple(out)
+
+
+HEADING_MODES = ("random",)  # sim.headings: "random", a number (deg) or absent
+
+
+def _headings(d: dict, key: str, prefix: str) -> str | float | None:
+    """``sim.headings``: ``"random"`` (each node uniform in [0, 360), seeded by the seed
+    and pair) or a number (both nodes at that heading, deg); absent: the scene's."""
+    if key not in d:
+        return None
+    v = d[key]
+    if v in HEADING_MODES:
+        return v
+    if _finite_number(v):
+        return float(v)
+    raise _bad(f"{prefix}{key}", v, "'random' or a heading in degrees (a finite number)")
 
 
 def from_dict(d: dict) -> SessionConfig:
@@ -264,7 +309,7 @@ def from_dict(d: dict) -> SessionConfig:
     stream = _table(d, "stream")
     _no_unknown(stream, ("enabled", "map_endpoint", "snapshot_endpoint"), "stream.")
     sim = _table(d, "sim")
-    _no_unknown(sim, ("scenario", "pair", "seed"), "sim.")
+    _no_unknown(sim, ("scenario", "pair", "seed", "headings"), "sim.")
     return SessionConfig(
         radio=_radio(_table(d, "radio")),
         sequence=_sequence(_table(d, "sequence")),
@@ -289,6 +334,7 @@ def from_dict(d: dict) -> SessionConfig:
         sim_scenario=_str(sim, "scenario", "sim.", DEFAULT_SCENARIO),
         sim_pair=_int(sim, "pair", "sim.", 0),
         sim_seed=_int(sim, "seed", "sim.", 0),
+        sim_headings=_headings(sim, "headings", "sim."),
     )
 
 
@@ -403,6 +449,8 @@ snapshot_endpoint = "{DEFAULT_SNAPSHOT_ENDPOINT}"
 scenario = "{DEFAULT_SCENARIO}"         # simulated scenario name or scene file
 pair = 0                       # node-pair placement of the scenario
 seed = 0                       # noise seed
+# headings = "random"          # turn the simulated nodes: "random" (seeded) or degrees;
+                               # the estimator then gets node 2's pose relative to node 1
 
 # Nodes. With no [[nodes]] tables both nodes are the simulated pair of [sim] (as written
 # here: the file runs on the simulated radio). For real nodes, one table each, e.g.:
@@ -411,6 +459,9 @@ seed = 0                       # noise seed
 # radio = "usb:serial=ABC123"           # transceiver args (`sectormap probe` lists them)
 # switch = "/dev/ttyUSB0"               # SP8T switch: serial port/URL, mcl-usb:serial=..., http://, telnet://
 # pose = [0.0, 0.0, 0.0]                # [x_m, y_m, heading_deg] in node 1's frame
+#                                       # ([x_m, y_m] = heading 0; [0.0, 0.0, "unknown"]:
+#                                       # the room's orientation unknown, found by the
+#                                       # estimator; node 2's pose then relative to node 1)
 # calibration = "node1-cal.json"        # optional (`sectormap calibrate`)
 #
 # [[nodes]]

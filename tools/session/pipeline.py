@@ -36,6 +36,7 @@ from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
 from sectormap.firmware_iface.errors import DeviceError, ProtocolError
 from sectormap.tools.record.errors import RecordingError
+from sectormap.tools.record.format import recorded_pose
 from sectormap.tools.record.reader import RecordingReader
 from sectormap.tools.record.writer import SessionRecorder
 from sectormap.tools.session import config as sc
@@ -334,9 +335,7 @@ def replay_pipeline(reader: RecordingReader) -> SessionPipeline:
             raise RecordingError(f"{where}: sectormap:calibration of node {node_id} "
                                  f"invalid: {exc}") from exc
     try:
-        poses = {int(q["node_id"]): NodePose(int(q["node_id"]), float(q["x_m"]),
-                                             float(q["y_m"]), float(q.get("heading_deg", 0.0)))
-                 for q in g.get("sectormap:poses", [])}
+        poses = {int(q["node_id"]): recorded_pose(q) for q in g.get("sectormap:poses", [])}
     except (KeyError, TypeError, ValueError) as exc:
         raise RecordingError(f"{where}: sectormap:poses invalid: {exc!r}") from exc
     return SessionPipeline(SweepProcessor(spec, cals),

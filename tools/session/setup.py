@@ -17,6 +17,7 @@ from typing import Any
 
 from sectormap.dsp.calibration import Calibration, load_calibration, measure_calibration
 from sectormap.dsp.sequences import SequenceSpec
+from sectormap.estimator.evaluate import pair_headings
 from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.session import config as sc
@@ -80,21 +81,34 @@ def _open_all(opener: Any, ids: list[int]) -> list[NodeSweepSource]:
     return sources
 
 
+def sim_headings(config: sc.SessionConfig) -> tuple[float, float] | None:
+    """The headings (deg, room frame) ``sim.headings`` turns the simulated pair to: as
+    ``sectormap evaluate --headings`` turns pair ``pair`` of noise seed ``seed`` (random:
+    seeded by ``seed + pair``); ``None`` for the scene's."""
+    return pair_headings(config.sim_headings, config.sim_seed + config.sim_pair)
+
+
 def open_sim_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes:
     """Both nodes of the configured scenario and pair, opened through the driver layer
     (pyusb on the simulated USB bus, pyserial on the simulated switch), with their true
-    poses, the room's truth and the simulated boards' system gain."""
+    poses, the room's truth and the simulated boards' system gain. ``sim.headings``: the
+    nodes turned, and their poses in node 1's own frame (the room's orientation unknown
+    to the estimator; :func:`.sources.open_sim_source`)."""
+    turned = sim_headings(config)
     sources = _open_all(lambda n: open_source(
         "sim", n, scenario=config.sim_scenario, pair=config.sim_pair, seed=config.sim_seed,
-        radio=config.radio, spec=spec, accumulate=config.accumulate), list(SIM_NODE_IDS))
+        radio=config.radio, spec=spec, accumulate=config.accumulate, headings_deg=turned),
+        list(SIM_NODE_IDS))
     truth = sources[0].truth
     assert truth is not None  # a simulated source always knows its room
     info = {"scenario": config.sim_scenario, "pair": config.sim_pair,
             "walls_m": list(truth.walls_m),
             "room_size_m": [truth.walls_m[1] - truth.walls_m[0],
                             truth.walls_m[3] - truth.walls_m[2]],
-            "wall_distances_m": {str(s.node_id): _wall_distances(truth.walls_m, s.pose)
-                                 for s in sources if s.pose is not None}}
+            "wall_distances_m": {str(q.node_id): _wall_distances(truth.walls_m, q)
+                                 for q in truth.poses}}
+    if turned is not None:
+        info["headings_deg"] = list(turned)
     return SessionNodes(sources=sources, truth=truth, antenna=sources[0].antenna,
                         truth_info=info)
 

@@ -36,6 +36,7 @@ import numpy as np
 
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.dsp.types import CIR, SectorEchoes
+from sectormap.estimator.evaluate import body_frame_poses
 from sectormap.estimator.synthetic import synthetic_sweep
 from sectormap.estimator.types import NodePose
 from sectormap.firmware_iface import base as k
@@ -44,6 +45,7 @@ from sectormap.firmware_iface.base import Capture, ConfigError, RadioConfig
 from sectormap.firmware_iface.node import Node
 from sectormap.firmware_iface.sim.channel import ChannelSimulator, pair_simulators
 from sectormap.firmware_iface.sim.scene import load_scene
+from sectormap.firmware_iface.sim.testbed import format_headings
 
 log = logging.getLogger(__name__)
 
@@ -343,20 +345,27 @@ def open_node_source(node_id: int, *, radio_args: str, switch: str,
                            radio_thread=radio_thread)
 
 
-def sim_serial(scenario: str, pair: int, node: int, seed: int) -> str:
-    """Serial of the simulated transceiver of one (scenario, pair, node, seed): distinct
-    for every combination (the simulated bus reuses a device by its serial) and within the
-    USB serial limit (``protocol.SERIAL_MAX_CHARS``, 16) for any values: ``SIM<node>-``
-    and a hash of all four parameters."""
+def sim_serial(scenario: str, pair: int, node: int, seed: int,
+               headings_deg: tuple[float, float] | None = None) -> str:
+    """Serial of the simulated transceiver of one (scenario, pair, node, seed[, headings]):
+    distinct for every combination (the simulated bus reuses a device by its serial) and
+    within the USB serial limit (``protocol.SERIAL_MAX_CHARS``, 16) for any values:
+    ``SIM<node>-`` and a hash of all the parameters."""
     prefix = f"SIM{node}-"
-    digest = hashlib.sha256(f"{scenario}\0{pair}\0{node}\0{seed}".encode()).hexdigest()
+    key = f"{scenario}\0{pair}\0{node}\0{seed}"
+    if headings_deg is not None:
+        key += f"\0{format_headings(headings_deg)}"
+    digest = hashlib.sha256(key.encode()).hexdigest()
     return prefix + digest[:p.SERIAL_MAX_CHARS - len(prefix)].upper()
 
 
-def sim_radio_args(scenario: str, pair: int, node: int, seed: int) -> str:
+def sim_radio_args(scenario: str, pair: int, node: int, seed: int,
+                   headings_deg: tuple[float, float] | None = None) -> str:
     """The driver-layer args string of a simulated transceiver (docs/protocol.md §5)."""
     return (f"sim:scenario={scenario},pair={pair},node={node},seed={seed},"
-            f"serial={sim_serial(scenario, pair, node, seed)}")
+            f"serial={sim_serial(scenario, pair, node, seed, headings_deg)}" +
+            (f",headings={format_headings(headings_deg)}" if headings_deg is not None
+             else ""))
 
 
 def sim_truth(sim: ChannelSimulator) -> Truth:
@@ -367,29 +376,48 @@ def sim_truth(sim: ChannelSimulator) -> Truth:
                              for q in t.poses))
 
 
+def body_frame_pose(truth: Truth, node_id: int) -> NodePose:
+    """What a node knows of its pose when the room's orientation is unknown: node 1 at the
+    origin of its own frame, heading ``None``; node 2's position and heading relative to
+    node 1 (the truth turned into node 1's own frame)."""
+    return next(q for q in body_frame_poses([(q.node_id, q.x_m, q.y_m, q.heading_deg)
+                                             for q in truth.poses]) if q.node_id == node_id)
+
+
 @register_source("sim")
 def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0,
                     seed: int = 0, radio: RadioConfig | None = None,
                     spec: SequenceSpec | None = None, accumulate: bool = False,
                     sweep_rate_hz: float | None = None,
-                    radio_thread: bool = False) -> NodeSweepSource:
+                    radio_thread: bool = False,
+                    headings_deg: tuple[float, float] | None = None) -> NodeSweepSource:
     """Node ``node_id`` (1 or 2) of the simulated pair ``pair`` of ``scenario``, opened
     through the driver layer, with its true pose, the room's truth, the board's system
-    gain and the scene's sector antennas."""
+    gain and the scene's sector antennas.
+
+    ``headings_deg`` (node 1's, node 2's; deg, CCW from the room's +x): the pair's nodes
+    turned to these headings, and the room's orientation unknown to the node: its pose is
+    then in node 1's own frame (:func:`body_frame_pose`; node 1's heading ``None``), the
+    truth stays in the room's axes."""
     if node_id not in SIM_NODE_IDS:
         raise ConfigError(f"a simulated pair has nodes 1 and 2, got {node_id}",
                           key="node_id", value=node_id)
     radio = radio or RadioConfig()
     spec = spec or default_sequence(radio)
-    sim = pair_simulators(load_scene(scenario), radio, pair=pair, seed=seed)[node_id - 1]
+    if headings_deg is not None:
+        headings_deg = (float(headings_deg[0]), float(headings_deg[1]))
+    sim = pair_simulators(load_scene(scenario), radio, pair=pair, seed=seed,
+                          headings_deg=headings_deg)[node_id - 1]
     truth = sim_truth(sim)
-    node = Node.open(node_id, sim_radio_args(scenario, pair, node_id, seed),
-                     f"sp8tsim://{sim_serial(scenario, pair, node_id, seed)}",
+    node = Node.open(node_id, sim_radio_args(scenario, pair, node_id, seed, headings_deg),
+                     f"sp8tsim://{sim_serial(scenario, pair, node_id, seed, headings_deg)}",
                      fmt=_capture_format(accumulate))
     _configured(node, radio, spec)
     sectors = sim.sectors  # the scene's antennas (its [antenna] table, or the default)
+    pose = next(q for q in truth.poses if q.node_id == node_id) if headings_deg is None \
+        else body_frame_pose(truth, node_id)
     return NodeSweepSource(
-        node, spec, pose=next(q for q in truth.poses if q.node_id == node_id), truth=truth,
+        node, spec, pose=pose, truth=truth,
         system_gain=complex(sim.adc_scale) / k.ADC_FULL_SCALE_CODE,
         antenna={"gain_dbi": float(sectors.peak_gain_dbi),
                  "beamwidth_deg": float(sectors.beamwidth_deg),
