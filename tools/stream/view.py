@@ -3,7 +3,9 @@
 :func:`draw_state` renders a client's state (latest ``map`` and ``echoes`` messages) onto
 an axes: the estimated room rectangle with a ±σ band on every wall, the true room dashed
 when the source is simulated, node poses, and each sector's strongest echo as a ray from
-its node, coloured by the echo's SNR. :func:`~sectormap.estimator.evaluate.map_errors` gives the
+its node, coloured by the echo's SNR. A map that found node 1's heading (``room_axis_deg``)
+is drawn in node 1's own frame: node 1 at the origin facing +x, the room turned by
+``room_axis_deg`` (:func:`map_geometry` computes what is drawn). :func:`~sectormap.estimator.evaluate.map_errors` gives the
 error against truth.
 """
 
@@ -13,14 +15,23 @@ import logging
 import math
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from sectormap.estimator.evaluate import map_errors
+from sectormap.estimator.types import NodePose, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
+from sectormap.tools.stream.frames import (
+    heading_error_deg,
+    node1_heading_deg,
+    pose_in_node1_frame,
+    room_corners,
+    truth_as_named_by,
+)
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -37,19 +48,79 @@ def _signed(value: float | None, scale: float, fmt: str) -> str:
     return "?" if value is None else f"{value * scale:+{fmt}}"
 
 
+@dataclass(frozen=True)
+class MapGeometry:
+    """What :func:`draw_state` draws of a map, in the frame it draws in.
+
+    ``frame``: ``"walls"`` (node 1's frame with the walls along the axes: the headings were
+    given) or ``"node1"`` (the map found node 1's heading: node 1's own frame, node 1 at
+    the origin facing +x, the room turned by ``room_axis_deg``). ``room``: the estimated
+    room's corners (x_left/y_bottom, x_right/y_bottom, x_right/y_top, x_left/y_top; ``None``
+    while a wall is unobserved); ``bands``: each wall's ±σ band as four corners;
+    ``truth``: the true room's corners when simulated; ``poses``: the nodes' poses there;
+    ``truth_poses``: the true ones.
+    """
+
+    frame: str
+    room_axis_deg: float | None
+    room: list[tuple[float, float]] | None
+    bands: list[list[tuple[float, float]]]
+    truth: list[tuple[float, float]] | None
+    poses: dict[int, NodePose]
+    truth_poses: list[NodePose]
+
+
+def map_geometry(room: RoomMap | None, truth: tuple | None) -> MapGeometry:
+    """The corners and poses :func:`draw_state` draws for ``room`` and a stream's ``truth``
+    (``(walls_m, poses)`` of :func:`~sectormap.tools.stream.schema.truth_from_body`)."""
+    axis = room.room_axis_deg if room is not None else None
+    turn = None  # the walls' frame → node 1's own frame: −(node 1's found heading), which
+    # is room_axis_deg when that heading is in (−90°, 0] (as the estimator reports it)
+    if axis is not None:
+        h1 = node1_heading_deg(room.poses)
+        turn = -h1 if h1 is not None else axis
+    corners = None
+    bands: list[list[tuple[float, float]]] = []
+    poses: dict[int, NodePose] = {}
+    if room is not None:
+        poses = {p.node_id: p if turn is None else pose_in_node1_frame(p, turn)
+                 for p in room.poses}
+        if all(math.isfinite(w) for w in room.walls_m):
+            corners = room_corners(room.walls_m, turn)
+            x0, x1, y0, y1 = room.walls_m
+            for i, (w, sd) in enumerate(zip(room.walls_m, room.sigma_m, strict=True)):
+                if not math.isfinite(sd):
+                    continue
+                band = (w - sd, w + sd, y0, y1) if i < 2 else (x0, x1, w - sd, w + sd)
+                bands.append(room_corners(band, turn))
+    truth_corners, truth_poses = None, []
+    if truth is not None:
+        tw, tposes = truth
+        t_turn = None  # the truth is in the room's axes: to node 1's own frame, -its heading
+        if axis is not None:
+            h1_true = node1_heading_deg(tposes)
+            t_turn = -h1_true if h1_true is not None else None
+        truth_corners = room_corners(tw, t_turn)
+        truth_poses = [p if t_turn is None else pose_in_node1_frame(p, t_turn)
+                       for p in tposes]
+    return MapGeometry(frame="walls" if axis is None else "node1", room_axis_deg=axis,
+                       room=corners, bands=bands, truth=truth_corners, poses=poses,
+                       truth_poses=truth_poses)
+
+
 def draw_state(fig: Figure, state: dict) -> dict:
     """Draw a client's ``state`` (``{(topic, key): Message}``) on figure ``fig`` (cleared
-    first); return what was drawn: ``{"map_seq", "errors", "rays"}``."""
+    first); return what was drawn: ``{"map_seq", "errors", "rays", "geometry"}`` (the
+    :class:`MapGeometry`). A map that found node 1's heading is drawn in node 1's own
+    frame (the room turned by its ``room_axis_deg``)."""
     from matplotlib import cm, colors
-    from matplotlib.patches import Rectangle
+    from matplotlib.patches import Polygon
 
     fig.clf()
     ax = fig.add_subplot(1, 1, 1)
     ax.set_aspect("equal")
-    ax.set_xlabel("x in node-1 frame (m)")
-    ax.set_ylabel("y in node-1 frame (m)")
     ax.grid(True, alpha=0.3)
-    out: dict = {"map_seq": None, "errors": None, "rays": 0}
+    out: dict = {"map_seq": None, "errors": None, "rays": 0, "geometry": None}
     msg = state.get((s.TOPIC_MAP, ""))
     room = truth = None
     if msg is not None:
@@ -58,34 +129,30 @@ def draw_state(fig: Figure, state: dict) -> dict:
             truth = s.truth_from_body(msg.body)
         except StreamError as exc:
             log.info("cannot draw map #%d: %s", msg.seq, exc)
+    geo = map_geometry(room, truth)
+    out["geometry"] = geo
+    frame_name = "node 1's own frame" if geo.frame == "node1" else "node-1 frame"
+    ax.set_xlabel(f"x in {frame_name} (m)")
+    ax.set_ylabel(f"y in {frame_name} (m)")
     xs, ys = [0.0], [0.0]
-    if truth is not None:
-        tw = truth[0]
-        ax.add_patch(Rectangle((tw[0], tw[2]), tw[1] - tw[0], tw[3] - tw[2], fill=False,
-                               ls="--", lw=1.5, ec="0.4", label="true room"))
-        xs += [tw[0], tw[1]]
-        ys += [tw[2], tw[3]]
-        for p in truth[1]:
+    if geo.truth is not None:
+        ax.add_patch(Polygon(geo.truth, closed=True, fill=False, ls="--", lw=1.5, ec="0.4",
+                             label="true room"))
+        xs += [x for x, _ in geo.truth]
+        ys += [y for _, y in geo.truth]
+        for p in geo.truth_poses:
             ax.plot(p.x_m, p.y_m, "o", mfc="none", mec="0.4", ms=11)
-    if room is not None and all(math.isfinite(w) for w in room.walls_m):
-        x0, x1, y0, y1 = room.walls_m
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, lw=2.0, ec="C3",
-                               label=f"estimate ({room.method})"))
-        for i, (w, sd) in enumerate(zip(room.walls_m, room.sigma_m, strict=True)):
-            if not math.isfinite(sd):
-                continue
-            if i < 2:  # x walls: vertical band
-                ax.add_patch(Rectangle((w - sd, y0), 2 * sd, y1 - y0, color="C3", alpha=0.18,
-                                       lw=0))
-            else:
-                ax.add_patch(Rectangle((x0, w - sd), x1 - x0, 2 * sd, color="C3", alpha=0.18,
-                                       lw=0))
-        xs += [x0, x1]
-        ys += [y0, y1]
+    if room is not None and geo.room is not None:
+        ax.add_patch(Polygon(geo.room, closed=True, fill=False, lw=2.0, ec="C3",
+                             label=f"estimate ({room.method})"))
+        for band in geo.bands:
+            ax.add_patch(Polygon(band, closed=True, color="C3", alpha=0.18, lw=0))
+        xs += [x for x, _ in geo.room]
+        ys += [y for _, y in geo.room]
         out["map_seq"] = msg.seq
     elif room is not None:
         ax.text(0.02, 0.02, "some walls unobserved", transform=ax.transAxes, color="C3")
-    poses = {p.node_id: p for p in (room.poses if room is not None else ())}
+    poses = dict(geo.poses)
     rays = []  # (pose, sector, strongest echo)
     for (topic, _key), m in sorted(state.items()):
         if topic != s.TOPIC_ECHOES:
@@ -94,8 +161,11 @@ def draw_state(fig: Figure, state: dict) -> dict:
             frame = s.echo_frame_from_message(m)
         except StreamError:
             continue
-        pose = frame.pose or poses.get(frame.node_id)
-        if pose is None:
+        # a map that found the headings places the node (the frame's pose is then in node
+        # 1's own frame too, but may lack the heading)
+        pose = poses.get(frame.node_id) if geo.frame == "node1" else None
+        pose = pose or frame.pose or poses.get(frame.node_id)
+        if pose is None or pose.heading_deg is None:
             continue
         poses.setdefault(frame.node_id, pose)
         for se in frame.sectors:
@@ -129,16 +199,26 @@ def draw_state(fig: Figure, state: dict) -> dict:
     if room is not None:
         title += (f" — #{msg.seq}, {room.width_m:.2f} m × {room.length_m:.2f} m"
                   if math.isfinite(room.width_m) and math.isfinite(room.length_m) else "")
+        if geo.room_axis_deg is not None:
+            sigma = room.heading_sigma_deg.get(1, math.inf)
+            title += f", room axis {geo.room_axis_deg:.1f}°" + \
+                (f" ± {sigma:.1f}°" if math.isfinite(sigma) else "")
         flags = [f.name for f in type(room.quality) if f and f in room.quality]
         if flags:
             title += " [" + ", ".join(flags) + "]"
     if room is not None and truth is not None:
-        e = map_errors(room, truth[0])
+        h1 = node1_heading_deg(truth[1])
+        walls, _ = truth_as_named_by(room, truth[0], h1 if h1 is not None else 0.0)
+        e = map_errors(room, walls)
         out["errors"] = e
         title += ("\nerror vs truth: " + ", ".join(
             f"{n} {_signed(v, 1.0, '.2f')}" for n, v in e["wall_error_m"].items()) +
             f" m; width {_signed(e['rel_width_error'], 100.0, '.1f')} %, length "
             f"{_signed(e['rel_length_error'], 100.0, '.1f')} %")
+        if geo.room_axis_deg is not None and h1 is not None:
+            he = heading_error_deg(room, h1)
+            e["heading_error_deg"] = he
+            title += f"; heading {_signed(he, 1.0, '.1f')}°"
     ax.set_title(title, fontsize=9)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="lower left", fontsize=8)
