@@ -251,3 +251,26 @@ def test_agent_refuses_heading_options_it_cannot_serve(argv, message):
                          capture_output=True, text=True, timeout=60)
     assert run.returncode == 1
     assert message in run.stderr and "Traceback" not in run.stderr
+
+
+def test_a_turned_sim_source_gives_its_pose_in_node_1s_frame_unless_headings_are_known(
+        sim_bench):
+    from sectormap.tools.session.sources import open_source
+    kw = dict(scenario="paper-room", pair=0, seed=0, headings_deg=(37.0, 200.0))
+    with open_source("sim", 1, **kw) as one, open_source("sim", 2, **kw) as two:
+        assert one.pose == NodePose(1, 0.0, 0.0, None)
+        truth = {q.node_id: q for q in one.truth.poses}
+        assert truth[1].heading_deg == 37.0 and truth[2].heading_deg == 200.0
+        assert two.pose.heading_deg == pytest.approx(163.0)
+        assert math.hypot(two.pose.x_m, two.pose.y_m) == pytest.approx(
+            math.hypot(truth[2].x_m, truth[2].y_m))
+        # the driver layer's node is turned too: its args say so
+        assert "headings=37.0/200.0" in one.node.transceiver.args
+    with open_source("sim", 2, **kw, known_headings=True) as known:
+        assert known.pose == truth[2]
+
+
+def test_bench_stream_unknown_heading_needs_the_simulated_source(capsys):
+    assert main(["bench", "stream", "--source", "synthetic", "--unknown-heading",
+                 "--json"]) == 1
+    assert "--unknown-heading turns the simulated nodes" in capsys.readouterr().err

@@ -15,6 +15,15 @@ fusion's default estimator. The in-run baseline (``--baseline``, default ``live`
 paper's method, the cheapest live estimator) runs the same pipeline first; its figures are
 under ``baseline`` and the ratios of the two as ``ratio_map_rate`` and
 ``ratio_latency_p50`` / ``ratio_latency_p99`` (estimator / baseline).
+
+``--unknown-heading`` (``--source sim``): the simulated nodes turned to
+:data:`UNKNOWN_HEADING_HEADINGS_DEG` and node 1's heading unknown to the estimator (the
+agents publish node 2's pose relative to node 1; the fusion finds the room's orientation).
+The baseline is then the same estimator on the same turned nodes with the headings known
+(the paper's method takes only wall-aligned ones), so the ratios are the cost of finding
+the heading. ``estimator_counters`` (the fusion's last heartbeat) says how many full
+solves (``heading_searches`` over the whole period, ``heading_refits`` from the current
+heading) the run had.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ import time
 
 import numpy as np
 
+from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.session.estimators import DEFAULT_FUSION_ESTIMATOR, ESTIMATORS
 from sectormap.tools.stream import schema as s
 from sectormap.tools.stream.errors import StreamError
@@ -49,7 +59,10 @@ DEFAULT_SYNTHETIC_SWEEP_RATE_HZ = 20.0
 LATENCY_P99_TARGET_MS = 50.0
 BASELINE_ESTIMATOR = "live"  # the paper's method, live: the cheapest estimator
 BASELINE_FIELDS = ("map_rate_hz", "latency_ms_p50", "latency_ms_p99", "latency_ms_max",
-                   "maps", "fusion_ms_p50", "fusion_ms_p99", "agent_ms_p50", "agent_ms_p99")
+                   "maps", "fusion_ms_p50", "fusion_ms_p99", "agent_ms_p50", "agent_ms_p99",
+                   "estimator_counters")
+# --unknown-heading: the simulated nodes' headings (room frame, deg; node 1's, node 2's)
+UNKNOWN_HEADING_HEADINGS_DEG = (37.0, 200.0)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -69,7 +82,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baseline", default=BASELINE_ESTIMATOR,
                    choices=(*ESTIMATORS, "none"),
                    help=f"fusion estimator of the in-run baseline, measured first "
-                        f"(default {BASELINE_ESTIMATOR}; none: no baseline)")
+                        f"(default {BASELINE_ESTIMATOR}; none: no baseline; with "
+                        f"--unknown-heading: the estimator with the headings known)")
+    p.add_argument("--unknown-heading", action="store_true",
+                   help="--source sim: the nodes turned to "
+                        f"{UNKNOWN_HEADING_HEADINGS_DEG[0]:g}° and "
+                        f"{UNKNOWN_HEADING_HEADINGS_DEG[1]:g}°, node 1's heading unknown to "
+                        "the estimator (it finds the room's orientation)")
 
 
 def _spawn(argv: list[str]) -> subprocess.Popen:
@@ -114,13 +133,27 @@ def run(args: argparse.Namespace) -> dict:
     if args.sweep_rate_hz is None:
         args.sweep_rate_hz = (DEFAULT_SIM_SWEEP_RATE_HZ if args.source == "sim"
                               else DEFAULT_SYNTHETIC_SWEEP_RATE_HZ)
+    unknown = bool(getattr(args, "unknown_heading", False))
+    if unknown and args.source != "sim":
+        raise ConfigError("--unknown-heading turns the simulated nodes (--source sim)",
+                          key="--unknown-heading", value=args.source)
+    headings = UNKNOWN_HEADING_HEADINGS_DEG if unknown else None
     baseline = None
-    if args.baseline != "none" and args.baseline != args.estimator:
+    if unknown and args.baseline != "none":  # the same, with the headings known
+        base = _run_pipeline(args, args.estimator, headings=headings, known_headings=True)
+        baseline = {"estimator": base["estimator"], "headings_known": True,
+                    **{name: base[name] for name in BASELINE_FIELDS},
+                    "load_avg_1m": base["load_avg_1m"]}
+    elif args.baseline != "none" and args.baseline != args.estimator:
         base = _run_pipeline(args, args.baseline)
         baseline = {"estimator": base["estimator"],
                     **{name: base[name] for name in BASELINE_FIELDS},
                     "load_avg_1m": base["load_avg_1m"]}
-    result = _run_pipeline(args, args.estimator)
+    result = _run_pipeline(args, args.estimator, headings=headings)
+    last = {"room_axis_deg_last": result.pop("room_axis_deg_last"),
+            "heading_sigma_deg_last": result.pop("heading_sigma_deg_last")}
+    if unknown:  # what the last map found
+        result["unknown_heading"] = {"headings_deg": list(headings), **last}
     if baseline is not None:
         result["baseline"] = baseline
         result["ratio_map_rate"] = _ratio(result["map_rate_hz"], baseline["map_rate_hz"])
@@ -134,16 +167,23 @@ def _ratio(a: float, b: float) -> float | None:
     return round(a / b, 2) if b and math.isfinite(a) and math.isfinite(b) else None
 
 
-def _run_pipeline(args: argparse.Namespace, estimator: str) -> dict:
-    """Two agents, a fusion running ``estimator`` and this subscriber: the figures."""
+def _run_pipeline(args: argparse.Namespace, estimator: str, *,
+                  headings: tuple[float, float] | None = None,
+                  known_headings: bool = False) -> dict:
+    """Two agents, a fusion running ``estimator`` and this subscriber: the figures.
+    ``headings``: the simulated nodes turned (node 1's heading unknown to the estimator
+    unless ``known_headings``)."""
     load_start = os.getloadavg()[0]
     procs: list[subprocess.Popen] = []
+    turned = [] if headings is None else \
+        ["--headings", f"{headings[0]!r},{headings[1]!r}",
+         *(["--known-headings"] if known_headings else [])]
     try:
         agents = []
         for node in (1, 2):
             p = _spawn(["agent", "--node", str(node), "--source", args.source,
                         "--sweep-rate-hz", str(args.sweep_rate_hz), "--seed", str(node),
-                        "--pub", EPHEMERAL, "--snapshot", EPHEMERAL])
+                        "--pub", EPHEMERAL, "--snapshot", EPHEMERAL, *turned])
             procs.append(p)
         for node, p in zip((1, 2), procs, strict=True):
             agents.append(_read_ready(p, f"agent {node}", START_TIMEOUT_S))
@@ -177,6 +217,7 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
     t_start = t_end = None
     n_maps = 0
     missing_before = 0
+    last_map: dict = {}
     while t_end is None or time.monotonic() < t_end:
         if t_end is None and time.monotonic() > first_map_deadline:
             raise StreamError(f"no map from fusion within {START_TIMEOUT_S} s") \
@@ -184,6 +225,7 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
         ev = client.recv(0.2)
         if ev is None or ev.kind != "update" or ev.message.topic != s.TOPIC_MAP:
             continue
+        last_map = ev.message.body
         decoded_wall_s = time.time()
         if t_start is None:
             t_start = time.monotonic() + args.warmup
@@ -200,6 +242,8 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
             stages["agent"].append((pub - src) * 1e3)
             stages["fusion"].append((ev.message.t_wall_s - pub) * 1e3)
             stages["delivery"].append((decoded_wall_s - ev.message.t_wall_s) * 1e3)
+    beat = client.last_heartbeat  # its counters: the fusion's estimator's among them
+    counters = beat.body.get("counters", {}).get("estimator") if beat is not None else None
     elapsed_s = args.duration
     lat = np.array(latencies_ms) if latencies_ms else np.array([np.nan])
     rate = n_maps / elapsed_s
@@ -214,6 +258,10 @@ def _measure(client: StreamClient, args: argparse.Namespace) -> dict:
         "sweep_rate_hz_per_agent": args.sweep_rate_hz,
         "map_updates_missing": client.counters["missing_map"] - missing_before,
         "meets_targets": bool(rate >= MAP_RATE_TARGET_HZ and p99 < LATENCY_P99_TARGET_MS),
+        "estimator_counters": counters if isinstance(counters, dict) else {},  # at its last
+        #   heartbeat
+        "room_axis_deg_last": last_map.get("room_axis_deg"),
+        "heading_sigma_deg_last": last_map.get("heading_sigma_deg"),
         # where the latency goes (p50 and p99 of each stage, ms): sweep end -> echoes
         # published by the agent (its DSP), -> map published by fusion (transport +
         # estimator), -> decoded here

@@ -47,6 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="sim: the pair's nodes turned to these headings (room frame, deg; "
                         "give both agents the same); the node's pose is then in node 1's own "
                         "frame, node 1's heading unknown to the fusion's estimator")
+    p.add_argument("--known-headings", action="store_true",
+                   help="sim, with --headings: the node's true pose (headings as if measured) "
+                        "instead")
     p.add_argument("--max-sweeps", type=int, default=None)
     add_server_arguments(p, default=None)
     p.set_defaults(func=cmd_agent)
@@ -102,7 +105,8 @@ def _open(args: argparse.Namespace) -> SweepSource:
     if args.source == "sim":
         return open_source("sim", args.node, scenario=args.scenario, pair=args.pair,
                            seed=args.seed, sweep_rate_hz=args.sweep_rate_hz,
-                           radio_thread=True, headings_deg=_headings(args.headings))
+                           radio_thread=True, headings_deg=_headings(args.headings),
+                           known_headings=args.known_headings)
     return open_source("node", args.node, radio_args=args.radio, switch=args.switch,
                        pose=_pose(args.node, args.pose), sweep_rate_hz=args.sweep_rate_hz,
                        radio_thread=True)

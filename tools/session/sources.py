@@ -390,7 +390,8 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
                     spec: SequenceSpec | None = None, accumulate: bool = False,
                     sweep_rate_hz: float | None = None,
                     radio_thread: bool = False,
-                    headings_deg: tuple[float, float] | None = None) -> NodeSweepSource:
+                    headings_deg: tuple[float, float] | None = None,
+                    known_headings: bool = False) -> NodeSweepSource:
     """Node ``node_id`` (1 or 2) of the simulated pair ``pair`` of ``scenario``, opened
     through the driver layer, with its true pose, the room's truth, the board's system
     gain and the scene's sector antennas.
@@ -398,7 +399,8 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
     ``headings_deg`` (node 1's, node 2's; deg, CCW from the room's +x): the pair's nodes
     turned to these headings, and the room's orientation unknown to the node: its pose is
     then in node 1's own frame (:func:`body_frame_pose`; node 1's heading ``None``), the
-    truth stays in the room's axes."""
+    truth stays in the room's axes; ``known_headings``: the true (room-frame) pose
+    instead, as if the headings were measured."""
     if node_id not in SIM_NODE_IDS:
         raise ConfigError(f"a simulated pair has nodes 1 and 2, got {node_id}",
                           key="node_id", value=node_id)
@@ -414,8 +416,8 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
                      fmt=_capture_format(accumulate))
     _configured(node, radio, spec)
     sectors = sim.sectors  # the scene's antennas (its [antenna] table, or the default)
-    pose = next(q for q in truth.poses if q.node_id == node_id) if headings_deg is None \
-        else body_frame_pose(truth, node_id)
+    pose = next(q for q in truth.poses if q.node_id == node_id) \
+        if headings_deg is None or known_headings else body_frame_pose(truth, node_id)
     return NodeSweepSource(
         node, spec, pose=pose, truth=truth,
         system_gain=complex(sim.adc_scale) / k.ADC_FULL_SCALE_CODE,
