@@ -24,7 +24,11 @@ Node 1's heading None (the room's orientation unknown; the poses in node 1's own
 :class:`~.types.NodePose` says): a full solve is :func:`.heading.solve_unknown_heading` —
 the first of the contributing nodes with the coarse search over the 90° period (~0.5 s),
 the searches redone when echoes moved on started at the current map's heading (a few
-robust solves, ~0.15 s). A hypothesis then holds the heading
+robust solves, ~0.15 s). A refit that moves the heading by less than
+:data:`HEADING_SETTLED_SIGMA` of its σ (and does not flag it HEADING_UNCERTAIN) settles it:
+later searches of the same nodes are robust solves at the settled heading (as fast as with
+known headings; ``heading_holds`` in the counters) until the set of nodes or their poses
+changes, which searches the whole period again. A hypothesis then holds the heading
 it was found at, and its refined fits run with the poses turned into the walls' frame there
 (:func:`.geometry.body_to_wall_frame`): every map carries those poses, the heading's σ
 (``heading_sigma_deg``), HEADING_UNCERTAIN when the full solve flagged it, and the walls'
@@ -45,7 +49,12 @@ import numpy as np
 
 from sectormap.dsp.types import Echo, EchoFlags, SectorEchoes
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.geometry import body_to_wall_frame, heading_unknown, validate_poses
+from sectormap.estimator.geometry import (
+    body_to_wall_frame,
+    heading_unknown,
+    validate_poses,
+    wrap_deg,
+)
 from sectormap.estimator.heading import solve_unknown_heading
 from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
 from sectormap.estimator.paper import estimate_paper
@@ -70,6 +79,10 @@ MIN_PERSISTENCE = 0.5  # share of held sweeps an echo must appear in to be used
 # many dB in amplitude of its counterpart.
 AGREE_SIGMA = 1.0
 AGREE_DB = 3.0
+# Node 1's heading unknown: a search redone from the current heading that moves it by less
+# than this share of its σ settles it; later searches of the same nodes hold it (a robust
+# solve at that heading, ~30 ms, instead of a refit of the heading, ~0.13 s)
+HEADING_SETTLED_SIGMA = 0.1
 
 
 def merge_sweeps(sweeps: list[list[SectorEchoes]]) -> dict[int, SectorEchoes]:
@@ -297,9 +310,12 @@ class LiveEstimator:
         if method == "robust":
             self.counters.update(full_solves=0, refined_updates=0)
             if self.heading_unknown:  # full solves with the coarse search / from a heading
-                self.counters.update(heading_searches=0, heading_refits=0)
+                self.counters.update(heading_searches=0, heading_refits=0, heading_holds=0)
         self._negative_notes: list[str] = []
         self._hypothesis: _Hypothesis | None = None
+        # node 1's heading settled (walls' frame), the map it was found in and its share of
+        # the walls' σ: what later searches of the same nodes hold
+        self._settled: tuple[float, RoomMap, np.ndarray] | None = None
         # the inputs of the last estimate when its echoes no longer agreed with the
         # hypothesis: prepare() searches them
         self._pending: tuple | None = None
@@ -431,12 +447,20 @@ class LiveEstimator:
         """The hypothesis search on these echoes; with node 1's heading unknown, from
         ``start_deg`` (walls' frame) or, ``None``, with the coarse search."""
         spread = None
-        if self.heading_unknown:
+        if self.heading_unknown and start_deg is not None and self._settled is not None:
+            phi, found, spread = self._settled  # a robust solve at the settled heading
+            fit_poses = body_to_wall_frame(by_id, phi)
+            m = self._with_heading(solve(index, fit_poses, quality, list(notes),
+                                         self.carrier_hz, companion_pull=self.companion_pull),
+                                   found, spread)
+            self.counters["heading_holds"] += 1
+        elif self.heading_unknown:
             m = solve_unknown_heading(index, by_id, quality, list(notes), self.carrier_hz,
                                       companion_pull=self.companion_pull,
                                       start_deg=start_deg)
             self.counters["heading_searches" if start_deg is None else "heading_refits"] += 1
-            fit_poses = body_to_wall_frame(by_id, m.extras["heading"]["node1_deg"])
+            phi = m.extras["heading"]["node1_deg"]
+            fit_poses = body_to_wall_frame(by_id, phi)
             # the fit's own σ at that heading (the refit of a solve's own echoes is that
             # solve): what the full map's σ has on top of it is the heading's share
             own = refine_hypothesis(index, fit_poses, quality, list(notes), m, self.carrier_hz,
@@ -444,6 +468,10 @@ class LiveEstimator:
             full_s, own_s = np.array(m.sigma_m), np.array(own.sigma_m)
             with np.errstate(invalid="ignore"):
                 spread = np.sqrt(np.maximum(full_s ** 2 - own_s ** 2, 0.0))
+            sigma = m.heading_sigma_deg.get(1, math.inf)
+            settled = (start_deg is not None and not m.quality & MapQuality.HEADING_UNCERTAIN
+                       and abs(float(wrap_deg(phi - start_deg))) <= HEADING_SETTLED_SIGMA * sigma)
+            self._settled = (phi, m, spread) if settled else None
         else:
             m = solve(index, by_id, quality, list(notes), self.carrier_hz,
                       companion_pull=self.companion_pull)
@@ -459,6 +487,17 @@ class LiveEstimator:
             evidence={n: _evidence(sectors) for n, sectors in index.items()},
             quality=added, notes=own_notes, walls_m=m.walls_m, heading_spread_m=spread)
         return m
+
+    @staticmethod
+    def _with_heading(m: RoomMap, found: RoomMap, spread: np.ndarray) -> RoomMap:
+        """``m`` (a fit at the heading ``found`` found) with that heading's σ, its notes in
+        extras and its share ``spread`` (m, per wall) of the walls' σ."""
+        sigma = np.array(m.sigma_m)
+        sigma = np.where(np.isfinite(spread), np.hypot(sigma, spread), sigma)
+        return dataclasses.replace(
+            m, sigma_m=tuple(float(v) for v in sigma),
+            extras={**m.extras, "heading": found.extras.get("heading")},
+            heading_sigma_deg=dict(found.heading_sigma_deg))
 
     def _current_heading_deg(self) -> float | None:
         """Node 1's heading (walls' frame) in the current map, when it found one: where the
@@ -485,14 +524,8 @@ class LiveEstimator:
                               self.carrier_hz, companion_pull=self.companion_pull,
                               start_m=h.walls_m)
         h.walls_m = m.walls_m  # the next fit starts from this one
-        if h.heading_spread_m is not None:  # the hypothesis's heading, its σ and share
-            sigma = np.array(m.sigma_m)
-            sigma = np.where(np.isfinite(h.heading_spread_m),
-                             np.hypot(sigma, h.heading_spread_m), sigma)
-            m = dataclasses.replace(
-                m, sigma_m=tuple(float(v) for v in sigma),
-                extras={**m.extras, "heading": h.map.extras.get("heading")},
-                heading_sigma_deg=dict(h.map.heading_sigma_deg))
+        if h.heading_spread_m is not None:
+            m = self._with_heading(m, h.map, h.heading_spread_m)
         self.counters["refined_updates"] += 1
         for n, sectors in index.items():
             if sectors.keys() == h.merged[n].keys() and all(

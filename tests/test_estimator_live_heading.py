@@ -91,7 +91,8 @@ def test_live_map_of_a_turned_pair_equals_the_batch_estimate(turned_pair_run):
     # the live estimator searched the whole period once per node set (node 1 alone, then
     # both nodes) and refined every later map
     c = live.counters
-    assert c["heading_searches"] == 2 and c["full_solves"] == 2 + c["heading_refits"]
+    assert c["heading_searches"] == 2
+    assert c["full_solves"] == 2 + c["heading_refits"] + c["heading_holds"]
     assert c["refined_updates"] == SWEEPS - c["full_solves"] + c["heading_refits"]
 
 
@@ -170,10 +171,12 @@ def test_live_unknown_heading_follows_a_moved_wall_searching_from_the_current_he
     assert eager.counters == lazy.counters
     c = eager.counters
     # the whole period searched for node 1 alone and for both nodes; every later search
-    # (echoes that moved on: the history filling, the moved wall) from the current heading
+    # (echoes that moved on: the history filling, the moved wall) from the current heading,
+    # and once a refit left it where it was, at the settled heading
     assert c["heading_searches"] == 2
-    assert c["heading_refits"] >= 1
-    assert c["full_solves"] == c["heading_searches"] + c["heading_refits"]
+    assert c["heading_refits"] >= 1 and c["heading_holds"] >= 1
+    assert c["full_solves"] == c["heading_searches"] + c["heading_refits"] + \
+        c["heading_holds"]
     assert c["refined_updates"] == 22
     # exact echoes of σ 5 cm: the room and the heading to a few cm and degrees
     for m, walls in ((maps[7], WALLS), (maps[-1], MOVED)):

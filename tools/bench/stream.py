@@ -23,7 +23,7 @@ The baseline is then the same estimator on the same turned nodes with the headin
 (the paper's method takes only wall-aligned ones), so the ratios are the cost of finding
 the heading. ``estimator_counters`` (the fusion's last heartbeat) says how many full
 solves (``heading_searches`` over the whole period, ``heading_refits`` from the current
-heading) the run had.
+heading, ``heading_holds`` at a settled heading) the run had.
 """
 
 from __future__ import annotations
