@@ -35,7 +35,8 @@ it flagged (``flagged_wall_error_m``).
 
 Headings (``headings``): ``None`` keeps the scene's; ``"random"`` turns each node of pair
 ``i`` to a uniform heading (seeded by ``seed + i``); a number turns both nodes to it (22.5°:
-every wall normal on a sector boundary). The estimator is then told only node 2's pose
+every wall normal on a sector boundary); ``"scene"`` keeps the scenario file's per-pair
+``heading_deg`` but hides them from the estimator like the others. The estimator is then told only node 2's pose
 relative to node 1 (node 1's heading unknown, :class:`NodePose`) unless
 ``known_headings``; the map it returns is named from its own heading, so the truth is
 turned by the quarter turns that bring the true heading nearest the estimated one
@@ -307,14 +308,17 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
     return out
 
 
-HEADING_MODES = ("random",)  # besides a number (deg) and None (the scene's)
+# besides a number (deg) and None (the scene's, known): "random" (seeded per pair) and
+# "scene" (the scenario file's per-pair heading_deg, unknown to the estimator)
+HEADING_MODES = ("random", "scene")
 HEADING_SEED_TAG = 0x4EAD  # random headings of pair i: Generator([seed + i, this])
 
 
 def pair_headings(headings: str | float | None, seed: int) -> tuple[float, float] | None:
     """The two nodes' headings (deg, room frame) of a pair with noise seed ``seed``:
-    ``None`` (the scene's), uniform in [0, 360) each (``"random"``) or both ``headings``."""
-    if headings is None:
+    ``None`` or ``"scene"`` (the scene's: ``None``), uniform in [0, 360) each
+    (``"random"``) or both ``headings``."""
+    if headings is None or headings == "scene":
         return None
     if headings == "random":
         rng = np.random.default_rng([seed, HEADING_SEED_TAG])
@@ -352,8 +356,8 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     unknown = headings is not None and not known_headings
     if unknown:
         poses = body_frame_poses(truth.poses)
-    if turned is not None:
-        info = {**info, "headings_deg": list(turned)}
+    if headings is not None:  # as the simulator turned them (the scene's with "scene")
+        info = {**info, "headings_deg": [float(p[3]) for p in truth.poses]}
     rng = np.random.default_rng([seed, pair, 0xE7])
     echoes: list[SectorEchoes] = []
     for sim in sims:
@@ -566,7 +570,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                           "'headings'; give headings too", key="known_headings",
                           value=known_headings)
     if method == "paper" and headings is not None and (
-            not known_headings or headings == "random" or float(headings) % 90.0 != 0.0):
+            not known_headings or headings == "random"
+            or (headings != "scene" and float(headings) % 90.0 != 0.0)):
         raise ConfigError("the paper method needs known, wall-aligned headings (multiples "
                           f"of 90°); headings {headings!r}"
                           f"{'' if known_headings else ' unknown to the estimator'}",

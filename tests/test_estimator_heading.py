@@ -184,6 +184,25 @@ def test_the_heading_sigma_is_honest_over_random_pairs():
     assert summary["heading_error_deg"]["p50"] <= 3.0
 
 
+def test_evaluate_takes_a_scenario_files_per_pair_headings(tmp_path):
+    """A scenario file whose pair turns its nodes (heading_deg 30° and 250°): 'scene' keeps
+    those headings, hidden from the estimator, and the heading found matches them."""
+    from importlib import resources
+    toml = resources.files("sectormap.firmware_iface.sim").joinpath(
+        "scenarios/paper-room.toml").read_text()
+    explicit = "explicit = [[{ x_m = 0.9, y_m = 6.5 }, { x_m = 2.4, y_m = 3.5 }]]"
+    assert explicit in toml
+    path = tmp_path / "turned.toml"
+    path.write_text(toml.replace(explicit, "explicit = [[{ x_m = 0.9, y_m = 6.5, heading_deg = "
+                                           "30.0 }, { x_m = 2.4, y_m = 3.5, heading_deg = "
+                                           "250.0 }]]"))
+    summary, results = run_evaluation(str(path), 1, "robust", headings="scene", progress=None)
+    assert results[0].extras["headings_deg"] == [30.0, 250.0]
+    assert summary["headings"] == "scene"
+    err, sigma = results[0].heading_error_deg, results[0].heading_sigma_deg
+    assert abs(err) <= 3.0 * sigma and abs(err) <= 10.0, (err, sigma)
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"headings": "sideways"}, "headings must be one of"),
     ({"known_headings": True}, "give headings too"),

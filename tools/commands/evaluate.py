@@ -82,9 +82,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--joint-leakage", action="store_true",
                    help="full chain: the DSP's joint fit of the leakage with the echoes near "
                         "it (DetectorConfig.joint_leakage; docs/dsp.md, near zero delay)")
-    p.add_argument("--headings", type=_headings, default=None, metavar="random|DEG",
-                   help="turn the nodes: 'random' (uniform per node, seeded) or DEG (both; "
-                        "22.5 puts every wall normal on a sector boundary); the estimator "
+    p.add_argument("--headings", type=_headings, default=None, metavar="random|scene|DEG",
+                   help="turn the nodes: 'random' (uniform per node, seeded), DEG (both; "
+                        "22.5 puts every wall normal on a sector boundary) or 'scene' (the "
+                        "scenario file's per-pair heading_deg); the estimator "
                         "is told only node 2's pose relative to node 1 and finds the "
                         "room's orientation (heading_error_deg in the JSON)")
     p.add_argument("--known-headings", action="store_true",
@@ -104,13 +105,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _headings(text: str) -> str | float:
-    """``--headings``: ``random`` or a finite number of degrees."""
-    if text == "random":
+    """``--headings``: ``random``, ``scene`` or a finite number of degrees."""
+    if text in ("random", "scene"):
         return text
     try:
         value = float(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"must be 'random' or degrees, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"must be 'random', 'scene' or degrees, got {text!r}") from None
     if not math.isfinite(value):
         raise argparse.ArgumentTypeError(f"must be a finite number of degrees, got {text!r}")
     return value
