@@ -184,6 +184,21 @@ def test_the_heading_sigma_is_honest_over_random_pairs():
     assert summary["heading_error_deg"]["p50"] <= 3.0
 
 
+def test_evaluate_plots_the_heading_cdf_beside_the_room_cdfs(tmp_path, capsys):
+    import json
+
+    from sectormap.tools.cli import main
+    assert main(["evaluate", "--scenario", "empty-room", "--pairs", "2", "--headings",
+                 "random", "--json", "--quiet", "--plot", str(tmp_path)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    names = sorted(p.rsplit("/", 1)[-1] for p in out["plots"])
+    assert names == [f"{fig}-empty-room-robust-none-tune-headings-random.png"
+                     for fig in ("fig5", "fig6", "heading")]
+    for name in out["plots"]:
+        with open(name, "rb") as fh:
+            assert fh.read(8) == b"\x89PNG\r\n\x1a\n"
+
+
 def test_evaluate_takes_a_scenario_files_per_pair_headings(tmp_path):
     """A scenario file whose pair turns its nodes (heading_deg 30° and 250°): 'scene' keeps
     those headings, hidden from the estimator, and the heading found matches them."""

@@ -27,6 +27,7 @@ from sectormap.estimator.evaluate import (
     run_evaluation,
     stderr_progress,
 )
+from sectormap.estimator.types import MapQuality
 from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.scene import SCENARIO_NAMES
 from sectormap.tools.commands.common import print_json
@@ -193,6 +194,9 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
     tag = f"{summary['scenario']}-{summary['method']}-{summary['rtt_binning']}"
     if summary.get("seed_set") in SEED_SETS:
         tag += f"-{summary['seed_set']}"
+    if summary.get("headings") is not None:  # the nodes turned: say how, and who knew
+        tag += f"-headings-{summary['headings']}" + ("-known" if summary.get("known_headings")
+                                                     else "")
     files = []
 
     def cdf(ax, values, label):
@@ -228,8 +232,12 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
          ([0.6, 0.7, 1.2], [0.70, 0.75, 0.95]),
          "paper: 0.6 m @ 70 %, 0.7 m @ 75 %, 1.2 m @ 95 %",
          "absolute node-to-wall error [m]", 3, "node-to-wall distance")
-    heading = [abs(r.heading_error_deg) for r in results if r.heading_error_deg is not None]
-    if heading:
-        save("heading", [(heading, "node 1 heading")], ([2.0], [0.95]), "2° @ 95 %",
-             "absolute heading error [deg]", 15, "heading (unknown to the estimator)")
+    found = [r for r in results if r.heading_error_deg is not None]
+    if found:
+        unflagged = [abs(r.heading_error_deg) for r in found
+                     if r.quality >= 0 and not r.quality & MapQuality.HEADING_UNCERTAIN]
+        save("heading", [([abs(r.heading_error_deg) for r in found], "node 1, all pairs"),
+                         (unflagged, "pairs not flagged HEADING_UNCERTAIN")],
+             ([2.0], [0.95]), "target: 2° @ 95 %", "absolute heading error [deg]", 15,
+             "heading found")
     return files
