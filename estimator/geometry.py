@@ -154,12 +154,29 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
     Raises :class:`EstimatorError` for a non-finite pose, duplicate node ids, node 1 not at
     the origin of its own frame, or two nodes at the same place. The frame's axes are the
     walls' directions; node headings are relative to them.
+
+    A node other than node 1 may give its whole pose as unknown (``x_m``, ``y_m`` and
+    ``heading_deg`` all None, :attr:`NodePose.unknown`): its pose relative to node 1 is then
+    to be found, which needs node 1's heading unknown too (None). A pose given in part
+    (position None with a heading, or one coordinate None) is refused.
     """
     items = list(poses.values()) if isinstance(poses, dict) else list(poses)
     by_id: dict[int, NodePose] = {}
     for p in items:
         if not isinstance(p, NodePose):
             raise EstimatorError(f"pose must be a NodePose, got {type(p).__name__}")
+        if p.node_id != 1 and p.unknown:
+            if p.node_id in by_id:
+                raise EstimatorError(f"node id {p.node_id} has two poses")
+            by_id[p.node_id] = p
+            continue
+        if p.x_m is None or p.y_m is None:
+            raise EstimatorError(
+                f"node {p.node_id} pose is half given (x_m {p.x_m!r}, y_m {p.y_m!r}, "
+                f"heading_deg {p.heading_deg!r}): " +
+                ("node 1 defines the frame and must be at (0, 0)" if p.node_id == 1 else
+                 "give x_m, y_m and heading_deg, or all three None (pose relative to "
+                 "node 1 unknown)"))
         for name in ("x_m", "y_m", "heading_deg"):
             v = getattr(p, name)
             if name == "heading_deg" and v is None and p.node_id == 1:
@@ -168,7 +185,8 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
                 raise EstimatorError(
                     f"node {p.node_id} pose {name} must be finite, got {v!r}" +
                     (" (only node 1's heading may be unknown: then node 2's pose is given "
-                     "in node 1's own frame)" if name == "heading_deg" and v is None else ""))
+                     "in node 1's own frame, or all of it None)"
+                     if name == "heading_deg" and v is None else ""))
         if p.node_id in by_id:
             raise EstimatorError(f"node id {p.node_id} has two poses")
         by_id[p.node_id] = p
@@ -178,7 +196,17 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
             raise EstimatorError(
                 f"node 1 defines the frame and must be at its origin (0, 0), got "
                 f"({p1.x_m}, {p1.y_m})")
-    ids = sorted(by_id)
+    unknown = sorted(n for n, p in by_id.items() if p.unknown)
+    if unknown:
+        if 1 not in by_id:
+            raise EstimatorError(f"node {unknown[0]}'s pose is unknown relative to node 1, "
+                                 "but node 1 has no pose")
+        if by_id[1].heading_deg is not None:
+            raise EstimatorError(
+                f"node {unknown[0]}'s pose is unknown: node 1's heading must be unknown "
+                f"(None) too, got {by_id[1].heading_deg!r} (the map is then given in the "
+                "room's axes found from node 1's own frame)")
+    ids = sorted(n for n, p in by_id.items() if not p.unknown)
     for i, a in enumerate(ids):
         for b in ids[i + 1:]:
             sep = math.hypot(by_id[a].x_m - by_id[b].x_m, by_id[a].y_m - by_id[b].y_m)
@@ -187,6 +215,14 @@ def validate_poses(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[Node
                     f"nodes {a} and {b} are {sep:.3f} m apart (< {MIN_NODE_SEPARATION_M} m): "
                     "impossible pose")
     return by_id
+
+
+def relative_pose_unknown(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[NodePose]
+                          ) -> bool:
+    """True when a node other than node 1 gives its pose as unknown (all None): its pose
+    relative to node 1 is to be found (``relpose.py``)."""
+    items = poses.values() if isinstance(poses, dict) else poses
+    return any(p.node_id != 1 and p.unknown for p in items)
 
 
 def heading_unknown(poses: dict[int, NodePose] | tuple[NodePose, ...] | list[NodePose]) -> bool:
@@ -269,7 +305,8 @@ def room_to_node1_frame(width_m: float, length_m: float, node1_x_m: float, node1
 __all__ = [
     "CORNERS", "CORNER_NAMES", "WALL_NAMES", "WALL_NORMAL_DEG", "Feature", "body_to_wall_frame",
     "corner_sector", "expected_features", "heading_is_wall_aligned", "heading_unknown",
-    "quarter_turns", "turn_wall_distances", "turn_walls", "node_wall_distances", "orthogonal_sector",
+    "quarter_turns", "relative_pose_unknown", "turn_wall_distances", "turn_walls",
+    "node_wall_distances", "orthogonal_sector",
     "room_to_node1_frame", "sector_azimuth_deg", "sector_gain_db", "sectors_seeing",
     "validate_poses", "wall_from_distance", "walls_contain_nodes", "wrap_deg",
 ]

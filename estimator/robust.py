@@ -44,12 +44,13 @@ from sectormap.estimator.geometry import (
     WALL_NORMAL_DEG,
     heading_unknown,
     node_wall_distances,
+    relative_pose_unknown,
     sector_azimuth_deg,
     sector_gain_db,
     wall_from_distance,
 )
 from sectormap.estimator.inputs import index_echoes
-from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.estimator.types import MapQuality, NodePose, PoseGuess, RoomMap
 from sectormap.firmware_iface import base as k
 
 # --- tuning constants of the robust estimator (physical meaning in the comments) ---------
@@ -265,8 +266,8 @@ def _merge(values: list[tuple[float, float]], tol: float, keep: int) -> list[flo
 
 
 def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodePose],
-                    carrier_hz: float = k.DEFAULT_CARRIER_HZ, *, companion_pull: bool = True
-                    ) -> RoomMap:
+                    carrier_hz: float = k.DEFAULT_CARRIER_HZ, *, companion_pull: bool = True,
+                    pose_guess: PoseGuess | None = None) -> RoomMap:
     """The joint robust estimate of the four walls from one sweep (or more) of each node.
 
     ``sector_echoes``: SectorEchoes of each node (one per sector); ``poses``: node poses in
@@ -275,10 +276,24 @@ def estimate_robust(sector_echoes: Iterable[SectorEchoes], poses: Iterable[NodeP
     band-limited receiver): echoes of a node that sees the floor or ceiling are moved earlier
     by :func:`range_bias_m`; False for echo lists of an ideal detector (exact path delays).
     Node 1's heading None: the poses are in node 1's own frame and the room's orientation is
-    found too (:func:`.heading.solve_unknown_heading`).
+    found too (:func:`.heading.solve_unknown_heading`). Node 2's pose all None as well: its
+    pose relative to node 1 is found (:func:`.relpose.solve_unknown_relative_pose`);
+    ``pose_guess`` (:class:`.types.PoseGuess`, node 1's own frame) then only chooses among
+    candidate poses the echoes cannot tell apart, and is refused otherwise.
     """
     poses = list(poses)
     index, by_id, quality, notes = index_echoes(sector_echoes, poses)
+    if relative_pose_unknown(poses):
+        if 2 not in by_id:
+            raise EstimatorError("node 2's pose is unknown and it sent no usable echoes: "
+                                 "its pose cannot be found")
+        from sectormap.estimator.relpose import solve_unknown_relative_pose
+        return solve_unknown_relative_pose(index, by_id, quality, notes, carrier_hz,
+                                           companion_pull=companion_pull,
+                                           pose_guess=pose_guess)
+    if pose_guess is not None:
+        raise EstimatorError("pose_guess chooses among candidate poses of node 2 when its "
+                             "pose is unknown (all None); node 2's pose was given")
     if heading_unknown(poses):  # the room's orientation is to be found (heading.py)
         from sectormap.estimator.heading import solve_unknown_heading
         return solve_unknown_heading(index, by_id, quality, notes, carrier_hz,

@@ -15,6 +15,10 @@ class MapQuality(enum.IntFlag):
     NOT_CONVERGED = 1 << 4  # solver did not converge
     AMBIGUOUS = 1 << 5  # a wall only one node sees, or that won a near-tie (σ covers it)
     HEADING_UNCERTAIN = 1 << 6  # the estimated heading's σ or a rival heading says it may be off
+    # node 2's pose was found (not given) and other candidate poses explain the echoes as
+    # well: the 180° twin about the room's centre, any quarter turn of a square room
+    # (every candidate in extras["relative_pose"])
+    RELATIVE_POSE_AMBIGUOUS = 1 << 7
 
 
 @dataclass(frozen=True)
@@ -25,12 +29,36 @@ class NodePose:
     room's orientation is unknown: then every pose is given in node 1's own frame (node 1
     at the origin facing +x; node 2's position and heading relative to it) and the robust
     estimator finds the orientation (``docs/estimator.md``, "Unknown heading").
+
+    Node 2 with ``x_m``, ``y_m`` and ``heading_deg`` all None says its pose relative to
+    node 1 is unknown too (node 1's heading must then be None): the robust estimator finds
+    it (``docs/estimator.md``, "Unknown relative pose"). A pose given in part is refused.
     """
+
+    node_id: int
+    x_m: float | None
+    y_m: float | None
+    heading_deg: float | None = 0.0
+
+    @property
+    def unknown(self) -> bool:
+        """True when position and heading are all None (the pose is to be found)."""
+        return self.x_m is None and self.y_m is None and self.heading_deg is None
+
+
+@dataclass(frozen=True)
+class PoseGuess:
+    """A coarse guess of node 2's pose relative to node 1 (e.g. a robot's odometry), in
+    node 1's own frame (node 1 at the origin facing +x): position (m) and heading (deg) with
+    their 1-σ. The estimator uses it only to choose among candidate poses the echoes cannot
+    tell apart (``docs/estimator.md``, "Unknown relative pose"), never in the fit."""
 
     node_id: int
     x_m: float
     y_m: float
-    heading_deg: float | None = 0.0
+    heading_deg: float
+    sigma_m: float = 1.0
+    sigma_deg: float = 30.0
 
 
 WALL_NAMES = ("x_left", "x_right", "y_bottom", "y_top")
@@ -46,6 +74,8 @@ class RoomMap:
     ``heading_sigma_deg[node_id]``: 1-σ (deg) of a heading the estimator found (node 1's
     given as unknown); empty when every heading was given. The poses then hold the found
     headings: node 1's is ``-room_axis_deg``.
+    ``pose_sigma[node_id]`` = (σx m, σy m, σheading deg) of a pose the estimator found
+    (node 2's given as unknown), in the map's frame; empty when every pose was given.
     """
 
     walls_m: tuple[float, float, float, float]
@@ -57,6 +87,7 @@ class RoomMap:
     quality: MapQuality = MapQuality.NONE
     extras: dict = field(default_factory=dict)
     heading_sigma_deg: dict[int, float] = field(default_factory=dict)
+    pose_sigma: dict[int, tuple[float, float, float]] = field(default_factory=dict)
 
     @property
     def room_axis_deg(self) -> float | None:
@@ -82,6 +113,7 @@ class RoomMap:
         d = asdict(self)
         d["wall_distances_m"] = {str(k): list(v) for k, v in self.wall_distances_m.items()}
         d["heading_sigma_deg"] = {str(k): v for k, v in self.heading_sigma_deg.items()}
+        d["pose_sigma"] = {str(k): list(v) for k, v in self.pose_sigma.items()}
         d["room_axis_deg"] = self.room_axis_deg
         d["quality"] = int(self.quality)
         d["quality_flags"] = [f.name for f in MapQuality if f and f in self.quality]

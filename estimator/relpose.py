@@ -1,0 +1,354 @@
+"""Node 2's pose relative to node 1 unknown (and with it the room's orientation).
+
+Inputs: node 1 at the origin of its own frame with heading None, node 2's pose all None
+(:attr:`.types.NodePose.unknown`); optionally a coarse :class:`.types.PoseGuess` of node 2's
+pose in node 1's own frame. The map is given in the room's axes found from node 1's frame,
+as :func:`.heading.solve_unknown_heading` gives it (node 1 at the origin, heading
+``φ`` in (−90°, 0]); its poses hold node 2's found pose, ``pose_sigma`` its σ.
+
+Stages (``docs/estimator.md``, "Unknown relative pose"):
+
+1. **Each node alone.** :func:`.heading.solve_unknown_heading` on node 1's echoes (node 1
+   at the origin) and on node 2's (node 2 at the origin of its own frame): each finds the
+   room's orientation in its own frame and its four wall distances.
+2. **Candidates.** Node 2's walls are named in node 1's naming in each of the four quarter
+   turns ``q`` (:func:`.geometry.turn_wall_distances`); node 2's position along each axis
+   follows from node 1's walls and node 2's distances to them (inverse-variance mean of the
+   two walls' values), its heading is its own ``φ₂ − 90°·q``. The room's two dimensions
+   must agree: a naming whose dimension mismatch exceeds the best one's by
+   :data:`RELPOSE_DIM_TIE_M` is dropped (this resolves 90° unless the room is square).
+   ``q`` and ``q + 2`` are the 180° twins about the room's centre, which monostatic echoes
+   of a rectangle cannot tell apart: both are kept.
+3. **Joint fit of each kept candidate.** The robust solve of both nodes (all 16 sectors) at
+   the candidate's poses, then a least-squares refinement of the walls, node 1's heading and
+   node 2's x, y and heading over both nodes' range and sector-amplitude residuals
+   (:func:`refine_relative_pose`, the residuals of :func:`.heading.refine_heading`),
+   re-associated :data:`RELPOSE_REFINE_ITERATIONS` times; its score is the robust joint
+   score of the solve at the refined poses.
+4. **Choice.** Candidates within :data:`RELPOSE_TIE_MARGIN` of the best score tie, and so
+   does the 180° twin of each (the twins' scores differ only by the noise of their fits,
+   nothing this estimator models breaks their symmetry). With a
+   guess, the tied candidate nearest it (χ² of position and heading in the guess's σ) is
+   chosen, and the tie is broken when every other tied candidate's χ² is
+   :data:`GUESS_DECISIVE_CHI2` larger; otherwise the best score is chosen. A tie left
+   unbroken flags :attr:`.types.MapQuality.RELATIVE_POSE_AMBIGUOUS`; every candidate is
+   listed in ``extras["relative_pose"]``.
+
+σ of node 2's pose (x, y in m, heading in deg) and of node 1's heading: from the joint
+fit's Jacobian, scaled by its reduced χ² when that exceeds 1. The walls' σ is at least the
+joint fit's (with the range model floor), so node 2's position uncertainty enters it.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sectormap.dsp.types import SectorEchoes
+from sectormap.estimator import robust
+from sectormap.estimator.errors import EstimatorError
+from sectormap.estimator.geometry import sector_gain_db, turn_wall_distances, wrap_deg
+from sectormap.estimator.heading import (
+    AMPLITUDE_MIN_SECTORS,
+    AMPLITUDE_SIGMA_DB,
+    HEADING_FIT_BOUND_DEG,
+    HEADING_FIT_LOSS,
+    HEADING_PERIOD_DEG,
+    HEADING_UNCERTAIN_SIGMA_DEG,
+    _amplitude_groups,
+    _feature_azimuth_deg,
+    solve_unknown_heading,
+)
+from sectormap.estimator.types import MapQuality, NodePose, PoseGuess, RoomMap
+from sectormap.firmware_iface import base as k
+
+log = logging.getLogger(__name__)
+
+# A quarter-turn naming of node 2's walls is kept while the room's dimensions it implies
+# (hypot of the width and length mismatch, m) are within this of the best naming's: a
+# non-square room's wrong quarter turn mismatches by √2·|width − length|.
+RELPOSE_DIM_TIE_M = 0.5
+RELPOSE_REFINE_ITERATIONS = 2  # joint fits of each candidate, re-associated in between
+# Node 2's position stays within this of the candidate's start in one fit (m): the start is
+# from both nodes' wall distances, good to a few tenths of a metre.
+POSE_FIT_BOUND_M = 0.75
+# Candidates whose robust joint scores differ by less than this (units of one full-strength
+# wall echo's weight, as robust.TIE_MARGIN) explain the echoes equally well.
+RELPOSE_TIE_MARGIN = robust.TIE_MARGIN
+# A guess breaks a tie when every other tied candidate's χ² against it (position and heading
+# in the guess's σ) exceeds the chosen one's by this (likelihood ratio e^4.5 ≈ 90).
+GUESS_DECISIVE_CHI2 = 9.0
+# The chosen candidate this far from the guess (χ², 3 dof) says guess or map is wrong.
+GUESS_FAR_CHI2 = 16.0
+
+
+def _turn_poses(poses: dict[int, NodePose], turns: int) -> dict[int, NodePose]:
+    """Poses (walls' frame, node 1 at the origin) in the frame turned ``turns`` × 90° CCW,
+    as :func:`.geometry.turn_walls` turns walls: (x, y) → (y, −x), headings 90° less."""
+    out = {}
+    for n, p in poses.items():
+        x, y = p.x_m, p.y_m
+        for _ in range(turns % 4):
+            x, y = y, -x
+        out[n] = NodePose(n, x, y, p.heading_deg - HEADING_PERIOD_DEG * turns)
+    return out
+
+
+def refine_relative_pose(index: dict[int, dict[int, SectorEchoes]],
+                         poses: dict[int, NodePose], room: RoomMap,
+                         carrier_hz: float = k.DEFAULT_CARRIER_HZ, *,
+                         companion_pull: bool = True
+                         ) -> tuple[dict[int, NodePose], np.ndarray, np.ndarray, float]:
+    """Walls, node 1's heading and node 2's x, y, heading fitted jointly to the echoes the
+    robust solve ``room`` (at ``poses``, walls' frame, node 1 at the origin) associates:
+    range residuals of both nodes (as :func:`.robust._refine`) and sector-amplitude
+    residuals of every wall or corner seen in :data:`.heading.AMPLITUDE_MIN_SECTORS` or more
+    sectors of a node (as :func:`.heading.refine_heading`), Cauchy loss.
+
+    Returns the refined poses, σ of (node 1's heading deg, node 2's x m, y m, heading deg)
+    (shape ``[4]``, inf when the fit had nothing), the walls' σ from the fit (m, shape
+    ``[4]``, NaN for walls not fitted) and the fit's mean loss per residual."""
+    t, _nodes, limits, view = robust._setup(index, poses, carrier_hz, companion_pull)
+    walls = np.array(room.walls_m, dtype=float)
+    free = np.flatnonzero(~np.isnan(walls))
+    nothing = (poses, np.full(4, math.inf), np.full(4, math.nan), math.inf)
+    assoc = robust._associate(poses, walls, view)
+    if not assoc or len(free) == 0:
+        return nothing
+    rows = np.array([a[0] for a in assoc])
+    sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
+    groups = _amplitude_groups(t, walls, poses)
+    keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
+    amp_rows = [(gi, s, r) for gi, key in enumerate(keys) for s, r in groups[key].items()]
+    a_gi = np.array([a[0] for a in amp_rows], dtype=int)
+    a_sector = np.array([a[1] for a in amp_rows], dtype=float)
+    a_power = t.power_db[np.array([a[2] for a in amp_rows], dtype=int)] if amp_rows \
+        else np.zeros(0)
+    nf = len(free)
+    p1, p2 = poses[1], poses[2]
+
+    def poses_of(x: np.ndarray) -> dict[int, NodePose]:
+        return {1: NodePose(1, 0.0, 0.0, float(x[nf])),
+                2: NodePose(2, float(x[nf + 1]), float(x[nf + 2]), float(x[nf + 3]))}
+
+    def resid(x: np.ndarray) -> np.ndarray:
+        ww = walls.copy()
+        ww[free] = x[:nf]
+        ps = poses_of(x)
+        pred = np.array([robust._predict(ww, ps[n], kind, fi) for _, kind, fi, _, n in assoc])
+        out = [sqrt_w * (t.range_m[rows] - pred) / t.sigma_m[rows]]
+        if amp_rows:
+            az = np.array([_feature_azimuth_deg(ww, ps[keys[gi][0]], keys[gi][1],
+                                                keys[gi][2]) for gi in a_gi])
+            head = np.array([ps[keys[gi][0]].heading_deg for gi in a_gi])
+            gain = sector_gain_db(az - head - a_sector * k.SECTOR_SPACING_DEG)
+            out.append((a_power - gain - x[nf + 4 + a_gi]) / AMPLITUDE_SIGMA_DB)
+        return np.concatenate(out)
+
+    levels = [float(np.mean([t.power_db[r] for r in groups[key].values()])) for key in keys]
+    start = np.array([p1.heading_deg, p2.x_m, p2.y_m, p2.heading_deg], dtype=float)
+    span = np.array([HEADING_FIT_BOUND_DEG, POSE_FIT_BOUND_M, POSE_FIT_BOUND_M,
+                     HEADING_FIT_BOUND_DEG])
+    lo = np.concatenate([np.array([-np.inf, limits[1], -np.inf, limits[3]])[free],
+                         start - span, np.full(len(keys), -np.inf)])
+    hi = np.concatenate([np.array([limits[0], np.inf, limits[2], np.inf])[free],
+                         start + span, np.full(len(keys), np.inf)])
+    x0 = np.concatenate([np.clip(walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), start, levels])
+    res = least_squares(resid, x0, loss=HEADING_FIT_LOSS, f_scale=robust.SOFT_L1_SCALE,
+                        bounds=(lo, hi),
+                        x_scale=np.concatenate([np.full(nf, 0.5), [2.0, 0.5, 0.5, 2.0],
+                                                np.full(len(keys), 3.0)]))
+    dof = max(len(res.fun) - len(x0), 1)
+    chi2 = float(np.sum(res.fun ** 2) / dof)
+    pose_sigma = np.full(4, math.inf)
+    wall_sigma = np.full(4, math.nan)
+    try:
+        cov = np.linalg.pinv(res.jac.T @ res.jac) * max(1.0, chi2)
+        d = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        pose_sigma = d[nf:nf + 4]
+        wall_sigma[free] = d[:nf]
+    except np.linalg.LinAlgError:
+        pass
+    return poses_of(res.x), pose_sigma, wall_sigma, float(2.0 * res.cost / len(res.fun))
+
+
+def _candidate_starts(room1: RoomMap, room2: RoomMap) -> list[dict]:
+    """Node 2's pose in node 1's naming for each quarter turn of node 2's walls (module doc,
+    stage 2): dicts with ``quarter_turn``, ``x_m``, ``y_m``, ``heading_deg`` (walls' frame of
+    node 1) and ``dimension_mismatch_m`` (NaN where a wall is missing)."""
+    l1, r1, b1, t1 = room1.walls_m
+    s1 = room1.sigma_m
+    d2 = room2.wall_distances_m[2]
+    s2 = room2.sigma_m  # node 2 at the origin: its walls' σ are its distances' σ
+    phi2 = next(p.heading_deg for p in room2.poses if p.node_id == 2)
+    out = []
+    for q in range(4):
+        dq = turn_wall_distances(d2, q)
+        sq = turn_wall_distances(s2, q)
+
+        def axis(near: float, far: float, s_near: float, s_far: float, d_near: float,
+                 d_far: float, sd_near: float, sd_far: float) -> float:
+            vals, wts = [], []
+            for v, var in ((near + d_near, s_near ** 2 + sd_near ** 2),
+                           (far - d_far, s_far ** 2 + sd_far ** 2)):
+                if math.isfinite(v) and math.isfinite(var) and var > 0:
+                    vals.append(v)
+                    wts.append(1.0 / var)
+            return float(np.average(vals, weights=wts)) if vals else math.nan
+
+        x2 = axis(l1, r1, s1[0], s1[1], dq[0], dq[1], sq[0], sq[1])
+        y2 = axis(b1, t1, s1[2], s1[3], dq[2], dq[3], sq[2], sq[3])
+        mismatch = math.hypot((r1 - l1) - (dq[0] + dq[1]), (t1 - b1) - (dq[2] + dq[3]))
+        out.append({"quarter_turn": q, "x_m": x2, "y_m": y2,
+                    "heading_deg": float(wrap_deg(phi2 - HEADING_PERIOD_DEG * q)),
+                    "dimension_mismatch_m": mismatch})
+    return out
+
+
+def _guess_chi2(guess: PoseGuess, phi1_deg: float, p2: NodePose) -> float:
+    """χ² of node 2's pose ``p2`` (walls' frame where node 1's heading is ``phi1_deg``)
+    against the guess (node 1's own frame), position and heading in the guess's σ."""
+    c, s = math.cos(math.radians(-phi1_deg)), math.sin(math.radians(-phi1_deg))
+    xb, yb = c * p2.x_m - s * p2.y_m, s * p2.x_m + c * p2.y_m
+    dh = float(wrap_deg(p2.heading_deg - phi1_deg - guess.heading_deg))
+    return ((xb - guess.x_m) ** 2 + (yb - guess.y_m) ** 2) / guess.sigma_m ** 2 \
+        + (dh / guess.sigma_deg) ** 2
+
+
+def check_guess(guess: PoseGuess) -> None:
+    """Raise :class:`EstimatorError` for a guess that is no usable pose with positive σ."""
+    if not isinstance(guess, PoseGuess):
+        raise EstimatorError(f"pose_guess must be a PoseGuess, got {type(guess).__name__}")
+    for name in ("x_m", "y_m", "heading_deg", "sigma_m", "sigma_deg"):
+        v = getattr(guess, name)
+        if not (isinstance(v, int | float) and math.isfinite(v)):
+            raise EstimatorError(f"pose_guess {name} must be finite, got {v!r}")
+    if guess.sigma_m <= 0 or guess.sigma_deg <= 0:
+        raise EstimatorError(f"pose_guess σ must be > 0, got {guess.sigma_m!r} m, "
+                             f"{guess.sigma_deg!r}°")
+
+
+def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
+                                body: dict[int, NodePose], quality: MapQuality,
+                                notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ, *,
+                                companion_pull: bool = True,
+                                pose_guess: PoseGuess | None = None) -> RoomMap:
+    """The robust map with node 2's pose relative to node 1 found (module doc). ``body``:
+    node 1 (heading None) and node 2 (pose all None); ``index``: both nodes' echoes."""
+    if set(body) != {1, 2} or not body[2].unknown or body[1].heading_deg is not None:
+        raise EstimatorError("an unknown relative pose needs node 1 (heading None) and "
+                             "node 2 (pose all None), with echoes of both")
+    if pose_guess is not None:
+        check_guess(pose_guess)
+        if pose_guess.node_id != 2:
+            raise EstimatorError(f"pose_guess is for node 2, got node {pose_guess.node_id}")
+    kw = dict(carrier_hz=carrier_hz, companion_pull=companion_pull)
+    room1 = solve_unknown_heading({1: index[1]}, {1: NodePose(1, 0.0, 0.0, None)},
+                                  MapQuality.NONE, [], **kw)
+    room2 = solve_unknown_heading({2: index[2]}, {2: NodePose(2, 0.0, 0.0, 0.0)},
+                                  MapQuality.NONE, [], **kw)
+    phi1 = next(p.heading_deg for p in room1.poses if p.node_id == 1)
+    starts = _candidate_starts(room1, room2)
+    mismatches = [c["dimension_mismatch_m"] for c in starts]
+    finite = [m for m in mismatches if math.isfinite(m)]
+    best_mismatch = min(finite) if finite else math.nan
+    out_notes = list(notes)
+    candidates = []
+    for c in starts:
+        keep = (not finite or not math.isfinite(c["dimension_mismatch_m"])
+                or c["dimension_mismatch_m"] <= best_mismatch + RELPOSE_DIM_TIE_M)
+        entry = dict(c, kept=bool(keep), score=None, fit_loss=None)
+        candidates.append(entry)
+        if not keep or not (math.isfinite(c["x_m"]) and math.isfinite(c["y_m"])):
+            if keep:
+                entry["kept"] = False
+                out_notes.append(f"relative pose: quarter turn {c['quarter_turn']} places no "
+                                 "coordinate of node 2 (walls unseen)")
+            continue
+        poses = {1: NodePose(1, 0.0, 0.0, phi1),
+                 2: NodePose(2, c["x_m"], c["y_m"], c["heading_deg"])}
+        sig = np.full(4, math.inf)
+        wsig = np.full(4, math.nan)
+        loss = math.inf
+        for _ in range(RELPOSE_REFINE_ITERATIONS):
+            room = robust.solve(index, poses, quality, list(notes), carrier_hz,
+                                companion_pull=companion_pull)
+            poses, sig, wsig, loss = refine_relative_pose(index, poses, room, **kw)
+        turns = math.ceil(poses[1].heading_deg / HEADING_PERIOD_DEG)
+        if turns:  # node 1's heading back into (−90°, 0]: the same room, renamed
+            poses = _turn_poses(poses, turns)
+            if turns % 2:
+                sig = sig[[0, 2, 1, 3]]
+                wsig = wsig[[2, 3, 0, 1]]
+        poses[2] = NodePose(2, poses[2].x_m, poses[2].y_m,
+                            float(wrap_deg(poses[2].heading_deg)))
+        room = robust.solve(index, poses, quality, list(notes), carrier_hz,
+                            companion_pull=companion_pull)
+        entry.update(score=float(room.extras["joint_top"][0][0]), fit_loss=loss,
+                     x_m=poses[2].x_m, y_m=poses[2].y_m, heading_deg=poses[2].heading_deg,
+                     node1_heading_deg=poses[1].heading_deg,
+                     sigma=[float(v) for v in sig], _room=room, _poses=poses,
+                     _wall_sigma=wsig)
+        if pose_guess is not None:
+            entry["guess_chi2"] = _guess_chi2(pose_guess, poses[1].heading_deg, poses[2])
+    solved = [c for c in candidates if c["score"] is not None]
+    if not solved:
+        raise EstimatorError("relative pose: no quarter-turn naming of node 2's walls places "
+                             "node 2 (the single-node solves left an axis unseen)")
+    best = max(c["score"] for c in solved)
+    near = {c["quarter_turn"] for c in solved if c["score"] >= best - RELPOSE_TIE_MARGIN}
+    # the 180° twin of a candidate explains the echoes as well as it does whatever the two
+    # fits' scores say (their difference is the fits' noise): it ties with it
+    tied = [c for c in solved if c["quarter_turn"] in near
+            or (c["quarter_turn"] + 2) % 4 in near]
+    if pose_guess is not None:
+        tied.sort(key=lambda c: c["guess_chi2"])
+        chosen = tied[0]
+        ambiguous = any(c["guess_chi2"] - chosen["guess_chi2"] < GUESS_DECISIVE_CHI2
+                        for c in tied[1:])
+        if chosen["guess_chi2"] > GUESS_FAR_CHI2:
+            out_notes.append(f"relative pose: the chosen pose is χ² {chosen['guess_chi2']:.1f} "
+                             "from the guess")
+    else:
+        tied.sort(key=lambda c: -c["score"])
+        chosen = tied[0]
+        ambiguous = len(tied) > 1
+    for c in candidates:
+        c["tied"] = any(c is t for t in tied)
+        c["chosen"] = c is chosen
+    room, poses, sig, wsig = chosen["_room"], chosen["_poses"], np.array(chosen["sigma"]), \
+        chosen["_wall_sigma"]
+    quality = room.quality
+    if ambiguous:
+        quality |= MapQuality.RELATIVE_POSE_AMBIGUOUS
+        out_notes.append("relative pose: " + ", ".join(
+            f"quarter turn {c['quarter_turn']} (score {c['score']:.2f})" for c in tied)
+            + " explain the echoes alike")
+    if not (sig[0] <= HEADING_UNCERTAIN_SIGMA_DEG and sig[3] <= HEADING_UNCERTAIN_SIGMA_DEG):
+        quality |= MapQuality.HEADING_UNCERTAIN
+        out_notes.append(f"heading: σ {sig[0]:.1f}° (node 1), {sig[3]:.1f}° (node 2) of the "
+                         "joint fit")
+    sigma = np.array(room.sigma_m, dtype=float)
+    joint = np.hypot(wsig, robust.RANGE_MODEL_SIGMA_M)
+    sigma = np.where(np.isfinite(joint), np.maximum(sigma, joint), sigma)
+    listed = [{key: (round(v, 4) if isinstance(v, float) else v) for key, v in c.items()
+               if not key.startswith("_")} for c in candidates]
+    extras = dict(room.extras, notes=list(room.extras.get("notes", [])) + out_notes,
+                  relative_pose={"candidates": listed, "ambiguous": bool(ambiguous),
+                                 "guess": None if pose_guess is None else {
+                                     "x_m": pose_guess.x_m, "y_m": pose_guess.y_m,
+                                     "heading_deg": pose_guess.heading_deg,
+                                     "sigma_m": pose_guess.sigma_m,
+                                     "sigma_deg": pose_guess.sigma_deg},
+                                 "single_node_headings_deg": [
+                                     phi1, next(p.heading_deg for p in room2.poses)]})
+    log.debug("relative pose: chose quarter turn %d of %d tied", chosen["quarter_turn"],
+              len(tied))
+    return RoomMap(walls_m=room.walls_m, sigma_m=tuple(float(s) for s in sigma),
+                   poses=(poses[1], poses[2]), wall_distances_m=room.wall_distances_m,
+                   method="robust", sweeps=room.sweeps, quality=quality, extras=extras,
+                   heading_sigma_deg={1: float(sig[0]), 2: float(sig[3])},
+                   pose_sigma={2: (float(sig[1]), float(sig[2]), float(sig[3]))})
