@@ -42,6 +42,13 @@ turned by the quarter turns that bring the true heading nearest the estimated on
 (:func:`sectormap.estimator.geometry.turn_walls`) and ``heading_error_deg`` is the
 difference within ±45°.
 
+Relative pose (``relative_pose``, with ``headings`` and node 1's heading unknown):
+``"unknown"`` tells the estimator nothing of node 2's pose (:class:`NodePose` all None);
+``"guess"`` gives it a coarse :class:`PoseGuess` too, the truth (node 1's own frame)
+perturbed by a seeded Gaussian error of :data:`GUESS_ERROR_SIGMA_M` per axis and
+:data:`GUESS_ERROR_SIGMA_DEG`, stated with the guess's default σ. ``node2_position_error_m``
+and ``node2_heading_error_deg`` compare the found pose with the truth in the map's naming.
+
 ``rtt_binning="floor"`` reproduces the paper's data: each path's delay is binned *down*
 into its 1/f_s tap (as the WHERE2 ray tracer's CIRs are) instead of band-limited, so the
 strongest tap's RTT and RTT + 1/BW bracket the true delay.
@@ -76,7 +83,7 @@ from sectormap.estimator.geometry import (
     turn_walls,
     wrap_deg,
 )
-from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, RoomMap
+from sectormap.estimator.types import WALL_NAMES, MapQuality, NodePose, PoseGuess, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
 from sectormap.firmware_iface.sim.channel import pair_simulators
@@ -128,6 +135,13 @@ class PairResult:
     # estimated − true heading of node 1 (deg, within ±45°) and its σ, when it was estimated
     heading_error_deg: float | None = None
     heading_sigma_deg: float | None = None
+    # node 2's pose found (relative_pose): distance (m) and heading difference (deg, ±180)
+    # from the truth in the map's naming, its σ (x m, y m, heading deg), and the position
+    # error of the listed candidate nearest the truth (m)
+    node2_position_error_m: float | None = None
+    node2_heading_error_deg: float | None = None
+    node2_pose_sigma: tuple[float, float, float] | None = None
+    node2_nearest_candidate_error_m: float | None = None
 
 
 def _scene_for(scenario: str, pair: int, seed: int, paths_file: str | None):
@@ -308,6 +322,12 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
 
 
 HEADING_MODES = ("random",)  # besides a number (deg) and None (the scene's)
+RELATIVE_POSE_MODES = ("unknown", "guess")
+# relative_pose="guess": the guess is the truth plus a seeded error of these σ (per axis, m;
+# heading, deg), a robot's rough odometry; it is stated with PoseGuess's default σ
+GUESS_ERROR_SIGMA_M = 0.5
+GUESS_ERROR_SIGMA_DEG = 20.0
+GUESS_SEED_TAG = 0x6E55  # guess errors of pair i: Generator([seed + i, this])
 HEADING_SEED_TAG = 0x4EAD  # random headings of pair i: Generator([seed + i, this])
 
 
@@ -336,13 +356,25 @@ def body_frame_poses(truth_poses: Sequence[tuple[int, float, float, float]]
     return out
 
 
+def pose_guess_for(body_node2: NodePose, seed: int) -> PoseGuess:
+    """The coarse guess of node 2's pose of the pair with noise seed ``seed``: its true pose
+    in node 1's own frame (``body_node2``) plus a seeded error of
+    :data:`GUESS_ERROR_SIGMA_M` per axis and :data:`GUESS_ERROR_SIGMA_DEG`."""
+    rng = np.random.default_rng([seed, GUESS_SEED_TAG])
+    ex, ey = rng.normal(0.0, GUESS_ERROR_SIGMA_M, 2)
+    eh = rng.normal(0.0, GUESS_ERROR_SIGMA_DEG)
+    return PoseGuess(body_node2.node_id, body_node2.x_m + float(ex), body_node2.y_m + float(ey),
+                     float(wrap_deg(body_node2.heading_deg + float(eh))))
+
+
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = DEFAULT_CHAIN,
                   radio: RadioConfig | None = None, detector: str = "dsp",
                   joint_leakage: bool = False, headings: str | float | None = None,
-                  known_headings: bool = False) -> PairResult:
+                  known_headings: bool = False, relative_pose: str | None = None
+                  ) -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth
-    (module doc for ``headings`` and ``known_headings``)."""
+    (module doc for ``headings``, ``known_headings`` and ``relative_pose``)."""
     radio = radio or RadioConfig()
     scene, index, info = _scene_for(scenario, pair, seed, paths_file)
     turned = pair_headings(headings, seed + pair)
@@ -350,8 +382,13 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     truth = sims[0].truth
     poses = [NodePose(nid, x, y, h) for nid, x, y, h in truth.poses]
     unknown = headings is not None and not known_headings
+    guess = None
     if unknown:
         poses = body_frame_poses(truth.poses)
+        if relative_pose is not None:
+            if relative_pose == "guess":
+                guess = pose_guess_for(poses[1], seed + pair)
+            poses = [poses[0], NodePose(poses[1].node_id, None, None, None)]
     if turned is not None:
         info = {**info, "headings_deg": list(turned)}
     rng = np.random.default_rng([seed, pair, 0xE7])
@@ -366,11 +403,14 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
     true_distances = [float(d) for sim in sims for d in sim.truth.wall_distances_m]
     try:
         m = estimate(echoes, poses, method, carrier_hz=radio.carrier_hz,
-                     bandwidth_hz=radio.bandwidth_hz)
+                     bandwidth_hz=radio.bandwidth_hz, pose_guess=guess)
     except EstimatorError as exc:
+        failed = math.inf if relative_pose is not None else None
         return PairResult(pair, tw, (math.nan,) * 4, (math.nan,) * 4, (math.inf, math.inf),
-                          [math.inf] * 8, -1, str(exc), dict(info), true_distances)
+                          [math.inf] * 8, -1, str(exc), dict(info), true_distances,
+                          node2_position_error_m=failed, node2_heading_error_deg=failed)
     heading_error = heading_sigma = None
+    node2: dict = {}
     truth_node_distances = [sim.truth.wall_distances_m for sim in sims]
     if unknown:
         # the map is named from the estimated heading: turn the truth to match it
@@ -383,6 +423,8 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
         true_dims = (tw[1] - tw[0], tw[3] - tw[2])
         truth_node_distances = [turn_wall_distances(d, turns) for d in truth_node_distances]
         true_distances = [float(d) for dist in truth_node_distances for d in dist]
+        if relative_pose is not None:
+            node2 = _node2_errors(m, truth.poses, turns)
     dims = (m.width_m, m.length_m)
     rel = tuple(abs(d - t) / t if math.isfinite(d) else math.inf
                 for d, t in zip(dims, true_dims, strict=True))
@@ -391,10 +433,32 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
         est = m.wall_distances_m.get(sim.node_id, (math.nan,) * 4)
         for e, t in zip(est, true_d, strict=True):
             errs.append(abs(e - t) if math.isfinite(e) else math.inf)
+    if guess is not None:
+        info = {**info, "pose_guess": [guess.x_m, guess.y_m, guess.heading_deg]}
     return PairResult(pair, tw, m.walls_m, m.sigma_m, rel, errs, int(m.quality),
                       extras={"notes": m.extras.get("notes", []), **info},
                       truth_wall_distances_m=true_distances, heading_error_deg=heading_error,
-                      heading_sigma_deg=heading_sigma)
+                      heading_sigma_deg=heading_sigma, **node2)
+
+
+def _node2_errors(m: RoomMap, truth_poses: Sequence[tuple[int, float, float, float]],
+                  turns: int) -> dict:
+    """Node 2's found pose against the truth turned ``turns`` quarter turns into the map's
+    naming: the :class:`PairResult` fields ``node2_*`` (m, deg)."""
+    (_, x1, y1, _h1), (nid, x2, y2, h2) = truth_poses[0], truth_poses[1]
+    x, y = x2 - x1, y2 - y1
+    for _ in range(turns % 4):
+        x, y = y, -x
+    h = h2 - 90.0 * turns
+    p2 = next(p for p in m.poses if p.node_id == nid)
+    nearest = [math.hypot(c["x_m"] - x, c["y_m"] - y)
+               for c in m.extras.get("relative_pose", {}).get("candidates", [])
+               if c.get("score") is not None]
+    sigma = m.pose_sigma.get(nid)
+    return {"node2_position_error_m": math.hypot(p2.x_m - x, p2.y_m - y),
+            "node2_heading_error_deg": float(wrap_deg(p2.heading_deg - h)),
+            "node2_pose_sigma": tuple(float(v) for v in sigma) if sigma else None,
+            "node2_nearest_candidate_error_m": min(nearest) if nearest else None}
 
 
 def map_errors(room_map: RoomMap, truth_walls_m: Sequence[float]) -> dict:
@@ -512,6 +576,8 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
                                  and r.quality & MapQuality.HEADING_UNCERTAIN),
             "unflagged_max": max(unflagged_h) if unflagged_h else math.nan,
             "within_1sigma": float(np.mean(np.asarray(hz) <= 1)) if hz else math.nan}
+    if any(r.node2_position_error_m is not None for r in results):  # node 2's pose found
+        out["node2_pose_error"] = node2_pose_summary(results)
     placements = sorted({r.extras["placement"] for r in results if "placement" in r.extras})
     if placements:  # generated rooms: the errors per placement rule
         out["by_placement"] = {}
@@ -528,11 +594,41 @@ def summarize(results: list[PairResult], method: str, scenario: str, rtt_binning
     return out
 
 
+def node2_pose_summary(results: list[PairResult]) -> dict:
+    """Statistics of node 2's found pose over the pairs that had one (``relative_pose``):
+    p50/p95/max of the position (m) and |heading| (deg) errors, over all pairs, over the pairs
+    not flagged RELATIVE_POSE_AMBIGUOUS (``unflagged``) and of the candidate nearest the
+    truth; the count of flagged pairs; the share of position errors within 2σ (σ the
+    radial hypot(σx, σy))."""
+    q = {"p50": 50, "p95": 95, "max": 100}
+    rs = [r for r in results if r.node2_position_error_m is not None]
+
+    def stats(group: list[PairResult]) -> dict:
+        return {"pairs": len(group),
+                "position_m": percentiles([r.node2_position_error_m for r in group], q),
+                "heading_deg": percentiles([abs(r.node2_heading_error_deg) for r in group], q)}
+
+    flagged = [r for r in rs if r.quality > 0 and r.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS]
+    unflagged = [r for r in rs if not r.error and not (
+        r.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS)]
+    z = [r.node2_position_error_m / math.hypot(*r.node2_pose_sigma[:2]) for r in rs
+         if r.node2_pose_sigma and math.isfinite(r.node2_position_error_m)
+         and math.hypot(*r.node2_pose_sigma[:2]) > 0]
+    return {**stats(rs), "ambiguous_pairs": len(flagged),
+            "failed_pairs": sum(1 for r in rs if r.error),
+            "unflagged": stats(unflagged),
+            "nearest_candidate_position_m": percentiles(
+                [r.node2_nearest_candidate_error_m if r.node2_nearest_candidate_error_m
+                 is not None else math.inf for r in rs], q),
+            "position_within_2sigma": float(np.mean(np.asarray(z) <= 2.0)) if z else math.nan}
+
+
 def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
                    seed: int = 0, seed_set: str | None = None, paths_file: str | None = None,
                    chain: str = DEFAULT_CHAIN, radio: RadioConfig | None = None,
                    detector: str = "dsp", joint_leakage: bool = False,
                    headings: str | float | None = None, known_headings: bool = False,
+                   relative_pose: str | None = None,
                    progress: Callable[[int, int, float], None] | None = None
                    ) -> tuple[dict, list[PairResult]]:
     """Evaluate ``pairs`` pairs; returns (summary dict, per-pair results).
@@ -565,6 +661,18 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         raise ConfigError("known_headings says the estimator is told the headings set by "
                           "'headings'; give headings too", key="known_headings",
                           value=known_headings)
+    if relative_pose is not None:
+        if relative_pose not in RELATIVE_POSE_MODES:
+            raise ConfigError(f"relative_pose must be one of {RELATIVE_POSE_MODES}, got "
+                              f"{relative_pose!r}", key="relative_pose", value=relative_pose)
+        if method != "robust":
+            raise ConfigError(f"relative_pose {relative_pose!r}: the {method} method needs "
+                              "node 2's pose given; an unknown relative pose is found by "
+                              "method 'robust'", key="relative_pose", value=relative_pose)
+        if headings is None or known_headings:
+            raise ConfigError(f"relative_pose {relative_pose!r} needs headings with node 1's "
+                              "heading unknown to the estimator (give headings, not "
+                              "known_headings)", key="relative_pose", value=relative_pose)
     if method == "paper" and headings is not None and (
             not known_headings or headings == "random" or float(headings) % 90.0 != 0.0):
         raise ConfigError("the paper method needs known, wall-aligned headings (multiples "
@@ -600,7 +708,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                                          seed=seed, paths_file=paths_file, chain=chain,
                                          radio=radio, detector=detector,
                                          joint_leakage=joint_leakage, headings=headings,
-                                         known_headings=known_headings))
+                                         known_headings=known_headings,
+                                         relative_pose=relative_pose))
         except ConfigError:
             raise
         except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
@@ -611,10 +720,13 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
                 distances = truth_wall_distances(scenario, i, seed, paths_file)
             except (SectormapError, ArithmeticError, ValueError, np.linalg.LinAlgError):
                 distances = []
+            failed = math.inf if relative_pose is not None else None
             results.append(PairResult(i, (math.nan,) * 4, (math.nan,) * 4, (math.nan,) * 4,
                                       (math.inf, math.inf), [math.inf] * 8, -1,
                                       f"{type(exc).__name__}: {exc}",
-                                      truth_wall_distances_m=distances))
+                                      truth_wall_distances_m=distances,
+                                      node2_position_error_m=failed,
+                                      node2_heading_error_deg=failed))
         if progress:
             progress(i + 1, pairs, time.monotonic() - t0)
     summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
@@ -625,6 +737,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     if headings is not None:
         summary["headings"] = headings
         summary["known_headings"] = known_headings
+    if relative_pose is not None:
+        summary["relative_pose"] = relative_pose
     summary["elapsed_s"] = time.monotonic() - t0
     return summary, results
 

@@ -21,6 +21,7 @@ from sectormap.estimator.evaluate import (
     DETECTORS,
     EXTRA_SCENARIOS,
     METHODS,
+    RELATIVE_POSE_MODES,
     RTT_BINNINGS,
     SEED_SETS,
     near_wall_errors,
@@ -90,6 +91,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--known-headings", action="store_true",
                    help="with --headings: tell the estimator the true headings (the "
                         "known-heading baseline for the same pairs)")
+    p.add_argument("--relative-pose", choices=RELATIVE_POSE_MODES, default=None,
+                   help="with --headings: 'unknown' tells the estimator nothing of node 2's "
+                        "pose (it is found); 'guess' gives it a coarse guess too (the truth "
+                        "with a seeded 0.5 m / 20 deg error), used only to choose among "
+                        "candidate poses (node2_position_error_m, node2_heading_error_deg "
+                        "in the JSON)")
     p.add_argument("--paths", metavar="FILE", default=None,
                    help="evaluate on an external paths file (sectormap.paths/1)")
     p.add_argument("--periods", type=int, default=None,
@@ -123,7 +130,7 @@ def run(args: argparse.Namespace) -> int:
         args.scenario, args.pairs, args.method, rtt_binning=args.rtt_binning, seed=args.seed,
         seed_set=args.seed_set, paths_file=args.paths, chain=chain, radio=radio,
         detector=args.detector, joint_leakage=args.joint_leakage, headings=args.headings,
-        known_headings=args.known_headings,
+        known_headings=args.known_headings, relative_pose=args.relative_pose,
         progress=None if args.quiet else stderr_progress)
     if args.per_pair:
         with open(args.per_pair, "w") as fh:
@@ -135,6 +142,10 @@ def run(args: argparse.Namespace) -> int:
                     "truth_wall_distances_m": r.truth_wall_distances_m, "quality": r.quality,
                     "error": r.error, "heading_error_deg": r.heading_error_deg,
                     "heading_sigma_deg": r.heading_sigma_deg,
+                    "node2_position_error_m": r.node2_position_error_m,
+                    "node2_heading_error_deg": r.node2_heading_error_deg,
+                    "node2_pose_sigma": r.node2_pose_sigma,
+                    "node2_nearest_candidate_error_m": r.node2_nearest_candidate_error_m,
                     **{k: v for k, v in r.extras.items() if k != "notes"}})) + "\n")
     if args.plot:
         summary["plots"] = plot_cdfs(results, summary, Path(args.plot))
@@ -179,6 +190,14 @@ def _print_table(s: dict) -> None:
         print(f"heading error: p50 {h['p50']:.2f} deg  p95 {h['p95']:.2f} deg  "  # noqa: T201
               f"max {h['max']:.2f} deg  ({h['flagged_pairs']} pairs flagged "
               f"HEADING_UNCERTAIN; unflagged max {h['unflagged_max']:.2f} deg)")
+    if "node2_pose_error" in s:
+        n2 = s["node2_pose_error"]
+        pos, hd, ok = n2["position_m"], n2["heading_deg"], n2["unflagged"]
+        print(f"node 2 pose error: position p50 {pos['p50']:.2f} m  p95 {pos['p95']:.2f} m  "  # noqa: T201
+              f"max {pos['max']:.2f} m; heading p50 {hd['p50']:.1f} deg  p95 {hd['p95']:.1f} "
+              f"deg  max {hd['max']:.1f} deg  ({n2['ambiguous_pairs']} pairs flagged "
+              f"RELATIVE_POSE_AMBIGUOUS; unflagged {ok['pairs']}: position max "
+              f"{ok['position_m']['max']:.2f} m)")
     for name in s.get("plots", []):
         print(f"plot: {name}")  # noqa: T201
 
