@@ -57,6 +57,7 @@ from sectormap.estimator.heading import (
     HEADING_FIT_BOUND_DEG,
     HEADING_FIT_LOSS,
     HEADING_PERIOD_DEG,
+    HEADING_RIVAL_SEPARATION_DEG,
     HEADING_UNCERTAIN_SIGMA_DEG,
     _amplitude_groups,
     _feature_azimuth_deg,
@@ -70,8 +71,19 @@ log = logging.getLogger(__name__)
 # A quarter-turn naming of node 2's walls is kept while the room's dimensions it implies
 # (hypot of the width and length mismatch, m) are within this of the best naming's: a
 # non-square room's wrong quarter turn mismatches by √2·|width − length|.
-RELPOSE_DIM_TIE_M = 0.5
+RELPOSE_DIM_TIE_M = 1.0
 RELPOSE_REFINE_ITERATIONS = 2  # joint fits of each candidate, re-associated in between
+# A node alone often finds the room's orientation with a rival 20-70° away scoring alike
+# (its amplitudes see one node's beams only): this many of its refined headings are tried.
+SINGLE_NODE_HEADINGS = 3
+# Starts (a heading of each node and a quarter turn) are screened by the robust joint score
+# at the start, per twin pair (quarter turns q and q + 2); this many pairs are fitted.
+RELPOSE_FITTED_PAIRS = 3
+# Fitted candidates this close (m, deg: node 2's position and both headings) are one pose
+# hypothesis, the better scored kept: fits from other single-node headings that converged
+# near each other, which no coarse guess (σ ~1 m, 30°) could tell apart either.
+DUPLICATE_POSITION_M = 1.0
+DUPLICATE_HEADING_DEG = 30.0
 # Node 2's position stays within this of the candidate's start in one fit (m): the start is
 # from both nodes' wall distances, good to a few tenths of a metre.
 POSE_FIT_BOUND_M = 0.75
@@ -175,15 +187,16 @@ def refine_relative_pose(index: dict[int, dict[int, SectorEchoes]],
     return poses_of(res.x), pose_sigma, wall_sigma, float(2.0 * res.cost / len(res.fun))
 
 
-def _candidate_starts(room1: RoomMap, room2: RoomMap) -> list[dict]:
+def _candidate_starts(room1: RoomMap, room2: RoomMap, phi2_deg: float) -> list[dict]:
     """Node 2's pose in node 1's naming for each quarter turn of node 2's walls (module doc,
-    stage 2): dicts with ``quarter_turn``, ``x_m``, ``y_m``, ``heading_deg`` (walls' frame of
-    node 1) and ``dimension_mismatch_m`` (NaN where a wall is missing)."""
+    stage 2) from node 1's single-node map ``room1`` and node 2's ``room2`` (node 2 at the
+    origin with heading ``phi2_deg``): dicts with ``quarter_turn``, ``x_m``, ``y_m``,
+    ``heading_deg`` (walls' frame of node 1) and ``dimension_mismatch_m`` (NaN where a wall
+    is missing)."""
     l1, r1, b1, t1 = room1.walls_m
     s1 = room1.sigma_m
     d2 = room2.wall_distances_m[2]
     s2 = room2.sigma_m  # node 2 at the origin: its walls' σ are its distances' σ
-    phi2 = next(p.heading_deg for p in room2.poses if p.node_id == 2)
     out = []
     for q in range(4):
         dq = turn_wall_distances(d2, q)
@@ -203,8 +216,32 @@ def _candidate_starts(room1: RoomMap, room2: RoomMap) -> list[dict]:
         y2 = axis(b1, t1, s1[2], s1[3], dq[2], dq[3], sq[2], sq[3])
         mismatch = math.hypot((r1 - l1) - (dq[0] + dq[1]), (t1 - b1) - (dq[2] + dq[3]))
         out.append({"quarter_turn": q, "x_m": x2, "y_m": y2,
-                    "heading_deg": float(wrap_deg(phi2 - HEADING_PERIOD_DEG * q)),
+                    "heading_deg": float(wrap_deg(phi2_deg - HEADING_PERIOD_DEG * q)),
                     "dimension_mismatch_m": mismatch})
+    return out
+
+
+def _single_node_maps(index: dict[int, dict[int, SectorEchoes]], node: int,
+                      carrier_hz: float, companion_pull: bool) -> list[tuple[float, RoomMap]]:
+    """One node alone at the origin of its own frame: the room's orientation found
+    (:func:`.heading.solve_unknown_heading`), its kept heading and each rival it refined
+    (up to :data:`SINGLE_NODE_HEADINGS`, rivals within
+    :data:`.heading.HEADING_RIVAL_SEPARATION_DEG` of one already taken dropped), each with
+    the node's map there: (heading in (−90°, 0], map)."""
+    pose = NodePose(node, 0.0, 0.0, None if node == 1 else 0.0)
+    room = solve_unknown_heading({node: index[node]}, {node: pose}, MapQuality.NONE, [],
+                                 carrier_hz, companion_pull=companion_pull)
+    out = [(float(room.poses[0].heading_deg), room)]
+    for c in room.extras["heading"]["candidates"]:
+        h = float(c["node1_deg"])
+        h -= HEADING_PERIOD_DEG * math.ceil(h / HEADING_PERIOD_DEG)
+        if len(out) >= SINGLE_NODE_HEADINGS or any(
+                abs(float(wrap_deg((h - o) * 4.0)) / 4.0) <= HEADING_RIVAL_SEPARATION_DEG
+                for o, _ in out):
+            continue
+        out.append((h, robust.solve({node: index[node]}, {node: NodePose(node, 0.0, 0.0, h)},
+                                    MapQuality.NONE, [], carrier_hz,
+                                    companion_pull=companion_pull)))
     return out
 
 
@@ -246,30 +283,47 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         if pose_guess.node_id != 2:
             raise EstimatorError(f"pose_guess is for node 2, got node {pose_guess.node_id}")
     kw = dict(carrier_hz=carrier_hz, companion_pull=companion_pull)
-    room1 = solve_unknown_heading({1: index[1]}, {1: NodePose(1, 0.0, 0.0, None)},
-                                  MapQuality.NONE, [], **kw)
-    room2 = solve_unknown_heading({2: index[2]}, {2: NodePose(2, 0.0, 0.0, 0.0)},
-                                  MapQuality.NONE, [], **kw)
-    phi1 = next(p.heading_deg for p in room1.poses if p.node_id == 1)
-    starts = _candidate_starts(room1, room2)
-    mismatches = [c["dimension_mismatch_m"] for c in starts]
-    finite = [m for m in mismatches if math.isfinite(m)]
+    singles = {n: _single_node_maps(index, n, carrier_hz, companion_pull) for n in (1, 2)}
+    candidates = []
+    for i, (h1, room1) in enumerate(singles[1]):
+        for j, (h2, room2) in enumerate(singles[2]):
+            for c in _candidate_starts(room1, room2, h2):
+                candidates.append(dict(c, node1_start_deg=h1, node2_start_deg=h2, starts=(i, j),
+                                       kept=False, score=None, fit_loss=None))
+    finite = [c["dimension_mismatch_m"] for c in candidates
+              if math.isfinite(c["dimension_mismatch_m"])]
     best_mismatch = min(finite) if finite else math.nan
     out_notes = list(notes)
-    candidates = []
-    for c in starts:
-        keep = (not finite or not math.isfinite(c["dimension_mismatch_m"])
-                or c["dimension_mismatch_m"] <= best_mismatch + RELPOSE_DIM_TIE_M)
-        entry = dict(c, kept=bool(keep), score=None, fit_loss=None)
-        candidates.append(entry)
-        if not keep or not (math.isfinite(c["x_m"]) and math.isfinite(c["y_m"])):
-            if keep:
-                entry["kept"] = False
-                out_notes.append(f"relative pose: quarter turn {c['quarter_turn']} places no "
-                                 "coordinate of node 2 (walls unseen)")
+
+    def start_poses(c: dict) -> dict[int, NodePose]:
+        return {1: NodePose(1, 0.0, 0.0, c["node1_start_deg"]),
+                2: NodePose(2, c["x_m"], c["y_m"], c["heading_deg"])}
+
+    # screening: the robust joint score at each start that passes the dimension test, the
+    # best twin pairs fitted
+    pairs: dict[tuple, list[dict]] = {}
+    for c in candidates:
+        if not (math.isfinite(c["x_m"]) and math.isfinite(c["y_m"])):
             continue
-        poses = {1: NodePose(1, 0.0, 0.0, phi1),
-                 2: NodePose(2, c["x_m"], c["y_m"], c["heading_deg"])}
+        if finite and math.isfinite(c["dimension_mismatch_m"]) and \
+                c["dimension_mismatch_m"] > best_mismatch + RELPOSE_DIM_TIE_M:
+            continue
+        room = robust.solve(index, start_poses(c), quality, list(notes), carrier_hz,
+                            companion_pull=companion_pull)
+        c["start_score"] = float(room.extras["joint_top"][0][0])
+        pairs.setdefault((c["starts"], c["quarter_turn"] % 2), []).append(c)
+    if not pairs:
+        raise EstimatorError("relative pose: no quarter-turn naming of node 2's walls places "
+                             "node 2 (the single-node solves left an axis unseen)")
+    ranked = sorted(pairs.values(), key=lambda g: -max(c["start_score"] for c in g))
+    for group in ranked[:RELPOSE_FITTED_PAIRS]:
+        for c in group:
+            c["kept"] = True
+    for c in candidates:
+        if not c["kept"]:
+            continue
+        entry = c
+        poses = start_poses(c)
         sig = np.full(4, math.inf)
         wsig = np.full(4, math.nan)
         loss = math.inf
@@ -280,9 +334,9 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         turns = math.ceil(poses[1].heading_deg / HEADING_PERIOD_DEG)
         if turns:  # node 1's heading back into (−90°, 0]: the same room, renamed
             poses = _turn_poses(poses, turns)
-            if turns % 2:
+            for _ in range(turns % 4):  # σ follow the coordinates they belong to
                 sig = sig[[0, 2, 1, 3]]
-                wsig = wsig[[2, 3, 0, 1]]
+                wsig = wsig[[2, 3, 1, 0]]
         poses[2] = NodePose(2, poses[2].x_m, poses[2].y_m,
                             float(wrap_deg(poses[2].heading_deg)))
         room = robust.solve(index, poses, quality, list(notes), carrier_hz,
@@ -294,16 +348,25 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
                      _wall_sigma=wsig)
         if pose_guess is not None:
             entry["guess_chi2"] = _guess_chi2(pose_guess, poses[1].heading_deg, poses[2])
-    solved = [c for c in candidates if c["score"] is not None]
-    if not solved:
-        raise EstimatorError("relative pose: no quarter-turn naming of node 2's walls places "
-                             "node 2 (the single-node solves left an axis unseen)")
+    # fits that converged to the same poses are one candidate (the better scored)
+    fitted = sorted((c for c in candidates if c["score"] is not None), key=lambda c: -c["score"])
+    for i, c in enumerate(fitted):
+        for o in fitted[:i]:
+            if o.get("duplicate_of") is None and math.hypot(
+                    c["x_m"] - o["x_m"], c["y_m"] - o["y_m"]) <= DUPLICATE_POSITION_M and abs(
+                    float(wrap_deg(c["heading_deg"] - o["heading_deg"]))) \
+                    <= DUPLICATE_HEADING_DEG and abs(float(wrap_deg(
+                    c["node1_heading_deg"] - o["node1_heading_deg"]))) <= DUPLICATE_HEADING_DEG:
+                c["duplicate_of"] = (o["starts"], o["quarter_turn"])
+                break
+    solved = [c for c in candidates if c["score"] is not None and c.get("duplicate_of") is None]
     best = max(c["score"] for c in solved)
-    near = {c["quarter_turn"] for c in solved if c["score"] >= best - RELPOSE_TIE_MARGIN}
+    near = {(c["starts"], c["quarter_turn"]) for c in solved
+            if c["score"] >= best - RELPOSE_TIE_MARGIN}
     # the 180° twin of a candidate explains the echoes as well as it does whatever the two
     # fits' scores say (their difference is the fits' noise): it ties with it
-    tied = [c for c in solved if c["quarter_turn"] in near
-            or (c["quarter_turn"] + 2) % 4 in near]
+    tied = [c for c in solved if (c["starts"], c["quarter_turn"]) in near
+            or (c["starts"], (c["quarter_turn"] + 2) % 4) in near]
     if pose_guess is not None:
         tied.sort(key=lambda c: c["guess_chi2"])
         chosen = tied[0]
@@ -335,7 +398,7 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
     joint = np.hypot(wsig, robust.RANGE_MODEL_SIGMA_M)
     sigma = np.where(np.isfinite(joint), np.maximum(sigma, joint), sigma)
     listed = [{key: (round(v, 4) if isinstance(v, float) else v) for key, v in c.items()
-               if not key.startswith("_")} for c in candidates]
+               if not key.startswith("_")} for c in candidates if "start_score" in c]
     extras = dict(room.extras, notes=list(room.extras.get("notes", [])) + out_notes,
                   relative_pose={"candidates": listed, "ambiguous": bool(ambiguous),
                                  "guess": None if pose_guess is None else {
@@ -344,7 +407,7 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
                                      "sigma_m": pose_guess.sigma_m,
                                      "sigma_deg": pose_guess.sigma_deg},
                                  "single_node_headings_deg": [
-                                     phi1, next(p.heading_deg for p in room2.poses)]})
+                                     [h for h, _ in singles[n]] for n in (1, 2)]})
     log.debug("relative pose: chose quarter turn %d of %d tied", chosen["quarter_turn"],
               len(tied))
     return RoomMap(walls_m=room.walls_m, sigma_m=tuple(float(s) for s in sigma),
