@@ -425,6 +425,8 @@ def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "
         true_distances = [float(d) for dist in truth_node_distances for d in dist]
         if relative_pose is not None:
             node2 = _node2_errors(m, truth.poses, turns)
+            # every fitted candidate with its errors, for the per-pair rows
+            info = {**info, "relative_pose_candidates": node2.pop("candidates")}
     dims = (m.width_m, m.length_m)
     rel = tuple(abs(d - t) / t if math.isfinite(d) else math.inf
                 for d, t in zip(dims, true_dims, strict=True))
@@ -451,14 +453,17 @@ def _node2_errors(m: RoomMap, truth_poses: Sequence[tuple[int, float, float, flo
         x, y = y, -x
     h = h2 - 90.0 * turns
     p2 = next(p for p in m.poses if p.node_id == nid)
-    nearest = [math.hypot(c["x_m"] - x, c["y_m"] - y)
-               for c in m.extras.get("relative_pose", {}).get("candidates", [])
-               if c.get("score") is not None]
+    fitted = [dict(c, position_error_m=math.hypot(c["x_m"] - x, c["y_m"] - y),
+                   heading_error_deg=float(wrap_deg(c["heading_deg"] - h)))
+              for c in m.extras.get("relative_pose", {}).get("candidates", [])
+              if c.get("score") is not None]
     sigma = m.pose_sigma.get(nid)
     return {"node2_position_error_m": math.hypot(p2.x_m - x, p2.y_m - y),
             "node2_heading_error_deg": float(wrap_deg(p2.heading_deg - h)),
             "node2_pose_sigma": tuple(float(v) for v in sigma) if sigma else None,
-            "node2_nearest_candidate_error_m": min(nearest) if nearest else None}
+            "node2_nearest_candidate_error_m": min(
+                (c["position_error_m"] for c in fitted), default=None),
+            "candidates": fitted}
 
 
 def map_errors(room_map: RoomMap, truth_walls_m: Sequence[float]) -> dict:

@@ -56,6 +56,7 @@ from sectormap.estimator.heading import (
     AMPLITUDE_SIGMA_DB,
     HEADING_FIT_BOUND_DEG,
     HEADING_FIT_LOSS,
+    HEADING_GRID_STEP_DEG,
     HEADING_PERIOD_DEG,
     HEADING_RIVAL_SEPARATION_DEG,
     HEADING_UNCERTAIN_SIGMA_DEG,
@@ -222,12 +223,14 @@ def _candidate_starts(room1: RoomMap, room2: RoomMap, phi2_deg: float) -> list[d
 
 
 def _single_node_maps(index: dict[int, dict[int, SectorEchoes]], node: int,
-                      carrier_hz: float, companion_pull: bool) -> list[tuple[float, RoomMap]]:
+                      carrier_hz: float, companion_pull: bool, grid: bool = False
+                      ) -> list[tuple[float, RoomMap]]:
     """One node alone at the origin of its own frame: the room's orientation found
     (:func:`.heading.solve_unknown_heading`), its kept heading and each rival it refined
     (up to :data:`SINGLE_NODE_HEADINGS`, rivals within
     :data:`.heading.HEADING_RIVAL_SEPARATION_DEG` of one already taken dropped), each with
-    the node's map there: (heading in (−90°, 0], map)."""
+    the node's map there: (heading in (−90°, 0], map). ``grid``: also every heading of the
+    :data:`.heading.HEADING_GRID_STEP_DEG` grid farther than half a step from those."""
     pose = NodePose(node, 0.0, 0.0, None if node == 1 else 0.0)
     room = solve_unknown_heading({node: index[node]}, {node: pose}, MapQuality.NONE, [],
                                  carrier_hz, companion_pull=companion_pull)
@@ -242,6 +245,15 @@ def _single_node_maps(index: dict[int, dict[int, SectorEchoes]], node: int,
         out.append((h, robust.solve({node: index[node]}, {node: NodePose(node, 0.0, 0.0, h)},
                                     MapQuality.NONE, [], carrier_hz,
                                     companion_pull=companion_pull)))
+    if grid:
+        for g in np.arange(-HEADING_PERIOD_DEG, 0.0, HEADING_GRID_STEP_DEG) \
+                + HEADING_GRID_STEP_DEG:
+            if any(abs(float(wrap_deg((g - o) * 4.0)) / 4.0) < HEADING_GRID_STEP_DEG / 2.0
+                   for o, _ in out):
+                continue
+            out.append((float(g), robust.solve(
+                {node: index[node]}, {node: NodePose(node, 0.0, 0.0, float(g))},
+                MapQuality.NONE, [], carrier_hz, companion_pull=companion_pull)))
     return out
 
 
@@ -283,7 +295,10 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         if pose_guess.node_id != 2:
             raise EstimatorError(f"pose_guess is for node 2, got node {pose_guess.node_id}")
     kw = dict(carrier_hz=carrier_hz, companion_pull=companion_pull)
-    singles = {n: _single_node_maps(index, n, carrier_hz, companion_pull) for n in (1, 2)}
+    # node 2's own heading is the less reliable (its solve is the one whose walls are turned
+    # into node 1's naming): its whole coarse grid is tried besides its refined headings
+    singles = {n: _single_node_maps(index, n, carrier_hz, companion_pull, grid=n == 2)
+               for n in (1, 2)}
     candidates = []
     for i, (h1, room1) in enumerate(singles[1]):
         for j, (h2, room2) in enumerate(singles[2]):
@@ -358,15 +373,28 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
                     <= DUPLICATE_HEADING_DEG and abs(float(wrap_deg(
                     c["node1_heading_deg"] - o["node1_heading_deg"]))) <= DUPLICATE_HEADING_DEG:
                 c["duplicate_of"] = (o["starts"], o["quarter_turn"])
+                c["_dup"] = o
                 break
     solved = [c for c in candidates if c["score"] is not None and c.get("duplicate_of") is None]
     best = max(c["score"] for c in solved)
-    near = {(c["starts"], c["quarter_turn"]) for c in solved
-            if c["score"] >= best - RELPOSE_TIE_MARGIN}
+    near = {id(c) for c in solved if c["score"] >= best - RELPOSE_TIE_MARGIN}
+
+    def kept_as(c: dict) -> dict:
+        """The fitted candidate a duplicate was merged into."""
+        while c.get("_dup") is not None:
+            c = c["_dup"]
+        return c
+
     # the 180° twin of a candidate explains the echoes as well as it does whatever the two
-    # fits' scores say (their difference is the fits' noise): it ties with it
-    tied = [c for c in solved if (c["starts"], c["quarter_turn"]) in near
-            or (c["starts"], (c["quarter_turn"] + 2) % 4) in near]
+    # fits' scores say (their difference is the fits' noise): it ties with it. Twins are
+    # the fits from one start with quarter turns q and q + 2, each as kept after merging.
+    by_key = {(c["starts"], c["quarter_turn"]): c for c in fitted}
+    tied_ids = set(near)
+    for c in fitted:
+        twin = by_key.get((c["starts"], (c["quarter_turn"] + 2) % 4))
+        if id(kept_as(c)) in near and twin is not None:
+            tied_ids.add(id(kept_as(twin)))
+    tied = [c for c in solved if id(c) in tied_ids]
     if pose_guess is not None:
         tied.sort(key=lambda c: c["guess_chi2"])
         chosen = tied[0]
