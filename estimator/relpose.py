@@ -10,29 +10,36 @@ Stages (``docs/estimator.md``, "Unknown relative pose"):
 
 1. **Each node alone.** :func:`.heading.solve_unknown_heading` on node 1's echoes (node 1
    at the origin) and on node 2's (node 2 at the origin of its own frame): each finds the
-   room's orientation in its own frame and its four wall distances.
-2. **Candidates.** Node 2's walls are named in node 1's naming in each of the four quarter
-   turns ``q`` (:func:`.geometry.turn_wall_distances`); node 2's position along each axis
-   follows from node 1's walls and node 2's distances to them (inverse-variance mean of the
-   two walls' values), its heading is its own ``φ₂ − 90°·q``. The room's two dimensions
-   must agree: a naming whose dimension mismatch exceeds the best one's by
-   :data:`RELPOSE_DIM_TIE_M` is dropped (this resolves 90° unless the room is square).
-   ``q`` and ``q + 2`` are the 180° twins about the room's centre, which monostatic echoes
-   of a rectangle cannot tell apart: both are kept.
-3. **Joint fit of each kept candidate.** The robust solve of both nodes (all 16 sectors) at
-   the candidate's poses, then a least-squares refinement of the walls, node 1's heading and
-   node 2's x, y and heading over both nodes' range and sector-amplitude residuals
-   (:func:`refine_relative_pose`, the residuals of :func:`.heading.refine_heading`),
-   re-associated :data:`RELPOSE_REFINE_ITERATIONS` times; its score is the robust joint
-   score of the solve at the refined poses.
+   room's orientation in its own frame and its four wall distances. One node's amplitudes
+   often leave a rival heading 20–70° away scoring alike, so each node's refined rivals
+   (:data:`SINGLE_NODE_HEADINGS`) are kept, and for node 2 every heading of the coarse
+   grid too, each with the node's map there.
+2. **Candidates.** For each heading of node 1 and of node 2, node 2's walls are named in
+   node 1's naming in each of the four quarter turns ``q``
+   (:func:`.geometry.turn_wall_distances`); node 2's position along each axis follows from
+   node 1's walls and node 2's distances to them (inverse-variance mean of the two walls'
+   values), its heading is its own ``φ₂ − 90°·q``. The room's two dimensions must agree: a
+   start whose dimension mismatch exceeds the best one's by :data:`RELPOSE_DIM_TIE_M` is
+   dropped (this resolves 90° unless the room is square). ``q`` and ``q + 2`` are the 180°
+   twins about the room's centre, which monostatic echoes of a rectangle cannot tell apart:
+   they are screened and fitted as a pair.
+3. **Joint fit.** Every start is screened by the robust joint score (both nodes, all 16
+   sectors) of the solve at its poses; the :data:`RELPOSE_FITTED_PAIRS` best twin pairs are
+   fitted: the robust solve at the candidate's poses, then a least-squares refinement of
+   the walls, node 1's heading and node 2's x, y and heading over both nodes' range and
+   sector-amplitude residuals (:func:`refine_relative_pose`, the residuals of
+   :func:`.heading.refine_heading`), re-associated :data:`RELPOSE_REFINE_ITERATIONS` times;
+   its score is the robust joint score of the solve at the refined poses. Fits that
+   converged within :data:`DUPLICATE_POSITION_M` / :data:`DUPLICATE_HEADING_DEG` of a
+   better one are merged into it.
 4. **Choice.** Candidates within :data:`RELPOSE_TIE_MARGIN` of the best score tie, and so
-   does the 180° twin of each (the twins' scores differ only by the noise of their fits,
-   nothing this estimator models breaks their symmetry). With a
-   guess, the tied candidate nearest it (χ² of position and heading in the guess's σ) is
-   chosen, and the tie is broken when every other tied candidate's χ² is
-   :data:`GUESS_DECISIVE_CHI2` larger; otherwise the best score is chosen. A tie left
-   unbroken flags :attr:`.types.MapQuality.RELATIVE_POSE_AMBIGUOUS`; every candidate is
-   listed in ``extras["relative_pose"]``.
+   does the 180° twin of each (the twins' scores differ only by the noise of their fits;
+   nothing this estimator models breaks their symmetry). With a guess, the tied candidate
+   nearest it (χ² of position and heading in the guess's σ) is chosen, and the tie is
+   broken when every other tied candidate's χ² is :data:`GUESS_DECISIVE_CHI2` larger;
+   otherwise the best score is chosen. A tie left unbroken flags
+   :attr:`.types.MapQuality.RELATIVE_POSE_AMBIGUOUS`; every screened start is listed in
+   ``extras["relative_pose"]`` (fitted ones with their score, σ and, with a guess, χ²).
 
 σ of node 2's pose (x, y in m, heading in deg) and of node 1's heading: from the joint
 fit's Jacobian, scaled by its reduced χ² when that exceeds 1. The walls' σ is at least the

@@ -72,7 +72,8 @@ class RoomMap:
     ``wall_distances_m[node_id]`` = distances of that node to (left, right, bottom, top).
     ``sweeps`` lists the (node_id, sweep_id) pairs the estimate used.
     ``heading_sigma_deg[node_id]``: 1-σ (deg) of a heading the estimator found (node 1's
-    given as unknown); empty when every heading was given. The poses then hold the found
+    given as unknown; node 2's too when its pose was unknown); empty when every heading was
+    given. The poses then hold the found
     headings: node 1's is ``-room_axis_deg``.
     ``pose_sigma[node_id]`` = (σx m, σy m, σheading deg) of a pose the estimator found
     (node 2's given as unknown), in the map's frame; empty when every pose was given.

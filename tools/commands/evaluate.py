@@ -45,7 +45,9 @@ _EPILOG = "\n".join([
     "JSON: wall_error_m (all walls), near_wall_error_m (walls 0.3-0.7 m from their node),",
     "  unflagged_wall_error_m / flagged_wall_error_m (maps without / with a MapQuality",
     "  flag; no unflagged wall may be off by more than 1.5 m), sigma_coverage, and for",
-    "  random-furnished by_placement (errors per pair-placement rule).",
+    "  random-furnished by_placement (errors per pair-placement rule); with",
+    "  --relative-pose, node2_pose_error (node 2's position / heading errors, all pairs,",
+    "  pairs not flagged RELATIVE_POSE_AMBIGUOUS, the candidate nearest the truth).",
 ])
 
 
