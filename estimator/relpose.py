@@ -86,7 +86,7 @@ RELPOSE_REFINE_ITERATIONS = 2  # joint fits of each candidate, re-associated in 
 SINGLE_NODE_HEADINGS = 3
 # Starts (a heading of each node and a quarter turn) are screened by the robust joint score
 # at the start, per twin pair (quarter turns q and q + 2); this many pairs are fitted.
-RELPOSE_FITTED_PAIRS = 3
+RELPOSE_FITTED_PAIRS = 6
 # Fitted candidates this close (m, deg: node 2's position and both headings) are one pose
 # hypothesis, the better scored kept: fits from other single-node headings that converged
 # near each other, which no coarse guess (σ ~1 m, 30°) could tell apart either.
