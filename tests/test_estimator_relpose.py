@@ -239,3 +239,22 @@ def test_evaluate_refuses_relative_pose_options_it_cannot_honour(kwargs, match):
     method = kwargs.pop("method", "robust")
     with pytest.raises(ConfigError, match=match):
         run_evaluation("paper-room", 1, method, progress=None, **kwargs)
+
+
+def test_one_node_alone_finds_the_rooms_orientation_and_its_walls(turned_pair):
+    """Stage 1 of relpose: node 1's echoes alone (node 1 at the origin, heading unknown):
+    its heading within 5° of the truth and its walls within 0.3 m in the map's naming
+    (measured on this pair: 1.9° and 0.18 m)."""
+    from sectormap.estimator.heading import solve_unknown_heading
+    from sectormap.estimator.inputs import index_echoes
+
+    sims, echoes = turned_pair
+    mine = [e for e in echoes if e.node_id == 1]
+    index, by_id, quality, notes = index_echoes(mine, [NodePose(1, 0.0, 0.0, None)])
+    room = solve_unknown_heading(index, by_id, quality, notes)
+    assert quality & MapQuality.SINGLE_NODE and len(room.poses) == 1
+    h1 = sims[0].truth.poses[0][3]
+    turns = quarter_turns(h1, room.poses[0].heading_deg)
+    assert abs(float(wrap_deg(room.poses[0].heading_deg - (h1 - 90.0 * turns)))) <= 5.0
+    walls = turn_walls(sims[0].truth.walls_node1_m, turns)
+    assert max(abs(a - b) for a, b in zip(room.walls_m, walls, strict=True)) <= 0.3
