@@ -287,6 +287,40 @@ def check_guess(guess: PoseGuess) -> None:
                              f"{guess.sigma_deg!r}°")
 
 
+def _fit_candidate(c: dict, poses: dict[int, NodePose],
+                   index: dict[int, dict[int, SectorEchoes]], quality: MapQuality,
+                   notes: list[str], carrier_hz: float, companion_pull: bool,
+                   pose_guess: PoseGuess | None) -> None:
+    """Stage 3 for one start (module doc): the joint fit from ``poses``, node 1's heading
+    brought back into (−90°, 0], and the robust solve there; ``c`` gains the fitted pose,
+    its σ (node 1's heading, node 2's x, y, heading), score, fit loss and, with a guess,
+    its χ² against it."""
+    kw = dict(carrier_hz=carrier_hz, companion_pull=companion_pull)
+    sig = np.full(4, math.inf)
+    wsig = np.full(4, math.nan)
+    loss = math.inf
+    for _ in range(RELPOSE_REFINE_ITERATIONS):
+        room = robust.solve(index, poses, quality, list(notes), carrier_hz,
+                            companion_pull=companion_pull)
+        poses, sig, wsig, loss = refine_relative_pose(index, poses, room, **kw)
+    turns = math.ceil(poses[1].heading_deg / HEADING_PERIOD_DEG)
+    if turns:  # node 1's heading back into (−90°, 0]: the same room, renamed
+        poses = _turn_poses(poses, turns)
+        for _ in range(turns % 4):  # σ follow the coordinates they belong to
+            sig = sig[[0, 2, 1, 3]]
+            wsig = wsig[[2, 3, 1, 0]]
+    poses[2] = NodePose(2, poses[2].x_m, poses[2].y_m,
+                        float(wrap_deg(poses[2].heading_deg)))
+    room = robust.solve(index, poses, quality, list(notes), carrier_hz,
+                        companion_pull=companion_pull)
+    c.update(score=float(room.extras["joint_top"][0][0]), fit_loss=loss,
+             x_m=poses[2].x_m, y_m=poses[2].y_m, heading_deg=poses[2].heading_deg,
+             node1_heading_deg=poses[1].heading_deg,
+             sigma=[float(v) for v in sig], _room=room, _poses=poses, _wall_sigma=wsig)
+    if pose_guess is not None:
+        c["guess_chi2"] = _guess_chi2(pose_guess, poses[1].heading_deg, poses[2])
+
+
 def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
                                 body: dict[int, NodePose], quality: MapQuality,
                                 notes: list[str], carrier_hz: float = k.DEFAULT_CARRIER_HZ, *,
@@ -301,7 +335,6 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         check_guess(pose_guess)
         if pose_guess.node_id != 2:
             raise EstimatorError(f"pose_guess is for node 2, got node {pose_guess.node_id}")
-    kw = dict(carrier_hz=carrier_hz, companion_pull=companion_pull)
     # node 2's own heading is the less reliable (its solve is the one whose walls are turned
     # into node 1's naming): its whole coarse grid is tried besides its refined headings
     singles = {n: _single_node_maps(index, n, carrier_hz, companion_pull, grid=n == 2)
@@ -330,8 +363,13 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         if finite and math.isfinite(c["dimension_mismatch_m"]) and \
                 c["dimension_mismatch_m"] > best_mismatch + RELPOSE_DIM_TIE_M:
             continue
-        room = robust.solve(index, start_poses(c), quality, list(notes), carrier_hz,
-                            companion_pull=companion_pull)
+        try:
+            room = robust.solve(index, start_poses(c), quality, list(notes), carrier_hz,
+                                companion_pull=companion_pull)
+        except EstimatorError as exc:  # no wall supported from there: not a candidate
+            log.debug("relative pose: start %s q%d dropped: %s", c["starts"],
+                      c["quarter_turn"], exc)
+            continue
         c["start_score"] = float(room.extras["joint_top"][0][0])
         pairs.setdefault((c["starts"], c["quarter_turn"] % 2), []).append(c)
     if not pairs:
@@ -342,34 +380,16 @@ def solve_unknown_relative_pose(index: dict[int, dict[int, SectorEchoes]],
         for c in group:
             c["kept"] = True
     for c in candidates:
-        if not c["kept"]:
-            continue
-        entry = c
-        poses = start_poses(c)
-        sig = np.full(4, math.inf)
-        wsig = np.full(4, math.nan)
-        loss = math.inf
-        for _ in range(RELPOSE_REFINE_ITERATIONS):
-            room = robust.solve(index, poses, quality, list(notes), carrier_hz,
-                                companion_pull=companion_pull)
-            poses, sig, wsig, loss = refine_relative_pose(index, poses, room, **kw)
-        turns = math.ceil(poses[1].heading_deg / HEADING_PERIOD_DEG)
-        if turns:  # node 1's heading back into (−90°, 0]: the same room, renamed
-            poses = _turn_poses(poses, turns)
-            for _ in range(turns % 4):  # σ follow the coordinates they belong to
-                sig = sig[[0, 2, 1, 3]]
-                wsig = wsig[[2, 3, 1, 0]]
-        poses[2] = NodePose(2, poses[2].x_m, poses[2].y_m,
-                            float(wrap_deg(poses[2].heading_deg)))
-        room = robust.solve(index, poses, quality, list(notes), carrier_hz,
-                            companion_pull=companion_pull)
-        entry.update(score=float(room.extras["joint_top"][0][0]), fit_loss=loss,
-                     x_m=poses[2].x_m, y_m=poses[2].y_m, heading_deg=poses[2].heading_deg,
-                     node1_heading_deg=poses[1].heading_deg,
-                     sigma=[float(v) for v in sig], _room=room, _poses=poses,
-                     _wall_sigma=wsig)
-        if pose_guess is not None:
-            entry["guess_chi2"] = _guess_chi2(pose_guess, poses[1].heading_deg, poses[2])
+        if c["kept"]:
+            try:
+                _fit_candidate(c, start_poses(c), index, quality, notes, carrier_hz,
+                               companion_pull, pose_guess)
+            except EstimatorError as exc:  # the fit left no wall supported
+                c["kept"] = False
+                out_notes.append(f"relative pose: start {c['starts']} quarter turn "
+                                 f"{c['quarter_turn']} dropped: {exc}")
+    if not any(c["score"] is not None for c in candidates):
+        raise EstimatorError("relative pose: no candidate pose of node 2 could be fitted")
     # fits that converged to the same poses are one candidate (the better scored)
     fitted = sorted((c for c in candidates if c["score"] is not None), key=lambda c: -c["score"])
     for i, c in enumerate(fitted):
