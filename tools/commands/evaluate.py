@@ -237,7 +237,7 @@ def plot_cdfs(results: list, summary: dict, out_dir: Path) -> list[str]:
         ax.set_xlim(0, xmax)
         ax.grid(True, alpha=0.3)
         ax.legend(loc="lower right")
-        ax.set_title(f"{title} ({tag}, {summary['pairs']} pairs)")
+        ax.set_title(f"{title}\n{tag}, {summary['pairs']} pairs", fontsize=10)
         path = out_dir / f"{name}-{tag}.png"
         fig.tight_layout()
         fig.savefig(path, dpi=120)
