@@ -111,58 +111,97 @@ def _amplitude_groups(t: robust.EchoTable, walls: np.ndarray, poses: dict[int, N
     return groups
 
 
+class EchoFit:
+    """The residuals of a joint fit of walls and poses to the echoes a robust solve
+    associates (``docs/estimator.md``, "Unknown heading", formulation): range residuals as
+    in :func:`.robust._refine` and the sector-amplitude residuals of every wall or corner
+    seen in :data:`AMPLITUDE_MIN_SECTORS` or more sectors of a node, one free level (dB)
+    per such feature. Built by :func:`echo_fit`; shared by :func:`refine_heading` and
+    :func:`.relpose.refine_relative_pose`, which differ in which poses they free."""
+
+    def __init__(self, t: robust.EchoTable, walls: np.ndarray, limits: tuple,
+                 assoc: list[tuple], poses: dict[int, NodePose]) -> None:
+        self.t, self.walls, self.limits, self.assoc = t, walls, limits, assoc
+        self.free = np.flatnonzero(~np.isnan(walls))  # the walls fitted
+        self.rows = np.array([a[0] for a in assoc])
+        self.sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
+        groups = _amplitude_groups(t, walls, poses)
+        self.keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
+        amp_rows = [(gi, s, r) for gi, key in enumerate(self.keys)
+                    for s, r in groups[key].items()]
+        self.a_gi = np.array([a[0] for a in amp_rows], dtype=int)
+        self.a_sector = np.array([a[1] for a in amp_rows], dtype=float)
+        self.a_power = t.power_db[np.array([a[2] for a in amp_rows], dtype=int)] \
+            if amp_rows else np.zeros(0)
+        # each feature's level starts at the mean power of its sectors' echoes (dB)
+        self.levels0 = [float(np.mean([t.power_db[r] for r in groups[key].values()]))
+                        for key in self.keys]
+
+    def wall_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Bounds (m) of the fitted walls: each beyond the nodes, as the robust fit has."""
+        lim = self.limits
+        return (np.array([-np.inf, lim[1], -np.inf, lim[3]])[self.free],
+                np.array([lim[0], np.inf, lim[2], np.inf])[self.free])
+
+    def residuals(self, walls_free: np.ndarray, poses: dict[int, NodePose],
+                  levels: np.ndarray) -> np.ndarray:
+        """Range residuals (σ units, weighted) then amplitude residuals (σ units) for the
+        fitted walls ``walls_free`` (m), ``poses`` (walls' frame) and feature ``levels``
+        (dB, one per :attr:`keys`)."""
+        ww = self.walls.copy()
+        ww[self.free] = walls_free
+        t = self.t
+        pred = np.array([robust._predict(ww, poses[n], kind, fi)
+                         for _, kind, fi, _, n in self.assoc])
+        out = [self.sqrt_w * (t.range_m[self.rows] - pred) / t.sigma_m[self.rows]]
+        if len(self.a_gi):
+            keys = self.keys
+            az = np.array([_feature_azimuth_deg(ww, poses[keys[gi][0]], keys[gi][1],
+                                                keys[gi][2]) for gi in self.a_gi])
+            head = np.array([poses[keys[gi][0]].heading_deg for gi in self.a_gi])
+            gain = sector_gain_db(az - head - self.a_sector * k.SECTOR_SPACING_DEG)
+            out.append((self.a_power - gain - levels[self.a_gi]) / AMPLITUDE_SIGMA_DB)
+        return np.concatenate(out)
+
+
+def echo_fit(index: dict[int, dict[int, SectorEchoes]], poses: dict[int, NodePose],
+             room: RoomMap, carrier_hz: float, companion_pull: bool) -> EchoFit | None:
+    """The :class:`EchoFit` of the robust map ``room`` solved at ``poses`` (walls' frame);
+    None when it associates no echo or has no wall to fit."""
+    t, _nodes, limits, view = robust._setup(index, poses, carrier_hz, companion_pull)
+    walls = np.array(room.walls_m, dtype=float)
+    assoc = robust._associate(poses, walls, view)
+    if not assoc or np.isnan(walls).all():
+        return None
+    return EchoFit(t, walls, limits, assoc, poses)
+
+
 def refine_heading(index: dict[int, dict[int, SectorEchoes]], body: dict[int, NodePose],
                    room: RoomMap, phi0_deg: float, carrier_hz: float = k.DEFAULT_CARRIER_HZ,
                    *, companion_pull: bool = True) -> tuple[float, float, float]:
     """Node 1's heading (deg, walls' frame), its 1-σ and the fit's mean loss per residual,
-    fitted jointly with the walls to the
-    echoes the robust fit ``room`` (solved at ``phi0_deg``) associates: range residuals as
-    in :func:`.robust._refine` with node 2's position turning with the heading, and the
-    sector-amplitude residuals of every feature seen in :data:`AMPLITUDE_MIN_SECTORS` or
-    more sectors. Cauchy loss (:data:`HEADING_FIT_LOSS`); the heading stays within :data:`HEADING_FIT_BOUND_DEG`."""
-    by0 = body_to_wall_frame(body, phi0_deg)
-    t, _nodes, limits, view = robust._setup(index, by0, carrier_hz, companion_pull)
-    walls = np.array(room.walls_m, dtype=float)
-    free = np.flatnonzero(~np.isnan(walls))
-    assoc = robust._associate(by0, walls, view)
-    if not assoc or len(free) == 0:
+    fitted jointly with the walls to the echoes the robust fit ``room`` (solved at
+    ``phi0_deg``) associates (:class:`EchoFit`), node 2's position turning with the
+    heading. Cauchy loss (:data:`HEADING_FIT_LOSS`); the heading stays within
+    :data:`HEADING_FIT_BOUND_DEG` of ``phi0_deg``."""
+    fit = echo_fit(index, body_to_wall_frame(body, phi0_deg), room, carrier_hz,
+                   companion_pull)
+    if fit is None:
         return phi0_deg, math.inf, math.inf
-    rows = np.array([a[0] for a in assoc])
-    sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
-    groups = _amplitude_groups(t, walls, by0)
-    keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
-    amp_rows = [(gi, s, r) for gi, key in enumerate(keys) for s, r in groups[key].items()]
-    a_gi = np.array([a[0] for a in amp_rows], dtype=int)
-    a_sector = np.array([a[1] for a in amp_rows], dtype=float)
-    a_power = t.power_db[np.array([a[2] for a in amp_rows], dtype=int)] if amp_rows \
-        else np.zeros(0)
-    nf = len(free)
+    nf = len(fit.free)
 
     def resid(x: np.ndarray) -> np.ndarray:
-        ww = walls.copy()
-        ww[free] = x[:nf]
-        phi = x[nf]
-        poses = body_to_wall_frame(body, phi)
-        pred = np.array([robust._predict(ww, poses[n], kind, fi) for _, kind, fi, _, n in assoc])
-        out = [sqrt_w * (t.range_m[rows] - pred) / t.sigma_m[rows]]
-        if amp_rows:
-            az = np.array([_feature_azimuth_deg(ww, poses[keys[gi][0]], keys[gi][1],
-                                                keys[gi][2]) for gi in a_gi])
-            head = np.array([poses[keys[gi][0]].heading_deg for gi in a_gi])
-            gain = sector_gain_db(az - head - a_sector * k.SECTOR_SPACING_DEG)
-            out.append((a_power - gain - x[nf + 1 + a_gi]) / AMPLITUDE_SIGMA_DB)
-        return np.concatenate(out)
+        return fit.residuals(x[:nf], body_to_wall_frame(body, x[nf]), x[nf + 1:])
 
-    levels = [float(np.mean([t.power_db[r] for r in groups[key].values()])) for key in keys]
-    lo = np.concatenate([np.array([-np.inf, limits[1], -np.inf, limits[3]])[free],
-                         [phi0_deg - HEADING_FIT_BOUND_DEG], np.full(len(keys), -np.inf)])
-    hi = np.concatenate([np.array([limits[0], np.inf, limits[2], np.inf])[free],
-                         [phi0_deg + HEADING_FIT_BOUND_DEG], np.full(len(keys), np.inf)])
-    x0 = np.concatenate([np.clip(walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), [phi0_deg],
-                         levels])
+    w_lo, w_hi = fit.wall_bounds()
+    n_levels = len(fit.keys)
+    lo = np.concatenate([w_lo, [phi0_deg - HEADING_FIT_BOUND_DEG], np.full(n_levels, -np.inf)])
+    hi = np.concatenate([w_hi, [phi0_deg + HEADING_FIT_BOUND_DEG], np.full(n_levels, np.inf)])
+    x0 = np.concatenate([np.clip(fit.walls[fit.free], lo[:nf] + 1e-9, hi[:nf] - 1e-9),
+                         [phi0_deg], fit.levels0])
     res = least_squares(resid, x0, loss=HEADING_FIT_LOSS, f_scale=robust.SOFT_L1_SCALE,
                         bounds=(lo, hi), x_scale=np.concatenate([np.full(nf, 0.5), [2.0],
-                                                                 np.full(len(keys), 3.0)]))
+                                                                 np.full(n_levels, 3.0)]))
     dof = max(len(res.fun) - len(x0), 1)
     chi2 = float(np.sum(res.fun ** 2) / dof)
     try:

@@ -57,18 +57,15 @@ from scipy.optimize import least_squares
 from sectormap.dsp.types import SectorEchoes
 from sectormap.estimator import robust
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.geometry import sector_gain_db, turn_wall_distances, wrap_deg
+from sectormap.estimator.geometry import turn_wall_distances, wrap_deg
 from sectormap.estimator.heading import (
-    AMPLITUDE_MIN_SECTORS,
-    AMPLITUDE_SIGMA_DB,
     HEADING_FIT_BOUND_DEG,
     HEADING_FIT_LOSS,
     HEADING_GRID_STEP_DEG,
     HEADING_PERIOD_DEG,
     HEADING_RIVAL_SEPARATION_DEG,
     HEADING_UNCERTAIN_SIGMA_DEG,
-    _amplitude_groups,
-    _feature_azimuth_deg,
+    echo_fit,
     solve_unknown_heading,
 )
 from sectormap.estimator.types import MapQuality, NodePose, PoseGuess, RoomMap
@@ -131,23 +128,11 @@ def refine_relative_pose(index: dict[int, dict[int, SectorEchoes]],
     Returns the refined poses, σ of (node 1's heading deg, node 2's x m, y m, heading deg)
     (shape ``[4]``, inf when the fit had nothing), the walls' σ from the fit (m, shape
     ``[4]``, NaN for walls not fitted) and the fit's mean loss per residual."""
-    t, _nodes, limits, view = robust._setup(index, poses, carrier_hz, companion_pull)
-    walls = np.array(room.walls_m, dtype=float)
-    free = np.flatnonzero(~np.isnan(walls))
     nothing = (poses, np.full(4, math.inf), np.full(4, math.nan), math.inf)
-    assoc = robust._associate(poses, walls, view)
-    if not assoc or len(free) == 0:
+    fit = echo_fit(index, poses, room, carrier_hz, companion_pull)
+    if fit is None:
         return nothing
-    rows = np.array([a[0] for a in assoc])
-    sqrt_w = np.sqrt(np.array([a[3] for a in assoc]) / max(a[3] for a in assoc))
-    groups = _amplitude_groups(t, walls, poses)
-    keys = [key for key, g in groups.items() if len(g) >= AMPLITUDE_MIN_SECTORS]
-    amp_rows = [(gi, s, r) for gi, key in enumerate(keys) for s, r in groups[key].items()]
-    a_gi = np.array([a[0] for a in amp_rows], dtype=int)
-    a_sector = np.array([a[1] for a in amp_rows], dtype=float)
-    a_power = t.power_db[np.array([a[2] for a in amp_rows], dtype=int)] if amp_rows \
-        else np.zeros(0)
-    nf = len(free)
+    free, nf = fit.free, len(fit.free)
     p1, p2 = poses[1], poses[2]
 
     def poses_of(x: np.ndarray) -> dict[int, NodePose]:
@@ -155,32 +140,21 @@ def refine_relative_pose(index: dict[int, dict[int, SectorEchoes]],
                 2: NodePose(2, float(x[nf + 1]), float(x[nf + 2]), float(x[nf + 3]))}
 
     def resid(x: np.ndarray) -> np.ndarray:
-        ww = walls.copy()
-        ww[free] = x[:nf]
-        ps = poses_of(x)
-        pred = np.array([robust._predict(ww, ps[n], kind, fi) for _, kind, fi, _, n in assoc])
-        out = [sqrt_w * (t.range_m[rows] - pred) / t.sigma_m[rows]]
-        if amp_rows:
-            az = np.array([_feature_azimuth_deg(ww, ps[keys[gi][0]], keys[gi][1],
-                                                keys[gi][2]) for gi in a_gi])
-            head = np.array([ps[keys[gi][0]].heading_deg for gi in a_gi])
-            gain = sector_gain_db(az - head - a_sector * k.SECTOR_SPACING_DEG)
-            out.append((a_power - gain - x[nf + 4 + a_gi]) / AMPLITUDE_SIGMA_DB)
-        return np.concatenate(out)
+        return fit.residuals(x[:nf], poses_of(x), x[nf + 4:])
 
-    levels = [float(np.mean([t.power_db[r] for r in groups[key].values()])) for key in keys]
     start = np.array([p1.heading_deg, p2.x_m, p2.y_m, p2.heading_deg], dtype=float)
     span = np.array([HEADING_FIT_BOUND_DEG, POSE_FIT_BOUND_M, POSE_FIT_BOUND_M,
                      HEADING_FIT_BOUND_DEG])
-    lo = np.concatenate([np.array([-np.inf, limits[1], -np.inf, limits[3]])[free],
-                         start - span, np.full(len(keys), -np.inf)])
-    hi = np.concatenate([np.array([limits[0], np.inf, limits[2], np.inf])[free],
-                         start + span, np.full(len(keys), np.inf)])
-    x0 = np.concatenate([np.clip(walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), start, levels])
+    w_lo, w_hi = fit.wall_bounds()
+    n_levels = len(fit.keys)
+    lo = np.concatenate([w_lo, start - span, np.full(n_levels, -np.inf)])
+    hi = np.concatenate([w_hi, start + span, np.full(n_levels, np.inf)])
+    x0 = np.concatenate([np.clip(fit.walls[free], lo[:nf] + 1e-9, hi[:nf] - 1e-9), start,
+                         fit.levels0])
     res = least_squares(resid, x0, loss=HEADING_FIT_LOSS, f_scale=robust.SOFT_L1_SCALE,
                         bounds=(lo, hi),
                         x_scale=np.concatenate([np.full(nf, 0.5), [2.0, 0.5, 0.5, 2.0],
-                                                np.full(len(keys), 3.0)]))
+                                                np.full(n_levels, 3.0)]))
     dof = max(len(res.fun) - len(x0), 1)
     chi2 = float(np.sum(res.fun ** 2) / dof)
     pose_sigma = np.full(4, math.inf)
