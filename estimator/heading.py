@@ -223,8 +223,8 @@ def solve_unknown_heading(index: dict[int, dict[int, SectorEchoes]],
     starts there. The map's poses hold the found headings, ``heading_sigma_deg`` their σ."""
     if any(p.unknown for n, p in body.items() if n != 1):
         raise EstimatorError("node 2's pose is unknown: this solve needs it given relative "
-                             "to node 1 (estimate_robust finds it, relpose.py; the live "
-                             "estimator does not)")
+                             "to node 1 (estimate_robust and the live estimator find it: "
+                             "relpose.py)")
     if any(p.heading_deg is None for n, p in body.items() if n != 1):
         raise EstimatorError("only node 1's heading may be unknown; give the other nodes' "
                              "headings relative to node 1")

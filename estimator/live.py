@@ -34,6 +34,14 @@ it was found at, and its refined fits run with the poses turned into the walls' 
 (``heading_sigma_deg``), HEADING_UNCERTAIN when the full solve flagged it, and the walls'
 share of σ that the heading's σ gave the full solve. The robust method only: the paper's
 needs the headings.
+
+Node 2's pose unknown too (all None; ``pose_guess``: an optional coarse guess,
+:class:`~.types.PoseGuess`): node 1 alone is mapped with its heading found as above; the
+first full solve with both nodes is :func:`.relpose.solve_unknown_relative_pose` (1–3 s of
+CPU), and later searches of the same nodes hold the poses it found (robust solves at them,
+``pose_holds``; ``pose_searches`` counts the searches). Every map with node 2 carries its
+found pose, ``pose_sigma``, both headings' σ and RELATIVE_POSE_AMBIGUOUS when the search
+could not choose between candidate poses (without a guess, always: the 180° twin).
 """
 
 from __future__ import annotations
@@ -52,19 +60,21 @@ from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.geometry import (
     body_to_wall_frame,
     heading_unknown,
+    relative_pose_unknown,
     validate_poses,
     wrap_deg,
 )
 from sectormap.estimator.heading import solve_unknown_heading
 from sectormap.estimator.inputs import LEAKAGE_RESIDUE_RTT_S, check_echo
 from sectormap.estimator.paper import estimate_paper
+from sectormap.estimator.relpose import solve_unknown_relative_pose
 from sectormap.estimator.robust import (
     MIN_RANGE_SIGMA_M,
     model_sigma_m,
     refine_hypothesis,
     solve,
 )
-from sectormap.estimator.types import MapQuality, NodePose, RoomMap
+from sectormap.estimator.types import MapQuality, NodePose, PoseGuess, RoomMap
 from sectormap.firmware_iface import base as k
 
 log = logging.getLogger(__name__)
@@ -279,7 +289,7 @@ class LiveEstimator:
                  stale_after_s: float = DEFAULT_STALE_AFTER_S,
                  carrier_hz: float = k.DEFAULT_CARRIER_HZ,
                  bandwidth_hz: float = k.DEFAULT_BANDWIDTH_HZ,
-                 companion_pull: bool = True) -> None:
+                 companion_pull: bool = True, pose_guess: PoseGuess | None = None) -> None:
         if method not in ("robust", "paper"):
             raise EstimatorError(f"method must be 'robust' or 'paper', got {method!r}")
         if not (isinstance(history_sweeps, int) and history_sweeps >= 1):
@@ -292,6 +302,11 @@ class LiveEstimator:
         if self.heading_unknown and method != "robust":
             raise EstimatorError("the paper method needs the nodes' headings (wall-aligned); "
                                  "node 1's heading unknown needs method 'robust'")
+        self.pose_unknown = relative_pose_unknown(self.poses)
+        if pose_guess is not None and not self.pose_unknown:
+            raise EstimatorError("pose_guess chooses among candidate poses of node 2 when its "
+                                 "pose is unknown (all None); node 2's pose was given")
+        self.pose_guess = pose_guess
         self.method = method
         self.carrier_hz = carrier_hz
         self.bandwidth_hz = bandwidth_hz
@@ -311,11 +326,16 @@ class LiveEstimator:
             self.counters.update(full_solves=0, refined_updates=0)
             if self.heading_unknown:  # full solves with the coarse search / from a heading
                 self.counters.update(heading_searches=0, heading_refits=0, heading_holds=0)
+            if self.pose_unknown:  # full solves that found node 2's pose / held it
+                self.counters.update(pose_searches=0, pose_holds=0)
         self._negative_notes: list[str] = []
         self._hypothesis: _Hypothesis | None = None
         # node 1's heading settled (walls' frame), the map it was found in and its share of
         # the walls' σ: what later searches of the same nodes hold
         self._settled: tuple[float, RoomMap, np.ndarray] | None = None
+        # node 2's pose found (the poses in the walls' frame), the map it was found in and
+        # its share of the walls' σ: what later searches of the same nodes hold
+        self._found: tuple[dict[int, NodePose], RoomMap, np.ndarray] | None = None
         # the inputs of the last estimate when its echoes no longer agreed with the
         # hypothesis: prepare() searches them
         self._pending: tuple | None = None
@@ -417,10 +437,8 @@ class LiveEstimator:
             return self.current
         sweeps = tuple(sorted({(se[0].node_id, se[0].sweep_id) for h in self._history.values()
                                for se in h if se}))
-        m = RoomMap(m.walls_m, m.sigma_m, m.poses, m.wall_distances_m, m.method, sweeps,
-                    m.quality, {**m.extras, "sweeps_per_node": {
-                        n: len(self._history[n]) for n in index}},
-                    heading_sigma_deg=m.heading_sigma_deg)
+        m = dataclasses.replace(m, sweeps=sweeps, extras={**m.extras, "sweeps_per_node": {
+            n: len(self._history[n]) for n in index}})
         self.counters["estimates"] += 1
         self.current = m
         return m
@@ -447,7 +465,24 @@ class LiveEstimator:
         """The hypothesis search on these echoes; with node 1's heading unknown, from
         ``start_deg`` (walls' frame) or, ``None``, with the coarse search."""
         spread = None
-        if self.heading_unknown and start_deg is not None and self._settled is not None:
+        if self.pose_unknown and 2 in by_id:  # node 2's pose to be found (relpose.py)
+            if start_deg is not None and self._found is not None:  # the same nodes: held
+                fit_poses, found, spread = self._found
+                m = self._with_heading(solve(index, fit_poses, quality, list(notes),
+                                             self.carrier_hz,
+                                             companion_pull=self.companion_pull),
+                                       found, spread)
+                self.counters["pose_holds"] += 1
+            else:
+                m = solve_unknown_relative_pose(index, by_id, quality, list(notes),
+                                                self.carrier_hz,
+                                                companion_pull=self.companion_pull,
+                                                pose_guess=self.pose_guess)
+                fit_poses = {p.node_id: p for p in m.poses}
+                spread = self._heading_share(index, fit_poses, quality, notes, m)
+                self._found = (fit_poses, m, spread)
+                self.counters["pose_searches"] += 1
+        elif self.heading_unknown and start_deg is not None and self._settled is not None:
             phi, found, spread = self._settled  # a robust solve at the settled heading
             fit_poses = body_to_wall_frame(by_id, phi)
             m = self._with_heading(solve(index, fit_poses, quality, list(notes),
@@ -461,13 +496,7 @@ class LiveEstimator:
             self.counters["heading_searches" if start_deg is None else "heading_refits"] += 1
             phi = m.extras["heading"]["node1_deg"]
             fit_poses = body_to_wall_frame(by_id, phi)
-            # the fit's own σ at that heading (the refit of a solve's own echoes is that
-            # solve): what the full map's σ has on top of it is the heading's share
-            own = refine_hypothesis(index, fit_poses, quality, list(notes), m, self.carrier_hz,
-                                    companion_pull=self.companion_pull)
-            full_s, own_s = np.array(m.sigma_m), np.array(own.sigma_m)
-            with np.errstate(invalid="ignore"):
-                spread = np.sqrt(np.maximum(full_s ** 2 - own_s ** 2, 0.0))
+            spread = self._heading_share(index, fit_poses, quality, notes, m)
             sigma = m.heading_sigma_deg.get(1, math.inf)
             settled = (start_deg is not None and not m.quality & MapQuality.HEADING_UNCERTAIN
                        and abs(float(wrap_deg(phi - start_deg))) <= HEADING_SETTLED_SIGMA * sigma)
@@ -488,16 +517,32 @@ class LiveEstimator:
             quality=added, notes=own_notes, walls_m=m.walls_m, heading_spread_m=spread)
         return m
 
+    def _heading_share(self, index: dict[int, dict[int, SectorEchoes]],
+                       fit_poses: dict[int, NodePose], quality: MapQuality, notes: list[str],
+                       m: RoomMap) -> np.ndarray:
+        """The share (m, per wall) of the map ``m``'s σ that finding the poses gave it: the
+        refit of a solve's own echoes at the found poses is that solve with the poses known,
+        so what ``m``'s σ has on top of the refit's is that share."""
+        own = refine_hypothesis(index, fit_poses, quality, list(notes), m, self.carrier_hz,
+                                companion_pull=self.companion_pull)
+        full_s, own_s = np.array(m.sigma_m), np.array(own.sigma_m)
+        with np.errstate(invalid="ignore"):
+            return np.sqrt(np.maximum(full_s ** 2 - own_s ** 2, 0.0))
+
     @staticmethod
     def _with_heading(m: RoomMap, found: RoomMap, spread: np.ndarray) -> RoomMap:
-        """``m`` (a fit at the heading ``found`` found) with that heading's σ, its notes in
-        extras and its share ``spread`` (m, per wall) of the walls' σ."""
+        """``m`` (a fit at the heading, or poses, ``found`` found) with their σ, their notes
+        in extras, their share ``spread`` (m, per wall) of the walls' σ and the
+        RELATIVE_POSE_AMBIGUOUS flag of the found poses."""
         sigma = np.array(m.sigma_m)
         sigma = np.where(np.isfinite(spread), np.hypot(sigma, spread), sigma)
         return dataclasses.replace(
             m, sigma_m=tuple(float(v) for v in sigma),
-            extras={**m.extras, "heading": found.extras.get("heading")},
-            heading_sigma_deg=dict(found.heading_sigma_deg))
+            extras={**m.extras, **{key: found.extras[key] for key in ("heading", "relative_pose")
+                                   if key in found.extras}},
+            quality=m.quality | (found.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS),
+            heading_sigma_deg=dict(found.heading_sigma_deg),
+            pose_sigma=dict(found.pose_sigma))
 
     def _current_heading_deg(self) -> float | None:
         """Node 1's heading (walls' frame) in the current map, when it found one: where the

@@ -20,7 +20,7 @@ from sectormap.estimator.errors import EstimatorError
 from sectormap.estimator.evaluate import body_frame_poses, node_echoes_full
 from sectormap.estimator.geometry import body_to_wall_frame, quarter_turns, wrap_deg
 from sectormap.estimator.live import LiveEstimator
-from sectormap.estimator.types import MapQuality, NodePose
+from sectormap.estimator.types import MapQuality, NodePose, PoseGuess
 from sectormap.firmware_iface.base import RadioConfig
 from sectormap.firmware_iface.sim.channel import pair_simulators
 from sectormap.firmware_iface.sim.scene import load_scene
@@ -202,3 +202,64 @@ def test_unknown_heading_needs_the_robust_method():
         LiveEstimator(_body_poses(), "paper")
     with pytest.raises(EstimatorError, match="only node 1's heading may be unknown"):
         LiveEstimator([NodePose(1, 0.0, 0.0, None), NodePose(2, 1.0, 1.0, None)])
+
+
+# --- node 2's pose unknown too (relpose.py), live -----------------------------------------
+def _unknown_pose_run(pose_guess):
+    rng = np.random.default_rng(5)
+    live = LiveEstimator([NodePose(1, 0.0, 0.0, None), NodePose(2, None, None, None)],
+                         history_sweeps=4, companion_pull=False, pose_guess=pose_guess)
+    maps = []
+    for i in range(12):
+        node = 1 + i % 2
+        maps.append(live.update(isrc.node_sweep(WALLS, WALL_POSES[node - 1], sweep_id=i // 2,
+                                                rng=rng, range_sigma_m=0.05), now_s=float(i)))
+        live.prepare()
+    return live, maps
+
+
+def test_live_finds_node_2s_pose_once_and_holds_it():
+    body2 = _body_poses()[1]
+    guess = PoseGuess(2, body2.x_m + 0.4, body2.y_m - 0.3, body2.heading_deg + 15.0)
+    live, maps = _unknown_pose_run(guess)
+    c = live.counters
+    # node 1 alone first (its heading searched), then node 2's pose found once with both
+    # nodes' echoes; later searches of the same nodes hold it
+    assert c["pose_searches"] == 1 and c["failed_estimates"] == 0
+    assert c["full_solves"] == c["heading_searches"] + c["heading_refits"] + \
+        c["heading_holds"] + c["pose_searches"] + c["pose_holds"]
+    assert [p.node_id for p in maps[0].poses] == [1]
+    assert maps[0].quality & MapQuality.SINGLE_NODE
+    truth = WALL_POSES[1]
+    for m in maps[1:]:
+        assert [p.node_id for p in m.poses] == [1, 2]
+        sx, sy, sh = m.pose_sigma[2]
+        assert 0 < sx < 1.0 and 0 < sy < 1.0 and 0 < sh < 10.0
+        assert set(m.heading_sigma_deg) == {1, 2}
+        assert not m.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS  # the guess decided
+    final = maps[-1]
+    p2 = final.poses[1]
+    sx, sy, sh = final.pose_sigma[2]
+    # exact echoes of σ 5 cm: node 2 within 3 σ (+5 cm, +0.5° of model error) of the truth
+    assert abs(p2.x_m - truth.x_m) <= 3 * sx + 0.05 and abs(p2.y_m - truth.y_m) <= 3 * sy + 0.05
+    assert abs(wrap_deg(p2.heading_deg - truth.heading_deg)) <= 3 * sh + 0.5
+    assert np.max(np.abs(np.array(final.walls_m) - np.array(WALLS))) < 0.08
+
+
+def test_live_unknown_pose_without_a_guess_is_flagged_and_is_the_truth_or_its_twin():
+    live, maps = _unknown_pose_run(None)
+    final = maps[-1]
+    assert final.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS
+    # the half turn about the room's centre is a symmetry of the rectangle: node 2 there,
+    # turned 180°, sees the same echoes
+    cx, cy = (WALLS[0] + WALLS[1]) / 2, (WALLS[2] + WALLS[3]) / 2
+    truth = WALL_POSES[1]
+    twins = [(truth.x_m, truth.y_m), (2 * cx - truth.x_m, 2 * cy - truth.y_m)]
+    p2 = final.poses[1]
+    assert min(math.hypot(p2.x_m - x, p2.y_m - y) for x, y in twins) < 0.3
+    assert len(final.extras["relative_pose"]["candidates"]) >= 2
+
+
+def test_a_pose_guess_needs_node_2s_pose_unknown():
+    with pytest.raises(EstimatorError, match="pose_guess chooses"):
+        LiveEstimator(_body_poses(), pose_guess=PoseGuess(2, 1.0, 1.0, 0.0))
