@@ -173,14 +173,16 @@ def _survey_process(*argv: str) -> tuple[subprocess.Popen, str, str]:
 
 
 def _messages(c: StreamClient, want: set[str]) -> dict[str, s.Message]:
-    """The first message of every topic in ``want`` (a map, once it has found headings)."""
+    """The first message of every topic in ``want`` (a map once it has found the headings
+    of both nodes: the first maps can be node 1's alone, until node 2's sweeps arrive)."""
     got: dict[str, s.Message] = {}
     while not want <= set(got):
         ev = c.recv(1.0)
         if ev is None or ev.kind not in ("update", "snapshot") or ev.topic in got:
             continue
-        if ev.topic == s.TOPIC_MAP and ev.message.body.get("room_axis_deg") is None:
-            continue  # node 1 alone may not have a map yet
+        if ev.topic == s.TOPIC_MAP and (ev.message.body.get("room_axis_deg") is None or
+                                        len(ev.message.body.get("poses", [])) < 2):
+            continue  # no map yet, or node 1's alone
         got[ev.topic] = ev.message
     return got
 
