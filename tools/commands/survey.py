@@ -16,7 +16,7 @@ from collections.abc import Callable
 from typing import Any
 
 from sectormap.dsp.detect import warm_up
-from sectormap.estimator.evaluate import map_errors
+from sectormap.estimator.evaluate import RELATIVE_POSE_MODES, map_errors
 from sectormap.estimator.types import WALL_NAMES
 from sectormap.firmware_iface.base import ConfigError
 from sectormap.tools.commands.common import (
@@ -36,6 +36,7 @@ from sectormap.tools.session.pipeline import (
     StopFlag,
     SweepProcessor,
     format_walls,
+    pose_guess_global,
     processing_code_sha256,
     run_session,
     sequence_spec,
@@ -50,7 +51,11 @@ from sectormap.tools.session.setup import (
     session_calibrations,
 )
 from sectormap.tools.stream.errors import StreamError
-from sectormap.tools.stream.frames import heading_error_deg, truth_as_named_by
+from sectormap.tools.stream.frames import (
+    heading_error_deg,
+    relative_pose_error,
+    truth_as_named_by,
+)
 from sectormap.tools.stream.gnuradio import GnuRadioCirPublisher, parse_endpoints
 
 log = logging.getLogger(__name__)
@@ -88,6 +93,8 @@ def _config_from_args(args: argparse.Namespace) -> sc.SessionConfig:
         overrides["sim.scenario"] = args.sim
     if args.headings is not None:
         overrides["sim.headings"] = _headings_arg(args.headings)
+    if args.relative_pose is not None:
+        overrides["sim.relative_pose"] = args.relative_pose
     if args.accumulate:
         overrides["session.accumulate"] = True
     if args.no_fsync:
@@ -176,7 +183,9 @@ def _parse_node_arg(text: str) -> dict:
     d: dict[str, Any] = {"id": node_id}
     for key, pieces in values.items():
         value = ",".join(pieces).strip(",")
-        if key == "pose":
+        if key == "pose" and value == sc.UNKNOWN_POSE:  # node 2's whole pose (checked later)
+            d["pose"] = sc.UNKNOWN_POSE
+        elif key == "pose":
             try:  # x,y[,heading]; heading "unknown": the room's orientation (node 1 only)
                 d["pose"] = [v.strip() if i == 2 and v.strip() == sc.UNKNOWN_HEADING
                              else float(v) for i, v in enumerate(value.split(","))]
@@ -218,6 +227,11 @@ def _check_heading_request(config: sc.SessionConfig, simulated: bool) -> None:
         raise ConfigError("--headings / sim.headings turns the simulated nodes; this session "
                           "opens real nodes (give node 1's pose as 0,0,unknown instead)",
                           key="sim.headings", value=config.sim_headings)
+    if config.sim_relative_pose is not None and not simulated:
+        raise ConfigError("--relative-pose / sim.relative_pose hides the simulated pair's "
+                          "relative pose; this session opens real nodes (give node 2's pose "
+                          "as pose=unknown instead)", key="sim.relative_pose",
+                          value=config.sim_relative_pose)
     unknown = config.sim_headings is not None if simulated else any(
         n.pose is not None and n.pose[2] is None for n in config.nodes)
     if unknown and config.method != "robust":
@@ -252,7 +266,7 @@ def cmd_survey(args: argparse.Namespace) -> int:
     try:
         calibrations, cal_ref = session_calibrations(config, nodes, spec, simulated=simulated)
         estimator = session_estimator(config.method, nodes.estimator_radio(config.radio),
-                                      nodes.poses)
+                                      nodes.poses, pose_guess=nodes.pose_guess)
         pipeline = SessionPipeline(SweepProcessor(spec, calibrations), estimator, nodes.poses)
         if config.stream_enabled:
             try:
@@ -288,7 +302,8 @@ def cmd_survey(args: argparse.Namespace) -> int:
                 sweeps_per_segment=config.recording_sweeps_per_segment,
                 derived_flush_entries=config.recording_derived_flush_sweeps,
                 antenna=nodes.antenna,
-                extra_global={"sectormap:processing_code_sha256": processing_code_sha256()})
+                extra_global={"sectormap:processing_code_sha256": processing_code_sha256(),
+                              **pose_guess_global(nodes.pose_guess)})
         live = open_live_foxglove(
             args, serve, source="survey",
             truth_walls=None if nodes.truth is None else nodes.truth.walls_m,
@@ -323,6 +338,10 @@ def cmd_survey(args: argparse.Namespace) -> int:
         if room_map.room_axis_deg is not None:  # the map names its walls from its heading
             out["truth"].update(map_walls_m=list(walls), map_quarter_turns=turns)
             out["error"]["heading_error_deg"] = heading_error_deg(room_map, h1_true)
+        if room_map.pose_sigma:  # node 2's pose was found: compare it in the map's naming
+            position_m, heading_deg = relative_pose_error(room_map, nodes.truth.poses, turns)
+            out["error"].update(node2_position_error_m=position_m,
+                                node2_heading_error_deg=heading_deg)
     if args.json:
         print_json(out)
     else:
@@ -396,9 +415,16 @@ def _print_map(out: dict) -> None:
             lines.append(row)
         for p in m["poses"]:
             sigma = m.get("heading_sigma_deg", {}).get(str(p["node_id"]))
+            pose_sigma = m.get("pose_sigma", {}).get(str(p["node_id"]))
             lines.append(f"  node {p['node_id']}: x {p['x_m']:+.3f}  y {p['y_m']:+.3f}  "
                          f"heading {p['heading_deg']:.1f}°" +
-                         (f" ± {sigma:.1f}° (found)" if sigma is not None else ""))
+                         (f" ± {sigma:.1f}° (found)" if sigma is not None else "") +
+                         (f"; position ± {pose_sigma[0]:.2f}, {pose_sigma[1]:.2f} m (found)"
+                          if pose_sigma is not None else ""))
+        if (err or {}).get("node2_position_error_m") is not None:
+            lines.append(f"  node 2's found pose: position error "
+                         f"{err['node2_position_error_m']:.3f} m, heading error "
+                         f"{err['node2_heading_error_deg']:+.1f}°")
         if m.get("room_axis_deg") is not None:
             he = (err or {}).get("heading_error_deg")
             lines.append(f"  room axis in node 1's frame {m['room_axis_deg']:.1f}°" +
@@ -432,12 +458,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "--seed and --pair) or both at DEG (room frame); the estimator gets "
                         "only node 2's pose relative to node 1 (node 1's heading unknown) and "
                         "finds the room's orientation (session file: sim.headings)")
+    p.add_argument("--relative-pose", choices=RELATIVE_POSE_MODES,
+                   help="with --headings: node 2's pose unknown to the estimator too (found; "
+                        "unknown), or with a seeded coarse guess of it (guess, as `sectormap "
+                        "evaluate --relative-pose guess`; session file: sim.relative_pose)")
     p.add_argument("--seed", type=int, help="simulator noise seed")
     p.add_argument("--node", action="append", nargs="+", metavar="ID radio=..,switch=..,pose=x,y,h",
                    help="a real node, e.g. --node 1 radio=usb:serial=A1,switch=/dev/ttyUSB0,"
                    "pose=0,0,0 (repeat for node 2); pose=x,y is heading 0; node 1's "
                    "pose=0,0,unknown: the room's orientation unknown (node 2's pose then "
-                   "relative to node 1)")
+                   "relative to node 1, or node 2's pose=unknown: found too)")
     p.add_argument("--sweeps", type=int, help=f"sweeps per node (--sim default "
                    f"{SIM_DEFAULT_SWEEPS}; 0 = until Ctrl-C)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds")

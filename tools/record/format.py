@@ -99,9 +99,13 @@ def pose_dict(node_id: int, pose: object) -> dict:
 
 def recorded_pose(q: Mapping) -> NodePose:
     """A pose of a recording's ``sectormap:poses``: heading absent is 0, null unknown
-    (node 1's: the room's orientation was to be found, node 2's pose relative to node 1)."""
+    (node 1's: the room's orientation was to be found, node 2's pose relative to node 1);
+    ``x_m``, ``y_m`` and heading all null: node 2's pose unknown relative to node 1."""
     heading = q.get("heading_deg", 0.0)
-    return NodePose(int(q["node_id"]), float(q["x_m"]), float(q["y_m"]),
+    x, y = q["x_m"], q["y_m"]
+    if x is None and y is None and heading is None:
+        return NodePose(int(q["node_id"]), None, None, None)
+    return NodePose(int(q["node_id"]), float(x), float(y),
                     None if heading is None else float(heading))
 
 

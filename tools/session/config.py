@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from sectormap.estimator import METHODS
+from sectormap.estimator.evaluate import RELATIVE_POSE_MODES
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.stream.schema import DEFAULT_MAP_ENDPOINT
@@ -40,13 +41,15 @@ class NodeConfig:
     ``pose`` is ``(x_m, y_m, heading_deg)`` or ``None`` (simulated nodes take theirs from the
     scenario; real nodes must give one). Node 1's ``heading_deg`` may be ``None``
     (``"unknown"`` in the file): the room's orientation is unknown, the estimator finds it,
-    and node 2's pose is given relative to node 1 (in node 1's own frame).
+    and node 2's pose is given relative to node 1 (in node 1's own frame). Node 2's whole
+    pose may then be unknown too (``pose = "unknown"``, :data:`UNKNOWN_POSE`): all three
+    ``None``, found by the estimator.
     """
 
     id: int
     radio: str = ""
     switch: str = ""
-    pose: tuple[float, float, float | None] | None = None
+    pose: tuple[float | None, float | None, float | None] | None = None
     calibration: str = ""  # this node's calibration file ("" = calibration.path or measure)
 
 
@@ -75,6 +78,9 @@ class SessionConfig:
     sim_pair: int = 0
     sim_seed: int = 0
     sim_headings: str | float | None = None  # None: the scene's; "random" or deg: turned
+    # None: node 2's pose relative to node 1 given; "unknown" or "guess" (RELATIVE_POSE_MODES,
+    # with sim_headings): unknown to the estimator, "guess" with a seeded coarse guess
+    sim_relative_pose: str | None = None
 
     def to_dict(self) -> dict:
         """The nested TOML layout as a JSON-ready dict (round-trips through from_dict)."""
@@ -94,7 +100,9 @@ class SessionConfig:
             "sim": {"scenario": self.sim_scenario, "pair": self.sim_pair,
                     "seed": self.sim_seed,
                     **({"headings": self.sim_headings} if self.sim_headings is not None
-                       else {})},
+                       else {}),
+                    **({"relative_pose": self.sim_relative_pose}
+                       if self.sim_relative_pose is not None else {})},
             "nodes": [{"id": n.id, "radio": n.radio, "switch": n.switch,
                        "calibration": n.calibration,
                        **({"pose": pose_to_list(n.pose)} if n.pose is not None else {})}
@@ -223,10 +231,15 @@ def _sequence(d: dict) -> dict:
 
 
 UNKNOWN_HEADING = "unknown"  # node 1's heading in a pose: the room's orientation unknown
+UNKNOWN_POSE = UNKNOWN_HEADING  # node 2's whole pose: unknown relative to node 1 (found)
+POSE_UNKNOWN = (None, None, None)  # NodeConfig.pose of a pose given as UNKNOWN_POSE
 
 
-def pose_to_list(pose: tuple[float, float, float | None]) -> list:
-    """A node's pose as the session file writes it (``"unknown"`` for a heading None)."""
+def pose_to_list(pose: tuple[float | None, float | None, float | None]) -> list | str:
+    """A node's pose as the session file writes it (``"unknown"`` for a heading None,
+    ``"unknown"`` instead of the list for a pose wholly unknown)."""
+    if tuple(pose) == POSE_UNKNOWN:
+        return UNKNOWN_POSE
     x, y, h = pose
     return [x, y, UNKNOWN_HEADING if h is None else h]
 
@@ -235,16 +248,19 @@ def _finite_number(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def _pose(v: Any, key: str) -> tuple[float, float, float | None] | None:
-    """``[x, y]`` (heading 0: wall-aligned, as always), ``[x, y, heading]`` or
-    ``[x, y, "unknown"]`` (heading None)."""
+def _pose(v: Any, key: str) -> tuple[float | None, float | None, float | None] | None:
+    """``[x, y]`` (heading 0: wall-aligned, as always), ``[x, y, heading]``,
+    ``[x, y, "unknown"]`` (heading None) or ``"unknown"`` (:data:`POSE_UNKNOWN`; whose
+    node may have it is checked by the caller)."""
     if v is None:
         return None
+    if v == UNKNOWN_POSE:
+        return POSE_UNKNOWN
     if not isinstance(v, list | tuple) or len(v) not in (2, 3) or not all(
             _finite_number(x) for x in v[:2]) or (
             len(v) == 3 and not (_finite_number(v[2]) or v[2] == UNKNOWN_HEADING)):
-        raise _bad(key, v, f"[x_m, y_m], [x_m, y_m, heading_deg] (finite numbers) or "
-                           f"[x_m, y_m, {UNKNOWN_HEADING!r}]")
+        raise _bad(key, v, f"[x_m, y_m], [x_m, y_m, heading_deg] (finite numbers), "
+                           f"[x_m, y_m, {UNKNOWN_HEADING!r}] or {UNKNOWN_POSE!r} (node 2)")
     if len(v) == 2:
         return (float(v[0]), float(v[1]), 0.0)
     return (float(v[0]), float(v[1]), None if v[2] == UNKNOWN_HEADING else float(v[2]))
@@ -266,7 +282,13 @@ def _nodes(v: Any) -> tuple[NodeConfig, ...]:
         if any(o.id == node_id for o in out):
             raise _bad(f"{prefix}id", node_id, "unique among the nodes")
         pose = _pose(n.get("pose"), f"{prefix}pose")
-        if pose is not None and pose[2] is None and node_id != 1:
+        if pose == POSE_UNKNOWN and node_id == 1:
+            raise ConfigError(
+                f"session config: {prefix}pose (node 1) is {UNKNOWN_POSE!r}: node 1's pose "
+                f"can never be unknown (the map is in its frame); give [0.0, 0.0, "
+                f"{UNKNOWN_HEADING!r}] for an unknown room orientation",
+                key=f"{prefix}pose", value=n.get("pose"))
+        if pose is not None and pose != POSE_UNKNOWN and pose[2] is None and node_id != 1:
             raise ConfigError(
                 f"session config: {prefix}pose (node {node_id}) has heading "
                 f"{UNKNOWN_HEADING!r}, {n.get('pose')!r}: only node 1's heading may be "
@@ -275,6 +297,15 @@ def _nodes(v: Any) -> tuple[NodeConfig, ...]:
         out.append(NodeConfig(id=node_id, radio=_str(n, "radio", prefix, ""),
                               switch=_str(n, "switch", prefix, ""), pose=pose,
                               calibration=_str(n, "calibration", prefix, "")))
+    node1 = next((o for o in out if o.id == 1), None)
+    for i, o in enumerate(out):
+        if o.pose == POSE_UNKNOWN and (node1 is None or node1.pose is None
+                                       or node1.pose[2] is not None):
+            raise ConfigError(
+                f"session config: nodes[{i}].pose (node {o.id}) is {UNKNOWN_POSE!r}: node "
+                f"2's pose may be unknown only with node 1's heading unknown too (node 1's "
+                f"pose = [0.0, 0.0, {UNKNOWN_HEADING!r}])", key=f"nodes[{i}].pose",
+                value=UNKNOWN_POSE)
     return tuple(out)
 
 
@@ -294,6 +325,20 @@ def _headings(d: dict, key: str, prefix: str) -> str | float | None:
     raise _bad(f"{prefix}{key}", v, "'random' or a heading in degrees (a finite number)")
 
 
+def _relative_pose(d: dict, prefix: str, headings: str | float | None) -> str | None:
+    """``sim.relative_pose``: ``"unknown"`` or ``"guess"`` (:data:`RELATIVE_POSE_MODES`),
+    only with ``sim.headings`` (node 1's heading must be unknown too); absent: given."""
+    if "relative_pose" not in d:
+        return None
+    v = _str(d, "relative_pose", prefix, "", RELATIVE_POSE_MODES)
+    if headings is None:
+        raise ConfigError(f"session config: {prefix}relative_pose = {v!r} (--relative-pose) "
+                          f"needs {prefix}headings (--headings): node 2's pose can be unknown "
+                          f"only with node 1's heading unknown too",
+                          key=f"{prefix}relative_pose", value=v)
+    return v
+
+
 def from_dict(d: dict) -> SessionConfig:
     """Validate a nested dict (the TOML layout) into a :class:`SessionConfig`."""
     if not isinstance(d, dict):
@@ -309,7 +354,8 @@ def from_dict(d: dict) -> SessionConfig:
     stream = _table(d, "stream")
     _no_unknown(stream, ("enabled", "map_endpoint", "snapshot_endpoint"), "stream.")
     sim = _table(d, "sim")
-    _no_unknown(sim, ("scenario", "pair", "seed", "headings"), "sim.")
+    _no_unknown(sim, ("scenario", "pair", "seed", "headings", "relative_pose"), "sim.")
+    headings = _headings(sim, "headings", "sim.")
     return SessionConfig(
         radio=_radio(_table(d, "radio")),
         sequence=_sequence(_table(d, "sequence")),
@@ -334,7 +380,8 @@ def from_dict(d: dict) -> SessionConfig:
         sim_scenario=_str(sim, "scenario", "sim.", DEFAULT_SCENARIO),
         sim_pair=_int(sim, "pair", "sim.", 0),
         sim_seed=_int(sim, "seed", "sim.", 0),
-        sim_headings=_headings(sim, "headings", "sim."),
+        sim_headings=headings,
+        sim_relative_pose=_relative_pose(sim, "sim.", headings),
     )
 
 
@@ -451,6 +498,8 @@ pair = 0                       # node-pair placement of the scenario
 seed = 0                       # noise seed
 # headings = "random"          # turn the simulated nodes: "random" (seeded) or degrees;
                                # the estimator then gets node 2's pose relative to node 1
+# relative_pose = "unknown"    # with headings: node 2's pose unknown to the estimator too
+                               # (found); "guess": with a seeded coarse guess of it
 
 # Nodes. With no [[nodes]] tables both nodes are the simulated pair of [sim] (as written
 # here: the file runs on the simulated radio). For real nodes, one table each, e.g.:
@@ -461,7 +510,8 @@ seed = 0                       # noise seed
 # pose = [0.0, 0.0, 0.0]                # [x_m, y_m, heading_deg] in node 1's frame
 #                                       # ([x_m, y_m] = heading 0; [0.0, 0.0, "unknown"]:
 #                                       # the room's orientation unknown, found by the
-#                                       # estimator; node 2's pose then relative to node 1)
+#                                       # estimator; node 2's pose then relative to node 1,
+#                                       # or node 2's pose = "unknown": found too)
 # calibration = "node1-cal.json"        # optional (`sectormap calibrate`)
 #
 # [[nodes]]

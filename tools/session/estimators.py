@@ -26,7 +26,7 @@ from collections.abc import Callable, Sequence
 from sectormap.dsp.types import SectorEchoes
 from sectormap.estimator import METHODS, estimate
 from sectormap.estimator.live import LiveEstimator
-from sectormap.estimator.types import NodePose, RoomMap
+from sectormap.estimator.types import NodePose, PoseGuess, RoomMap
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 
 log = logging.getLogger(__name__)
@@ -61,11 +61,14 @@ class LiveSessionEstimator(Estimator):
     echoes) as a session estimator.
 
     The live estimator is built once each of ``n_nodes`` nodes has a pose (given here or
-    with its sweeps) and rebuilt when a pose changes; it is clocked by ``now_s``.
+    with its sweeps; node 2's may be unknown, all None) and rebuilt when a pose changes; it
+    is clocked by ``now_s``. ``pose_guess``: a coarse guess of node 2's pose, given to the
+    live estimator while node 2's pose is unknown.
     """
 
     def __init__(self, method: str, *, poses: Sequence[NodePose] = (),
-                 n_nodes: int = SESSION_NODES, radio: RadioConfig | None = None) -> None:
+                 n_nodes: int = SESSION_NODES, radio: RadioConfig | None = None,
+                 pose_guess: PoseGuess | None = None) -> None:
         radio = radio or RadioConfig()
         self.method = method
         self.name = "live-robust" if method == "robust" else "live"
@@ -73,14 +76,17 @@ class LiveSessionEstimator(Estimator):
         self.carrier_hz = radio.carrier_hz
         self.bandwidth_hz = radio.bandwidth_hz
         self._poses: dict[int, NodePose] = {q.node_id: q for q in poses}
+        self.pose_guess = pose_guess
         self.inner: LiveEstimator | None = None
         self._build()
 
     def _build(self) -> None:
         if len(self._poses) >= self.n_nodes:
+            unknown = any(q.unknown for q in self._poses.values())
             self.inner = LiveEstimator(list(self._poses.values()), self.method,
                                        carrier_hz=self.carrier_hz,
-                                       bandwidth_hz=self.bandwidth_hz)
+                                       bandwidth_hz=self.bandwidth_hz,
+                                       pose_guess=self.pose_guess if unknown else None)
 
     @property
     def counters(self) -> dict[str, int]:
@@ -110,7 +116,8 @@ class LatestSweepEstimator(Estimator):
     """
 
     def __init__(self, method: str = "paper", *, poses: Sequence[NodePose] = (),
-                 min_nodes: int = SESSION_NODES, radio: RadioConfig | None = None) -> None:
+                 min_nodes: int = SESSION_NODES, radio: RadioConfig | None = None,
+                 pose_guess: PoseGuess | None = None) -> None:
         if method not in METHODS:
             raise ConfigError(f"unknown estimator method {method!r} (one of {METHODS})",
                               key="method", value=method)
@@ -119,6 +126,7 @@ class LatestSweepEstimator(Estimator):
         self.min_nodes = min_nodes
         self._echoes: dict[int, list[SectorEchoes]] = {}
         self._poses: dict[int, NodePose] = {q.node_id: q for q in poses}
+        self.pose_guess = pose_guess  # node 2's pose unknown: a coarse guess of it
         self._counters = {"sweeps": 0, "estimates": 0}
 
     @property
@@ -134,9 +142,10 @@ class LatestSweepEstimator(Estimator):
         ready = sorted(n for n in self._echoes if n in self._poses)
         if len(ready) < self.min_nodes:
             return None
-        room = estimate([se for n in ready for se in self._echoes[n]],
-                        [self._poses[n] for n in ready], self.method,
-                        carrier_hz=self.radio.carrier_hz, bandwidth_hz=self.radio.bandwidth_hz)
+        poses = [self._poses[n] for n in ready]
+        room = estimate([se for n in ready for se in self._echoes[n]], poses, self.method,
+                        carrier_hz=self.radio.carrier_hz, bandwidth_hz=self.radio.bandwidth_hz,
+                        pose_guess=self.pose_guess if any(q.unknown for q in poses) else None)
         self._counters["estimates"] += 1
         return room
 
@@ -153,11 +162,14 @@ LIVE_ESTIMATOR_OF_METHOD = {"paper": "live", "robust": "live-robust"}
 
 
 def make_estimator(name: str, *, poses: Sequence[NodePose] = (),
-                   radio: RadioConfig | None = None) -> Estimator:
+                   radio: RadioConfig | None = None,
+                   pose_guess: PoseGuess | None = None) -> Estimator:
     """The estimator ``name`` (one of :data:`ESTIMATORS`) with the nodes' known ``poses``
-    and the session's ``radio``; :class:`ConfigError` naming the choices otherwise."""
+    (node 2's may be unknown, all None), the session's ``radio`` and ``pose_guess`` (a
+    coarse guess of node 2's unknown pose); :class:`ConfigError` naming the choices
+    otherwise."""
     factory = ESTIMATORS.get(name)
     if factory is None:
         raise ConfigError(f"unknown estimator {name!r} (one of {', '.join(ESTIMATORS)})",
                           key="estimator", value=name)
-    return factory(poses=poses, radio=radio)
+    return factory(poses=poses, radio=radio, pose_guess=pose_guess)

@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import importlib
 import logging
@@ -31,7 +32,7 @@ from sectormap.dsp.pipeline import process_sweep
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.dsp.types import CIR, SectorEchoes
 from sectormap.estimator.errors import EstimatorError
-from sectormap.estimator.types import WALL_NAMES, NodePose, RoomMap
+from sectormap.estimator.types import WALL_NAMES, NodePose, PoseGuess, RoomMap
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface.base import ConfigError, RadioConfig, SectormapError
 from sectormap.firmware_iface.errors import DeviceError, ProtocolError
@@ -134,14 +135,24 @@ class SessionPipeline:
                           room_map=room_map, pose=pose)
 
 
-def session_estimator(method: str, radio: RadioConfig,
-                      poses: Mapping[int, NodePose]) -> Estimator:
-    """The live estimator of a session's ``method`` ("robust" or "paper")."""
+def session_estimator(method: str, radio: RadioConfig, poses: Mapping[int, NodePose], *,
+                      pose_guess: PoseGuess | None = None) -> Estimator:
+    """The live estimator of a session's ``method`` ("robust" or "paper");
+    ``pose_guess``: a coarse guess of node 2's pose when it is unknown."""
     if method not in LIVE_ESTIMATOR_OF_METHOD:
         raise ConfigError(f"estimator method must be one of {sc.ESTIMATOR_METHODS}, got "
                           f"{method!r}", key="method", value=method)
     return make_estimator(LIVE_ESTIMATOR_OF_METHOD[method], poses=list(poses.values()),
-                          radio=radio)
+                          radio=radio, pose_guess=pose_guess)
+
+
+POSE_GUESS_GLOBAL_KEY = "sectormap:pose_guess"  # a recording's guess of node 2's pose
+
+
+def pose_guess_global(guess: PoseGuess | None) -> dict:
+    """The recording's global metadata of the estimator's ``pose_guess`` (``{}``: none),
+    read back by :func:`replay_pipeline`."""
+    return {} if guess is None else {POSE_GUESS_GLOBAL_KEY: dataclasses.asdict(guess)}
 
 
 def safe_step(pipeline: SessionPipeline, sweep: Sweep,
@@ -338,5 +349,12 @@ def replay_pipeline(reader: RecordingReader) -> SessionPipeline:
         poses = {int(q["node_id"]): recorded_pose(q) for q in g.get("sectormap:poses", [])}
     except (KeyError, TypeError, ValueError) as exc:
         raise RecordingError(f"{where}: sectormap:poses invalid: {exc!r}") from exc
+    guess = None
+    if g.get(POSE_GUESS_GLOBAL_KEY) is not None:
+        try:
+            guess = PoseGuess(**g[POSE_GUESS_GLOBAL_KEY])
+        except TypeError as exc:
+            raise RecordingError(f"{where}: {POSE_GUESS_GLOBAL_KEY} invalid: {exc}") from exc
     return SessionPipeline(SweepProcessor(spec, cals),
-                           session_estimator(cfg.method, radio, poses), poses)
+                           session_estimator(cfg.method, radio, poses, pose_guess=guess),
+                           poses)

@@ -18,7 +18,7 @@ from typing import Any
 from sectormap.dsp.calibration import Calibration, load_calibration, measure_calibration
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.estimator.evaluate import pair_headings
-from sectormap.estimator.types import NodePose
+from sectormap.estimator.types import NodePose, PoseGuess
 from sectormap.firmware_iface.base import ConfigError, RadioConfig
 from sectormap.tools.session import config as sc
 from sectormap.tools.session.sources import (
@@ -45,6 +45,11 @@ class SessionNodes:
     @property
     def poses(self) -> dict[int, NodePose]:
         return {s.node_id: s.pose for s in self.sources if s.pose is not None}
+
+    @property
+    def pose_guess(self) -> PoseGuess | None:
+        """A coarse guess of node 2's unknown pose, when a source has one."""
+        return next((s.pose_guess for s in self.sources if s.pose_guess is not None), None)
 
     @property
     def radios(self) -> dict[int, RadioConfig]:
@@ -97,7 +102,8 @@ def open_sim_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes
     turned = sim_headings(config)
     sources = _open_all(lambda n: open_source(
         "sim", n, scenario=config.sim_scenario, pair=config.sim_pair, seed=config.sim_seed,
-        radio=config.radio, spec=spec, accumulate=config.accumulate, headings_deg=turned),
+        radio=config.radio, spec=spec, accumulate=config.accumulate, headings_deg=turned,
+        relative_pose=config.sim_relative_pose),
         list(SIM_NODE_IDS))
     truth = sources[0].truth
     assert truth is not None  # a simulated source always knows its room
@@ -109,6 +115,11 @@ def open_sim_nodes(config: sc.SessionConfig, spec: SequenceSpec) -> SessionNodes
                                  for q in truth.poses}}
     if turned is not None:
         info["headings_deg"] = list(turned)
+    if config.sim_relative_pose is not None:
+        info["relative_pose"] = config.sim_relative_pose
+        guess = next((s.pose_guess for s in sources if s.pose_guess is not None), None)
+        if guess is not None:
+            info["pose_guess"] = [guess.x_m, guess.y_m, guess.heading_deg]
     return SessionNodes(sources=sources, truth=truth, antenna=sources[0].antenna,
                         truth_info=info)
 

@@ -36,9 +36,13 @@ import numpy as np
 
 from sectormap.dsp.sequences import SequenceSpec
 from sectormap.dsp.types import CIR, SectorEchoes
-from sectormap.estimator.evaluate import body_frame_poses
+from sectormap.estimator.evaluate import (
+    RELATIVE_POSE_MODES,
+    body_frame_poses,
+    pose_guess_for,
+)
 from sectormap.estimator.synthetic import synthetic_sweep
-from sectormap.estimator.types import NodePose
+from sectormap.estimator.types import NodePose, PoseGuess
 from sectormap.firmware_iface import base as k
 from sectormap.firmware_iface import protocol as p
 from sectormap.firmware_iface.base import Capture, ConfigError, RadioConfig
@@ -110,12 +114,15 @@ class SweepSource(abc.ABC):
     """One node's sweeps, one at a time.
 
     ``node_id``: the node; ``pose``: its pose in node 1's frame when known (else
-    ``None``); ``truth``: the room's ground truth when simulated. Close a source (or use
-    it as a context manager) to release its devices.
+    ``None``; node 2's all None: unknown relative to node 1, to be found); ``pose_guess``:
+    a coarse guess of that unknown pose when there is one; ``truth``: the room's ground
+    truth when simulated. Close a source (or use it as a context manager) to release its
+    devices.
     """
 
     node_id: int
     pose: NodePose | None = None
+    pose_guess: PoseGuess | None = None
     truth: Truth | None = None
 
     @abc.abstractmethod
@@ -391,7 +398,8 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
                     sweep_rate_hz: float | None = None,
                     radio_thread: bool = False,
                     headings_deg: tuple[float, float] | None = None,
-                    known_headings: bool = False) -> NodeSweepSource:
+                    known_headings: bool = False,
+                    relative_pose: str | None = None) -> NodeSweepSource:
     """Node ``node_id`` (1 or 2) of the simulated pair ``pair`` of ``scenario``, opened
     through the driver layer, with its true pose, the room's truth, the board's system
     gain and the scene's sector antennas.
@@ -400,10 +408,22 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
     turned to these headings, and the room's orientation unknown to the node: its pose is
     then in node 1's own frame (:func:`body_frame_pose`; node 1's heading ``None``), the
     truth stays in the room's axes; ``known_headings``: the true (room-frame) pose
-    instead, as if the headings were measured."""
+    instead, as if the headings were measured.
+
+    ``relative_pose`` (with ``headings_deg``, not ``known_headings``): ``"unknown"``: node
+    2's pose is unknown too (all None, found by the estimator); ``"guess"``: and node 2's
+    source carries the coarse guess ``sectormap evaluate --relative-pose guess`` makes for
+    this pair (:func:`~sectormap.estimator.evaluate.pose_guess_for`, seeded by ``seed +
+    pair``)."""
     if node_id not in SIM_NODE_IDS:
         raise ConfigError(f"a simulated pair has nodes 1 and 2, got {node_id}",
                           key="node_id", value=node_id)
+    if relative_pose is not None and (relative_pose not in RELATIVE_POSE_MODES
+                                      or headings_deg is None or known_headings):
+        raise ConfigError(f"relative_pose {relative_pose!r} must be one of "
+                          f"{RELATIVE_POSE_MODES}, with headings_deg and without "
+                          f"known_headings (node 1's heading unknown too)",
+                          key="relative_pose", value=relative_pose)
     radio = radio or RadioConfig()
     spec = spec or default_sequence(radio)
     if headings_deg is not None:
@@ -418,13 +438,20 @@ def open_sim_source(node_id: int, *, scenario: str = "paper-room", pair: int = 0
     sectors = sim.sectors  # the scene's antennas (its [antenna] table, or the default)
     pose = next(q for q in truth.poses if q.node_id == node_id) \
         if headings_deg is None or known_headings else body_frame_pose(truth, node_id)
-    return NodeSweepSource(
+    guess = None
+    if relative_pose is not None and node_id != 1:
+        if relative_pose == "guess":
+            guess = pose_guess_for(pose, seed + pair)
+        pose = NodePose(node_id, None, None, None)
+    source = NodeSweepSource(
         node, spec, pose=pose, truth=truth,
         system_gain=complex(sim.adc_scale) / k.ADC_FULL_SCALE_CODE,
         antenna={"gain_dbi": float(sectors.peak_gain_dbi),
                  "beamwidth_deg": float(sectors.beamwidth_deg),
                  "elevation_beamwidth_deg": float(sectors.elevation_beamwidth_deg)},
         sweep_rate_hz=sweep_rate_hz, radio_thread=radio_thread)
+    source.pose_guess = guess
+    return source
 
 
 # --------------------------------------------------------------------------------------

@@ -73,3 +73,19 @@ def heading_error_deg(room_map: RoomMap, truth_node1_heading_deg: float) -> floa
         return None
     turns = quarter_turns(truth_node1_heading_deg, h_est)
     return float(wrap_deg(h_est - (truth_node1_heading_deg - 90.0 * turns)))
+
+
+def relative_pose_error(room_map: RoomMap, truth_poses: Sequence[NodePose], turns: int,
+                        node_id: int = 2) -> tuple[float, float]:
+    """Node ``node_id``'s found pose in ``room_map`` less its true one (room axes, node 1
+    at the origin), the truth turned ``turns`` quarter turns into the map's naming
+    (:func:`truth_as_named_by`): position error (m) and heading error (deg, in (−180,
+    180]), as ``sectormap evaluate --relative-pose`` compares them."""
+    t1 = next(q for q in truth_poses if q.node_id == 1)
+    t2 = next(q for q in truth_poses if q.node_id == node_id)
+    x, y = t2.x_m - t1.x_m, t2.y_m - t1.y_m
+    for _ in range(turns % 4):
+        x, y = y, -x
+    found = next(p for p in room_map.poses if p.node_id == node_id)
+    return (math.hypot(found.x_m - x, found.y_m - y),
+            float(wrap_deg(found.heading_deg - (t2.heading_deg - 90.0 * turns))))
