@@ -15,7 +15,7 @@ from sectormap.tools.commands.common import (
     stop_on_signals,
 )
 from sectormap.tools.session.agent import NodeAgent
-from sectormap.tools.session.config import UNKNOWN_HEADING
+from sectormap.tools.session.config import UNKNOWN_HEADING, UNKNOWN_POSE
 from sectormap.tools.session.sources import SOURCES, SweepSource, open_source
 from sectormap.tools.stream import schema as s
 
@@ -39,14 +39,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--radio", metavar="ARGS", help="node: transceiver args, e.g. usb:serial=A1")
     p.add_argument("--switch", metavar="URL", help="node: switch address, e.g. /dev/ttyUSB0, "
                    "mcl-usb:serial=X, http://HOST, telnet://HOST")
-    p.add_argument("--pose", metavar="X,Y[,HEADING]",
+    p.add_argument("--pose", metavar="X,Y[,HEADING]|unknown",
                    help="node: the node's pose in node 1's frame (m, m, deg; no HEADING: 0); "
                         "node 1's HEADING 'unknown': the room's orientation unknown, node 2's "
-                        "pose then relative to node 1")
+                        "pose then relative to node 1, or node 2's pose 'unknown' (found by "
+                        "the fusion's estimator; node 1's heading must be unknown too)")
     p.add_argument("--headings", metavar="DEG|H1,H2",
                    help="sim: the pair's nodes turned to these headings (room frame, deg; "
                         "give both agents the same); the node's pose is then in node 1's own "
                         "frame, node 1's heading unknown to the fusion's estimator")
+    p.add_argument("--relative-pose", choices=(RELATIVE_POSE_UNKNOWN,),
+                   help="sim, with --headings: node 2's pose unknown to the fusion's "
+                        "estimator too (found); give both agents the same (node 1's agent "
+                        "ignores it). 'guess' is not offered: a guess does not travel on the "
+                        "echoes stream")
     p.add_argument("--known-headings", action="store_true",
                    help="sim, with --headings: the node's true pose (headings as if measured) "
                         "instead")
@@ -55,9 +61,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_agent)
 
 
+RELATIVE_POSE_UNKNOWN = "unknown"  # --relative-pose: node 2's pose unknown to the fusion
+
+
 def _pose(node_id: int, text: str | None) -> NodePose:
     """``X,Y[,HEADING]`` (m, m, deg; no heading: 0); node 1's HEADING ``unknown``: the
-    room's orientation unknown (the fusion's estimator finds it)."""
+    room's orientation unknown (the fusion's estimator finds it); node 2's ``unknown``:
+    its whole pose unknown (all None, found by the fusion's estimator)."""
+    if (text or "").strip() == UNKNOWN_POSE:
+        if node_id == 1:
+            raise ConfigError(f"--pose {text!r}: node 1's pose can never be unknown (the map "
+                              f"is in its frame); give 0,0,{UNKNOWN_HEADING} for an unknown "
+                              f"room orientation", key="--pose", value=text)
+        return NodePose(node_id, None, None, None)
     try:
         parts = [v.strip() for v in (text or "").split(",")]
         if len(parts) not in (2, 3):
@@ -95,6 +111,11 @@ def _open(args: argparse.Namespace) -> SweepSource:
     if args.headings is not None and args.source != "sim":
         raise ConfigError("--headings turns the simulated pair (--source sim)",
                           key="--headings", value=args.headings)
+    if args.relative_pose is not None and (args.headings is None or args.known_headings):
+        raise ConfigError("--relative-pose hides the simulated pair's relative pose: it needs "
+                          "--source sim --headings (node 1's heading unknown too) and not "
+                          "--known-headings (a real node 2: --pose unknown)",
+                          key="--relative-pose", value=args.relative_pose)
     if args.source == "synthetic":
         return open_source("synthetic", args.node, seed=args.seed,
                            sweep_rate_hz=args.sweep_rate_hz)
@@ -106,7 +127,8 @@ def _open(args: argparse.Namespace) -> SweepSource:
         return open_source("sim", args.node, scenario=args.scenario, pair=args.pair,
                            seed=args.seed, sweep_rate_hz=args.sweep_rate_hz,
                            radio_thread=True, headings_deg=_headings(args.headings),
-                           known_headings=args.known_headings)
+                           known_headings=args.known_headings,
+                           relative_pose=args.relative_pose)
     return open_source("node", args.node, radio_args=args.radio, switch=args.switch,
                        pose=_pose(args.node, args.pose), sweep_rate_hz=args.sweep_rate_hz,
                        radio_thread=True)

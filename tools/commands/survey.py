@@ -221,17 +221,18 @@ def _check_sim_request(args: argparse.Namespace, config: sc.SessionConfig) -> No
 
 
 def _check_heading_request(config: sc.SessionConfig, simulated: bool) -> None:
-    """``sim.headings`` turns simulated nodes only; an unknown heading needs the robust
-    method (the paper's takes the headings as given)."""
-    if config.sim_headings is not None and not simulated:
-        raise ConfigError("--headings / sim.headings turns the simulated nodes; this session "
-                          "opens real nodes (give node 1's pose as 0,0,unknown instead)",
-                          key="sim.headings", value=config.sim_headings)
+    """``sim.headings`` and ``sim.relative_pose`` concern simulated nodes only; an unknown
+    heading (and so an unknown relative pose) needs the robust method (the paper's takes
+    the headings as given)."""
     if config.sim_relative_pose is not None and not simulated:
         raise ConfigError("--relative-pose / sim.relative_pose hides the simulated pair's "
                           "relative pose; this session opens real nodes (give node 2's pose "
                           "as pose=unknown instead)", key="sim.relative_pose",
                           value=config.sim_relative_pose)
+    if config.sim_headings is not None and not simulated:
+        raise ConfigError("--headings / sim.headings turns the simulated nodes; this session "
+                          "opens real nodes (give node 1's pose as 0,0,unknown instead)",
+                          key="sim.headings", value=config.sim_headings)
     unknown = config.sim_headings is not None if simulated else any(
         n.pose is not None and n.pose[2] is None for n in config.nodes)
     if unknown and config.method != "robust":

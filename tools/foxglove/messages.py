@@ -269,7 +269,10 @@ class FoxgloveChannels:
         when the estimator made a map with it, ``/map``, ``/room``, ``/tf`` and ``/poses``,
         all at ``t_s`` (the sweep's end on the capture clock). ``pose``: the node's known
         pose, else its pose in ``room_map`` — which it is also when the map found the
-        headings (the known pose is then in node 1's own frame, not the room's)."""
+        headings (the known pose is then in node 1's own frame, not the room's). A pose
+        wholly unknown (node 2's, to be found) places nothing until a map found it."""
+        if pose is not None and pose.unknown:
+            pose = None
         if room_map is not None and (pose is None or room_map.heading_sigma_deg):
             pose = next((p for p in room_map.poses if p.node_id == node_id), None)
         if sector_echoes is not None:
@@ -304,7 +307,9 @@ class FoxgloveChannels:
         self.log_poses(room.poses, t_s)
 
     def log_poses(self, poses: Sequence[NodePose], t_s: float) -> None:
-        """``/tf`` (room → node<N>) and ``/poses`` of the nodes' poses."""
+        """``/tf`` (room → node<N>) and ``/poses`` of the nodes' poses (a pose wholly unknown,
+        node 2's to be found, is left out)."""
+        poses = [p for p in poses if not p.unknown]
         if not poses:
             return
         ns, ts = log_time_ns(t_s), _ts(t_s)
@@ -321,7 +326,10 @@ class FoxgloveChannels:
                    pose: NodePose | None, t_s: float) -> None:
         """``/echoes`` of one node's sweep, and ``/rays`` when its pose is known: from the
         node, a line per sector to its strongest echo's range along the sector's boresight,
-        coloured by the echo's SNR (:data:`SNR_RANGE_DB`)."""
+        coloured by the echo's SNR (:data:`SNR_RANGE_DB`). A pose wholly unknown is no
+        pose: no rays."""
+        if pose is not None and pose.unknown:
+            pose = None
         ns = log_time_ns(t_s)
         best = strongest(sectors)
         body = {

@@ -65,7 +65,7 @@ class Fusion:
         server.counter_groups["fusion"] = self.counters
         self._truth_walls: list[float] | None = None
         self._truth_poses: dict[int, dict] = {}
-        self._published_poses: tuple[tuple[NodePose, ...], dict] | None = None
+        self._published_poses: tuple[tuple[NodePose, ...], dict, dict] | None = None
         self._published_wall_s: dict[int, float] = {}
 
     def step(self, timeout_s: float = 0.1) -> int:
@@ -162,8 +162,8 @@ class Fusion:
             room, source_wall_s=frame.sweep_end_wall_s, truth=truth,
             source_published_wall_s=self._published_wall_s.get(frame.node_id)))
         self.counters["maps"] += 1
-        poses = (room.poses, room.heading_sigma_deg)
-        if poses != self._published_poses:  # the poses or their found headings changed
+        poses = (room.poses, room.heading_sigma_deg, room.pose_sigma)
+        if poses != self._published_poses:  # the poses or their found σ changed
             self.server.publish(s.TOPIC_POSES, s.poses_body(*poses))
             self._published_poses = poses
         return 1

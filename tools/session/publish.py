@@ -25,7 +25,7 @@ class MapPublisher:
         self.server = server
         self.truth = truth_json(truth)
         self.poses = dict(poses)
-        self._published_poses: tuple[tuple[NodePose, ...], dict] | None = None
+        self._published_poses: tuple[tuple[NodePose, ...], dict, dict] | None = None
 
     def __call__(self, r: StepResult) -> None:
         frame = s.EchoFrame(node_id=r.node_id, sweep_id=r.sweep_id,
@@ -36,8 +36,8 @@ class MapPublisher:
         if r.room_map is not None:
             self.server.publish(s.TOPIC_MAP, s.room_map_body(
                 r.room_map, source_wall_s=r.sweep_end_s, truth=self.truth))
-            poses = (r.room_map.poses, r.room_map.heading_sigma_deg)
-            if poses != self._published_poses:  # the poses or their found headings changed
+            poses = (r.room_map.poses, r.room_map.heading_sigma_deg, r.room_map.pose_sigma)
+            if poses != self._published_poses:  # the poses or their found σ changed
                 self.server.publish(s.TOPIC_POSES, s.poses_body(*poses))
                 self._published_poses = poses
         self.server.poll(0.0)

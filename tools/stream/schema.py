@@ -34,8 +34,10 @@ from sectormap.tools.stream.errors import StreamError
 # --- schema identity and limits (the one home of the stream's numbers) -------------------
 SCHEMA_NAME = "sectormap.stream"
 SCHEMA_MAJOR = 1  # incompatible changes bump this; decoders refuse other majors
-SCHEMA_MINOR = 2  # compatible additions (new optional fields) bump this; 1: heartbeat "end";
-#   2: a pose's heading_deg null (unknown), heading_sigma_deg on map and poses, room_axis_deg
+SCHEMA_MINOR = 3  # compatible additions (new optional fields) bump this; 1: heartbeat "end";
+#   2: a pose's heading_deg null (unknown), heading_sigma_deg on map and poses, room_axis_deg;
+#   3: a pose's x_m, y_m null with its heading null (node 2's pose unknown), pose_sigma on
+#   map and poses
 MAX_HEADING_NODES = 64  # node entries a heading_sigma_deg object may hold
 
 TOPIC_MAP = "map"
@@ -296,18 +298,31 @@ def node_key(node_id: int) -> str:
 
 
 def pose_to_json(pose: NodePose) -> dict:
-    """A pose's JSON object; ``heading_deg`` null when unknown (node 1's, minor 2)."""
-    return {"node_id": int(pose.node_id), "x_m": float(pose.x_m), "y_m": float(pose.y_m),
+    """A pose's JSON object; ``heading_deg`` null when unknown (node 1's, minor 2);
+    ``x_m``, ``y_m`` and ``heading_deg`` all null when the whole pose is unknown (node 2's
+    relative to node 1, minor 3)."""
+    return {"node_id": int(pose.node_id),
+            "x_m": None if pose.x_m is None else float(pose.x_m),
+            "y_m": None if pose.y_m is None else float(pose.y_m),
             "heading_deg": None if pose.heading_deg is None else float(pose.heading_deg)}
 
 
 def pose_from_json(d: object, what: str = "pose") -> NodePose:
     """The :class:`NodePose` of a pose object: ``heading_deg`` absent is 0 (minor 0-1),
-    null is unknown (``None``: the room's orientation is to be found)."""
+    null is unknown (``None``: the room's orientation is to be found); ``x_m`` and ``y_m``
+    null (both, and only with ``heading_deg`` null: minor 3) is a pose wholly unknown."""
     if not isinstance(d, dict):
         raise StreamError(f"{what} must be an object, got {d!r:.60}")
     heading = d.get("heading_deg", 0.0)
-    return NodePose(node_id=_int(_get(d, "node_id", what), f"{what}.node_id"),
+    node_id = _int(_get(d, "node_id", what), f"{what}.node_id")
+    x, y = _get(d, "x_m", what), _get(d, "y_m", what)
+    if x is None or y is None:
+        if not (x is None and y is None and heading is None):
+            raise StreamError(f"{what}: x_m and y_m may be null only both and with "
+                              f"heading_deg null (a pose wholly unknown), got x_m {x!r:.20}, "
+                              f"y_m {y!r:.20}, heading_deg {heading!r:.20}")
+        return NodePose(node_id=node_id, x_m=None, y_m=None, heading_deg=None)
+    return NodePose(node_id=node_id,
                     x_m=_finite(_get(d, "x_m", what), f"{what}.x_m"),
                     y_m=_finite(_get(d, "y_m", what), f"{what}.y_m"),
                     heading_deg=None if heading is None else
@@ -336,6 +351,35 @@ def heading_sigma_from_body(body: dict, what: str) -> dict[int, float]:
         if sigma < 0:
             raise StreamError(f"{what}.heading_sigma_deg[{key}] must be >= 0, got {sigma}")
         out[int(key)] = sigma
+    return out
+
+
+def pose_sigma_json(pose_sigma: dict[int, tuple[float, float, float]]
+                    ) -> dict[str, list[float | None]]:
+    """``pose_sigma`` on the wire: node id (a string) → ``[σx_m, σy_m, σheading_deg]`` of a
+    pose the estimator found, ``null`` for a σ the fit gave no bound (∞)."""
+    return {str(int(n)): [_null_if_nan(float(v)) for v in sig]
+            for n, sig in sorted(pose_sigma.items())}
+
+
+def pose_sigma_from_body(body: dict, what: str) -> dict[int, tuple[float, float, float]]:
+    """The ``pose_sigma`` of a map or poses body (minor 3; absent: ``{}``, every pose was
+    given); ``null`` values read as ∞."""
+    raw = body.get("pose_sigma", {})
+    if not isinstance(raw, dict) or len(raw) > MAX_HEADING_NODES:
+        raise StreamError(f"{what}.pose_sigma must be an object of at most "
+                          f"{MAX_HEADING_NODES} node ids, got {raw!r:.60}")
+    out = {}
+    for key, v in raw.items():
+        if not (key.isascii() and key.isdigit() and len(key) <= 9):
+            raise StreamError(f"{what}.pose_sigma key must be a node id, got {key!r:.20}")
+        sig = tuple(math.inf if x is None else x
+                    for x in (v if isinstance(v, list) else [None] * 4))
+        if len(sig) != 3 or not all(_is_num(x) and not math.isnan(x) and x >= 0
+                                    for x in sig):
+            raise StreamError(f"{what}.pose_sigma[{key}] must be [σx_m, σy_m, "
+                              f"σheading_deg], each >= 0 or null, got {v!r:.60}")
+        out[int(key)] = (float(sig[0]), float(sig[1]), float(sig[2]))
     return out
 
 
@@ -368,6 +412,8 @@ def room_map_body(room: RoomMap, *, source_wall_s: float | None = None,
         "heading_sigma_deg": heading_sigma_json(room.heading_sigma_deg),
         "room_axis_deg": room.room_axis_deg,
     }
+    if room.pose_sigma:  # minor 3: node 2's pose was found
+        body["pose_sigma"] = pose_sigma_json(room.pose_sigma)
     if source_wall_s is not None:
         body["source_wall_s"] = float(source_wall_s)
     if source_published_wall_s is not None:
@@ -418,11 +464,12 @@ def room_map_from_message(msg: Message) -> RoomMap:
             p.heading_deg is None for p in poses if p.node_id in heading_sigma):
         raise StreamError(f"{what}.heading_sigma_deg names node(s) {sorted(heading_sigma)} "
                           f"without a heading among the poses {sorted(ids)}")
+    pose_sigma = _checked_pose_sigma(b, what, poses)
     room = RoomMap(walls_m=walls, sigma_m=sigma, poses=poses,  # type: ignore[arg-type]
                    wall_distances_m=wall_distances, method=method,  # type: ignore[arg-type]
                    sweeps=tuple((int(n), int(s)) for n, s in sweeps_raw),
                    quality=MapQuality(quality & _ALL_QUALITY), extras=extras,
-                   heading_sigma_deg=heading_sigma)
+                   heading_sigma_deg=heading_sigma, pose_sigma=pose_sigma)
     axis = b.get("room_axis_deg")
     if axis is not None:
         axis = _finite(axis, f"{what}.room_axis_deg")
@@ -436,6 +483,17 @@ def room_map_from_message(msg: Message) -> RoomMap:
 
 
 _ALL_QUALITY = sum(int(f) for f in MapQuality)
+
+
+def _checked_pose_sigma(body: dict, what: str, poses: tuple[NodePose, ...]
+                        ) -> dict[int, tuple[float, float, float]]:
+    """``pose_sigma`` of a body, naming only nodes whose pose it carries (found: known)."""
+    pose_sigma = pose_sigma_from_body(body, what)
+    known = {p.node_id for p in poses if not p.unknown}
+    if not set(pose_sigma) <= known:
+        raise StreamError(f"{what}.pose_sigma names node(s) {sorted(pose_sigma)} without a "
+                          f"found pose among the poses {sorted(known)}")
+    return pose_sigma
 
 
 def truth_body(walls_m: tuple[float, float, float, float], poses: list[NodePose]) -> dict:
@@ -458,12 +516,17 @@ def truth_from_body(body: dict) -> tuple[tuple[float, ...], tuple[NodePose, ...]
 
 
 def poses_body(poses: list[NodePose] | tuple[NodePose, ...],
-               heading_sigma_deg: dict[int, float] | None = None) -> dict:
+               heading_sigma_deg: dict[int, float] | None = None,
+               pose_sigma: dict[int, tuple[float, float, float]] | None = None) -> dict:
     """Body of a ``poses`` message; ``heading_sigma_deg``: the 1-σ of the headings the
-    estimator found (a map's), omitted when none was."""
+    estimator found (a map's), omitted when none was; ``pose_sigma``: (σx m, σy m,
+    σheading deg) of the poses it found (node 2's given as unknown; minor 3), omitted when
+    none was."""
     body: dict = {"poses": [pose_to_json(p) for p in poses]}
     if heading_sigma_deg:
         body["heading_sigma_deg"] = heading_sigma_json(heading_sigma_deg)
+    if pose_sigma:
+        body["pose_sigma"] = pose_sigma_json(pose_sigma)
     return body
 
 
@@ -481,6 +544,11 @@ def poses_heading_sigma(msg: Message) -> dict[int, float]:
     if msg.topic != TOPIC_POSES:
         raise StreamError(f"expected a {TOPIC_POSES} message, got {msg.topic}")
     return heading_sigma_from_body(msg.body, "poses body")
+
+
+def poses_pose_sigma(msg: Message) -> dict[int, tuple[float, float, float]]:
+    """The ``pose_sigma`` of a ``poses`` message (minor 3; ``{}``: every pose was given)."""
+    return _checked_pose_sigma(msg.body, "poses body", poses_from_message(msg))
 
 
 @dataclass(frozen=True)
