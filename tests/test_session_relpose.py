@@ -204,7 +204,9 @@ def test_a_relative_pose_recording_exports_to_mcap(guessed_survey, tmp_path, cap
     assert main(["export", rec, "--mcap", str(out), "--json"]) == 0
     assert out.stat().st_size > 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary  # the export ran through every entry without an error
+    # every entry exported; maps (with node 2's found pose) and poses among the messages
+    assert summary["entries"] == 2 * SWEEPS
+    assert summary["messages"].get("/map", 0) >= 1 and summary["messages"].get("/poses", 0) >= 1
 
 
 # --- the stream's minor 3 ------------------------------------------------------------------
