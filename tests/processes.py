@@ -61,3 +61,22 @@ def stop_all(procs: list[subprocess.Popen]) -> list[int]:
                 pipe.close()
         codes.append(p.returncode)
     return codes
+
+
+def survey_stream(*argv: str) -> tuple[subprocess.Popen, str, str]:
+    """A simulated survey (``survey --sim --sweeps 0`` plus ``argv``) streaming on
+    ephemeral 127.0.0.1 ports until stopped: (process, map endpoint, snapshot endpoint),
+    read from the line it logs when its stream is bound."""
+    import re
+    proc = subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", "survey", "--sim",
+                             "--sweeps", "0", "--pub", "tcp://127.0.0.1:*",
+                             "--snapshot", "tcp://127.0.0.1:*", *argv],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen = []
+    for line in proc.stderr:
+        seen.append(line)
+        found = re.search(r"map stream on (\S+) \(snapshots (\S+)\)", line)
+        if found:
+            return proc, found.group(1), found.group(2)
+    proc.wait()
+    raise AssertionError(f"survey exited ({proc.returncode}) without a stream: {seen[-20:]}")

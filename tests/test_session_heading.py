@@ -15,7 +15,7 @@ import subprocess
 import sys
 
 import pytest
-from processes import start, stop_all
+from processes import start, stop_all, survey_stream
 
 from sectormap.estimator.evaluate import pair_headings
 from sectormap.estimator.types import NodePose
@@ -156,22 +156,6 @@ def test_real_node_survey_with_node_1s_heading_unknown(capsys):
 
 
 # --- the map stream of a turned survey, agents and fusion ----------------------------------
-def _survey_process(*argv: str) -> tuple[subprocess.Popen, str, str]:
-    import re
-    proc = subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", "survey", "--sim",
-                             "--sweeps", "0", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
-                             *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        found = re.search(r"map stream on (\S+) \(snapshots (\S+)\)", line)
-        if found:
-            return proc, found.group(1), found.group(2)
-    proc.wait()
-    raise AssertionError(f"survey exited ({proc.returncode}) without a stream: {seen[-20:]}")
-
-
 def _messages(c: StreamClient, want: set[str]) -> dict[str, s.Message]:
     """The first message of every topic in ``want`` (a map once it has found the headings
     of both nodes: the first maps can be node 1's alone, until node 2's sweeps arrive)."""
@@ -188,7 +172,7 @@ def _messages(c: StreamClient, want: set[str]) -> dict[str, s.Message]:
 
 
 def test_turned_survey_streams_found_headings_and_node_1s_unknown_pose():
-    proc, pub, snapshot = _survey_process("--headings", "37")
+    proc, pub, snapshot = survey_stream("--headings", "37")
     try:
         with StreamClient(pub, snapshot) as c:
             c.sync(SYNC_TIMEOUT_S)

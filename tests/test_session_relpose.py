@@ -18,6 +18,7 @@ import subprocess
 import sys
 
 import pytest
+from processes import survey_stream
 
 from sectormap.estimator.evaluate import body_frame_poses, pose_guess_for
 from sectormap.estimator.types import MapQuality, NodePose, RoomMap
@@ -181,7 +182,11 @@ def test_simulated_survey_finds_node_2s_pose(guessed_survey):
     assert abs(err["node2_heading_error_deg"]) < 3.0 * sh
     assert abs(err["heading_error_deg"]) < 3.0 * m["heading_sigma_deg"]["1"]
     counters = out["summary"]["estimator_counters"]
-    assert counters["pose_searches"] == 1 and counters["pose_holds"] >= 1
+    # node 2's pose searched (once on a quiet machine; again whenever a search outlasts the
+    # stale time on the capture clock and a node is left out for a while, so not counted
+    # exactly here: the hold is tested by events in test_estimator_live_heading.py)
+    assert counters["pose_searches"] >= 1
+    assert counters["full_solves"] >= counters["pose_searches"] + counters["pose_holds"]
     # flag names are MapQuality's own (RELATIVE_POSE_AMBIGUOUS = 128 among them when set)
     assert m["quality_flags"] == [f.name for f in MapQuality
                                   if f and f in MapQuality(m["quality"])]
@@ -266,23 +271,8 @@ def test_schema_refuses_bad_pose_sigma(change, needle):
 
 
 # --- the map stream of a survey with node 2's pose unknown --------------------------------
-def _survey_process(*argv: str) -> tuple[subprocess.Popen, str, str]:
-    proc = subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", "survey", "--sim",
-                             "--sweeps", "0", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL,
-                             *argv], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            text=True)
-    seen = []
-    for line in proc.stderr:
-        seen.append(line)
-        found = re.search(r"map stream on (\S+) \(snapshots (\S+)\)", line)
-        if found:
-            return proc, found.group(1), found.group(2)
-    proc.wait()
-    raise AssertionError(f"survey exited ({proc.returncode}) without a stream: {seen[-20:]}")
-
-
 def test_survey_streams_node_2s_found_pose_and_its_sigma():
-    proc, pub, snapshot = _survey_process("--headings", str(HEADING_DEG),
+    proc, pub, snapshot = survey_stream("--headings", str(HEADING_DEG),
                                           "--relative-pose", "guess")
     got: dict[str, s.Message] = {}
     try:

@@ -335,18 +335,25 @@ def heading_sigma_json(sigma_deg: dict[int, float]) -> dict[str, float | None]:
     return {str(int(n)): _null_if_nan(float(v)) for n, v in sorted(sigma_deg.items())}
 
 
+def _node_keyed(body: dict, name: str, what: str) -> list[tuple[str, object]]:
+    """The (node id string, value) items of the optional object ``body[name]`` keyed by
+    node id (``heading_sigma_deg``, ``pose_sigma``): at most :data:`MAX_HEADING_NODES`,
+    each key a decimal node id."""
+    raw = body.get(name, {})
+    if not isinstance(raw, dict) or len(raw) > MAX_HEADING_NODES:
+        raise StreamError(f"{what}.{name} must be an object of at most "
+                          f"{MAX_HEADING_NODES} node ids, got {raw!r:.60}")
+    for key in raw:
+        if not (key.isascii() and key.isdigit() and len(key) <= 9):
+            raise StreamError(f"{what}.{name} key must be a node id, got {key!r:.20}")
+    return list(raw.items())
+
+
 def heading_sigma_from_body(body: dict, what: str) -> dict[int, float]:
     """The ``heading_sigma_deg`` of a map or poses body (absent: ``{}``, the headings were
     given); ``null`` values read as ∞."""
-    raw = body.get("heading_sigma_deg", {})
-    if not isinstance(raw, dict) or len(raw) > MAX_HEADING_NODES:
-        raise StreamError(f"{what}.heading_sigma_deg must be an object of at most "
-                          f"{MAX_HEADING_NODES} node ids, got {raw!r:.60}")
     out = {}
-    for key, v in raw.items():
-        if not (key.isascii() and key.isdigit() and len(key) <= 9):
-            raise StreamError(f"{what}.heading_sigma_deg key must be a node id, got "
-                              f"{key!r:.20}")
+    for key, v in _node_keyed(body, "heading_sigma_deg", what):
         sigma = math.inf if v is None else _finite(v, f"{what}.heading_sigma_deg[{key}]")
         if sigma < 0:
             raise StreamError(f"{what}.heading_sigma_deg[{key}] must be >= 0, got {sigma}")
@@ -365,14 +372,8 @@ def pose_sigma_json(pose_sigma: dict[int, tuple[float, float, float]]
 def pose_sigma_from_body(body: dict, what: str) -> dict[int, tuple[float, float, float]]:
     """The ``pose_sigma`` of a map or poses body (minor 3; absent: ``{}``, every pose was
     given); ``null`` values read as ∞."""
-    raw = body.get("pose_sigma", {})
-    if not isinstance(raw, dict) or len(raw) > MAX_HEADING_NODES:
-        raise StreamError(f"{what}.pose_sigma must be an object of at most "
-                          f"{MAX_HEADING_NODES} node ids, got {raw!r:.60}")
     out = {}
-    for key, v in raw.items():
-        if not (key.isascii() and key.isdigit() and len(key) <= 9):
-            raise StreamError(f"{what}.pose_sigma key must be a node id, got {key!r:.20}")
+    for key, v in _node_keyed(body, "pose_sigma", what):
         sig = tuple(math.inf if x is None else x
                     for x in (v if isinstance(v, list) else [None] * 4))
         if len(sig) != 3 or not all(_is_num(x) and not math.isnan(x) and x >= 0
