@@ -203,6 +203,26 @@ def test_a_relative_pose_survey_recording_replays_bit_for_bit(guessed_survey, ca
     assert r["identical"] == r["compared"] == r["recorded_entries"] == 2 * SWEEPS
 
 
+def test_a_relative_pose_recording_validates_against_the_published_schema(guessed_survey):
+    import pathlib
+
+    import jsonschema
+    schema = json.loads((pathlib.Path(__file__).parents[1] / "docs" /
+                         "sigmf-sectormap.schema.json").read_text())
+    _, rec = guessed_survey
+    metas = sorted(pathlib.Path(rec).glob("*.sigmf-meta"))
+    assert metas
+    for path in metas:
+        meta = json.loads(path.read_text())
+        jsonschema.validate(meta["global"], {**schema, "$ref": "#/$defs/global"})
+    # not vacuous: a guess without its σ is refused
+    guess = dict(meta["global"]["sectormap:pose_guess"])
+    del guess["sigma_m"]
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate(dict(meta["global"], **{"sectormap:pose_guess": guess}),
+                            {**schema, "$ref": "#/$defs/global"})
+
+
 def test_a_relative_pose_recording_exports_to_mcap(guessed_survey, tmp_path, capsys):
     _, rec = guessed_survey
     out = tmp_path / "x.mcap"
