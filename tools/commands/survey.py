@@ -387,6 +387,11 @@ def _close_session(status: Any, recorder: SessionRecorder | None,
             nodes.close()
 
 
+def _sigma_text(v: float | None) -> str:
+    """A σ of the map's JSON: ``null`` (the fit gave no bound) printed as "unbounded"."""
+    return "unbounded" if v is None else f"{v:.2f}"
+
+
 def _print_map(out: dict) -> None:
     s = out["summary"]
     lines = [f"session: {sum(s['sweeps'].values())} sweeps in {s['elapsed_s']:.1f} s "
@@ -420,7 +425,8 @@ def _print_map(out: dict) -> None:
             lines.append(f"  node {p['node_id']}: x {p['x_m']:+.3f}  y {p['y_m']:+.3f}  "
                          f"heading {p['heading_deg']:.1f}°" +
                          (f" ± {sigma:.1f}° (found)" if sigma is not None else "") +
-                         (f"; position ± {pose_sigma[0]:.2f}, {pose_sigma[1]:.2f} m (found)"
+                         (f"; position ± {_sigma_text(pose_sigma[0])}, "
+                          f"{_sigma_text(pose_sigma[1])} m (found)"
                           if pose_sigma is not None else ""))
         if (err or {}).get("node2_position_error_m") is not None:
             lines.append(f"  node 2's found pose: position error "
