@@ -422,6 +422,10 @@ class LiveEstimator:
         if len(index) == 1:
             quality |= MapQuality.SINGLE_NODE
         by_id = {n: self.poses[n] for n in index}
+        if 1 not in by_id and any(p.unknown for p in by_id.values()):
+            # node 2's pose is relative to node 1: without node 1's echoes there is no frame
+            # to place it in, so no map until node 1 contributes again
+            return self.current
         try:
             if self.method == "robust":
                 m = self._robust(index, by_id, quality, notes)
@@ -465,7 +469,7 @@ class LiveEstimator:
         """The hypothesis search on these echoes; with node 1's heading unknown, from
         ``start_deg`` (walls' frame) or, ``None``, with the coarse search."""
         spread = None
-        if self.pose_unknown and 2 in by_id:  # node 2's pose to be found (relpose.py)
+        if self.pose_unknown and 2 in by_id and 1 in by_id:  # node 2's pose to be found
             if start_deg is not None and self._found is not None:  # the same nodes: held
                 fit_poses, found, spread = self._found
                 m = self._with_heading(solve(index, fit_poses, quality, list(notes),

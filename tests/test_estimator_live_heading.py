@@ -263,3 +263,19 @@ def test_live_unknown_pose_without_a_guess_is_flagged_and_is_the_truth_or_its_tw
 def test_a_pose_guess_needs_node_2s_pose_unknown():
     with pytest.raises(EstimatorError, match="pose_guess chooses"):
         LiveEstimator(_body_poses(), pose_guess=PoseGuess(2, 1.0, 1.0, 0.0))
+
+
+def test_node_2s_unknown_pose_waits_for_node_1():
+    """Node 2's sweeps before node 1's: no frame to place node 2 in, so no map and no failed
+    estimate until node 1 contributes; then both (node 2's sweeps are held)."""
+    rng = np.random.default_rng(7)
+    live = LiveEstimator([NodePose(1, 0.0, 0.0, None), NodePose(2, None, None, None)],
+                         history_sweeps=4, companion_pull=False)
+    order = [2, 2, 1, 2]
+    maps = [live.update(isrc.node_sweep(WALLS, WALL_POSES[n - 1], sweep_id=i, rng=rng,
+                                        range_sigma_m=0.05), now_s=float(i))
+            for i, n in enumerate(order)]
+    assert maps[0] is None and maps[1] is None
+    assert live.counters["failed_estimates"] == 0 and live.counters["estimates"] == 2
+    assert [p.node_id for p in maps[2].poses] == [1, 2]
+    assert [p.node_id for p in maps[3].poses] == [1, 2] and live.counters["pose_searches"] == 1
