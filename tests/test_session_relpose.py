@@ -324,3 +324,46 @@ def test_survey_streams_node_2s_found_pose_and_its_sigma():
     # node 2's echoes carry its pose as given: wholly unknown (minor 3)
     frame = s.echo_frame_from_message(got[s.TOPIC_ECHOES])
     assert frame.node_id == 2 and frame.pose == NodePose(2, None, None, None)
+
+
+# --- two agents and the fusion, node 2's pose unknown -------------------------------------
+def test_agents_and_the_fusion_find_node_2s_pose():
+    """Agents of the turned pair as separate processes, node 2's agent publishing its pose
+    as unknown, the fusion's live estimator finding it: a map of both nodes with node 2's
+    found pose, its σ and RELATIVE_POSE_AMBIGUOUS (no guess travels on the echoes stream, so
+    the 180° twin stays undecided) with every candidate listed."""
+    from processes import start, stop_all
+    agents, procs = [], []
+    got: dict[str, s.Message] = {}
+    try:
+        for node in (1, 2):
+            p, ready = start("agent", "--node", str(node), "--source", "sim", "--headings",
+                             "37,200", "--relative-pose", "unknown", "--sweep-rate-hz", "10",
+                             "--pub", EPHEMERAL, "--snapshot", EPHEMERAL, what=f"agent {node}")
+            procs.append(p)
+            agents.append(ready)
+        argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL]
+        for a in agents:
+            argv += ["--agent", f"{a['pub']},{a['snapshot']}"]
+        p, fusion = start(*argv, what="fusion")
+        procs.append(p)
+        with StreamClient(fusion["pub"], fusion["snapshot"]) as c:
+            c.sync(SYNC_TIMEOUT_S)
+            while not {s.TOPIC_MAP, s.TOPIC_ECHOES} <= set(got):
+                ev = c.recv(1.0)
+                if ev is None or ev.kind not in ("update", "snapshot") or ev.topic in got:
+                    continue
+                if ev.topic == s.TOPIC_MAP and "2" not in ev.message.body.get("pose_sigma", {}):
+                    continue  # node 1 alone until node 2's pose is found
+                if ev.topic == s.TOPIC_ECHOES and ev.message.key != s.node_key(2):
+                    continue
+                got[ev.topic] = ev.message
+    finally:
+        codes = stop_all(procs)
+    assert codes == [0, 0, 0]
+    assert got[s.TOPIC_ECHOES].body["pose"] == {"node_id": 2, "x_m": None, "y_m": None,
+                                                 "heading_deg": None}
+    room = s.room_map_from_message(got[s.TOPIC_MAP])
+    assert room.quality & MapQuality.RELATIVE_POSE_AMBIGUOUS
+    assert set(room.heading_sigma_deg) == {1, 2} and all(v > 0 for v in room.pose_sigma[2])
+    assert len(room.extras["relative_pose"]["candidates"]) >= 2
