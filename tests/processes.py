@@ -15,6 +15,7 @@ import time
 
 READY_TIMEOUT_S = 60.0  # a child that is not ready by then has failed (hang guard only)
 EXIT_TIMEOUT_S = 30.0
+EPHEMERAL = "tcp://127.0.0.1:*"  # a socket bound to a free port on the loopback
 
 
 def start(*argv: str, what: str = "", timeout_s: float = READY_TIMEOUT_S
@@ -69,8 +70,8 @@ def survey_stream(*argv: str) -> tuple[subprocess.Popen, str, str]:
     read from the line it logs when its stream is bound."""
     import re
     proc = subprocess.Popen([sys.executable, "-m", "sectormap.tools.cli", "survey", "--sim",
-                             "--sweeps", "0", "--pub", "tcp://127.0.0.1:*",
-                             "--snapshot", "tcp://127.0.0.1:*", *argv],
+                             "--sweeps", "0", "--pub", EPHEMERAL,
+                             "--snapshot", EPHEMERAL, *argv],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     seen = []
     for line in proc.stderr:
@@ -80,3 +81,20 @@ def survey_stream(*argv: str) -> tuple[subprocess.Popen, str, str]:
             return proc, found.group(1), found.group(2)
     proc.wait()
     raise AssertionError(f"survey exited ({proc.returncode}) without a stream: {seen[-20:]}")
+
+
+def start_pair_and_fusion(agent_argv: tuple[str, ...], procs: list[subprocess.Popen],
+                          fusion_argv: tuple[str, ...] = ()) -> dict:
+    """Two agents (``agent --node N`` plus ``agent_argv``, on ephemeral 127.0.0.1 ports) and
+    the fusion subscribed to both (plus ``fusion_argv``); every process is appended to
+    ``procs`` as it starts (the caller stops them with :func:`stop_all`). Returns the
+    fusion's ``ready`` record."""
+    argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL, *fusion_argv]
+    for node in (1, 2):
+        p, ready = start("agent", "--node", str(node), *agent_argv, "--pub", EPHEMERAL,
+                         "--snapshot", EPHEMERAL, what=f"agent {node}")
+        procs.append(p)
+        argv += ["--agent", f"{ready['pub']},{ready['snapshot']}"]
+    p, fusion = start(*argv, what="fusion")
+    procs.append(p)
+    return fusion

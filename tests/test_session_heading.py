@@ -15,7 +15,7 @@ import subprocess
 import sys
 
 import pytest
-from processes import start, stop_all, survey_stream
+from processes import start_pair_and_fusion, stop_all, survey_stream
 
 from sectormap.estimator.evaluate import pair_headings
 from sectormap.estimator.types import NodePose
@@ -30,7 +30,6 @@ from sectormap.tools.stream.net import StreamClient
 
 pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")
 TIME_BOUND_S = 240
-EPHEMERAL = "tcp://127.0.0.1:*"
 SYNC_TIMEOUT_S = 60.0
 
 
@@ -198,19 +197,10 @@ def test_turned_survey_streams_found_headings_and_node_1s_unknown_pose():
 
 
 def test_agents_of_a_turned_pair_and_the_fusion_find_the_heading():
-    agents, procs = [], []
+    procs: list = []
     try:
-        for node in (1, 2):
-            p, ready = start("agent", "--node", str(node), "--source", "sim", "--headings",
-                             "37,200", "--sweep-rate-hz", "10", "--pub", EPHEMERAL,
-                             "--snapshot", EPHEMERAL, what=f"agent {node}")
-            procs.append(p)
-            agents.append(ready)
-        argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL]
-        for a in agents:
-            argv += ["--agent", f"{a['pub']},{a['snapshot']}"]
-        p, fusion = start(*argv, what="fusion")
-        procs.append(p)
+        fusion = start_pair_and_fusion(("--source", "sim", "--headings", "37,200",
+                                        "--sweep-rate-hz", "10"), procs)
         with StreamClient(fusion["pub"], fusion["snapshot"]) as c:
             c.sync(SYNC_TIMEOUT_S)
             got = _messages(c, {s.TOPIC_MAP, s.TOPIC_POSES})

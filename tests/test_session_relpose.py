@@ -18,7 +18,7 @@ import subprocess
 import sys
 
 import pytest
-from processes import survey_stream
+from processes import start_pair_and_fusion, stop_all, survey_stream
 
 from sectormap.estimator.evaluate import body_frame_poses, pose_guess_for
 from sectormap.estimator.types import MapQuality, NodePose, RoomMap
@@ -32,7 +32,6 @@ from sectormap.tools.stream.net import StreamClient
 
 pytestmark = pytest.mark.usefixtures("compiled_detector", "time_bound")
 TIME_BOUND_S = 300
-EPHEMERAL = "tcp://127.0.0.1:*"
 SYNC_TIMEOUT_S = 60.0
 PUB = "0123456789abcdef0123456789abcdef"
 SWEEPS = 4  # sweeps per node of the simulated survey (node 2's pose is searched once)
@@ -332,21 +331,12 @@ def test_agents_and_the_fusion_find_node_2s_pose():
     as unknown, the fusion's live estimator finding it: a map of both nodes with node 2's
     found pose, its σ and RELATIVE_POSE_AMBIGUOUS (no guess travels on the echoes stream, so
     the 180° twin stays undecided) with every candidate listed."""
-    from processes import start, stop_all
-    agents, procs = [], []
+    procs: list = []
     got: dict[str, s.Message] = {}
     try:
-        for node in (1, 2):
-            p, ready = start("agent", "--node", str(node), "--source", "sim", "--headings",
-                             "37,200", "--relative-pose", "unknown", "--sweep-rate-hz", "10",
-                             "--pub", EPHEMERAL, "--snapshot", EPHEMERAL, what=f"agent {node}")
-            procs.append(p)
-            agents.append(ready)
-        argv = ["fusion", "--pub", EPHEMERAL, "--snapshot", EPHEMERAL]
-        for a in agents:
-            argv += ["--agent", f"{a['pub']},{a['snapshot']}"]
-        p, fusion = start(*argv, what="fusion")
-        procs.append(p)
+        fusion = start_pair_and_fusion(("--source", "sim", "--headings", "37,200",
+                                        "--relative-pose", "unknown", "--sweep-rate-hz",
+                                        "10"), procs)
         with StreamClient(fusion["pub"], fusion["snapshot"]) as c:
             c.sync(SYNC_TIMEOUT_S)
             while not {s.TOPIC_MAP, s.TOPIC_ECHOES} <= set(got):
