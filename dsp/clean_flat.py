@@ -291,21 +291,23 @@ _I64 = np.dtype(np.int64)
 _BOOL = np.dtype(np.bool_)
 
 
-def joint_settings(enabled: bool = False) -> np.ndarray:
+def joint_settings(enabled: bool = True) -> np.ndarray:
     """The settings of the joint leakage fit (:mod:`sectormap.dsp.leakage`: ``JOINT_*``)
-    as the kernel reads them, float64 ``[6]``: Gauss–Newton steps at most, the step that
+    as the kernel reads them, float64 ``[7]``: Gauss–Newton steps at most, the step that
     ends them (samples), and the distances (taps) of :func:`_joint_kept` — the least from
-    the leakage, the least between two components, the most from where CLEAN put one — and
-    1.0 when the joint fit runs at all (``DetectorConfig.joint_leakage``), else 0.0. Read
+    the leakage, the least between two components, the most from where CLEAN put one —,
+    1.0 when the joint fit runs at all (``DetectorConfig.joint_leakage``), else 0.0, and
+    the steps at most of the fits inside the CLEAN loop. Read
     at each call and passed in, not compiled in: numba's cache does not see a changed
     constant of another module."""
     return np.array([_leakage.JOINT_ITERATIONS, _leakage.JOINT_STEP_TOL,
                      _leakage.JOINT_MIN_LEAK_OFFSET_TAPS, _leakage.JOINT_MIN_SEPARATION_TAPS,
-                     _leakage.JOINT_MAX_MOVE_TAPS, 1.0 if enabled else 0.0], np.float64)
+                     _leakage.JOINT_MAX_MOVE_TAPS, 1.0 if enabled else 0.0,
+                     _leakage.JOINT_CLEAN_ITERATIONS], np.float64)
 
 
 def clean(data: KernelData, leakage: KernelLeakage, out: KernelOutput,
-          params: CleanParams, *, joint_leakage: bool = False) -> None:
+          params: CleanParams, *, joint_leakage: bool = True) -> None:
     """CLEAN of every row of a sweep with the schedule of
     :func:`sectormap.dsp.detect.detect_echoes`, compiled: ``data`` is cleaned (its taps
     overwritten by the residual), ``leakage`` re-fitted in place (re-linearised when its
@@ -1509,6 +1511,8 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
     window = p.fit_window_taps
     max_step = p.max_newton_step_samples
     joint = jp[5] > 0.0  # DetectorConfig.joint_leakage
+    jp_clean = jp.copy()  # the fits inside the CLEAN loop: a start for the last one
+    jp_clean[0] = jp[6]
     sn, cs, par = _tables_nb(n)
     even = n % 2 == 0
     picks = np.empty(p.max_echoes)
@@ -1633,7 +1637,8 @@ def _clean(data_t: tuple, leak_t: tuple, out_t: tuple, p_t: tuple, jp: np.ndarra
                           else np.empty(0, np.int64))
                     if jn.size and jn[-1] >= count:
                         _joint_leak(r, s, lk, bases, gram, gram_inv, reg_s, tau, amp, jn,
-                                    count + npk, max_step, tau0, window, jp, sn, cs, par)
+                                    count + npk, max_step, tau0, window, jp_clean, sn, cs,
+                                    par)
             # earlier components within refine_radius_taps of a new one
             old = np.empty(count, np.int64)
             no = 0

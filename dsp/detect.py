@@ -61,6 +61,7 @@ from sectormap.dsp.fit import (
     rms_bandwidth,
 )
 from sectormap.dsp.leakage import (
+    JOINT_CLEAN_ITERATIONS,
     JOINT_ITERATIONS,
     JOINT_MAX_MOVE_TAPS,
     JOINT_MIN_LEAK_OFFSET_TAPS,
@@ -109,9 +110,8 @@ class DetectorConfig:
     (the fitted pulse itself is never truncated). ``joint_leakage``: fit the leakage (held
     at its calibrated delay) jointly with the echoes within ``leak_guard_taps`` of it, and
     give those echoes the joint Cramér–Rao σ and ``LEAKAGE_OVERLAP`` (docs/dsp.md, "Near
-    zero delay"); off by default: far better near walls on the simulated ADC chain, but
-    the two detectors do not yet agree on every dense cluster beside the leakage and it
-    costs 1.6× the echo time.
+    zero delay"); on by default. False: the leakage and those echoes are fitted in turn
+    (decimetres off for walls under a metre away on ADC dwells; 0.7× the echo time).
     """
 
     pfa: float = 1e-4
@@ -134,7 +134,7 @@ class DetectorConfig:
     refine_passes: int = 1
     compiled: bool = True
     fit_window_taps: int = 32
-    joint_leakage: bool = False
+    joint_leakage: bool = True
 
     def __post_init__(self) -> None:
         if not (0.0 < self.pfa < 1.0):
@@ -359,7 +359,8 @@ def detect_echoes(cir: CIR, pulse: np.ndarray, *, config: DetectorConfig | None 
             # the rows with a new component near their leakage: fitted jointly with it
             d = np.abs(tau - leak.tau[rows]) % n
             near_rows = np.unique(rows[np.minimum(d, n - d) < cfg.leak_guard_taps])
-            _joint_with_leak(resid, leak, comps, near_rows, pulse64, cfg)
+            _joint_with_leak(resid, leak, comps, near_rows, pulse64, cfg,
+                             JOINT_CLEAN_ITERATIONS)
         counts += np.bincount(rows, minlength=s_rows)
         # echoes closer than ~2/B to an earlier one pull each other: Gauss–Seidel between
         # the new ones and their neighbours before the next pick can turn the misfit into
@@ -708,8 +709,8 @@ def _alternate_with_leak(resid: np.ndarray, leak: LeakageModel, rows: np.ndarray
 
 
 def _joint_with_leak(resid: np.ndarray, leak: LeakageModel, comps: _Components,
-                     rows: np.ndarray, pulse64: np.ndarray | None, cfg: DetectorConfig
-                     ) -> None:
+                     rows: np.ndarray, pulse64: np.ndarray | None, cfg: DetectorConfig,
+                     iterations: int = JOINT_ITERATIONS) -> None:
     """Joint least-squares fit of the leakage of each of ``rows`` and its components within
     ``leak_guard_taps`` of it, over the whole spectrum (the spectral form of
     :func:`sectormap.dsp.clean_flat._joint_near`): the leakage re-anchored at its
@@ -738,23 +739,25 @@ def _joint_with_leak(resid: np.ndarray, leak: LeakageModel, comps: _Components,
             continue
         if flat:
             rt = sfft.ifft(resid[r].astype(np.complex128), workers=FFT_WORKERS)
-            kept = _joint_row_flat(resid, rt, leak, comps, r, idx, window, two_pi_f)
+            kept = _joint_row_flat(resid, rt, leak, comps, r, idx, window, two_pi_f,
+                                   iterations)
         else:
-            kept = _joint_row(resid, leak, comps, r, idx, pulse, pulse64, two_pi_f)
+            kept = _joint_row(resid, leak, comps, r, idx, pulse, pulse64, two_pi_f,
+                              iterations)
         if not kept and idx.size > 1:
             # two of them not resolvable: the strongest alone, the others held as they are
             strongest = idx[np.argmax(np.abs(comps.amp[idx]))]
             if flat:
                 _joint_row_flat(resid, rt, leak, comps, r, np.array([strongest]), window,
-                                two_pi_f)
+                                two_pi_f, iterations)
             else:
                 _joint_row(resid, leak, comps, r, np.array([strongest]), pulse, pulse64,
-                           two_pi_f)
+                           two_pi_f, iterations)
 
 
 def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int,
                idx: np.ndarray, pulse: np.ndarray, pulse64: np.ndarray | None,
-               two_pi_f: np.ndarray) -> bool:
+               two_pi_f: np.ndarray, iterations: int = JOINT_ITERATIONS) -> bool:
     """The joint fit of row ``r``'s leakage and its components ``idx`` (see
     :func:`_joint_with_leak`); whether it was kept."""
     n = resid.shape[-1]
@@ -769,7 +772,7 @@ def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int
     t_fit, x_fit, cols_fit = None, None, None
     best = math.inf
     try:
-        for it in range(JOINT_ITERATIONS + 1):
+        for it in range(iterations + 1):
             cols = np.vstack([b1, pulse[None, :]
                               * np.exp(-1j * two_pi_f[None, :] * t[:, None])])
             g = np.einsum("cn,dn->cd", cols.conj(), cols)
@@ -780,7 +783,7 @@ def _joint_row(resid: np.ndarray, leak: LeakageModel, comps: _Components, r: int
             cost = float(np.vdot(e, e).real)
             if cost < best:
                 best, t_fit, x_fit, cols_fit = cost, t.copy(), x, cols
-            if it == JOINT_ITERATIONS or done:
+            if it == iterations or done:
                 break
             jac = x[1:, None] * (-1j * two_pi_f[None, :]) * cols[1:]
             w = np.linalg.solve(g, np.einsum("cn,jn->cj", cols.conj(), jac))
@@ -830,7 +833,7 @@ def _window_products(rt: np.ndarray, t: float, window: int) -> tuple[complex, co
 
 def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
                     comps: _Components, r: int, idx: np.ndarray, window: int,
-                    two_pi_f: np.ndarray) -> bool:
+                    two_pi_f: np.ndarray, iterations: int = JOINT_ITERATIONS) -> bool:
     """:func:`_joint_row` for the flat pulse and a leakage template of pulses: the steps of
     :func:`sectormap.dsp.clean_flat._joint_near`, term by term — products of two model
     columns in closed form (:func:`~sectormap.dsp.fit.dirichlet`, equal to their products
@@ -866,7 +869,7 @@ def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
     t_best, x_best, best = t_old.copy(), None, math.inf
     done = False
     try:
-        for it in range(JOINT_ITERATIONS + 1):
+        for it in range(iterations + 1):
             g = np.empty((m, m), np.complex128)
             hy = np.empty(m, np.complex128)
             qy = np.empty(kk, np.complex128)
@@ -887,7 +890,7 @@ def _joint_row_flat(resid: np.ndarray, rt: np.ndarray, leak: LeakageModel,
             cost = -float(np.sum(np.conj(hy) * x).real)  # |e|² − |y|²
             if cost < best:
                 best, t_best, x_best = cost, t.copy(), x.copy()
-            if it == JOINT_ITERATIONS or done:
+            if it == iterations or done:
                 break
             w = np.linalg.solve(g, aq)
             e = qy - np.sum(np.conj(aq) * x[:, None], axis=0)

@@ -22,8 +22,12 @@ from sectormap.dsp.fit import TWO_PI, freq_weights, phase_ramp
 
 REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(δ²) error)
 # the joint fit of the leakage and the echoes within a few taps of it (detect.py,
-# clean_flat.py): Gauss–Newton steps at most, and the delay step (samples) that ends them
+# clean_flat.py): Gauss–Newton steps at most in the last fit of a row (after the refinement)
+# and in those inside the CLEAN loop (each only a start for the next pick and the last fit:
+# 6 steps give the same walls as 30 at 0.8 the echo time), and the delay step (samples)
+# that ends them
 JOINT_ITERATIONS = 30
+JOINT_CLEAN_ITERATIONS = 6
 JOINT_STEP_TOL = 1e-9
 # a joint fit is kept only when its components stay resolvable (taps): each this far from the
 # leakage (closer, a component takes up the template's own misfit), from each other (closer,

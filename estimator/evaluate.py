@@ -288,13 +288,14 @@ def node_echoes_cir(sim, method: str, rtt_binning: str, radio: RadioConfig,
 
 
 def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
-                     joint_leakage: bool = False) -> list[SectorEchoes]:
+                     joint_leakage: bool = True) -> list[SectorEchoes]:
     """The full chain for one node: simulated ADC dwells (leakage, system delay, switch
     transient, thermal noise, int16) → ``dsp.process_sweep`` with a calibration measured
     on the same radio with the room's paths removed (a loopback / anechoic calibration,
     system delay and gain given) → echoes; the paper method reads the DSP's strongest-peak
     rule (``dsp.paper_rule``). ``joint_leakage``: the DSP's joint fit of the leakage with
-    the echoes near it (``DetectorConfig.joint_leakage``)."""
+    the echoes near it (``DetectorConfig.joint_leakage``, the default); False: the
+    leakage and those echoes fitted in turn, as before the joint fit existed."""
     n = radio.sequence_length
     seq = SequenceSpec("zc", n, k.DEFAULT_ZC_ROOT)
     x = seq.generate()
@@ -304,7 +305,7 @@ def node_echoes_full(sim, method: str, radio: RadioConfig, sweep_id: int = 0, *,
                               system_gain=sim.adc_scale / k.ADC_FULL_SCALE_CODE)
     start = (k.N_SECTORS * (radio.discard_periods + radio.periods) * n) * (sweep_id + 1)
     caps = sim.sweep_captures(x, sweep_id=sweep_id, start_sample=start)
-    detector = DetectorConfig(joint_leakage=True) if joint_leakage else None
+    detector = DetectorConfig(joint_leakage=joint_leakage)
     cir, echoes = process_sweep(caps, seq, cal, detector=detector)
     if method != "paper":
         return echoes
@@ -374,7 +375,7 @@ def pose_guess_for(body_node2: NodePose, seed: int) -> PoseGuess:
 def evaluate_pair(scenario: str, pair: int, method: str, *, rtt_binning: str = "none",
                   seed: int = 0, paths_file: str | None = None, chain: str = DEFAULT_CHAIN,
                   radio: RadioConfig | None = None, detector: str = "dsp",
-                  joint_leakage: bool = False, headings: str | float | None = None,
+                  joint_leakage: bool = True, headings: str | float | None = None,
                   known_headings: bool = False, relative_pose: str | None = None
                   ) -> PairResult:
     """Simulate, detect and estimate one pair; errors against the simulator's truth
@@ -635,7 +636,7 @@ def node2_pose_summary(results: list[PairResult]) -> dict:
 def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str = "none",
                    seed: int = 0, seed_set: str | None = None, paths_file: str | None = None,
                    chain: str = DEFAULT_CHAIN, radio: RadioConfig | None = None,
-                   detector: str = "dsp", joint_leakage: bool = False,
+                   detector: str = "dsp", joint_leakage: bool | None = None,
                    headings: str | float | None = None, known_headings: bool = False,
                    relative_pose: str | None = None,
                    progress: Callable[[int, int, float], None] | None = None
@@ -644,7 +645,9 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
 
     Pair ``i`` uses seed ``seed + i`` (noise; the room of ``random-furnished``). With
     ``seed_set`` (``"tune"`` or ``"heldout"``, :data:`SEED_SETS`) the seeds are the first
-    ``pairs`` of that set instead, and ``seed`` must stay 0."""
+    ``pairs`` of that set instead, and ``seed`` must stay 0. ``joint_leakage`` (full chain
+    only): None or True, the DSP's joint fit of the leakage with the echoes near it (its
+    default); False, the leakage and those echoes fitted in turn."""
     if method not in METHODS:
         raise ConfigError(f"method must be one of {METHODS}, got {method!r}", key="method",
                           value=method)
@@ -658,10 +661,11 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
         raise ConfigError("rtt_binning 'floor' bins path delays into taps, which only the "
                           "'cir' chain can do (the full chain's receiver is band-limited)",
                           key="rtt_binning", value=rtt_binning)
-    if joint_leakage and chain != "full":
+    if joint_leakage is not None and chain != "full":
         raise ConfigError(f"joint_leakage is a fit of the DSP's leakage model, which only the "
                           f"'full' chain runs (chain {chain!r})", key="joint_leakage",
                           value=joint_leakage)
+    joint_leakage = chain == "full" and joint_leakage is not False
     if headings is not None and headings not in HEADING_MODES and not (
             isinstance(headings, int | float) and math.isfinite(headings)):
         raise ConfigError(f"headings must be one of {HEADING_MODES} or a number (deg), got "
@@ -742,8 +746,8 @@ def run_evaluation(scenario: str, pairs: int, method: str, *, rtt_binning: str =
     summary = summarize(results, method, paths_file or scenario, rtt_binning, seed, chain,
                         detector if method == "robust" and rtt_binning == "none" else "builtin",
                         seed_set)
-    if joint_leakage:
-        summary["joint_leakage"] = True
+    if chain == "full":
+        summary["joint_leakage"] = joint_leakage
     if headings is not None:
         summary["headings"] = headings
         summary["known_headings"] = known_headings

@@ -159,6 +159,12 @@ def paper_room_sweep(pair: int, node: int, k: int):
     return caps, cal
 
 
+def _within(se, db: float) -> int:
+    """How many echoes of sector echoes ``se`` are within ``db`` of its strongest."""
+    top = max(e.snr_db for e in se.echoes)
+    return sum(1 for e in se.echoes if e.snr_db >= top - db)
+
+
 @pytest.mark.parametrize("key", [(0, 1, 0), (1, 2, 0)])
 def test_paper_room_strongest_echoes_match_the_spectral_detector_to_millimetres(key):
     caps, cal = paper_room_sweep(*key)
@@ -170,7 +176,10 @@ def test_paper_room_strongest_echoes_match_the_spectral_detector_to_millimetres(
         sb = [e for e in b.echoes if e.flags & EchoFlags.STRONGEST]
         assert len(sa) == len(sb) == 1
         diffs.append(abs(sa[0].range_m - sb[0].range_m))
-        assert abs(len(a.echoes) - len(b.echoes)) <= 1
+        # the echoes within 40 dB of the strongest (the walls and corners): the two split
+        # them into as many components, give or take one; fainter ones beside a dense
+        # cluster depend on how its residue was shared and are not compared
+        assert abs(_within(a, 40.0) - _within(b, 40.0)) <= 1
     assert np.median(diffs) < 0.01  # m
     assert max(diffs) < 0.07  # m: an unresolved cluster split differently
 

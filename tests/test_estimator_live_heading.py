@@ -43,7 +43,8 @@ def _merged_echoes(live: LiveEstimator) -> list:
 def turned_pair_run(request, compiled_detector):
     """The full simulated chain of pair 0 of paper-room with its nodes turned, fed to a
     live estimator one node sweep at a time: (truth, body poses, live, maps, batch
-    estimate of the echoes merged after the second sweep)."""
+    estimate of the echoes merged after the second sweep, the estimator's full solves
+    counted after each update)."""
     seed, headings = request.param
     radio = RadioConfig()
     sims = pair_simulators(load_scene("paper-room"), radio, 0, seed=seed,
@@ -51,17 +52,18 @@ def turned_pair_run(request, compiled_detector):
     truth = sims[0].truth
     body = body_frame_poses(truth.poses)
     live = LiveEstimator(body)
-    maps, batch_second = [], None
+    maps, batch_second, solves = [], None, []
     for i in range(SWEEPS):
         sweep = node_echoes_full(sims[i % 2], "robust", radio, sweep_id=i // 2)
         maps.append(live.update(sweep, now_s=float(i)))
+        solves.append(live.counters["full_solves"])
         if i == 1:
             batch_second = estimate(_merged_echoes(live), body)
-    return truth, body, live, maps, batch_second
+    return truth, body, live, maps, batch_second, solves
 
 
 def test_body_frame_poses_are_what_the_live_estimator_gets(turned_pair_run):
-    truth, body, live, _maps, _ = turned_pair_run
+    truth, body, live, _maps, _, _ = turned_pair_run
     assert body[0] == NodePose(1, 0.0, 0.0, None)
     assert live.heading_unknown
     # node 2 turned back into the room frame by node 1's true heading is the truth's node 2
@@ -72,7 +74,7 @@ def test_body_frame_poses_are_what_the_live_estimator_gets(turned_pair_run):
 
 
 def test_live_map_of_a_turned_pair_equals_the_batch_estimate(turned_pair_run):
-    _truth, body, live, maps, batch_second = turned_pair_run
+    _truth, body, live, maps, batch_second, _ = turned_pair_run
     # the first map of both nodes is the full solve with the coarse heading search on the
     # merged echoes: the batch estimate of those echoes is the same computation, bit for bit
     m2 = maps[1]
@@ -89,15 +91,17 @@ def test_live_map_of_a_turned_pair_equals_the_batch_estimate(turned_pair_run):
     assert final.quality & MapQuality.HEADING_UNCERTAIN == \
         batch.quality & MapQuality.HEADING_UNCERTAIN
     # the live estimator searched the whole period once per node set (node 1 alone, then
-    # both nodes) and refined every later map
+    # both nodes); every later map is a refined fit (a search that echoes which moved
+    # asked for runs before it, started at the map's heading: a refit, or a hold once a
+    # refit left the heading where it started)
     c = live.counters
     assert c["heading_searches"] == 2
     assert c["full_solves"] == 2 + c["heading_refits"] + c["heading_holds"]
-    assert c["refined_updates"] == SWEEPS - c["full_solves"] + c["heading_refits"]
+    assert c["refined_updates"] == SWEEPS - 2
 
 
 def test_live_heading_matches_the_truth_within_its_sigma(turned_pair_run):
-    truth, _body, _live, maps, _ = turned_pair_run
+    truth, _body, _live, maps, _, _ = turned_pair_run
     final = maps[-1]
     h_est, h_true = _heading(final), truth.poses[0][3]
     assert -90.0 < h_est <= 0.0
@@ -114,7 +118,7 @@ def test_live_heading_matches_the_truth_within_its_sigma(turned_pair_run):
 
 
 def test_every_live_map_carries_the_found_poses_and_heading_sigma(turned_pair_run):
-    _truth, body, _live, maps, _ = turned_pair_run
+    _truth, body, _live, maps, _, solves = turned_pair_run
     by_id = {p.node_id: p for p in body}
     for i, m in enumerate(maps):
         assert m is not None
@@ -124,14 +128,22 @@ def test_every_live_map_carries_the_found_poses_and_heading_sigma(turned_pair_ru
         # the poses are the given ones turned into the walls' frame at the found heading
         assert {p.node_id: p for p in m.poses} == body_to_wall_frame(
             {n: by_id[n] for n in nodes}, _heading(m))
-    # the refined maps keep their hypothesis's heading, σ and HEADING_UNCERTAIN flag
-    for m in maps[2:]:
-        assert _heading(m) == _heading(maps[1])
-        assert m.heading_sigma_deg == maps[1].heading_sigma_deg
+    # the refined maps keep their hypothesis's heading, σ and HEADING_UNCERTAIN flag; a
+    # search started at the map's heading (a refit) may move it, by far less than its σ
+    found = maps[1]  # the map of the hypothesis in force
+    for i in range(2, SWEEPS):
+        m = maps[i]
+        if solves[i] != solves[i - 1]:  # a search before this map: a new hypothesis
+            moved = abs(float(wrap_deg(_heading(m) - _heading(found))))
+            assert moved <= 0.5 * found.heading_sigma_deg[1]
+            found = m
+            continue
+        assert _heading(m) == _heading(found)
+        assert m.heading_sigma_deg == found.heading_sigma_deg
         assert m.quality & MapQuality.HEADING_UNCERTAIN == \
-            maps[1].quality & MapQuality.HEADING_UNCERTAIN
+            found.quality & MapQuality.HEADING_UNCERTAIN
         # and the walls' share of σ that the heading's σ gave the full solve
-        assert all(s >= s1 - 0.05 for s, s1 in zip(m.sigma_m, maps[1].sigma_m, strict=True))
+        assert all(s >= s1 - 0.05 for s, s1 in zip(m.sigma_m, found.sigma_m, strict=True))
 
 
 # --- a moved wall: the search redone from the current heading (image-source echoes) --------

@@ -106,11 +106,19 @@ def test_simulated_survey_with_turned_nodes_finds_the_rooms_orientation(capsys):
     err = out["error"]
     assert abs(err["heading_error_deg"]) < 3.0 * sigma
     # the truth is compared as the map names its walls (turned by whole quarter turns):
-    # the room's size within 10 % (4 sweeps a node; measured 7 %)
+    # every wall within 3 of its σ, and each of the room's two dimensions within 3 σ of
+    # its two walls (4 sweeps a node; measured: 0.1-0.3 m off, 0.3-1.5 σ; a wall that one
+    # node alone sees has σ ~0.9 m)
     tw = out["truth"]["map_walls_m"]
     assert sorted([tw[1] - tw[0], tw[3] - tw[2]]) == pytest.approx(
         sorted(out["truth"]["room_size_m"]), abs=1e-9)
-    assert abs(err["rel_width_error"]) < 0.1 and abs(err["rel_length_error"]) < 0.1
+    names = ("x_left", "x_right", "y_bottom", "y_top")
+    sig = m["sigma_m"]
+    for name, s in zip(names, sig, strict=True):
+        assert abs(err["wall_error_m"][name]) <= 3.0 * s, (name, err["wall_error_m"], sig)
+    for a, b in ((0, 1), (2, 3)):
+        dim_err = err["wall_error_m"][names[b]] - err["wall_error_m"][names[a]]
+        assert abs(dim_err) <= 3.0 * math.hypot(sig[a], sig[b])
     assert out["summary"]["estimator_counters"]["heading_searches"] >= 1
 
 

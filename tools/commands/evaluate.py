@@ -83,9 +83,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                             + ", ".join(f"{n} {r.start}..{r.stop - 1}"
                                         for n, r in SEED_SETS.items())
                             + " (tune parameters on tune; report held-out figures once)")
-    p.add_argument("--joint-leakage", action="store_true",
+    p.add_argument("--joint-leakage", action=argparse.BooleanOptionalAction, default=None,
                    help="full chain: the DSP's joint fit of the leakage with the echoes near "
-                        "it (DetectorConfig.joint_leakage; docs/dsp.md, near zero delay)")
+                        "it (DetectorConfig.joint_leakage, the default; docs/dsp.md, near zero "
+                        "delay); --no-joint-leakage fits the leakage and those echoes in turn")
     p.add_argument("--headings", type=_headings, default=None, metavar="random|scene|DEG",
                    help="turn the nodes: 'random' (uniform per node, seeded), DEG (both; "
                         "22.5 puts every wall normal on a sector boundary) or 'scene' (the "
