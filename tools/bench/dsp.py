@@ -13,7 +13,10 @@ with no propagation paths: leakage, noise and ADC only), then times
   of the 8 CIRs of one sweep (:func:`sectormap.dsp.detect_echoes`, median), by the default
   compiled detector; ``echo_ms_spectral`` the same sweeps through the spectral reference
   implementation of the same schedule (``DetectorConfig(compiled=False)``) in the same run,
-  ``echo_speedup`` their ratio.
+  ``echo_speedup`` their ratio; ``echo_ms_separate_leakage`` the compiled detector with
+  the leakage and the echoes near it fitted in turn instead of jointly
+  (``DetectorConfig(joint_leakage=False)``, the detector before the joint fit), alternated
+  with the default sweep by sweep, and ``echo_joint_cost`` the default's time over it.
 
 The process is pinned to one CPU (``os.sched_setaffinity``) and every FFT runs with
 ``workers=1``; no BLAS call is on the timed path.
@@ -103,7 +106,9 @@ def run(args: argparse.Namespace) -> dict:
     pulse = sweeps_cal[0].correlator.pulse
     detector = (DetectorConfig() if args.max_echoes is None
                 else DetectorConfig(max_echoes=args.max_echoes))
+    separate = dataclasses.replace(detector, joint_leakage=False)
     echo_times = []
+    separate_times = []
     n_echoes = []
     for i in range(max(10, args.repeats // 4)):
         cs = sweeps_cal[i % len(sweeps_cal)]
@@ -112,6 +117,10 @@ def run(args: argparse.Namespace) -> dict:
                                  spectrum=cs.spectrum)
         echo_times.append(time.perf_counter() - t0)
         n_echoes.append(sum(len(se.echoes) for se in found))
+        t0 = time.perf_counter()
+        detect_echoes(cs.cir, pulse, config=separate, leakage=cs.leakage,
+                      spectrum=cs.spectrum)
+        separate_times.append(time.perf_counter() - t0)
 
     spectral = dataclasses.replace(detector, compiled=False)
     spectral_times = []
@@ -150,6 +159,8 @@ def run(args: argparse.Namespace) -> dict:
         "echo_ms_per_sweep_best": round(min(echo_times) * 1e3, 3),
         "echo_ms_spectral": round(spectral_s * 1e3, 3),
         "echo_speedup": round(spectral_s / echo_s, 1),
+        "echo_ms_separate_leakage": round(float(np.median(separate_times)) * 1e3, 3),
+        "echo_joint_cost": round(echo_s / float(np.median(separate_times)), 2),
         "echoes_per_sweep": float(np.mean(n_echoes)),
         "cir_ms_per_sweep": round(dsp_s * 1e3, 3),
         "samples_per_sweep": samples_per_sweep,
