@@ -114,8 +114,8 @@ def test_simulated_survey_with_turned_nodes_finds_the_rooms_orientation(capsys):
         sorted(out["truth"]["room_size_m"]), abs=1e-9)
     names = ("x_left", "x_right", "y_bottom", "y_top")
     sig = m["sigma_m"]
-    for name, s in zip(names, sig, strict=True):
-        assert abs(err["wall_error_m"][name]) <= 3.0 * s, (name, err["wall_error_m"], sig)
+    for name, sw in zip(names, sig, strict=True):
+        assert abs(err["wall_error_m"][name]) <= 3.0 * sw, (name, err["wall_error_m"], sig)
     for a, b in ((0, 1), (2, 3)):
         dim_err = err["wall_error_m"][names[b]] - err["wall_error_m"][names[a]]
         assert abs(dim_err) <= 3.0 * math.hypot(sig[a], sig[b])
