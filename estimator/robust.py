@@ -47,6 +47,7 @@ from sectormap.estimator.geometry import (
     relative_pose_unknown,
     sector_azimuth_deg,
     sector_gain_db,
+    sector_gain_db_1,
     wall_from_distance,
 )
 from sectormap.estimator.inputs import index_echoes
@@ -96,6 +97,9 @@ TIE_SEPARATION_M = 0.5
 # explains and that is at least this share of the wall's own echo's weight contradicts the
 # wall (walls are the room's outer boundary; an unexplained strong surface lies farther).
 CONTRADICTION_RATIO = 1.0
+# ... and a corner of the room explains such an echo only from a direction its sector sees
+# no worse than this (dB) below the wall's normal
+EXPLAIN_TOL_DB = 6.0
 SOFT_L1_SCALE = 2.0  # residual (in σ) beyond which the loss grows linearly
 ASSOCIATION_GATE_SIGMA = 3.0
 REFINE_ITERATIONS = 3
@@ -244,6 +248,17 @@ def _view(t: EchoTable, node_id: int, az_deg: float, wavelength_m: float,
     g_lin = 10.0 ** (g_sel / 10.0)
     w = _reflectivity(t, sel, g_sel, wavelength_m, bounces) ** WEIGHT_EXPONENT * np.sqrt(g_lin)
     return _View(t.range_m[sel], t.sigma_m[sel], w, sel, g_sel)
+
+
+def _explains(az_deg: float | None, sector_az_deg: float, wall_gain_db: float) -> bool:
+    """Whether a path arriving from ``az_deg`` (None: along the wall's normal) can be an
+    echo that a sector (boresight ``sector_az_deg``, gain ``wall_gain_db`` toward the
+    wall's normal) received beyond the wall: the sector sees that direction no worse than
+    :data:`EXPLAIN_TOL_DB` below the normal (a corner 46° off the boresight of the sector
+    that faces the wall, -12 dB there, does not explain that sector's strong echo)."""
+    if az_deg is None:
+        return True
+    return sector_gain_db_1(az_deg - sector_az_deg) >= wall_gain_db - EXPLAIN_TOL_DB
 
 
 def _support(view: _View, predicted_m: float) -> float:
@@ -528,14 +543,19 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
             p = by_id[n]
             v = wall_views[(n, w)]
             d = node_wall_distances_1(w, p, float(walls[w]))
-            explained = [extent, d + extent, 2.0 * extent]
+            # (range, azimuth; None: along the wall's normal, as the echo)
+            explained = [(extent, None), (d + extent, None), (2.0 * extent, None)]
             for wx, wy in CORNERS:
-                explained.append(math.hypot(walls[wx] - p.x_m, walls[wy] - p.y_m))
-            ex = np.array([e for e in explained if math.isfinite(e)])
+                dx, dy = walls[wx] - p.x_m, walls[wy] - p.y_m
+                explained.append((math.hypot(dx, dy), math.degrees(math.atan2(dy, dx))))
             gate = ASSOCIATION_GATE_SIGMA * v.sigma_m
             far = (v.range_m > d + gate) & (v.gain_db >= FIT_WALL_MIN_GAIN_DB)
-            if ex.size:
-                far &= np.all(np.abs(v.range_m[:, None] - ex[None, :]) > gate[:, None], axis=1)
+            saz = t.sector_az_deg[v.rows]
+            for i in np.flatnonzero(far):
+                if any(abs(v.range_m[i] - e) <= gate[i]
+                       and _explains(az, float(saz[i]), float(v.gain_db[i]))
+                       for e, az in explained if math.isfinite(e)):
+                    far[i] = False
             if not np.any(far):
                 continue
             j = np.flatnonzero(far)[int(np.argmax(v.weight[far]))]

@@ -476,6 +476,24 @@ def test_a_wall_only_one_node_sees_gets_a_wide_sigma_and_flags_the_map():
             assert err[w] < 3 * m.sigma_m[w], (w, err[w], m.sigma_m[w])
 
 
+def test_a_wall_echo_behind_a_cabinet_is_not_explained_by_a_corner_its_sector_faces_away_from():
+    """Office, full chain, pair 20 of the seeds from 5000: both nodes see the dihedral of a
+    metal cabinet's face and the wall it stands against, 10-30° off the bottom wall's
+    normal and 12 dB stronger than the brick wall 2.6 m behind it, and the robust choice
+    puts the bottom wall at the cabinet. Node 2's sector facing the wall has the brick
+    wall's echo at boresight; the fitted room's corner at that range lies 46° off that
+    boresight (-12 dB): it does not explain the echo, which contradicts the wall. The map
+    is flagged and the wall's σ covers the error."""
+    from sectormap.estimator.evaluate import evaluate_pair
+    r = evaluate_pair("office", 20, "robust", seed=5000)
+    err = [abs(a - b) for a, b in zip(r.walls_m, r.truth_walls_m, strict=True)]
+    assert max(err) > 1.5  # the trap: a wall more than 1.5 m off
+    assert r.quality & MapQuality.AMBIGUOUS
+    for w in range(4):
+        if err[w] > 1.0:
+            assert r.sigma_m[w] >= 0.5 * err[w], (w, err[w], r.sigma_m[w])
+
+
 def test_furnished_rooms_never_give_an_unflagged_wall_1m_off_with_a_small_sigma():
     # random furnished rooms (tune seeds 0-23: metal shelving and cabinets 2-5 cm off the
     # walls, nodes near walls, in corners and in line with end faces), the fast CIR chain:
