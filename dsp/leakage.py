@@ -24,7 +24,7 @@ REANCHOR_SAMPLES = 2e-3  # re-linearise when the fitted delay moved this far (O(
 # the joint fit of the leakage and the echoes within a few taps of it (detect.py,
 # clean_flat.py): Gauss–Newton steps at most in the last fit of a row (after the refinement)
 # and in those inside the CLEAN loop (each only a start for the next pick and the last fit:
-# 6 steps give the same walls as 30 at 0.8 the echo time), and the delay step (samples)
+# 6 steps give the same walls as 30 at 0.87× the echo time), and the delay step (samples)
 # that ends them
 JOINT_ITERATIONS = 30
 JOINT_CLEAN_ITERATIONS = 6

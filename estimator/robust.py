@@ -534,8 +534,9 @@ def solve(index: dict[int, dict[int, SectorEchoes]], by_id: dict[int, NodePose],
         extent; one and two more crossings, ``d + extent`` and ``2·extent``) and every
         corner of the room, not only the wall's own two: the beam-edge sectors facing a wall
         (45° off its normal) also see the corners of the opposite wall, whose echo beyond
-        a near wall is no evidence against it. (The other axis's flutters are not: their
-        ranges fall where a real wall behind a piece of furniture would be.)"""
+        a near wall is no evidence against it — a corner only in a sector that sees its
+        direction (:func:`_explains`). (The other axis's flutters are not: their ranges
+        fall where a real wall behind a piece of furniture would be.)"""
         wa, wb = (0, 1) if w < 2 else (2, 3)
         extent = float(walls[wb] - walls[wa])
         worst = 0.0
