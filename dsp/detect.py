@@ -34,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+import signal
 import threading
 import time
 from dataclasses import dataclass
@@ -431,9 +432,28 @@ def warm_up() -> float:
     numba's on-disk cache) rather than on the first sweep: one detection of a small
     synthetic CIR with a leakage model, one period sum. The first call of an installation
     compiles for 20–30 s (a warning says so after :data:`WARM_UP_LOG_S`); later processes
-    load the cache in under a second. Returns the seconds it took (0 without numba)."""
+    load the cache in under a second. Returns the seconds it took (0 without numba).
+
+    Called from the main thread, it holds back SIGINT while it compiles: an interrupt
+    inside numba's compiler leaves the kernels half-built (the next call fails with
+    "no compiled object yet"), so a Ctrl-C now is handed to the handler that was in place
+    (KeyboardInterrupt by default) once the kernels are whole."""
     if not _compiled_available():
         return 0.0
+    if threading.current_thread() is not threading.main_thread():
+        return _warm_up()  # signals are handled on the main thread only
+    held: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, _frame: held.append(signum))
+    try:
+        return _warm_up()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if held:  # to the handler that was in place
+            signal.raise_signal(signal.SIGINT)
+
+
+def _warm_up() -> float:
+    """The compilations of :func:`warm_up`; the seconds they took."""
     t0 = time.perf_counter()
     # loading from the cache takes well under a second: if this is still running after
     # WARM_UP_LOG_S it is compiling, and the caller should know why nothing happens

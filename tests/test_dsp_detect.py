@@ -302,3 +302,28 @@ def test_the_estimators_fast_path_states_the_same_crb():
         assert _crb_sigma_s(snr, 100e6) == pytest.approx(want, rel=1e-15)
     # its SNR floor (1e-3): a finite σ for an echo of no power
     assert _crb_sigma_s(0.0, 100e6) == _crb_sigma_s(1e-3, 100e6)
+
+
+def test_warm_up_holds_a_ctrl_c_back_until_the_kernels_are_compiled(monkeypatch):
+    # an interrupt inside numba's compiler leaves a kernel half-built ("no compiled object
+    # yet" on the next call): warm_up lets its compilations finish, then hands the
+    # SIGINT to the handler that was in place (KeyboardInterrupt here) and restores it
+    import os
+    import signal
+
+    from sectormap.dsp import detect as detect_mod
+
+    finished = []
+
+    def compile_interrupted() -> float:
+        os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C while "compiling"
+        total = sum(range(100_000))  # bytecode on which Python runs pending handlers
+        finished.append(total)
+        return 1.0
+
+    monkeypatch.setattr(detect_mod, "_warm_up", compile_interrupted)
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(KeyboardInterrupt):
+        detect_mod.warm_up()
+    assert finished == [sum(range(100_000))]  # the compilations ran to their end
+    assert signal.getsignal(signal.SIGINT) is before
