@@ -63,14 +63,6 @@ def sector_gain_db(delta_az_deg: float | np.ndarray, elevation_deg: float | np.n
     return -np.minimum(az + el, floor_db)
 
 
-def sector_gain_db_1(delta_az_deg: float) -> float:
-    """:func:`sector_gain_db` of one arrival in the horizontal plane, in plain floats (dB,
-    0 at boresight; ``delta_az_deg`` from boresight): for checks that look at a handful
-    of echoes, where an array call costs more than the arithmetic."""
-    d = (delta_az_deg + 180.0) % 360.0 - 180.0
-    return -min(12.0 * (d / k.DEFAULT_SECTOR_BEAMWIDTH_DEG) ** 2, abs(k.DEFAULT_SIDELOBE_DB))
-
-
 def node_wall_distances(walls_m: tuple[float, float, float, float],
                         pose: NodePose) -> tuple[float, float, float, float]:
     """Distances (m) of the node at ``pose`` to (left, right, bottom, top)."""

@@ -47,7 +47,6 @@ from sectormap.estimator.geometry import (
     relative_pose_unknown,
     sector_azimuth_deg,
     sector_gain_db,
-    sector_gain_db_1,
     wall_from_distance,
 )
 from sectormap.estimator.inputs import index_echoes
@@ -258,7 +257,7 @@ def _explains(az_deg: float | None, sector_az_deg: float, wall_gain_db: float) -
     that faces the wall, -12 dB there, does not explain that sector's strong echo)."""
     if az_deg is None:
         return True
-    return sector_gain_db_1(az_deg - sector_az_deg) >= wall_gain_db - EXPLAIN_TOL_DB
+    return float(sector_gain_db(az_deg - sector_az_deg)) >= wall_gain_db - EXPLAIN_TOL_DB
 
 
 def _support(view: _View, predicted_m: float) -> float:
